@@ -1,0 +1,97 @@
+# Every dataset the pipeline reads or writes, named once.
+# Paths are templates relative to the data root; code resolves them with
+# trajectory_lib.catalog.Catalog.path(name, **fields) and never builds a path by hand.
+# Data root: --data-root DIR > $TRAJECTORY_DATA_ROOT > `data_root` below (relative to this file).
+# Layers follow the Kedro convention (01_raw ... 08_reporting).
+
+data_root: data
+
+datasets:
+  raw_ndjson:
+    layer: 01_raw
+    path: 01_raw/quickdraw/{format}/{category}.ndjson
+    format: ndjson
+    description: Quick, Draw! file for one category, byte-for-byte as downloaded.
+  quarantine:
+    layer: 02_intermediate
+    path: 02_intermediate/quarantine/{format}/{category}.jsonl
+    format: jsonl
+    description: Records not accepted (bad or duplicate), with source file, line number, reason and original line.
+  drawings:
+    layer: 02_intermediate
+    path: 02_intermediate/drawings/{format}/{category}.ndjson
+    format: ndjson
+    description: Accepted, de-duplicated, capped drawings in the simplified frame (raw normalised + RDP).
+  ingest_stats:
+    layer: 02_intermediate
+    path: 02_intermediate/ingest_stats/{format}/{category}.json
+    format: json
+    description: Per-category ingestion counts (lines, accepted, quarantined, duplicates, capped, reasons).
+  waypoints:
+    layer: 03_primary
+    path: 03_primary/waypoints/{format}/{category}.npz
+    format: npz
+    description: Canvas waypoints in the world frame (metres), pen state and stroke index; schema in trajectory_lib/canvas.py.
+  trajectories:
+    layer: 04_feature
+    path: 04_feature/trajectories/{format}/{category}/batch-{batch:04d}.npz
+    format: npz
+    description: Planned and validated 512-step joint trajectories per batch; schema in trajectory_lib/trajectory_io.py.
+  hdf5_shards:
+    layer: 05_model_input
+    path: 05_model_input/shards/{format}/shard-{index:05d}.h5
+    format: hdf5
+    description: Training shards; schema in trajectory_lib/shards.py.
+  shard_manifest:
+    layer: 05_model_input
+    path: 05_model_input/shards/{format}/manifest.json
+    format: json
+    description: Shard list, counts per class and split, sha256 per shard, dataset version.
+  models:
+    layer: 06_models
+    path: 06_models/cvae_latent{latent}/model.safetensors
+    format: safetensors
+    description: Trained conditional VAE weights per latent size.
+  metric_tables:
+    layer: 07_model_output
+    path: 07_model_output/metrics/{table}.parquet
+    format: parquet
+    description: ISO 9283 accuracy / repeatability tables (paper Table 2) for analysts.
+  build_report:
+    layer: 08_reporting
+    path: 08_reporting/build_report_{format}.json
+    format: json
+    description: Per-category counts of the build-dataset flow; counts reconcile (see README).
+  figures:
+    layer: 08_reporting
+    path: 08_reporting/figures/{name}.png
+    format: png
+    description: Plots for people (build summary, metric tables).
+  task_results:
+    layer: 09_orchestration
+    path: 09_orchestration/prefect_results
+    format: prefect-results
+    description: Persisted Prefect task results and cache records (delete with the data root).
+
+# Default run configuration; the CLI and flow parameters override it.
+run:
+  ingest:
+    format: simplified            # simplified | raw
+    categories: [apple, bicycle, cat, clock, fish, flower, star, umbrella]
+    per_class: 50000              # paper: 50,000 drawings per task; deterministic by key_id hash
+    max_line_bytes: 1000000       # longer lines are quarantined as line_too_long
+    rdp_epsilon: 2.0              # raw -> simplified frame (SPEC 1)
+  split:
+    train: 0.8
+    val: 0.1
+    test: 0.1
+  canvas:
+    center_xyz: [0.50, 0.0, 0.005]  # drawing-surface centre in the world (= robot base) frame, m
+    yaw: 0.0                        # rotation of the canvas about world z, rad
+    size: 0.30                      # square side, m
+    thickness: 0.005                # board on the table top (z = 0)
+    margin: 0.02                    # kept free on every side, m
+  pen:
+    tip_offset: 0.20                # pen tip beyond the flange, m (SPEC 2)
+    lift_height: 0.03               # pen-up height above the surface, m (SPEC 3.1)
+    max_spacing: 0.003              # pen-down densification, m (SPEC 3.1)

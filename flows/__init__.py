@@ -1,0 +1,1 @@
+"""Prefect flows: they only order the steps (tasks/ does the work)."""

@@ -1,0 +1,1 @@
+"""Prefect adapters around trajectory_lib: paths in, paths out, caching, retries."""

@@ -1,0 +1,57 @@
+"""Cache keys that survive across flow runs and notice what Prefect's INPUTS cannot.
+
+Prefect hashes a path by its string and TASK_SOURCE covers only the task's own source
+(shared/NOTES.md), so every stage key also holds:
+* the sha256 of the *content* of each input file named by the task's path parameters;
+* a fingerprint of the library modules the stage calls (their source bytes).
+The run configuration arrives as task parameters, so INPUTS covers it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import inspect
+from collections.abc import Callable, Iterable
+from functools import lru_cache
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+from prefect.cache_policies import INPUTS, TASK_SOURCE, CacheKeyFnPolicy, CachePolicy
+
+from trajectory_lib.quickdraw import sha256_file
+
+
+@lru_cache(maxsize=None)
+def _module_digest(module_file: str) -> str:
+    return hashlib.sha256(Path(module_file).read_bytes()).hexdigest()
+
+
+def code_fingerprint(modules: Iterable[ModuleType]) -> str:
+    return hashlib.sha256("".join(_module_digest(inspect.getfile(m)) for m in modules).encode()).hexdigest()
+
+
+def _content_digest(value: Any) -> str:
+    if value is None:
+        return "none"
+    if isinstance(value, dict):
+        return _content_digest([f"{k}" for k in sorted(value)] + [value[k] for k in sorted(value)])
+    if isinstance(value, (list, tuple)):
+        return hashlib.sha256("|".join(_content_digest(v) for v in value).encode()).hexdigest()
+    p = Path(value)
+    return sha256_file(p) if p.is_file() else f"missing:{p}"
+
+
+def stage_cache_policy(modules: Iterable[ModuleType], file_params: tuple[str, ...] = (),
+                       extra: Callable[[dict[str, Any]], str] | None = None) -> CachePolicy:
+    """INPUTS + TASK_SOURCE + (input-file content, library code, optional extra key)."""
+    mods = tuple(modules)
+
+    def key_fn(_ctx: Any, params: dict[str, Any]) -> str:
+        parts = [code_fingerprint(mods)]
+        parts += [f"{name}={_content_digest(params.get(name))}" for name in file_params]
+        if extra is not None:
+            parts.append(extra(params))
+        return hashlib.sha256("\n".join(parts).encode()).hexdigest()
+
+    return INPUTS + TASK_SOURCE + CacheKeyFnPolicy(cache_key_fn=key_fn)

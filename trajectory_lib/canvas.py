@@ -1,0 +1,160 @@
+"""Strokes (simplified frame, 0..255, y down) -> canvas waypoints in the world frame (pure numpy).
+
+Frames (SPEC 2): world = robot base, z up, table top at z = 0. The canvas frame has its origin at
+the centre of the drawing surface, z up; ``world_T_canvas`` places it (centre and yaw from
+``CanvasConfig``). On the canvas, Quick-Draw "up" (small y) maps to canvas +x (away from the
+robot) and Quick-Draw "right" to canvas -y, so the drawing is not mirrored seen from above.
+A drawing is scaled uniformly (aspect kept) so its larger extent spans ``size - 2 * margin``,
+and centred.
+
+Waypoint sequence of one drawing, for each stroke k: a *hover* point ``lift_height`` above the
+stroke's first point (pen up), the stroke densified to <= ``max_spacing`` (pen down; a
+one-point stroke, a dot, becomes two identical points), then a *lift* point above its last
+point (pen up). The pen-up transits between a lift and the next hover are planned in joint
+space later (trajectory_lib.planning); they have no Cartesian waypoints here.
+
+On-disk schema (``waypoints`` in the catalog; one ``.npz`` per category, CSR layout)::
+
+    points      (P, 3) float64  world-frame xyz, metres
+    pen_down    (P,)   bool     True on the drawing surface
+    stroke      (P,)   int16    stroke index within its drawing; -1 on pen-up points
+    offsets     (D+1,) int64    drawing i is rows offsets[i]:offsets[i+1]
+    key_id      (D,)   str
+    word        (D,)   str
+    countrycode (D,)   str      '' when the record had none
+    label       (D,)   int16    index of the category in the run's task list
+    world_T_canvas (4, 4) float64
+    config_json ()     str      the canvas and pen configuration used
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from trajectory_lib.config import CanvasConfig, PenConfig
+from trajectory_lib.quickdraw import Drawing
+
+
+def world_T_canvas(canvas: CanvasConfig) -> np.ndarray:
+    """Homogeneous placement of the canvas frame in the world frame."""
+    c, s = np.cos(canvas.yaw), np.sin(canvas.yaw)
+    T = np.eye(4)
+    T[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+    T[:3, 3] = canvas.center_xyz
+    return T
+
+
+def strokes_to_canvas_xy(strokes: Sequence[np.ndarray], canvas: CanvasConfig) -> list[np.ndarray]:
+    """Scale strokes uniformly into the canvas (margin kept, centred); canvas-frame metres (n, 2)."""
+    pts = np.concatenate(strokes)
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    extent = float((hi - lo).max())
+    if extent <= 0:
+        raise ValueError("drawing has no extent")
+    scale = (canvas.size - 2 * canvas.margin) / extent
+    centre = (lo + hi) / 2
+    out = []
+    for s in strokes:
+        u, v = (s[:, 0] - centre[0]) * scale, (s[:, 1] - centre[1]) * scale
+        out.append(np.column_stack([-v, -u]))  # image up -> +x, image right -> -y
+    return out
+
+
+def densify(points: np.ndarray, max_spacing: float) -> np.ndarray:
+    """Insert points so consecutive ones are <= max_spacing apart; original vertices are kept."""
+    if len(points) < 2:
+        return np.repeat(points, 2, axis=0)  # a dot: pen down and up at one place
+    seg = np.diff(points, axis=0)
+    n_sub = np.maximum(1, np.ceil(np.linalg.norm(seg, axis=1) / max_spacing).astype(int))
+    parts = [points[i] + np.outer(np.arange(n) / n, seg[i]) for i, n in enumerate(n_sub)]
+    return np.vstack(parts + [points[-1:]])
+
+
+@dataclass(frozen=True)
+class DrawingWaypoints:
+    points: np.ndarray  # (M, 3) world
+    pen_down: np.ndarray  # (M,) bool
+    stroke: np.ndarray  # (M,) int16, -1 pen up
+
+
+def drawing_waypoints(strokes: Sequence[np.ndarray], canvas: CanvasConfig, pen: PenConfig) -> DrawingWaypoints:
+    T = world_T_canvas(canvas)
+    pts, down, idx = [], [], []
+    for k, xy in enumerate(strokes_to_canvas_xy(strokes, canvas)):
+        dense = densify(xy, pen.max_spacing)
+        local = np.column_stack([dense, np.zeros(len(dense))])
+        world = local @ T[:3, :3].T + T[:3, 3]
+        up = np.array([0.0, 0.0, pen.lift_height])
+        pts += [world[:1] + up, world, world[-1:] + up]
+        down += [[False], [True] * len(world), [False]]
+        idx += [[-1], [k] * len(world), [-1]]
+    return DrawingWaypoints(points=np.vstack(pts), pen_down=np.concatenate(down).astype(bool),
+                            stroke=np.concatenate(idx).astype(np.int16))
+
+
+@dataclass(frozen=True)
+class WaypointSet:
+    """All drawings of one category file (the on-disk schema above)."""
+
+    points: np.ndarray
+    pen_down: np.ndarray
+    stroke: np.ndarray
+    offsets: np.ndarray
+    key_id: np.ndarray
+    word: np.ndarray
+    countrycode: np.ndarray
+    label: np.ndarray
+    world_T_canvas: np.ndarray
+    config_json: str
+
+    def __len__(self) -> int:
+        return len(self.offsets) - 1
+
+    def drawing(self, i: int) -> DrawingWaypoints:
+        a, b = self.offsets[i], self.offsets[i + 1]
+        return DrawingWaypoints(self.points[a:b], self.pen_down[a:b], self.stroke[a:b])
+
+
+def build_waypoint_set(drawings: Iterable[Drawing], label: int, canvas: CanvasConfig, pen: PenConfig) -> WaypointSet:
+    pts, down, stroke, offsets, keys, words, ccs = [], [], [], [0], [], [], []
+    for d in drawings:
+        w = drawing_waypoints(d.strokes, canvas, pen)
+        pts.append(w.points)
+        down.append(w.pen_down)
+        stroke.append(w.stroke)
+        offsets.append(offsets[-1] + len(w.points))
+        keys.append(d.key_id)
+        words.append(d.word)
+        ccs.append(d.countrycode or "")
+    n = len(keys)
+    return WaypointSet(
+        points=np.vstack(pts) if pts else np.zeros((0, 3)),
+        pen_down=np.concatenate(down) if down else np.zeros(0, bool),
+        stroke=np.concatenate(stroke) if stroke else np.zeros(0, np.int16),
+        offsets=np.asarray(offsets, np.int64), key_id=np.asarray(keys, dtype=str),
+        word=np.asarray(words, dtype=str), countrycode=np.asarray(ccs, dtype=str),
+        label=np.full(n, label, np.int16), world_T_canvas=world_T_canvas(canvas),
+        config_json=json.dumps({"canvas": asdict(canvas), "pen": asdict(pen)}, sort_keys=True),
+    )
+
+
+def save_waypoint_set(ws: WaypointSet, path: str | os.PathLike[str]) -> Path:
+    """Write atomically (temporary name, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, **{k: getattr(ws, k) for k in ws.__dataclass_fields__})
+    os.replace(tmp, path)
+    return path
+
+
+def load_waypoint_set(path: str | os.PathLike[str]) -> WaypointSet:
+    with np.load(path, allow_pickle=False) as z:
+        return WaypointSet(**{k: (str(z[k]) if k == "config_json" else z[k]) for k in WaypointSet.__dataclass_fields__})

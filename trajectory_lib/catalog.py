@@ -1,0 +1,76 @@
+"""The data catalog: every dataset named once (``data_catalog.yaml``), resolved to paths here.
+
+Data root precedence: an explicit ``data_root`` argument (the CLI's ``--data-root``) >
+``$TRAJECTORY_DATA_ROOT`` > the catalog's ``data_root`` (relative to the catalog file).
+The catalog file itself: ``$TRAJECTORY_CATALOG`` > ``data_catalog.yaml`` at the project root.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+DATA_ROOT_ENV = "TRAJECTORY_DATA_ROOT"
+CATALOG_ENV = "TRAJECTORY_CATALOG"
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_CATALOG_PATH = PROJECT_ROOT / "data_catalog.yaml"
+
+
+class CatalogError(KeyError):
+    """An unknown dataset name or a missing template field."""
+
+
+@dataclass(frozen=True)
+class DatasetEntry:
+    name: str
+    layer: str
+    path: str  # template relative to the data root, str.format fields
+    format: str
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class Catalog:
+    data_root: Path
+    datasets: dict[str, DatasetEntry]
+    run_defaults: dict[str, Any]
+    source_file: Path
+
+    @classmethod
+    def load(cls, data_root: str | os.PathLike[str] | None = None,
+             catalog_path: str | os.PathLike[str] | None = None) -> "Catalog":
+        path = Path(catalog_path or os.environ.get(CATALOG_ENV) or DEFAULT_CATALOG_PATH)
+        with open(path, encoding="utf-8") as fh:
+            raw = yaml.safe_load(fh)
+        entries = {
+            name: DatasetEntry(name=name, layer=spec["layer"], path=spec["path"],
+                               format=spec["format"], description=spec.get("description", ""))
+            for name, spec in raw["datasets"].items()
+        }
+        root = data_root or os.environ.get(DATA_ROOT_ENV) or raw.get("data_root", "data")
+        root_path = Path(root).expanduser()
+        if not root_path.is_absolute():
+            # An explicit/env root is relative to the caller's cwd; the catalog's default to the file.
+            base = Path.cwd() if (data_root or os.environ.get(DATA_ROOT_ENV)) else path.parent
+            root_path = base / root_path
+        return cls(data_root=root_path.resolve(), datasets=entries,
+                   run_defaults=raw.get("run", {}), source_file=path.resolve())
+
+    def entry(self, name: str) -> DatasetEntry:
+        try:
+            return self.datasets[name]
+        except KeyError:
+            raise CatalogError(f"dataset {name!r} is not in {self.source_file}") from None
+
+    def path(self, name: str, **fields: Any) -> Path:
+        """Absolute path of dataset ``name`` with its template ``fields`` filled in."""
+        template = self.entry(name).path
+        try:
+            rel = template.format(**fields)
+        except KeyError as exc:
+            raise CatalogError(f"dataset {name!r} needs field {exc.args[0]!r} ({template})") from None
+        return self.data_root / rel

@@ -1,0 +1,122 @@
+"""Run configuration: a tree of commented, frozen dataclasses.
+
+Defaults live in ``data_catalog.yaml`` (section ``run``); CLI options and flow parameters
+override single fields. ``RunConfig.fingerprint()`` goes into every cache key, so a changed
+setting re-runs exactly the stages that read it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any, Literal
+
+Format = Literal["simplified", "raw"]
+DEFAULT_CATEGORIES = ("apple", "bicycle", "cat", "clock", "fish", "flower", "star", "umbrella")
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    format: Format = "simplified"
+    categories: tuple[str, ...] = DEFAULT_CATEGORIES  # the tasks; label = index in this tuple
+    per_class: int | None = 50_000  # cap per category, chosen by key_id hash; None = no cap
+    max_line_bytes: int = 1_000_000  # longer ndjson lines are quarantined (line_too_long)
+    rdp_epsilon: float = 2.0  # Ramer-Douglas-Peucker epsilon for raw drawings (simplified frame)
+
+
+@dataclass(frozen=True)
+class SplitConfig:
+    train: float = 0.8
+    val: float = 0.1
+    test: float = 0.1
+
+
+@dataclass(frozen=True)
+class CanvasConfig:
+    center_xyz: tuple[float, float, float] = (0.50, 0.0, 0.005)  # drawing surface centre, world, m
+    yaw: float = 0.0  # canvas rotation about world z, rad
+    size: float = 0.30  # square side, m
+    thickness: float = 0.005  # board thickness; its bottom rests on the table (z = 0)
+    margin: float = 0.02  # free border on every side, m
+
+
+@dataclass(frozen=True)
+class PenConfig:
+    tip_offset: float = 0.20  # tip beyond the flange, m
+    lift_height: float = 0.03  # pen-up height above the drawing surface, m
+    max_spacing: float = 0.003  # pen-down waypoint spacing, m
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    ingest: IngestConfig = field(default_factory=IngestConfig)
+    split: SplitConfig = field(default_factory=SplitConfig)
+    canvas: CanvasConfig = field(default_factory=CanvasConfig)
+    pen: PenConfig = field(default_factory=PenConfig)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None) -> "RunConfig":
+        """Build from a nested dict (the catalog's ``run`` section); unknown keys are errors."""
+        data = data or {}
+        unknown = set(data) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown run configuration sections: {sorted(unknown)}")
+        parts = {}
+        for f in fields(cls):
+            sub_cls = type(getattr(cls(), f.name))
+            parts[f.name] = _build(sub_cls, data.get(f.name, {}), f.name)
+        return cls(**parts)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def with_overrides(self, **sections: dict[str, Any]) -> "RunConfig":
+        """Return a copy with single fields replaced, e.g. ``ingest={"per_class": 10}``."""
+        new = self
+        for section, values in sections.items():
+            values = {k: v for k, v in values.items() if v is not None}
+            if values:
+                current = getattr(new, section)
+                new = replace(new, **{section: _build(type(current), {**asdict(current), **values}, section)})
+        return new
+
+    def fingerprint(self, *sections: str) -> str:
+        """sha256 of the named sections (all when none given), for cache keys and dataset versions."""
+        d = self.to_dict()
+        chosen = {k: d[k] for k in (sections or d.keys())}
+        return hashlib.sha256(json.dumps(chosen, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _build(cls: type, values: dict[str, Any], section: str) -> Any:
+    names = {f.name: f for f in fields(cls)}
+    unknown = set(values) - set(names)
+    if unknown:
+        raise ValueError(f"unknown keys in run.{section}: {sorted(unknown)}")
+    coerced = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+    obj = cls(**coerced)
+    _check(obj, section)
+    return obj
+
+
+def _check(obj: Any, section: str) -> None:
+    if isinstance(obj, IngestConfig):
+        if obj.format not in ("simplified", "raw"):
+            raise ValueError(f"run.ingest.format must be 'simplified' or 'raw', not {obj.format!r}")
+        if not obj.categories:
+            raise ValueError("run.ingest.categories is empty")
+        if len(set(obj.categories)) != len(obj.categories):
+            raise ValueError("run.ingest.categories has duplicates")
+        if obj.per_class is not None and obj.per_class < 1:
+            raise ValueError("run.ingest.per_class must be >= 1 (or null for no cap)")
+    if isinstance(obj, SplitConfig):
+        if min(obj.train, obj.val, obj.test) < 0 or abs(obj.train + obj.val + obj.test - 1) > 1e-9:
+            raise ValueError("run.split fractions must be >= 0 and sum to 1")
+    if isinstance(obj, CanvasConfig):
+        if obj.size <= 2 * obj.margin:
+            raise ValueError("run.canvas.size must exceed twice the margin")
+        if len(obj.center_xyz) != 3:
+            raise ValueError("run.canvas.center_xyz needs 3 numbers")
+    if isinstance(obj, PenConfig):
+        if obj.max_spacing <= 0 or obj.lift_height <= 0:
+            raise ValueError("run.pen.max_spacing and lift_height must be > 0")
