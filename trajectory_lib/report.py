@@ -47,9 +47,9 @@ def build_report(fmt: str, source: str, config_fingerprint: str, stats: dict[str
         s = {k: stats[cat][k] for k in (*COUNT_KEYS, "quarantine_reasons", "source_file", "source_sha256")}
         s["waypoint_drawings"] = waypoint_counts.get(cat, 0)
         categories[cat] = {"status": "ok", **s}
-        totals.update({k: s[k] for k in COUNT_KEYS})
+        totals.update({k: s[k] for k in (*COUNT_KEYS, "waypoint_drawings")})
         reasons.update(s["quarantine_reasons"])
-    total = {k: totals.get(k, 0) for k in COUNT_KEYS}
+    total = {k: totals.get(k, 0) for k in (*COUNT_KEYS, "waypoint_drawings")}
     total["quarantine_reasons"] = dict(sorted(reasons.items()))
     reconciles = all(reconciles_counts(c) for c in categories.values() if c["status"] == "ok")
     return {"format": fmt, "source": source, "config_fingerprint": config_fingerprint,

@@ -1,0 +1,161 @@
+"""The local Prefect stack: server (SQLite, 127.0.0.1), process work pool, deployments, worker.
+
+``up`` starts everything in its own process groups, waits for the API, points the Prefect
+profile at it (``prefect config set PREFECT_API_URL``) so a later
+``prefect deployment run build-dataset/default`` reaches it, and records PIDs in
+``$PREFECT_HOME/trajectory_stack.json``. ``down`` signals the process groups and unsets the URL.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+from trajectory_lib.catalog import DATA_ROOT_ENV, PROJECT_ROOT, Catalog
+
+POOL_NAME = "trajectory-process"
+WORKER_SLOTS = 2  # the workers of this project have 2 cores
+
+
+def _prefect_home() -> Path:
+    return Path(os.environ.get("PREFECT_HOME", Path.home() / ".prefect")).expanduser()
+
+
+def _state_file() -> Path:
+    return _prefect_home() / "trajectory_stack.json"
+
+
+def _prefect_cmd(*args: str) -> list[str]:
+    exe = Path(sys.executable).parent / "prefect"
+    return [str(exe) if exe.exists() else "prefect", *args]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:  # a zombie child counts as gone
+        return os.waitpid(pid, os.WNOHANG) == (0, 0)
+    except ChildProcessError:
+        return True
+
+
+def _wait_healthy(api_url: str, timeout: float, proc: subprocess.Popen[bytes], log: Path) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"prefect server exited with {proc.returncode}; see {log}")
+        try:
+            with urllib.request.urlopen(f"{api_url}/health", timeout=2) as r:
+                if r.status == 200:
+                    return
+        except (urllib.error.URLError, OSError):
+            pass
+        time.sleep(0.5)
+    raise TimeoutError(f"prefect server not healthy after {timeout:.0f} s; see {log}")
+
+
+def up(port: int = 4200, data_root: str | None = None, timeout: float = 90.0) -> int:
+    state_file = _state_file()
+    if state_file.exists():
+        st = json.loads(state_file.read_text())
+        if any(_alive(st[k]) for k in ("server_pid", "worker_pid")):
+            print(f"stack already running at {st['api_url']} (flow stack down first)")
+            return 0
+    home = _prefect_home()
+    home.mkdir(parents=True, exist_ok=True)
+    logs = home / "trajectory_stack_logs"
+    logs.mkdir(exist_ok=True)
+    api_url = f"http://127.0.0.1:{port}/api"
+    root = Catalog.load(data_root).data_root
+    env = {**os.environ, "PREFECT_API_URL": api_url, "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+           "PREFECT_WORKER_QUERY_SECONDS": os.environ.get("PREFECT_WORKER_QUERY_SECONDS", "2"),
+           DATA_ROOT_ENV: str(root)}
+    server_log = logs / "server.log"
+    server = subprocess.Popen(_prefect_cmd("server", "start", "--host", "127.0.0.1", "--port", str(port), "--no-ui"),
+                              env=env, stdout=open(server_log, "wb"), stderr=subprocess.STDOUT,
+                              start_new_session=True, cwd=PROJECT_ROOT)
+    state: dict[str, Any] = {"api_url": api_url, "port": port, "server_pid": server.pid, "worker_pid": -1,
+                             "data_root": str(root), "logs": str(logs)}
+    state_file.write_text(json.dumps(state))
+    try:
+        print(f"starting Prefect server on {api_url} ...", flush=True)
+        _wait_healthy(api_url, timeout, server, server_log)
+        _run(["work-pool", "create", POOL_NAME, "--type", "process", "--overwrite"], env)
+        _run(["--no-prompt", "deploy", "--all", "--prefect-file", "deploy/prefect.yaml"], env)
+        worker_log = logs / "worker.log"
+        worker = subprocess.Popen(_prefect_cmd("worker", "start", "--pool", POOL_NAME, "--limit", str(WORKER_SLOTS)),
+                                  env=env, stdout=open(worker_log, "wb"), stderr=subprocess.STDOUT,
+                                  start_new_session=True, cwd=PROJECT_ROOT)
+        state["worker_pid"] = worker.pid
+        state_file.write_text(json.dumps(state))
+        _run(["config", "set", f"PREFECT_API_URL={api_url}"], env)
+    except Exception as exc:
+        print(f"stack up failed: {exc}", file=sys.stderr)
+        down()
+        return 1
+    print(f"stack up: server {api_url}, pool {POOL_NAME!r}, worker with {WORKER_SLOTS} slots, "
+          f"data root {root}\n  now: prefect deployment run build-dataset/default --watch\n"
+          f"  logs: {logs}\n  stop: flow stack down")
+    return 0
+
+
+def _run(args: list[str], env: dict[str, str]) -> None:
+    proc = subprocess.run(_prefect_cmd(*args), env=env, cwd=PROJECT_ROOT, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise RuntimeError(f"prefect {' '.join(args)} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
+
+
+def _stop_group(pid: int, grace: float = 20.0) -> None:
+    if pid <= 0 or not _alive(pid):
+        return
+    try:
+        os.killpg(pid, signal.SIGTERM)
+    except ProcessLookupError:
+        return
+    deadline = time.monotonic() + grace
+    while time.monotonic() < deadline and _alive(pid):
+        time.sleep(0.2)
+    if _alive(pid):
+        try:
+            os.killpg(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+def down() -> int:
+    state_file = _state_file()
+    if not state_file.exists():
+        print("no stack recorded; nothing to stop")
+        return 0
+    st = json.loads(state_file.read_text())
+    _stop_group(st.get("worker_pid", -1))
+    _stop_group(st.get("server_pid", -1))
+    subprocess.run(_prefect_cmd("config", "unset", "PREFECT_API_URL", "-y"), capture_output=True,
+                   env={k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"})
+    state_file.unlink()
+    print("stack down")
+    return 0
+
+
+def status() -> int:
+    state_file = _state_file()
+    if not state_file.exists():
+        print("stack: not running")
+        return 1
+    st = json.loads(state_file.read_text())
+    for k in ("server_pid", "worker_pid"):
+        print(f"{k.split('_')[0]}: pid {st[k]} {'running' if _alive(st[k]) else 'stopped'}")
+    print(f"api: {st['api_url']}; data root: {st['data_root']}; logs: {st['logs']}")
+    return 0
