@@ -200,7 +200,7 @@ def _download_http(url: str, dest: Path, part: Path, *, timeout: float, retries:
                     raise DownloadError(f"{url}: HTTP {r.status_code}")
                 written = offset
                 with open(part, mode) as fh:
-                    for chunk in r.iter_content(chunk_size=1 << 16):
+                    for chunk in r.iter_content(chunk_size=1 << 14):
                         fh.write(chunk)
                         written += len(chunk)
                         if progress:
@@ -494,6 +494,7 @@ def ingest_file(path: str | os.PathLike[str], fmt: str, category: str, *, drawin
         with open(path, "rb") as fh, open(q_tmp, "w", encoding="utf-8") as qf:
             def quarantine(line_no: int, raw: bytes, reason: Reason, detail: str,
                            key_id: str | None = None, truncated: bool = False) -> None:
+                raw = raw.rstrip(b"\r\n")
                 qf.write(json.dumps({
                     "source": str(path), "line": line_no, "reason": str(reason), "detail": detail,
                     "key_id": key_id, "original": raw[:QUARANTINE_ORIGINAL_MAX].decode("utf-8", "replace"),

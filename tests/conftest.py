@@ -1,0 +1,33 @@
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+os.environ.setdefault("PREFECT_SERVER_LOGGING_LEVEL", "CRITICAL")
+
+TESTS = Path(__file__).parent
+FIXTURES = TESTS / "data" / "quickdraw"
+
+
+@pytest.fixture(scope="session")
+def fixtures_dir() -> Path:
+    return FIXTURES
+
+
+@pytest.fixture(scope="session")
+def sample_dir() -> Path:
+    from trajectory_lib.quickdraw import sample_source
+
+    return sample_source()
+
+
+@pytest.fixture(scope="session")
+def prefect_api():
+    """One real Prefect API server (subprocess) for the flow tests of this session."""
+    from prefect.testing.utilities import prefect_test_harness
+
+    with prefect_test_harness(server_startup_timeout=90):
+        yield

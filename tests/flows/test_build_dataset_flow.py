@@ -1,0 +1,89 @@
+"""build-dataset on a real Prefect API: caching across runs, resume after failure, invalidation."""
+
+from __future__ import annotations
+
+import gzip
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flows.build_dataset import BuildFailed, build_dataset
+
+CATS = ["The Eiffel Tower", "teddy-bear", "alarm clock"]
+
+
+@pytest.fixture()
+def source(fixtures_dir, tmp_path) -> Path:
+    dst = tmp_path / "source"
+    shutil.copytree(fixtures_dir, dst)
+    for p in dst.rglob("*.ndjson"):
+        p.chmod(0o644)
+    return dst
+
+
+def _run(source: Path, root: Path, **kw):
+    return build_dataset(source=str(source), categories=CATS, data_root=str(root), **kw)
+
+
+def test_rerun_hits_the_cache_for_every_task(prefect_api, source, tmp_path):
+    root = tmp_path / "data"
+    first = _run(source, root)
+    assert set(first["task_states"].values()) == {"Completed"}
+    assert len(first["task_states"]) == 3 * len(CATS) + 1
+    report = json.loads(Path(first["report"]).read_text())
+    assert report["reconciles"] and all(c["status"] == "ok" for c in report["categories"].values())
+    before = {p: Path(p).read_bytes() for p in first["waypoints"].values()}
+
+    second = _run(source, root)
+    assert set(second["task_states"].values()) == {"Cached"}, second["task_states"]
+    assert second["waypoints"] == first["waypoints"]
+    assert all(Path(p).read_bytes() == b for p, b in before.items())
+
+
+def test_a_failed_category_fails_alone_and_the_rerun_resumes(prefect_api, source, tmp_path):
+    root = tmp_path / "data"
+    bad = source / "simplified" / "teddy-bear.ndjson"
+    good_bytes = bad.read_bytes()
+    bad.write_bytes(gzip.compress(good_bytes))
+    with pytest.raises(BuildFailed, match="teddy-bear"):
+        _run(source, root)
+    report = json.loads((root / "08_reporting" / "build_report_simplified.json").read_text())
+    assert report["categories"]["teddy-bear"]["status"] == "failed"
+    assert "gzip" in report["categories"]["teddy-bear"]["error"]
+    assert "teddy-bear.ndjson" in report["categories"]["teddy-bear"]["error"]
+    assert report["categories"]["alarm clock"]["status"] == "ok"
+
+    bad.write_bytes(good_bytes)
+    states = _run(source, root)["task_states"]
+    for c in ("The Eiffel Tower", "alarm clock"):
+        assert {states[f"{s}[{c}]"] for s in ("download", "ingest", "waypoints")} == {"Cached"}
+    assert {states[f"{s}[teddy-bear]"] for s in ("download", "ingest", "waypoints")} == {"Completed"}
+
+
+def test_a_changed_input_file_reruns_only_what_depends_on_it(prefect_api, source, tmp_path):
+    root = tmp_path / "data"
+    _run(source, root)
+    f = source / "simplified" / "alarm clock.ndjson"
+    lines = f.read_bytes().splitlines(keepends=True)
+    f.write_bytes(b"".join(lines[:-3]))
+    result = _run(source, root)
+    states = result["task_states"]
+    assert {states[f"{s}[alarm clock]"] for s in ("download", "ingest", "waypoints")} == {"Completed"}
+    assert states["build-report"] == "Completed"
+    others = {v for k, v in states.items() if "alarm clock" not in k and k != "build-report"}
+    assert others == {"Cached"}
+    report = json.loads(Path(result["report"]).read_text())
+    assert report["categories"]["alarm clock"]["lines"] == len(lines) - 3
+    with np.load(result["waypoints"]["alarm clock"]) as z:
+        assert len(z["offsets"]) - 1 == report["categories"]["alarm clock"]["accepted"]
+
+
+def test_a_changed_setting_reruns_the_stages_that_read_it(prefect_api, source, tmp_path):
+    root = tmp_path / "data"
+    _run(source, root)
+    states = _run(source, root, per_class=5)["task_states"]
+    assert {v for k, v in states.items() if k.startswith("download")} == {"Cached"}
+    assert {v for k, v in states.items() if k.startswith("ingest")} == {"Completed"}

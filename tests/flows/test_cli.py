@@ -1,0 +1,52 @@
+"""`flow run build-dataset` as a user runs it: a subprocess, temporary local Prefect API."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+FLOW = [sys.executable, "-m", "flows.cli"]
+
+
+def _env(tmp_path: Path) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+    env["PREFECT_HOME"] = str(tmp_path / "prefect_home")
+    return env
+
+
+def test_cli_raw_format_on_a_folder_of_unseen_categories(fixtures_dir, tmp_path):
+    report = tmp_path / "out" / "report.json"
+    proc = subprocess.run(
+        [*FLOW, "run", "build-dataset", "--source", str(fixtures_dir), "--format", "raw",
+         "--categories", "The Eiffel Tower,zigzag", "--per-class", "10",
+         "--data-root", str(tmp_path / "data"), "--report", str(report)],
+        capture_output=True, text=True, env=_env(tmp_path), timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    rep = json.loads(report.read_text())
+    assert rep["format"] == "raw" and rep["reconciles"]
+    for cat in ("The Eiffel Tower", "zigzag"):
+        row = rep["categories"][cat]
+        assert row["accepted"] == 10 and row["capped"] == row["lines"] - 10 - row["quarantined"] - row["duplicates"]
+    assert (tmp_path / "data" / "03_primary" / "waypoints" / "raw" / "zigzag.npz").exists()
+    assert "counts reconcile: True" in proc.stdout and "zigzag" in proc.stdout
+
+
+def test_cli_missing_category_file_fails_that_category_with_exit_1(fixtures_dir, tmp_path):
+    proc = subprocess.run(
+        [*FLOW, "run", "build-dataset", "--source", str(fixtures_dir), "--categories", "teddy-bear,zigzag",
+         "--data-root", str(tmp_path / "data")],
+        capture_output=True, text=True, env=_env(tmp_path), timeout=300)
+    assert proc.returncode == 1
+    rep = json.loads((tmp_path / "data" / "08_reporting" / "build_report_simplified.json").read_text())
+    assert rep["categories"]["teddy-bear"]["status"] == "ok"
+    assert rep["categories"]["zigzag"]["status"] == "failed"
+    assert "zigzag" in rep["categories"]["zigzag"]["error"] and "SourceNotFoundError" in rep["categories"]["zigzag"]["error"]
+
+
+def test_cli_rejects_a_name_that_is_not_a_category(tmp_path):
+    proc = subprocess.run([*FLOW, "run", "build-dataset", "--categories", "apple,../etc"],
+                          capture_output=True, text=True, env=_env(tmp_path), timeout=60)
+    assert proc.returncode == 2 and "path separator" in proc.stderr
