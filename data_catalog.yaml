@@ -95,3 +95,19 @@ run:
     tip_offset: 0.20                # pen tip beyond the flange, m (SPEC 2)
     lift_height: 0.03               # pen-up height above the surface, m (SPEC 3.1)
     max_spacing: 0.003              # pen-down densification, m (SPEC 3.1)
+  scene:
+    obstacles: []                   # e.g. [{center: [0.5, 0.0, 0.1], size: [0.05, 0.6, 0.2], yaw: 0.0}]
+    pen_up_clearance: 0.005         # m, pen-up tip above the canvas (validator, SPEC 4)
+    planner_padding: 0.01           # m, extra margin of the planner's sphere model
+  planning:
+    planner: RRTConnect             # any ompl.geometric planner class name
+    time_budget: 1.0                # s per OMPL query
+    resolution: 0.02                # rad, collision checking along joint paths
+    force_ompl: false               # true: OMPL for every transit (no straight segments)
+  validation:
+    max_tip_error: 0.001            # m, pen-down tip to the commanded stroke
+    max_joint_step: 0.25            # rad per joint between consecutive steps
+  execution:
+    batch_size: 64                  # drawings per planning task
+    workers: 2                      # processes for planning tasks
+    dask_address: null              # tcp://host:8786 to run planning on an existing Dask cluster

@@ -4,7 +4,9 @@ Steps, per category (categories run concurrently):
 1. download the category file (network retries live only here);
 2. parse, validate and quarantine; de-duplicate; apply the per-class cap;
 3. scale the strokes to canvas waypoints in the world frame;
-then 4. write the build report.
+4. plan and validate trajectories in batches (nested flow ``plan-trajectories``, on a process
+   pool of ``run.execution.workers`` or on the Dask cluster at ``run.execution.dask_address``);
+then 5. write the build report.
 Every task is cached across runs (content of its input files + library code + parameters),
 with results persisted under the data root, so a rerun after a failure resumes.
 A category whose file is bad fails alone; the report names it and the flow ends Failed.
@@ -17,10 +19,12 @@ from typing import Any
 
 from prefect import flow, get_run_logger
 from prefect.futures import wait
-from prefect.task_runners import ThreadPoolTaskRunner
+from prefect.task_runners import ProcessPoolTaskRunner, TaskRunner, ThreadPoolTaskRunner
 
 from tasks.ingest import download_raw, ingest_category, scale_waypoints
 from tasks.report import write_build_report
+from tasks.trajectories import TRAJECTORY_SECTIONS, plan_validate_batch
+from trajectory_lib.config import ExecutionSection
 from trajectory_lib.catalog import Catalog
 from trajectory_lib.config import RunConfig
 from trajectory_lib.quickdraw import check_category, sample_source
@@ -30,20 +34,53 @@ class BuildFailed(RuntimeError):
     """Some categories failed; the report was still written."""
 
 
-def resolve_config(catalog: Catalog, fmt: str | None, categories: list[str] | None,
-                   per_class: int | None) -> RunConfig:
+def resolve_config(catalog: Catalog, fmt: str | None = None, categories: list[str] | None = None,
+                   per_class: int | None = None, overrides: dict[str, dict[str, Any]] | None = None) -> RunConfig:
     cfg = RunConfig.from_dict(catalog.run_defaults)
-    return cfg.with_overrides(ingest={"format": fmt, "categories": tuple(categories) if categories else None,
-                                      "per_class": per_class})
+    cfg = cfg.with_overrides(ingest={"format": fmt, "categories": tuple(categories) if categories else None,
+                                     "per_class": per_class})
+    return cfg.with_overrides(**(overrides or {}))
+
+
+def planning_runner(execution: ExecutionSection) -> TaskRunner:
+    """Where the batch tasks run: an existing Dask cluster, else a local process pool."""
+    if execution.dask_address:
+        from prefect_dask import DaskTaskRunner
+
+        return DaskTaskRunner(address=execution.dask_address)
+    if execution.workers > 1:
+        return ProcessPoolTaskRunner(max_workers=execution.workers)
+    return ThreadPoolTaskRunner(max_workers=1)
+
+
+@flow(name="plan-trajectories")
+def plan_trajectories(jobs: list[dict[str, Any]], result_storage: str) -> list[dict[str, Any]]:
+    """Run the batch tasks; returns one dict per job: the task's result or its error."""
+    task = plan_validate_batch.with_options(result_storage=Path(result_storage))
+    futures = [task.submit(**job) for job in jobs]
+    wait(futures)
+    out = []
+    for job, fut in zip(jobs, futures):
+        if fut.state.is_completed():
+            out.append({**fut.result(), "state": fut.state.name})
+        else:
+            out.append({"category": job["category"], "batch": job["batch"], "state": fut.state.name,
+                        "error": _error_message(fut)})
+    return out
 
 
 @flow(name="build-dataset", task_runner=ThreadPoolTaskRunner(max_workers=2), log_prints=False)
 def build_dataset(source: str | None = None, format: str | None = None, categories: list[str] | None = None,
-                  per_class: int | None = None, data_root: str | None = None) -> dict[str, Any]:
-    """Build the dataset; returns the report path and each task run's final state name."""
+                  per_class: int | None = None, data_root: str | None = None,
+                  overrides: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
+    """Build the dataset; returns the report path and each task run's final state name.
+
+    ``overrides`` replaces single run-configuration fields, e.g.
+    ``{"execution": {"workers": 1}, "planning": {"force_ompl": True}}``.
+    """
     logger = get_run_logger()
     catalog = Catalog.load(data_root)
-    cfg = resolve_config(catalog, format, categories, per_class)
+    cfg = resolve_config(catalog, format, categories, per_class, overrides)
     fmt = cfg.ingest.format
     cats = [check_category(c) for c in cfg.ingest.categories]
     src = source or str(sample_source())
@@ -79,21 +116,51 @@ def build_dataset(source: str | None = None, format: str | None = None, categori
             failures[c] = _error_message(fut)
             stats_paths.pop(c, None)
 
-    # 4: the report.
+    # 4: trajectories, in batches of seconds of work.
+    traj_cfg = {k: v for k, v in cfg.to_dict().items() if k in TRAJECTORY_SECTIONS}
+    size = cfg.execution.batch_size
+    jobs = [dict(waypoints_path=p, fmt=fmt, category=c, batch=b, start=b * size, stop=(b + 1) * size,
+                 trajectory_config=traj_cfg, data_root=root)
+            for c, p in waypoint_paths.items() for b in range(-(-_count_drawings(p) // size))]
+    logger.info("planning %d batches of up to %d drawings on %s", len(jobs), size,
+                cfg.execution.dask_address or f"{cfg.execution.workers} process(es)")
+    batches = plan_trajectories.with_options(task_runner=planning_runner(cfg.execution))(
+        jobs, str(storage["result_storage"])) if jobs else []
+    trajectories: dict[str, list[dict[str, Any]]] = {c: [] for c in waypoint_paths}
+    for b in batches:
+        if "error" in b:
+            failures[b["category"]] = f"batch {b['batch']}: {b['error']}"
+        else:
+            trajectories[b["category"]].append({k: v for k, v in b.items() if k != "state"})
+    for c in failures:
+        stats_paths.pop(c, None)
+        waypoint_paths.pop(c, None)
+        trajectories.pop(c, None)
+
+    # 5: the report.
     report_fut = write_build_report.with_options(**storage).submit(
-        stats_paths, waypoint_paths, failures, fmt, src, cfg.fingerprint(), root)
+        stats_paths, waypoint_paths, trajectories, failures, fmt, src, cfg.fingerprint(), root)
     report_path = report_fut.result()
     states = {f"{stage}[{c}]": fut.state.name
               for stage, futs in (("download", downloads), ("ingest", ingests), ("waypoints", scales))
               for c, fut in futs.items()}
+    states.update({f"plan[{b['category']}#{b['batch']}]": b["state"] for b in batches})
     states["build-report"] = report_fut.state.name
-    result = {"report": report_path, "waypoints": waypoint_paths, "failures": failures, "task_states": states}
+    result = {"report": report_path, "waypoints": waypoint_paths, "failures": failures, "task_states": states,
+              "trajectories": {c: [b["path"] for b in bs] for c, bs in trajectories.items()}}
     if failures:
         for c, msg in failures.items():
             logger.error("category %s failed: %s", c, msg)
         raise BuildFailed(f"{len(failures)} categor{'y' if len(failures) == 1 else 'ies'} failed "
                           f"({', '.join(sorted(failures))}); report at {report_path}")
     return result
+
+
+def _count_drawings(waypoints_path: str) -> int:
+    import numpy as np
+
+    with np.load(waypoints_path) as z:
+        return int(len(z["offsets"]) - 1)
 
 
 def _error_message(fut: Any) -> str:

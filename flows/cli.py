@@ -45,6 +45,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--per-class", type=int, help="cap per category (deterministic by key_id hash)")
     b.add_argument("--data-root", help="data root (default: $TRAJECTORY_DATA_ROOT or ./data)")
     b.add_argument("--report", help="also copy the build report here")
+    b.add_argument("--workers", type=int, help="processes for the planning tasks (default 2)")
+    b.add_argument("--batch-size", type=int, help="drawings per planning task (default 64)")
+    b.add_argument("--dask-address", help="run the planning tasks on this Dask scheduler (tcp://host:8786)")
+    b.add_argument("--force-ompl", action="store_true", default=None, help="plan every transit with OMPL")
 
     stack = sub.add_parser("stack", help="local Prefect stack").add_subparsers(dest="stack_cmd", required=True)
     up = stack.add_parser("up", help="start server, pool, deployments and a 2-slot worker")
@@ -69,6 +73,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _run_build_dataset(args: argparse.Namespace) -> int:
     from flows.build_dataset import BuildFailed, build_dataset
+    from flows.local_api import prefect_api
     from trajectory_lib.catalog import Catalog
     from trajectory_lib.quickdraw import InvalidCategoryError, check_category
 
@@ -82,9 +87,13 @@ def _run_build_dataset(args: argparse.Namespace) -> int:
     fmt = args.format or catalog.run_defaults.get("ingest", {}).get("format", "simplified")
     status = 0
     result: dict[str, Any] = {}
+    overrides = {"execution": {"workers": args.workers, "batch_size": args.batch_size,
+                               "dask_address": args.dask_address},
+                 "planning": {"force_ompl": args.force_ompl}}
     try:
-        result = build_dataset(source=args.source, format=args.format, categories=args.categories,
-                               per_class=args.per_class, data_root=str(catalog.data_root))
+        with prefect_api():
+            result = build_dataset(source=args.source, format=args.format, categories=args.categories,
+                                   per_class=args.per_class, data_root=str(catalog.data_root), overrides=overrides)
     except BuildFailed as exc:
         print(f"flow: {exc}", file=sys.stderr)
         status = 1
@@ -106,21 +115,19 @@ def _print_summary(report_path: Path, task_states: dict[str, str]) -> None:
 
     rep = json.loads(report_path.read_text())
     table = Table(title=f"build-dataset ({rep['format']})")
-    cols = ("lines", "accepted", "quarantined", "duplicates", "capped", "blank_lines", "waypoint_drawings")
+    cols = ("lines", "accepted", "quarantined", "duplicates", "capped", "blank_lines", "valid", "rejected")
     table.add_column("category")
     table.add_column("status")
     for c in cols:
         table.add_column(c.replace("_", " "), justify="right")
-    table.add_column("quarantine reasons")
+    table.add_column("quarantine / rejection reasons")
     for cat, row in rep["categories"].items():
         if row["status"] != "ok":
             table.add_row(cat, f"[red]{row['status']}[/red]", *[""] * len(cols), row.get("error", "")[:80])
             continue
-        reasons = ", ".join(f"{k} {v}" for k, v in row["quarantine_reasons"].items())
-        table.add_row(cat, "ok", *[str(row[c]) for c in cols], reasons)
+        table.add_row(cat, "ok", *[str(row.get(c, "")) for c in cols], _reasons(row))
     tot = rep["totals"]
-    table.add_row("total", "", *[str(tot.get(c, "")) if c in tot else "" for c in cols],
-                  ", ".join(f"{k} {v}" for k, v in tot["quarantine_reasons"].items()), style="bold")
+    table.add_row("total", "", *[str(tot.get(c, "")) for c in cols], _reasons(tot), style="bold")
     console = Console(width=None if sys.stdout.isatty() else 160)
     console.print(table)
     if task_states:
@@ -128,7 +135,16 @@ def _print_summary(report_path: Path, task_states: dict[str, str]) -> None:
         for s in task_states.values():
             counts[s] = counts.get(s, 0) + 1
         console.print("tasks: " + ", ".join(f"{n} {s.lower()}" for s, n in sorted(counts.items())))
+    if "transits" in tot:
+        errs = [r["max_tip_error_mm"] for r in rep["categories"].values() if "max_tip_error_mm" in r]
+        console.print(f"transits: {tot['transits']} ({tot['transits_ompl']} by OMPL); "
+                      f"max pen-down tip error {max(errs, default=0):.3f} mm")
     console.print(f"counts reconcile: {rep['reconciles']}; report: {report_path}")
+
+
+def _reasons(row: dict[str, Any]) -> str:
+    both = {**row.get("quarantine_reasons", {}), **{f"rejected:{k}": v for k, v in row.get("rejection_reasons", {}).items()}}
+    return ", ".join(f"{k} {v}" for k, v in both.items())
 
 
 if __name__ == "__main__":

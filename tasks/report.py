@@ -17,14 +17,15 @@ from trajectory_lib.catalog import Catalog
 @task(task_run_name="build-report[{fmt}]",
       cache_policy=stage_cache_policy([report_mod], file_params=("stats_paths", "waypoint_paths")),
       persist_result=True)
-def write_build_report(stats_paths: dict[str, str], waypoint_paths: dict[str, str], failures: dict[str, str],
+def write_build_report(stats_paths: dict[str, str], waypoint_paths: dict[str, str],
+                       trajectories: dict[str, list[dict[str, Any]]], failures: dict[str, str],
                        fmt: str, source: str, config_fingerprint: str, data_root: str) -> str:
     stats = {cat: json.loads(Path(p).read_text()) for cat, p in stats_paths.items()}
     counts = {}
     for cat, p in waypoint_paths.items():
         with np.load(p) as z:
             counts[cat] = int(len(z["offsets"]) - 1)
-    rep = report_mod.build_report(fmt, source, config_fingerprint, stats, failures, counts)
+    rep = report_mod.build_report(fmt, source, config_fingerprint, stats, failures, counts, trajectories)
     return str(report_mod.write_json_atomic(rep, Catalog.load(data_root).path("build_report", format=fmt)))
 
 

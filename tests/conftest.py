@@ -29,5 +29,12 @@ def prefect_api():
     """One real Prefect API server (subprocess) for the flow tests of this session."""
     from prefect.testing.utilities import prefect_test_harness
 
+    from prefect.settings import get_current_settings
+
     with prefect_test_harness(server_startup_timeout=90):
-        yield
+        # worker processes of a process pool read the API URL from the environment
+        os.environ["PREFECT_API_URL"] = get_current_settings().api.url
+        try:
+            yield
+        finally:
+            os.environ.pop("PREFECT_API_URL", None)

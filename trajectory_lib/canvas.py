@@ -18,6 +18,7 @@ On-disk schema (``waypoints`` in the catalog; one ``.npz`` per category, CSR lay
     points      (P, 3) float64  world-frame xyz, metres
     pen_down    (P,)   bool     True on the drawing surface
     stroke      (P,)   int16    stroke index within its drawing; -1 on pen-up points
+    vertex      (P,)   bool     True on an original stroke vertex (not a densification point)
     offsets     (D+1,) int64    drawing i is rows offsets[i]:offsets[i+1]
     key_id      (D,)   str
     word        (D,)   str
@@ -68,12 +69,20 @@ def strokes_to_canvas_xy(strokes: Sequence[np.ndarray], canvas: CanvasConfig) ->
 
 def densify(points: np.ndarray, max_spacing: float) -> np.ndarray:
     """Insert points so consecutive ones are <= max_spacing apart; original vertices are kept."""
+    return densify_with_vertices(points, max_spacing)[0]
+
+
+def densify_with_vertices(points: np.ndarray, max_spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """Like :func:`densify`, plus a mask of which output points are original vertices."""
     if len(points) < 2:
-        return np.repeat(points, 2, axis=0)  # a dot: pen down and up at one place
+        return np.repeat(points, 2, axis=0), np.ones(2, bool)  # a dot: down and up at one place
     seg = np.diff(points, axis=0)
     n_sub = np.maximum(1, np.ceil(np.linalg.norm(seg, axis=1) / max_spacing).astype(int))
     parts = [points[i] + np.outer(np.arange(n) / n, seg[i]) for i, n in enumerate(n_sub)]
-    return np.vstack(parts + [points[-1:]])
+    dense = np.vstack(parts + [points[-1:]])
+    vertex = np.zeros(len(dense), bool)
+    vertex[np.concatenate([[0], np.cumsum(n_sub)])] = True
+    return dense, vertex
 
 
 @dataclass(frozen=True)
@@ -81,21 +90,23 @@ class DrawingWaypoints:
     points: np.ndarray  # (M, 3) world
     pen_down: np.ndarray  # (M,) bool
     stroke: np.ndarray  # (M,) int16, -1 pen up
+    vertex: np.ndarray  # (M,) bool, original stroke vertex
 
 
 def drawing_waypoints(strokes: Sequence[np.ndarray], canvas: CanvasConfig, pen: PenConfig) -> DrawingWaypoints:
     T = world_T_canvas(canvas)
-    pts, down, idx = [], [], []
+    pts, down, idx, vert = [], [], [], []
     for k, xy in enumerate(strokes_to_canvas_xy(strokes, canvas)):
-        dense = densify(xy, pen.max_spacing)
+        dense, is_vertex = densify_with_vertices(xy, pen.max_spacing)
         local = np.column_stack([dense, np.zeros(len(dense))])
         world = local @ T[:3, :3].T + T[:3, 3]
         up = np.array([0.0, 0.0, pen.lift_height])
         pts += [world[:1] + up, world, world[-1:] + up]
         down += [[False], [True] * len(world), [False]]
         idx += [[-1], [k] * len(world), [-1]]
+        vert += [[False], is_vertex, [False]]
     return DrawingWaypoints(points=np.vstack(pts), pen_down=np.concatenate(down).astype(bool),
-                            stroke=np.concatenate(idx).astype(np.int16))
+                            stroke=np.concatenate(idx).astype(np.int16), vertex=np.concatenate(vert).astype(bool))
 
 
 @dataclass(frozen=True)
@@ -105,6 +116,7 @@ class WaypointSet:
     points: np.ndarray
     pen_down: np.ndarray
     stroke: np.ndarray
+    vertex: np.ndarray
     offsets: np.ndarray
     key_id: np.ndarray
     word: np.ndarray
@@ -118,16 +130,17 @@ class WaypointSet:
 
     def drawing(self, i: int) -> DrawingWaypoints:
         a, b = self.offsets[i], self.offsets[i + 1]
-        return DrawingWaypoints(self.points[a:b], self.pen_down[a:b], self.stroke[a:b])
+        return DrawingWaypoints(self.points[a:b], self.pen_down[a:b], self.stroke[a:b], self.vertex[a:b])
 
 
 def build_waypoint_set(drawings: Iterable[Drawing], label: int, canvas: CanvasConfig, pen: PenConfig) -> WaypointSet:
-    pts, down, stroke, offsets, keys, words, ccs = [], [], [], [0], [], [], []
+    pts, down, stroke, vert, offsets, keys, words, ccs = [], [], [], [], [0], [], [], []
     for d in drawings:
         w = drawing_waypoints(d.strokes, canvas, pen)
         pts.append(w.points)
         down.append(w.pen_down)
         stroke.append(w.stroke)
+        vert.append(w.vertex)
         offsets.append(offsets[-1] + len(w.points))
         keys.append(d.key_id)
         words.append(d.word)
@@ -137,6 +150,7 @@ def build_waypoint_set(drawings: Iterable[Drawing], label: int, canvas: CanvasCo
         points=np.vstack(pts) if pts else np.zeros((0, 3)),
         pen_down=np.concatenate(down) if down else np.zeros(0, bool),
         stroke=np.concatenate(stroke) if stroke else np.zeros(0, np.int16),
+        vertex=np.concatenate(vert) if vert else np.zeros(0, bool),
         offsets=np.asarray(offsets, np.int64), key_id=np.asarray(keys, dtype=str),
         word=np.asarray(words, dtype=str), countrycode=np.asarray(ccs, dtype=str),
         label=np.full(n, label, np.int16), world_T_canvas=world_T_canvas(canvas),

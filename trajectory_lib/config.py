@@ -49,11 +49,44 @@ class PenConfig:
 
 
 @dataclass(frozen=True)
+class SceneSection:
+    # static boxes besides table and canvas: {"center": [x, y, z], "size": [sx, sy, sz], "yaw": rad}
+    obstacles: tuple[dict[str, Any], ...] = ()
+    pen_up_clearance: float = 0.005  # m, pen-up tip height above the canvas (validator)
+    planner_padding: float = 0.01  # m, extra margin of the planner's sphere model
+
+
+@dataclass(frozen=True)
+class PlanningSection:
+    planner: str = "RRTConnect"  # any ompl.geometric planner class name
+    time_budget: float = 1.0  # s per OMPL query
+    resolution: float = 0.02  # rad, collision-checking resolution along joint paths
+    force_ompl: bool = False  # plan every transit with OMPL
+
+
+@dataclass(frozen=True)
+class ValidationSection:
+    max_tip_error: float = 0.001  # m, pen-down tip to the commanded stroke (SPEC 4)
+    max_joint_step: float = 0.25  # rad per joint between consecutive of the 512 steps
+
+
+@dataclass(frozen=True)
+class ExecutionSection:
+    batch_size: int = 64  # drawings per planning task (seconds of work each)
+    workers: int = 2  # processes for the planning tasks (the workers have 2 cores)
+    dask_address: str | None = None  # e.g. tcp://scheduler:8786: run batch tasks on that Dask cluster
+
+
+@dataclass(frozen=True)
 class RunConfig:
     ingest: IngestConfig = field(default_factory=IngestConfig)
     split: SplitConfig = field(default_factory=SplitConfig)
     canvas: CanvasConfig = field(default_factory=CanvasConfig)
     pen: PenConfig = field(default_factory=PenConfig)
+    scene: SceneSection = field(default_factory=SceneSection)
+    planning: PlanningSection = field(default_factory=PlanningSection)
+    validation: ValidationSection = field(default_factory=ValidationSection)
+    execution: ExecutionSection = field(default_factory=ExecutionSection)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None) -> "RunConfig":
@@ -117,6 +150,13 @@ def _check(obj: Any, section: str) -> None:
             raise ValueError("run.canvas.size must exceed twice the margin")
         if len(obj.center_xyz) != 3:
             raise ValueError("run.canvas.center_xyz needs 3 numbers")
+    if isinstance(obj, ExecutionSection):
+        if obj.batch_size < 1 or obj.workers < 1:
+            raise ValueError("run.execution.batch_size and workers must be >= 1")
+    if isinstance(obj, SceneSection):
+        for o in obj.obstacles:
+            if set(o) - {"center", "size", "yaw"} or len(o.get("center", ())) != 3 or len(o.get("size", ())) != 3:
+                raise ValueError(f"run.scene.obstacles: each needs center [x,y,z] and size [sx,sy,sz], got {o}")
     if isinstance(obj, PenConfig):
         if obj.max_spacing <= 0 or obj.lift_height <= 0:
             raise ValueError("run.pen.max_spacing and lift_height must be > 0")

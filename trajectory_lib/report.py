@@ -14,7 +14,13 @@ Schema::
           "lines", "blank_lines", "accepted", "quarantined", "duplicates", "capped": int,
           "quarantine_reasons": {reason: int},
           "source_file": str, "source_sha256": str,
-          "waypoint_drawings": int        # drawings turned into canvas waypoints
+          "waypoint_drawings": int,       # drawings turned into canvas waypoints
+          "planned": int,                 # trajectories made (then validated)
+          "valid": int, "rejected": int,  # waypoint_drawings = valid + rejected
+          "rejection_reasons": {reason: int},
+          "transits": int, "transits_ompl": int,
+          "max_tip_error_mm": float,      # over the valid trajectories (pybullet)
+          "trajectory_batches": [path, ...]
         }
       },
       "totals": {same integer counts summed over the ok categories},
@@ -35,22 +41,42 @@ from trajectory_lib import __version__
 COUNT_KEYS = ("lines", "blank_lines", "accepted", "quarantined", "duplicates", "capped")
 
 
+TRAJECTORY_KEYS = ("planned", "valid", "rejected", "transits", "transits_ompl")
+
+
 def build_report(fmt: str, source: str, config_fingerprint: str, stats: dict[str, dict[str, Any]],
-                 failures: dict[str, str], waypoint_counts: dict[str, int]) -> dict[str, Any]:
+                 failures: dict[str, str], waypoint_counts: dict[str, int],
+                 trajectories: dict[str, list[dict[str, Any]]] | None = None) -> dict[str, Any]:
     categories: dict[str, Any] = {}
     totals: Counter[str] = Counter()
     reasons: Counter[str] = Counter()
+    rejections: Counter[str] = Counter()
     for cat in sorted(set(stats) | set(failures)):
         if cat in failures:
             categories[cat] = {"status": "failed", "error": failures[cat]}
             continue
         s = {k: stats[cat][k] for k in (*COUNT_KEYS, "quarantine_reasons", "source_file", "source_sha256")}
         s["waypoint_drawings"] = waypoint_counts.get(cat, 0)
+        if trajectories is not None:
+            batches = sorted(trajectories.get(cat, []), key=lambda b: b["batch"])
+            for k in TRAJECTORY_KEYS:
+                s[k] = sum(b[k] for b in batches)
+            rr: Counter[str] = Counter()
+            for b in batches:
+                rr.update(b["rejection_reasons"])
+            s["rejection_reasons"] = dict(sorted(rr.items()))
+            s["max_tip_error_mm"] = max((b["max_tip_error"] for b in batches), default=0.0) * 1e3
+            s["trajectory_batches"] = [b["path"] for b in batches]
+            rejections.update(rr)
+            totals.update({k: s[k] for k in TRAJECTORY_KEYS})
         categories[cat] = {"status": "ok", **s}
         totals.update({k: s[k] for k in (*COUNT_KEYS, "waypoint_drawings")})
         reasons.update(s["quarantine_reasons"])
-    total = {k: totals.get(k, 0) for k in (*COUNT_KEYS, "waypoint_drawings")}
+    keys = (*COUNT_KEYS, "waypoint_drawings", *(TRAJECTORY_KEYS if trajectories is not None else ()))
+    total = {k: totals.get(k, 0) for k in keys}
     total["quarantine_reasons"] = dict(sorted(reasons.items()))
+    if trajectories is not None:
+        total["rejection_reasons"] = dict(sorted(rejections.items()))
     reconciles = all(reconciles_counts(c) for c in categories.values() if c["status"] == "ok")
     return {"format": fmt, "source": source, "config_fingerprint": config_fingerprint,
             "code_version": __version__, "categories": categories, "totals": total,
@@ -58,7 +84,10 @@ def build_report(fmt: str, source: str, config_fingerprint: str, stats: dict[str
 
 
 def reconciles_counts(c: dict[str, Any]) -> bool:
-    return c["lines"] == c["accepted"] + c["quarantined"] + c["duplicates"] + c["capped"] + c["blank_lines"]
+    ok = c["lines"] == c["accepted"] + c["quarantined"] + c["duplicates"] + c["capped"] + c["blank_lines"]
+    if "valid" in c:
+        ok &= c["waypoint_drawings"] == c["valid"] + c["rejected"] == c["accepted"]
+    return ok
 
 
 def write_json_atomic(obj: Any, path: str | os.PathLike[str]) -> Path:

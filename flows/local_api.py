@@ -1,0 +1,38 @@
+"""A Prefect API for a command-line run, shared with the run's worker processes.
+
+Prefect's ephemeral mode gives every process its own temporary server, so tasks run in a
+process pool would report elsewhere (and each child would pay a server start). When no API is
+configured, start one temporary local server and export its URL to the environment.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+
+@contextmanager
+def prefect_api() -> Iterator[str]:
+    from prefect.settings import PREFECT_API_URL, get_current_settings, temporary_settings
+
+    configured = os.environ.get("PREFECT_API_URL") or get_current_settings().api.url
+    if configured:
+        os.environ["PREFECT_API_URL"] = configured
+        yield configured
+        return
+    from prefect.server.api.server import SubprocessASGIServer
+
+    server = SubprocessASGIServer()
+    server.start(timeout=120)
+    os.environ["PREFECT_API_URL"] = server.api_url
+    try:
+        with temporary_settings({PREFECT_API_URL: server.api_url}):
+            yield server.api_url
+    finally:
+        # send what is queued (logs, events) while the server still listens
+        from prefect._internal.concurrency.services import QueueService
+
+        QueueService.drain_all(timeout=10)
+        os.environ.pop("PREFECT_API_URL", None)
+        server.stop()

@@ -1,0 +1,105 @@
+"""Plan and validate one batch of drawings: waypoints in, trajectory artifact out.
+
+The function tasks call. Per-process scratch (robot model, planner, pybullet client) is made
+once per configuration and reused by later batches in the same worker process.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from trajectory_lib.canvas import load_waypoint_set
+from trajectory_lib.config import CanvasConfig, PenConfig, RunConfig
+from trajectory_lib.planning import PlanningConfig
+from trajectory_lib.quickdraw import sha256_file
+from trajectory_lib.robot import BatchKinematics, PandaModel
+from trajectory_lib.scene import SceneConfig
+from trajectory_lib.simulation import PybulletSession, ValidationConfig
+from trajectory_lib.trajectory import TrajectoryBuilder, TrajectoryConfig
+from trajectory_lib.trajectory_io import TrajectoryBatch, save_batch
+
+_WORKERS: dict[str, "_Worker"] = {}
+
+
+class _Worker:
+    def __init__(self, cfg: RunConfig):
+        self.robot = PandaModel(tip_offset=cfg.pen.tip_offset)
+        canvas = CanvasConfig(**{**asdict(cfg.canvas), "center_xyz": tuple(cfg.canvas.center_xyz)})
+        self.scene = SceneConfig.from_dict(canvas, asdict(cfg.scene))
+        traj = TrajectoryConfig(planning=PlanningConfig(**asdict(cfg.planning)),
+                                max_joint_step=cfg.validation.max_joint_step)
+        self.builder = TrajectoryBuilder(self.robot, self.scene, cfg.pen, traj)
+        self.kin = BatchKinematics(self.robot)
+        self.sim = PybulletSession(self.robot, self.scene, ValidationConfig(
+            max_tip_error=cfg.validation.max_tip_error, max_joint_step=cfg.validation.max_joint_step,
+            pen_up_clearance=cfg.scene.pen_up_clearance)).__enter__()
+
+
+def worker_for(cfg: RunConfig) -> _Worker:
+    key = json.dumps(cfg.to_dict(), sort_keys=True, default=str)
+    if key not in _WORKERS:
+        _WORKERS[key] = _Worker(cfg)
+    return _WORKERS[key]
+
+
+def plan_and_validate(waypoints_path: str | Path, start: int, stop: int, cfg: RunConfig,
+                      out_path: str | Path) -> dict[str, Any]:
+    """Make and validate trajectories for drawings [start, stop) of a waypoint file."""
+    t0 = time.perf_counter()
+    w = worker_for(cfg)
+    ws = load_waypoint_set(waypoints_path)
+    indices = list(range(start, min(stop, len(ws))))
+    t1 = time.perf_counter()
+    planned, rejections = w.builder.build(ws, indices)
+    t2 = time.perf_counter()
+    keep, errors = [], []
+    rejected = [(int(r.index), r.reason, r.detail, "planning") for r in rejections]
+    for i in indices:
+        if i not in planned:
+            continue
+        p = planned[i]
+        res = w.sim.validate(p.joints, p.pen, p.stroke, p.polylines)
+        if res.valid:
+            keep.append(i)
+            errors.append(res.max_tip_error)
+        else:
+            rejected.append((i, res.reason, res.detail, "validation"))
+    t3 = time.perf_counter()
+    joints = np.array([planned[i].joints for i in keep]).reshape(-1, cfg_n(planned), 7)
+    tip = w.kin.tip(joints.reshape(-1, 7))[0].reshape(joints.shape[0], -1, 3) if len(keep) else np.zeros((0, joints.shape[1], 3))
+    methods = [planned[i].transit_methods for i in keep]
+    rejected.sort()
+    batch = TrajectoryBatch(
+        joints=joints, pen=np.array([planned[i].pen for i in keep], np.uint8).reshape(len(keep), -1),
+        stroke=np.array([planned[i].stroke for i in keep], np.int16).reshape(len(keep), -1),
+        tip_xyz=tip, label=ws.label[keep].astype(np.int16), key_id=ws.key_id[keep], word=ws.word[keep],
+        countrycode=ws.countrycode[keep], max_tip_error=np.array(errors, float),
+        transit_method=np.array([m for ms in methods for m in ms], np.uint8),
+        transit_offsets=np.concatenate([[0], np.cumsum([len(m) for m in methods])]).astype(np.int64),
+        rejected_key_id=np.array([ws.key_id[r[0]] for r in rejected], dtype=str),
+        rejected_reason=np.array([r[1] for r in rejected], dtype=str),
+        rejected_detail=np.array([r[2] for r in rejected], dtype=str),
+        rejected_stage=np.array([r[3] for r in rejected], dtype=str),
+        source_sha256=sha256_file(waypoints_path), config_json=json.dumps(cfg.to_dict(), sort_keys=True, default=str),
+        timing_json="")
+    t4 = time.perf_counter()
+    timing = {"setup_load": t1 - t0, "ik_plan_resample": t2 - t1, "validate": t3 - t2, "fk_write": t4 - t3}
+    batch.timing_json = json.dumps(timing)
+    save_batch(batch, out_path)
+    reasons: dict[str, int] = {}
+    for r in rejected:
+        reasons[r[1]] = reasons.get(r[1], 0) + 1
+    return {"path": str(out_path), "drawings": len(indices), "planned": len(planned), "valid": len(keep),
+            "rejected": len(rejected), "rejection_reasons": reasons,
+            "transits_ompl": int(batch.transit_method.sum()), "transits": int(len(batch.transit_method)),
+            "max_tip_error": float(max(errors, default=0.0)), "timing": timing}
+
+
+def cfg_n(planned: dict) -> int:
+    return next(iter(planned.values())).joints.shape[0] if planned else 512

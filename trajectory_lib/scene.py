@@ -1,0 +1,184 @@
+"""The scene (table, canvas, static obstacles) and the planner's collision model.
+
+The planner checks states with a *sphere model* of the robot in numpy, batched over many
+configurations: spheres fitted to the collision meshes of pybullet_data's Panda (k-means on
+the mesh vertices, radius = farthest member) plus spheres along the pen. It is deliberately
+a different model from the validator's (pybullet with the meshes themselves), so validation
+is a second opinion and not the same code run twice.
+
+State validity (pen-up semantics, used for every transit state):
+* every sphere (but the base's) above the table top, padded;
+* no sphere inside the canvas board or an obstacle box, padded;
+* the pen tip at least ``pen_up_clearance`` above the canvas surface over the canvas;
+* no self-collision between the distal group (forearm, hand, fingers, pen) and the
+  proximal group (base, shoulder, upper arm);
+* joints inside the feasibility limits.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+
+from trajectory_lib.config import CanvasConfig
+from trajectory_lib.robot import (FEASIBLE_LOWER, FEASIBLE_UPPER, PEN_BASE, PEN_RADIUS, BatchKinematics,
+                                  PandaModel, panda_data_dir)
+
+
+@dataclass(frozen=True)
+class BoxObstacle:
+    center: tuple[float, float, float]  # world, m
+    size: tuple[float, float, float]  # full extents, m
+    yaw: float = 0.0  # about world z, rad
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    canvas: CanvasConfig = field(default_factory=CanvasConfig)
+    obstacles: tuple[BoxObstacle, ...] = ()
+    table_size: tuple[float, float] = (2.0, 2.0)  # table top at z = 0, centred at the base
+    pen_up_clearance: float = 0.005  # m, pen-up tip height above the canvas (SPEC 4)
+    planner_padding: float = 0.01  # m, the planner keeps this much more than the validator
+
+    @classmethod
+    def from_dict(cls, canvas: CanvasConfig, scene: dict) -> "SceneConfig":
+        obstacles = tuple(BoxObstacle(center=tuple(o["center"]), size=tuple(o["size"]), yaw=o.get("yaw", 0.0))
+                          for o in scene.get("obstacles", []) or [])
+        return cls(canvas=canvas, obstacles=obstacles,
+                   pen_up_clearance=scene.get("pen_up_clearance", 0.005),
+                   planner_padding=scene.get("planner_padding", 0.01))
+
+    def boxes(self) -> list[tuple[np.ndarray, np.ndarray, float, str]]:
+        """(centre, half extents, yaw, name) of the canvas board and every obstacle."""
+        c = self.canvas
+        board_centre = np.array([c.center_xyz[0], c.center_xyz[1], c.center_xyz[2] - c.thickness / 2])
+        out = [(board_centre, np.array([c.size / 2, c.size / 2, c.thickness / 2]), c.yaw, "canvas")]
+        for i, o in enumerate(self.obstacles):
+            out.append((np.array(o.center, float), np.array(o.size, float) / 2, o.yaw, f"obstacle{i}"))
+        return out
+
+
+# link name -> (mesh file, parent joint index 0..7 in the reduced model, frame name in the URDF)
+_LINKS = [("link0", "link0", 0), ("link1", "link1", 1), ("link2", "link2", 2), ("link3", "link3", 3),
+          ("link4", "link4", 4), ("link5", "link5", 5), ("link6", "link6", 6), ("link7", "link7", 7),
+          ("hand", "hand", 7), ("leftfinger", "finger", 7), ("rightfinger", "finger", 7)]
+_PROXIMAL = {"link0", "link1", "link2"}
+_DISTAL = {"link5", "link6", "link7", "hand", "leftfinger", "rightfinger", "pen"}
+_ON_TABLE = {"link0", "link1"}  # the base stands on the table
+
+
+def _obj_vertices(name: str) -> np.ndarray:
+    path = panda_data_dir() / "meshes" / "collision" / f"{name}.obj"
+    return np.array([[float(v) for v in line.split()[1:4]] for line in path.read_text().splitlines()
+                     if line.startswith("v ")])
+
+
+@lru_cache(maxsize=None)
+def fit_spheres(mesh: str, k: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """k spheres covering a mesh's vertices: deterministic k-means, radius = farthest member."""
+    V = _obj_vertices(mesh)
+    centres = [V.mean(axis=0)]
+    for _ in range(k - 1):  # farthest-point initialisation
+        d = np.min(np.linalg.norm(V[:, None] - np.array(centres)[None], axis=2), axis=1)
+        centres.append(V[np.argmax(d)])
+    C = np.array(centres)
+    for _ in range(30):
+        lab = np.argmin(np.linalg.norm(V[:, None] - C[None], axis=2), axis=1)
+        C = np.array([V[lab == j].mean(axis=0) if (lab == j).any() else C[j] for j in range(k)])
+    lab = np.argmin(np.linalg.norm(V[:, None] - C[None], axis=2), axis=1)
+    R = np.array([np.linalg.norm(V[lab == j] - C[j], axis=1).max() if (lab == j).any() else 0.0 for j in range(k)])
+    keep = R > 0
+    return C[keep], R[keep]
+
+
+class SphereCollisionModel:
+    """Batched, numpy-only validity checks for the planner (see the module docstring)."""
+
+    def __init__(self, robot: PandaModel, scene: SceneConfig):
+        import pinocchio as pin
+
+        self.kin = BatchKinematics(robot)
+        self.scene = scene
+        model = robot.model
+        centres, radii, joints, groups = [], [], [], []
+        for frame, mesh, joint in _LINKS:
+            C, R = fit_spheres(mesh)
+            if joint == 7 and frame != "link7":
+                # express in the joint-7 frame through the URDF frame placement
+                M = model.frames[model.getFrameId(f"panda_{frame}")].placement
+                C = C @ np.array(M.rotation).T + np.array(M.translation)
+            centres.append(C)
+            radii.append(R)
+            joints += [joint] * len(C)
+            groups += [frame] * len(C)
+        # pen: spheres along the flange z axis from PEN_BASE to the tip
+        flange = model.frames[model.getFrameId("panda_link8")].placement
+        # spheres 2 radii apart: the planner padding covers the waist between them
+        n_pen = int(np.ceil((robot.tip_offset - PEN_BASE) / (2 * PEN_RADIUS))) + 1
+        z = np.linspace(PEN_BASE, robot.tip_offset - PEN_RADIUS, n_pen)
+        pen_local = np.column_stack([np.zeros(n_pen), np.zeros(n_pen), z])
+        centres.append(pen_local @ np.array(flange.rotation).T + np.array(flange.translation))
+        radii.append(np.full(n_pen, PEN_RADIUS))
+        joints += [7] * n_pen
+        groups += ["pen"] * n_pen
+        self.centres = np.vstack(centres)
+        self.radii = np.concatenate(radii)
+        self.joint = np.array(joints)
+        self.group = np.array(groups)
+        self.env_mask = ~np.isin(self.group, list(_ON_TABLE))
+        self.pen_mask = self.group == "pen"
+        prox, dist = np.isin(self.group, list(_PROXIMAL)), np.isin(self.group, list(_DISTAL))
+        self.self_pairs = (np.nonzero(prox)[0], np.nonzero(dist)[0])
+        self._self_r2 = (self.radii[self.self_pairs[0]][:, None] + self.radii[self.self_pairs[1]][None]) ** 2
+        self.boxes = scene.boxes()
+        del pin
+
+    def sphere_centres(self, q: np.ndarray) -> np.ndarray:
+        """World centres (B, S, 3)."""
+        Rs, ps = self.kin.joint_frames(q)
+        B = len(q)
+        R = np.concatenate([np.broadcast_to(np.eye(3), (B, 1, 3, 3)), Rs], axis=1)[:, self.joint]
+        p = np.concatenate([np.zeros((B, 1, 3)), ps], axis=1)[:, self.joint]
+        return np.einsum("bsij,sj->bsi", R, self.centres) + p
+
+    def violations(self, q: np.ndarray) -> np.ndarray:
+        """Per state, 0 when valid, else a bit mask: 1 limits, 2 table, 4 box, 8 clearance, 16 self."""
+        q = np.atleast_2d(q)
+        pad = self.scene.planner_padding
+        code = np.zeros(len(q), np.int64)
+        code |= np.where(((q < FEASIBLE_LOWER) | (q > FEASIBLE_UPPER)).any(axis=1), 1, 0)
+        P = self.sphere_centres(q)
+        env = P[:, self.env_mask]
+        r_env = self.radii[self.env_mask]
+        code |= np.where((env[..., 2] - r_env < pad).any(axis=1), 2, 0)
+        for centre, half, yaw, name in self.boxes:
+            local = _to_box(P, centre, yaw)
+            out = np.maximum(np.abs(local) - half, 0.0)
+            hit = np.einsum("bsi,bsi->bs", out, out) < (self.radii + pad) ** 2
+            if name == "canvas":
+                # the pen over the canvas: tip clearance instead of sphere contact
+                pen = hit[:, self.pen_mask]
+                hit = hit[:, ~self.pen_mask]
+                pen_local = local[:, self.pen_mask]
+                inside_xy = (np.abs(pen_local[..., :2]) <= half[:2] + PEN_RADIUS).all(axis=2)
+                height = pen_local[..., 2] - half[2] - PEN_RADIUS  # lowest point above the surface
+                low = inside_xy & (height < self.scene.pen_up_clearance + pad)
+                code |= np.where(low.any(axis=1), 8, 0)
+                code |= np.where(pen.any(axis=1) & ~low.any(axis=1), 4, 0)
+            code |= np.where(hit.any(axis=1), 4, 0)
+        a, b = self.self_pairs
+        diff = P[:, a][:, :, None] - P[:, b][:, None]
+        d2 = np.einsum("bijk,bijk->bij", diff, diff)
+        code |= np.where((d2 < self._self_r2).any(axis=(1, 2)), 16, 0)
+        return code
+
+    def valid(self, q: np.ndarray) -> np.ndarray:
+        return self.violations(q) == 0
+
+
+def _to_box(P: np.ndarray, centre: np.ndarray, yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    R_T = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # world -> box
+    return (P - centre) @ R_T.T

@@ -1,0 +1,273 @@
+"""Canvas waypoints -> 512-step joint trajectories, for a batch of drawings at once (SPEC 3).
+
+For a batch, every IK problem of one kind is solved for all drawings together in numpy
+(robot.solve_ik): stroke starts from a seed pose over the canvas, hover points from the
+starts, then every stroke as a warm-started chain, all strokes of the batch in lock-step.
+Transits are straight joint segments where the planner's collision model allows, else OMPL
+(planning.py). The result is resampled segment-aware (resample.py).
+
+A drawing that cannot be made is *rejected* with a reason, never raised:
+``ik_failed``, ``too_many_strokes``, ``transit_planning_failed``, ``joint_step_budget``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from trajectory_lib.canvas import WaypointSet
+from trajectory_lib.config import CanvasConfig, PenConfig
+from trajectory_lib.planning import PlanningConfig, PlanningError, TransitPlanner, interpolate
+from trajectory_lib.resample import (N_MAX, ResampleError, allocate, sample_path, sample_stroke)
+from trajectory_lib.robot import Q_READY, BatchKinematics, IKSettings, PandaModel, solve_ik
+from trajectory_lib.scene import SceneConfig, SphereCollisionModel
+
+
+@dataclass(frozen=True)
+class TrajectoryConfig:
+    ik: IKSettings = field(default_factory=IKSettings)
+    planning: PlanningConfig = field(default_factory=PlanningConfig)
+    n_max: int = N_MAX
+    max_joint_step: float = 0.25  # rad; the validator's bound between consecutive steps
+    step_margin: float = 0.7  # transits are sampled to stay under margin * bound
+    transit_metres_per_rad: float = 0.05  # weight of transit length vs pen-down length
+    chain_iterations: int = 30  # IK iterations per stroke sample (warm-started)
+
+
+@dataclass
+class PlannedDrawing:
+    joints: np.ndarray  # (n_max, 7) rad
+    pen: np.ndarray  # (n_max,) bool, True = pen down
+    stroke: np.ndarray  # (n_max,) int16, -1 on pen-up steps
+    target: np.ndarray  # (n_max, 3) commanded tip on pen-down steps, NaN elsewhere
+    transit_methods: list[int]
+    polylines: list[np.ndarray]  # commanded (densified) stroke polylines, world frame
+
+
+@dataclass(frozen=True)
+class Rejection:
+    index: int  # drawing index in the waypoint set
+    reason: str
+    detail: str
+
+
+class TrajectoryBuilder:
+    """Per-worker scratch: the robot, kinematics, collision model and planner for one scene."""
+
+    def __init__(self, robot: PandaModel, scene: SceneConfig, pen: PenConfig, config: TrajectoryConfig):
+        self.robot, self.scene, self.pen, self.config = robot, scene, pen, config
+        self.kin = BatchKinematics(robot)
+        self.collision = SphereCollisionModel(robot, scene)
+        self.planner = TransitPlanner(self.collision, config.planning)
+        c = scene.canvas
+        above_centre = np.array([[c.center_xyz[0], c.center_xyz[1], c.center_xyz[2] + pen.lift_height]])
+        q, ok, _ = solve_ik(self.kin, above_centre, Q_READY[None], config.ik, max_iterations=500)
+        # If even the canvas centre is out of reach the seed stays the ready pose, and the
+        # stroke IK below rejects every drawing with ik_failed.
+        self.q_seed = q[0] if ok[0] else Q_READY.copy()
+
+    # ------------------------------------------------------------------ helpers
+    def _ik(self, targets: np.ndarray, q0: np.ndarray, iterations: int | None = None):
+        if len(targets) == 0:
+            return np.zeros((0, 7)), np.zeros(0, bool), np.zeros(0)
+        return solve_ik(self.kin, targets, q0, self.config.ik, max_iterations=iterations)
+
+    def _min_interior(self, length: np.ndarray | float) -> np.ndarray:
+        step = self.config.step_margin * self.config.max_joint_step
+        return np.maximum(0, np.ceil(np.asarray(length) / step).astype(int) - 1)
+
+    # ------------------------------------------------------------------ main entry
+    def build(self, ws: WaypointSet, indices: list[int]) -> tuple[dict[int, PlannedDrawing], list[Rejection]]:
+        cfg = self.config
+        lift = np.array([0.0, 0.0, self.pen.lift_height])
+        rejections: dict[int, Rejection] = {}
+        strokes: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+        for i in indices:
+            w = ws.drawing(i)
+            n_strokes = int(w.stroke.max()) + 1 if (w.stroke >= 0).any() else 0
+            strokes[i] = [(w.points[w.stroke == k], w.vertex[w.stroke == k]) for k in range(n_strokes)]
+            if n_strokes == 0:
+                rejections[i] = Rejection(i, "too_many_strokes", "drawing has no strokes")
+            elif 2 + 4 * n_strokes > cfg.n_max:
+                rejections[i] = Rejection(i, "too_many_strokes", f"{n_strokes} strokes need > {cfg.n_max} steps")
+        live = [i for i in indices if i not in rejections]
+
+        # 1. key poses: stroke starts (from the seed), hovers, provisional ends and lifts.
+        owner = np.array([i for i in live for _ in strokes[i]], int)
+        starts = np.array([s[0][0] for i in live for s in strokes[i]]).reshape(-1, 3)
+        ends = np.array([s[0][-1] for i in live for s in strokes[i]]).reshape(-1, 3)
+        q_s, ok_s, err_s = self._ik(starts, np.repeat(self.q_seed[None], len(starts), 0), 500)
+        q_h, ok_h, _ = self._ik(starts + lift, q_s)
+        q_e, ok_e, _ = self._ik(ends, q_s, 500)
+        q_l, ok_l, _ = self._ik(ends + lift, q_e)
+        bad = ~(ok_s & ok_h & ok_e & ok_l)
+        for t in np.nonzero(bad)[0]:
+            i = int(owner[t])
+            if i not in rejections:
+                which = "start" if not ok_s[t] else "hover" if not ok_h[t] else "end" if not ok_e[t] else "lift"
+                rejections[i] = Rejection(i, "ik_failed", f"stroke {t - np.searchsorted(owner, i)} {which}: "
+                                          f"no solution within {cfg.ik.tolerance * 1e3:g} mm")
+        live = [i for i in live if i not in rejections]
+        first = {i: int(np.searchsorted(owner, i)) for i in live}
+
+        # 2. provisional allocation from straight-transit estimates.
+        alloc: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for i in live:
+            a, S = first[i], len(strokes[i])
+            lengths = self._transit_lengths(q_h[a:a + S], q_l[a:a + S])
+            try:
+                alloc[i] = allocate(np.array([_polyline_length(p) for p, _ in strokes[i]]), lengths,
+                                    self._min_interior(lengths), cfg.n_max, cfg.transit_metres_per_rad)
+            except ResampleError as exc:
+                rejections[i] = Rejection(i, "too_many_strokes", str(exc))
+        live = [i for i in live if i not in rejections]
+
+        planned: dict[int, PlannedDrawing] = {}
+        for attempt in range(2):
+            # 3. stroke samples, IK along every stroke as warm-started chains in lock-step.
+            chains = self._stroke_chains(live, strokes, alloc, first, q_s)
+            # 4. lifts from the chain ends, transits, assembly.
+            redo = []
+            for i in live:
+                S = len(strokes[i])
+                result = self._assemble(i, strokes[i], alloc[i], chains[i], q_h[first[i]:first[i] + S])
+                if isinstance(result, _TransitsTooLong):
+                    if attempt == 0:  # re-allocate from the real transit lengths, once
+                        try:
+                            alloc[i] = allocate(np.array([_polyline_length(p) for p, _ in strokes[i]]),
+                                                result.lengths, self._min_interior(result.lengths) + 1,
+                                                cfg.n_max, cfg.transit_metres_per_rad)
+                            redo.append(i)
+                            continue
+                        except ResampleError:
+                            pass
+                    rejections[i] = Rejection(i, "joint_step_budget",
+                                              "the transits need more of the 512 steps than are left")
+                elif isinstance(result, Rejection):
+                    rejections[i] = result
+                else:
+                    planned[i] = result
+            if not redo:
+                break
+            live = redo
+        return planned, sorted(rejections.values(), key=lambda r: r.index)
+
+    def _transit_lengths(self, q_h: np.ndarray, q_l: np.ndarray) -> np.ndarray:
+        starts = np.vstack([Q_READY[None], q_l])
+        goals = np.vstack([q_h, Q_READY[None]])
+        return np.linalg.norm(goals - starts, axis=1)
+
+    def _stroke_chains(self, live, strokes, alloc, first, q_s) -> dict[int, list[tuple[np.ndarray, np.ndarray]]]:
+        samples, q0 = [], []
+        for i in live:
+            for k, (dense, vertex) in enumerate(strokes[i]):
+                samples.append(sample_stroke(dense[vertex], int(alloc[i][0][k])))
+                q0.append(q_s[first[i] + k])
+        n = np.array([len(s) for s in samples], int)
+        Q = [np.empty((len(s), 7)) for s in samples]
+        ok = np.ones(len(samples), bool)
+        if len(samples):
+            q = np.array(q0)
+            for c in range(len(samples)):
+                Q[c][0] = q[c]
+            for j in range(1, int(n.max())):
+                active = np.nonzero(n > j)[0]
+                targets = np.array([samples[c][j] for c in active])
+                qa, conv, _ = self._ik(targets, q[active], self.config.chain_iterations)
+                q[active] = qa
+                ok[active] &= conv
+                for c, qc in zip(active, qa):
+                    Q[c][j] = qc
+        out: dict[int, list] = {}
+        c = 0
+        for i in live:
+            out[i] = []
+            for _ in strokes[i]:
+                out[i].append((samples[c], Q[c], bool(ok[c])))
+                c += 1
+        return out
+
+    def _assemble(self, i, strokes_i, alloc_i, chains_i, q_h) -> "PlannedDrawing | Rejection | _TransitsTooLong":
+        cfg = self.config
+        lift = np.array([0.0, 0.0, self.pen.lift_height])
+        n_stroke, n_transit = alloc_i
+        for k, (_, _, ok) in enumerate(chains_i):
+            if not ok:
+                return Rejection(i, "ik_failed", f"stroke {k}: a sample has no solution within "
+                                 f"{cfg.ik.tolerance * 1e3:g} mm")
+        chain_end = np.array([q[-1] for _, q, _ in chains_i])
+        ends = np.array([p[-1] for p, _, _ in chains_i])
+        q_l, ok_l, _ = self._ik(ends + lift, chain_end)
+        if not ok_l.all():
+            return Rejection(i, "ik_failed", f"lift after stroke {int(np.argmin(ok_l))}")
+        starts = np.vstack([Q_READY[None], q_l])
+        goals = np.vstack([q_h, Q_READY[None]])
+        straight = self.planner.straight_ok(starts, goals)
+        paths, methods = [], []
+        for t in range(len(starts)):
+            try:
+                path, method = self.planner.transit(starts[t], goals[t], bool(straight[t]))
+            except PlanningError as exc:
+                return Rejection(i, "transit_planning_failed", f"transit {t}: {exc}")
+            paths.append(path)
+            methods.append(int(method))
+        lengths = np.array([np.linalg.norm(np.diff(p, axis=0), axis=1).sum() for p in paths])
+        need = self._min_interior(lengths)
+        have = np.asarray(n_transit).copy()
+        if (need > have).any():
+            # borrow interior samples from transits that have more than they need
+            deficit = int((need - have).clip(0).sum())
+            surplus = (have - need).clip(0)
+            if surplus.sum() < deficit:
+                return _TransitsTooLong(lengths)
+            have = np.maximum(have - largest_remainder_take(surplus, deficit), need)
+        joints, pen, stroke, target = [Q_READY[None]], [False], [-1], [np.full((1, 3), np.nan)]
+        for k, (pts, Q, _) in enumerate(chains_i):
+            interior = sample_path(paths[k], int(have[k]))
+            joints += [interior, q_h[k][None], Q, q_l[k][None]]
+            pen += [False] * len(interior) + [False] + [True] * len(Q) + [False]
+            stroke += [-1] * (len(interior) + 1) + [k] * len(Q) + [-1]
+            target += [np.full((len(interior) + 1, 3), np.nan), pts, np.full((1, 3), np.nan)]
+        interior = sample_path(paths[-1], int(have[-1]))
+        joints += [interior, Q_READY[None]]
+        pen += [False] * (len(interior) + 1)
+        stroke += [-1] * (len(interior) + 1)
+        target += [np.full((len(interior) + 1, 3), np.nan)]
+        J = np.vstack(joints)
+        if len(J) != cfg.n_max:  # an allocation bug, not bad input
+            raise AssertionError(f"drawing {i}: {len(J)} steps instead of {cfg.n_max}")
+        return PlannedDrawing(joints=J, pen=np.array(pen, bool), stroke=np.array(stroke, np.int16),
+                              target=np.vstack(target), transit_methods=methods,
+                              polylines=[p for p, _ in strokes_i])
+
+
+@dataclass(frozen=True)
+class _TransitsTooLong:
+    lengths: np.ndarray  # real transit lengths, rad
+
+
+def largest_remainder_take(surplus: np.ndarray, amount: int) -> np.ndarray:
+    """Take `amount` units from `surplus`, proportionally, never more than each has."""
+    from trajectory_lib.resample import largest_remainder
+
+    take = np.minimum(largest_remainder(surplus, amount), surplus)
+    while take.sum() < amount:
+        k = int(np.argmax(surplus - take))
+        take[k] += 1
+    return take
+
+
+def _polyline_length(points: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum()) if len(points) > 1 else 0.0
+
+
+def build_config_key(canvas: CanvasConfig, pen: PenConfig, scene: SceneConfig, config: TrajectoryConfig) -> str:
+    import json
+    from dataclasses import asdict
+
+    return json.dumps({"canvas": asdict(canvas), "pen": asdict(pen), "scene": asdict(scene),
+                       "traj": asdict(config)}, sort_keys=True, default=str)
+
+
+__all__ = ["TrajectoryBuilder", "TrajectoryConfig", "PlannedDrawing", "Rejection", "interpolate"]
