@@ -147,7 +147,8 @@ def build_dataset(source: str | None = None, format: str | None = None, categori
     states.update({f"plan[{b['category']}#{b['batch']}]": b["state"] for b in batches})
     states["build-report"] = report_fut.state.name
     result = {"report": report_path, "waypoints": waypoint_paths, "failures": failures, "task_states": states,
-              "trajectories": {c: [b["path"] for b in bs] for c, bs in trajectories.items()}}
+              "trajectories": {c: [b["path"] for b in bs] for c, bs in trajectories.items()},
+              "batches": [b for bs in trajectories.values() for b in bs]}
     if failures:
         for c, msg in failures.items():
             logger.error("category %s failed: %s", c, msg)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 from prefect import get_run_logger, task
@@ -35,4 +36,4 @@ def plan_validate_batch(waypoints_path: str, fmt: str, category: str, batch: int
     get_run_logger().info("%s #%d: %d/%d valid, rejections %s, %d/%d transits by OMPL, %.1f s", category, batch,
                           result["valid"], result["drawings"], result["rejection_reasons"] or "none",
                           result["transits_ompl"], result["transits"], sum(result["timing"].values()))
-    return {**result, "category": category, "batch": batch}
+    return {**result, "category": category, "batch": batch, "worker_pid": os.getpid()}

@@ -32,9 +32,12 @@ def test_rerun_hits_the_cache_for_every_task(prefect_api, source, tmp_path):
     root = tmp_path / "data"
     first = _run(source, root)
     assert set(first["task_states"].values()) == {"Completed"}
-    assert len(first["task_states"]) == 3 * len(CATS) + 1
+    assert len(first["task_states"]) == 4 * len(CATS) + 1  # download, ingest, waypoints, 1 plan batch each
     report = json.loads(Path(first["report"]).read_text())
     assert report["reconciles"] and all(c["status"] == "ok" for c in report["categories"].values())
+    for c in report["categories"].values():
+        assert c["valid"] + c["rejected"] == c["accepted"] and c["valid"] >= 0.99 * c["accepted"]
+        assert c["max_tip_error_mm"] <= 1.0
     before = {p: Path(p).read_bytes() for p in first["waypoints"].values()}
 
     second = _run(source, root)
@@ -72,6 +75,7 @@ def test_a_changed_input_file_reruns_only_what_depends_on_it(prefect_api, source
     result = _run(source, root)
     states = result["task_states"]
     assert {states[f"{s}[alarm clock]"] for s in ("download", "ingest", "waypoints")} == {"Completed"}
+    assert states["plan[alarm clock#0]"] == "Completed"
     assert states["build-report"] == "Completed"
     others = {v for k, v in states.items() if "alarm clock" not in k and k != "build-report"}
     assert others == {"Cached"}

@@ -1,0 +1,141 @@
+"""Real IK, real OMPL, real pybullet on real drawings (the embedded sample and test fixtures)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from trajectory_lib.canvas import build_waypoint_set, world_T_canvas
+from trajectory_lib.config import CanvasConfig, PenConfig, RunConfig
+from trajectory_lib.pipeline import plan_and_validate
+from trajectory_lib.planning import PlanningConfig, TransitMethod, interpolate
+from trajectory_lib.quickdraw import Drawing, ingest_file, read_drawings
+from trajectory_lib.robot import Q_READY, PandaModel
+from trajectory_lib.scene import BoxObstacle, SceneConfig
+from trajectory_lib.simulation import PybulletSession, ValidationConfig
+from trajectory_lib.trajectory import TrajectoryBuilder, TrajectoryConfig
+from trajectory_lib.trajectory_io import load_batch
+
+
+@pytest.fixture(scope="module")
+def panda():
+    return PandaModel()
+
+
+@pytest.fixture(scope="module")
+def drawings(sample_dir, fixtures_dir, tmp_path_factory):
+    out = []
+    tmp = tmp_path_factory.mktemp("traj")
+    for src, cat in ((sample_dir, "bicycle"), (sample_dir, "flower"), (fixtures_dir, "The Eiffel Tower")):
+        ingest_file(src / "simplified" / f"{cat}.ndjson", "simplified", cat, drawings_out=tmp / f"{cat}.ndjson",
+                    quarantine_out=tmp / f"{cat}.q")
+        out += list(read_drawings(tmp / f"{cat}.ndjson"))[:10]
+    return out
+
+
+def _plan(panda, drawings, scene=SceneConfig(), planning=PlanningConfig()):
+    pen = PenConfig()
+    ws = build_waypoint_set(drawings, 0, scene.canvas, pen)
+    builder = TrajectoryBuilder(panda, scene, pen, TrajectoryConfig(planning=planning))
+    planned, rejections = builder.build(ws, list(range(len(ws))))
+    return ws, builder, planned, rejections
+
+
+def test_real_drawings_become_valid_512_step_trajectories(panda, drawings):
+    ws, _, planned, rejections = _plan(panda, drawings)
+    assert rejections == [] and len(planned) == len(drawings)
+    with PybulletSession(panda, SceneConfig(), ValidationConfig()) as sim:
+        for i, p in planned.items():
+            assert p.joints.shape == (512, 7)
+            np.testing.assert_allclose(p.joints[[0, -1]], [Q_READY, Q_READY])
+            res = sim.validate(p.joints, p.pen, p.stroke, p.polylines)
+            assert res.valid, (i, res.reason, res.detail)
+            assert res.max_tip_error <= 1e-3
+            assert res.min_pen_up_clearance >= 0.005
+            for k, poly in enumerate(p.polylines):
+                on = np.nonzero(p.pen & (p.stroke == k))[0]
+                assert len(on) >= 2
+                assert (np.diff(on) == 1).all()  # one contiguous pen-down run per stroke
+                # the stroke's end points are samples, and the robot reaches them
+                np.testing.assert_allclose(p.target[on[0]], poly[0], atol=1e-12)
+                np.testing.assert_allclose(p.target[on[-1]], poly[-1], atol=1e-12)
+                assert np.linalg.norm(res.tip_xyz[on[[0, -1]]] - poly[[0, -1]], axis=1).max() <= 1e-4
+            assert len(p.transit_methods) == p.polylines.__len__() + 1
+
+
+def test_stored_trajectory_replayed_in_pybullet_reproduces_its_tip_xyz(panda, drawings, tmp_path):
+    cfg = RunConfig()
+    ws = build_waypoint_set(drawings[:6], 2, cfg.canvas, cfg.pen)
+    from trajectory_lib.canvas import save_waypoint_set
+
+    wp = save_waypoint_set(ws, tmp_path / "w.npz")
+    stats = plan_and_validate(wp, 0, 6, cfg, tmp_path / "batch.npz")
+    assert stats["valid"] == 6
+    batch = load_batch(tmp_path / "batch.npz")
+    assert batch.joints.shape == (6, 512, 7) and batch.tip_xyz.shape == (6, 512, 3)
+    assert list(batch.key_id) == [d.key_id for d in drawings[:6]] and (batch.label == 2).all()
+    assert batch.transit_offsets[-1] == len(batch.transit_method)
+    with PybulletSession(panda, SceneConfig(), ValidationConfig()) as sim:
+        for n in range(len(batch)):
+            for s in range(0, 512, 7):
+                assert np.linalg.norm(sim.tip_position(batch.joints[n, s]) - batch.tip_xyz[n, s]) < 1e-6
+
+
+def _two_strokes_either_side() -> Drawing:
+    # two vertical strokes at the image's left and right edges: on the canvas, at world y = +-0.13
+    left = np.array([[0.0, 0.0], [0.0, 255.0]])
+    right = np.array([[255.0, 255.0], [255.0, 0.0]])
+    return Drawing(key_id="synthetic-wall", word="line", strokes=(left, right))
+
+
+def test_obstacle_across_the_canvas_makes_ompl_find_a_valid_path(panda):
+    canvas = CanvasConfig()
+    wall = BoxObstacle(center=(canvas.center_xyz[0], 0.0, 0.06), size=(0.40, 0.02, 0.12))
+    scene = SceneConfig(canvas=canvas, obstacles=(wall,))
+    ws, builder, planned, rejections = _plan(panda, [_two_strokes_either_side()], scene)
+    assert rejections == []
+    p = planned[0]
+    assert p.transit_methods[1] == TransitMethod.OMPL  # the transit over the wall
+    with PybulletSession(panda, scene, ValidationConfig()) as sim:
+        res = sim.validate(p.joints, p.pen, p.stroke, p.polylines)
+        assert res.valid, (res.reason, res.detail)
+        # the straight joint segment for that transit really collides (pybullet agrees)
+        lift_end = np.nonzero(p.stroke == 0)[0][-1] + 1
+        hover_next = np.nonzero(p.stroke == 1)[0][0] - 1
+        straight = interpolate(p.joints[[lift_end, hover_next]], 0.02)
+        assert not builder.planner.straight_ok(p.joints[[lift_end]], p.joints[[hover_next]])[0]
+        hits = []
+        for q in straight:
+            sim.set_joints(q)
+            hits += [c for c in sim.contacts() if c[1] == "obstacle0"]
+        assert hits
+
+
+def test_forced_ompl_plans_every_transit_and_stays_valid(panda, drawings):
+    ws, _, planned, rejections = _plan(panda, drawings[:4], planning=PlanningConfig(force_ompl=True))
+    assert rejections == []
+    with PybulletSession(panda, SceneConfig(), ValidationConfig()) as sim:
+        for p in planned.values():
+            assert set(p.transit_methods) == {TransitMethod.OMPL}
+            assert sim.validate(p.joints, p.pen, p.stroke, p.polylines).valid
+
+
+def test_unreachable_canvas_yields_ik_rejections_not_a_crash(panda, drawings):
+    far = SceneConfig(canvas=replace(CanvasConfig(), center_xyz=(1.3, 0.0, 0.005)))
+    ws, _, planned, rejections = _plan(panda, drawings[:5], far)
+    assert planned == {} and len(rejections) == 5
+    assert {r.reason for r in rejections} == {"ik_failed"}
+    assert all("mm" in r.detail for r in rejections)
+
+
+def test_canvas_pose_is_respected(panda, drawings):
+    moved = SceneConfig(canvas=replace(CanvasConfig(), center_xyz=(0.45, 0.10, 0.005), yaw=0.4))
+    ws, _, planned, rejections = _plan(panda, drawings[:3], moved)
+    T = world_T_canvas(moved.canvas)
+    for p in planned.values():
+        tips = p.target[p.pen]
+        local = (tips - T[:3, 3]) @ T[:3, :3]
+        assert np.abs(local[:, :2]).max() <= 0.15 and np.allclose(local[:, 2], 0)
+    assert not rejections
