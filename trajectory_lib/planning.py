@@ -27,7 +27,8 @@ class PlanningConfig:
     time_budget: float = 1.0  # s per OMPL query
     resolution: float = 0.02  # rad, joint-space collision-checking resolution (max-norm)
     force_ompl: bool = False  # plan every transit with OMPL (benchmarks, tests)
-    simplify: bool = True
+    simplify_time: float = 0.0  # s of OMPL's own path simplification (slow in Python; 0: none)
+    shortcut: bool = True  # greedy shortcutting of the OMPL path with batched segment checks
 
 
 class PlanningError(RuntimeError):
@@ -89,6 +90,9 @@ class TransitPlanner:
         ss.setStateValidityChecker(is_valid)
         si = ss.getSpaceInformation()
         si.setStateValidityCheckingResolution(self.config.resolution / space.getMaximumExtent())
+        # One batched numpy call per motion instead of one Python callback per state.
+        motion_validator = _batch_motion_validator(ob)(si, self.collision, self.config.resolution)
+        si.setMotionValidator(motion_validator)
         s, g = space.allocState(), space.allocState()
         for i in range(7):
             s[i], g[i] = float(start[i]), float(goal[i])
@@ -97,16 +101,51 @@ class TransitPlanner:
         status = ss.solve(self.config.time_budget)
         if not ss.haveExactSolutionPath():
             raise PlanningError(f"{self.config.planner}: no exact solution in {self.config.time_budget:g} s ({status})")
-        if self.config.simplify:
-            ss.simplifySolution()
+        if self.config.simplify_time > 0:
+            ss.simplifySolution(self.config.simplify_time)
         path = ss.getSolutionPath()
         states = np.array([[path.getState(j)[i] for i in range(7)] for j in range(path.getStateCount())])
+        if self.config.shortcut:
+            states = self.shortcut(states)
         dense = interpolate(states, self.config.resolution)
         if not self.collision.valid(dense).all():
             raise PlanningError("OMPL path fails the re-check of its densified states")
         return states
 
+    def shortcut(self, states: np.ndarray) -> np.ndarray:
+        """Greedy: from each kept state jump to the farthest later state reachable straight."""
+        keep, i = [0], 0
+        while i < len(states) - 1:
+            later = np.arange(len(states) - 1, i, -1)
+            ok = self.straight_ok(np.repeat(states[i:i + 1], len(later), 0), states[later])
+            i = int(later[np.argmax(ok)]) if ok.any() else i + 1
+            keep.append(i)
+        return states[keep]
+
     def transit(self, start: np.ndarray, goal: np.ndarray, straight_ok: bool) -> tuple[np.ndarray, TransitMethod]:
         if straight_ok and not self.config.force_ompl:
             return np.vstack([start, goal]), TransitMethod.STRAIGHT
         return self.plan(start, goal), TransitMethod.OMPL
+
+
+_MV_CLASS = None
+
+
+def _batch_motion_validator(ob):
+    """An ompl.base.MotionValidator checking a whole segment with one batched call."""
+    global _MV_CLASS
+    if _MV_CLASS is None:
+        class BatchMotionValidator(ob.MotionValidator):
+            def __init__(self, si, collision: SphereCollisionModel, resolution: float):
+                super().__init__(si)
+                self.collision, self.resolution = collision, resolution
+
+            def checkMotion(self, s1, s2, *last_valid) -> bool:  # noqa: N802 (OMPL's name)
+                a = np.array([s1[i] for i in range(7)])
+                b = np.array([s2[i] for i in range(7)])
+                n = max(1, int(np.ceil(np.abs(b - a).max() / self.resolution)))
+                states = a + np.outer(np.arange(1, n + 1) / n, b - a)
+                return bool(self.collision.valid(states).all())
+
+        _MV_CLASS = BatchMotionValidator
+    return _MV_CLASS

@@ -127,21 +127,34 @@ class SphereCollisionModel:
         self.radii = np.concatenate(radii)
         self.joint = np.array(joints)
         self.group = np.array(groups)
+        self._by_joint = [np.nonzero(self.joint == j)[0] for j in range(8)]
         self.env_mask = ~np.isin(self.group, list(_ON_TABLE))
         self.pen_mask = self.group == "pen"
         prox, dist = np.isin(self.group, list(_PROXIMAL)), np.isin(self.group, list(_DISTAL))
         self.self_pairs = (np.nonzero(prox)[0], np.nonzero(dist)[0])
         self._self_r2 = (self.radii[self.self_pairs[0]][:, None] + self.radii[self.self_pairs[1]][None]) ** 2
+        # group bounding spheres (the group's spheres are rigid in one joint frame each)
+        names = sorted(_PROXIMAL | _DISTAL)
+        self._group_idx = [np.nonzero(self.group == g)[0] for g in names]
+        reach = []
+        for idx in self._group_idx:
+            c = self.centres[idx].mean(axis=0)
+            reach.append(float((np.linalg.norm(self.centres[idx] - c, axis=1) + self.radii[idx]).max()))
+        pairs = [(i, j) for i, gi in enumerate(names) for j, gj in enumerate(names) if gi in _PROXIMAL and gj in _DISTAL]
+        self._group_pairs = (np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs]))
+        self._group_reach = np.array([reach[i] + reach[j] for i, j in pairs])
         self.boxes = scene.boxes()
         del pin
 
     def sphere_centres(self, q: np.ndarray) -> np.ndarray:
         """World centres (B, S, 3)."""
         Rs, ps = self.kin.joint_frames(q)
-        B = len(q)
-        R = np.concatenate([np.broadcast_to(np.eye(3), (B, 1, 3, 3)), Rs], axis=1)[:, self.joint]
-        p = np.concatenate([np.zeros((B, 1, 3)), ps], axis=1)[:, self.joint]
-        return np.einsum("bsij,sj->bsi", R, self.centres) + p
+        out = np.empty((len(q), len(self.centres), 3))
+        out[:, self._by_joint[0]] = self.centres[self._by_joint[0]]
+        for j in range(1, 8):
+            idx = self._by_joint[j]
+            out[:, idx] = (Rs[:, j - 1] @ self.centres[idx].T).transpose(0, 2, 1) + ps[:, j - 1, None, :]
+        return out
 
     def violations(self, q: np.ndarray) -> np.ndarray:
         """Per state, 0 when valid, else a bit mask: 1 limits, 2 table, 4 box, 8 clearance, 16 self."""
@@ -168,10 +181,15 @@ class SphereCollisionModel:
                 code |= np.where(low.any(axis=1), 8, 0)
                 code |= np.where(pen.any(axis=1) & ~low.any(axis=1), 4, 0)
             code |= np.where(hit.any(axis=1), 4, 0)
-        a, b = self.self_pairs
-        diff = P[:, a][:, :, None] - P[:, b][:, None]
-        d2 = np.einsum("bijk,bijk->bij", diff, diff)
-        code |= np.where((d2 < self._self_r2).any(axis=(1, 2)), 16, 0)
+        # self-collision: bounding spheres per group first, spheres only where those overlap
+        G = np.stack([P[:, idx].mean(axis=1) for idx in self._group_idx], axis=1)  # (B, groups, 3)
+        ga, gb = self._group_pairs
+        near = (np.linalg.norm(G[:, ga] - G[:, gb], axis=2) < self._group_reach).any(axis=1)
+        if near.any():
+            a, b = self.self_pairs
+            Pa, Pb = P[near][:, a], P[near][:, b]
+            d2 = (Pa * Pa).sum(axis=2)[:, :, None] + (Pb * Pb).sum(axis=2)[:, None, :] - 2 * Pa @ Pb.transpose(0, 2, 1)
+            code[near] |= np.where((d2 < self._self_r2).any(axis=(1, 2)), 16, 0)
         return code
 
     def valid(self, q: np.ndarray) -> np.ndarray:

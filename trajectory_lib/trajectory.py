@@ -169,12 +169,16 @@ class TrajectoryBuilder:
         ok = np.ones(len(samples), bool)
         if len(samples):
             q = np.array(q0)
+            prev = q.copy()
             for c in range(len(samples)):
                 Q[c][0] = q[c]
             for j in range(1, int(n.max())):
                 active = np.nonzero(n > j)[0]
                 targets = np.array([samples[c][j] for c in active])
-                qa, conv, _ = self._ik(targets, q[active], self.config.chain_iterations)
+                # warm start extrapolated from the last two solutions: often converged at once
+                guess = q[active] + (q[active] - prev[active]) if j > 1 else q[active]
+                qa, conv, _ = self._ik(targets, guess, self.config.chain_iterations)
+                prev[active] = q[active]
                 q[active] = qa
                 ok[active] &= conv
                 for c, qc in zip(active, qa):

@@ -1,0 +1,173 @@
+"""Build benchmark: raw ndjson in -> validated 512-step trajectory out, on 1 and 2 processes.
+
+    python benchmarks/build_benchmark.py [--source DIR] [--categories 32] [--per-category 16]
+                                         [--batch-size 64] [--repeats 3] [--skip-flow]
+
+Prints a table: drawings/s (total and per core), the time split per stage, peak RSS per
+worker process, the same with OMPL forced on every transit, and the Prefect flow's wall time
+on the same input (orchestration overhead = 1 - library wall / flow wall). Medians over
+--repeats runs; the machines are shared and noisy, so compare ratios.
+Default source: ../shared/data/quickdraw (raw files) when present, else the embedded sample.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from trajectory_lib.canvas import build_waypoint_set, save_waypoint_set  # noqa: E402
+from trajectory_lib.config import RunConfig  # noqa: E402
+from trajectory_lib.quickdraw import ingest_file, quickdraw_categories, read_drawings, sample_source  # noqa: E402
+
+STAGES = ("parse", "waypoints", "ik_plan_resample", "validate", "fk_write")
+
+
+def run_chunk(raw_file: str, category: str, cfg_dict: dict, workdir: str) -> dict:
+    """One batch end to end in this process; returns per-stage seconds and peak RSS."""
+    from trajectory_lib.pipeline import plan_and_validate
+
+    cfg = RunConfig.from_dict(cfg_dict)
+    work = Path(workdir)
+    t0 = time.perf_counter()
+    stem = Path(raw_file).stem
+    ingest_file(raw_file, "raw", category, drawings_out=work / f"{stem}.d", quarantine_out=work / f"{stem}.q",
+                per_class=None, rdp_epsilon=cfg.ingest.rdp_epsilon)
+    t1 = time.perf_counter()
+    ws = build_waypoint_set(read_drawings(work / f"{stem}.d"), 0, cfg.canvas, cfg.pen)
+    wp = save_waypoint_set(ws, work / f"{stem}.npz")
+    t2 = time.perf_counter()
+    stats = plan_and_validate(wp, 0, len(ws), cfg, work / f"{stem}.traj.npz")
+    timing = {"parse": t1 - t0, "waypoints": t2 - t1, **stats["timing"]}
+    timing["ik_plan_resample"] += timing.pop("setup_load")
+    return {"drawings": stats["drawings"], "valid": stats["valid"], "rejected": stats["rejection_reasons"],
+            "ompl": stats["transits_ompl"], "transits": stats["transits"], "timing": timing,
+            "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "pid": os.getpid()}
+
+
+def make_input(source: Path, n_categories: int, per_category: int, batch_size: int, out: Path) -> list[tuple[str, str]]:
+    """Split real raw files into batch files of <= batch_size drawings: [(path, category)]."""
+    raw = source / "raw" if (source / "raw").is_dir() else source
+    cats = sorted(p.stem for p in raw.glob("*.ndjson") if p.stem in quickdraw_categories())[:n_categories]
+    chunks, folder = [], out / "chunks"
+    folder.mkdir(parents=True)
+    flow_src = out / "flow_source" / "raw"
+    flow_src.mkdir(parents=True)
+    for c in cats:
+        lines = (raw / f"{c}.ndjson").read_bytes().splitlines(keepends=True)[:per_category]
+        (flow_src / f"{c}.ndjson").write_bytes(b"".join(lines))
+        for b in range(0, len(lines), batch_size):
+            p = folder / f"{c}-{b // batch_size}.ndjson"
+            p.write_bytes(b"".join(lines[b:b + batch_size]))
+            chunks.append((str(p), c))
+    return chunks
+
+
+def bench_library(chunks, cfg: RunConfig, processes: int, workdir: Path) -> dict:
+    work = workdir / f"lib-{processes}-{time.monotonic_ns()}"
+    work.mkdir()
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=processes) as pool:
+        results = list(pool.map(run_chunk, *zip(*[(f, c, cfg.to_dict(), str(work)) for f, c in chunks])))
+    wall = time.perf_counter() - t0
+    shutil.rmtree(work)
+    n = sum(r["drawings"] for r in results)
+    stage = {s: sum(r["timing"][s] for r in results) for s in STAGES}
+    peak = {}
+    for r in results:
+        peak[r["pid"]] = max(peak.get(r["pid"], 0), r["rss_mb"])
+    return {"wall": wall, "drawings": n, "valid": sum(r["valid"] for r in results),
+            "ompl": sum(r["ompl"] for r in results), "transits": sum(r["transits"] for r in results),
+            "stage": stage, "rss_mb": max(peak.values())}
+
+
+def bench_flow(flow_source: Path, categories: list[str], cfg_overrides: dict, workdir: Path) -> float:
+    from flows.build_dataset import build_dataset
+
+    root = workdir / f"flow-{time.monotonic_ns()}"
+    t0 = time.perf_counter()
+    build_dataset(source=str(flow_source), format="raw", categories=categories, per_class=None,
+                  data_root=str(root), overrides=cfg_overrides)
+    wall = time.perf_counter() - t0
+    shutil.rmtree(root)
+    return wall
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    shared = ROOT.parent / "shared" / "data" / "quickdraw"
+    ap.add_argument("--source", type=Path, default=shared if shared.is_dir() else sample_source())
+    ap.add_argument("--categories", type=int, default=32)
+    ap.add_argument("--per-category", type=int, default=16)
+    ap.add_argument("--batch-size", type=int, default=64)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--skip-flow", action="store_true")
+    args = ap.parse_args()
+
+    cfg = RunConfig()
+    tmp = Path(tempfile.mkdtemp(prefix="trajbench-"))
+    try:
+        chunks = make_input(args.source, args.categories, args.per_category, args.batch_size, tmp)
+        cats = sorted({c for _, c in chunks})
+        rows = {}
+        for label, procs, c, sub in (("1 process", 1, cfg, chunks), ("2 processes", 2, cfg, chunks),
+                                     ("1 process, OMPL forced", 1,
+                                      replace(cfg, planning=replace(cfg.planning, force_ompl=True)), chunks[: max(1, len(chunks) // 4)]),
+                                     ("2 processes, OMPL forced", 2,
+                                      replace(cfg, planning=replace(cfg.planning, force_ompl=True)), chunks[: max(2, len(chunks) // 4)])):
+            runs = [bench_library(sub, c, procs, tmp) for _ in range(args.repeats)]
+            wall = statistics.median(r["wall"] for r in runs)
+            r0 = runs[0]
+            rows[label] = {"procs": procs, "wall": wall, "drawings": r0["drawings"], "valid": r0["valid"],
+                           "per_s": r0["drawings"] / wall, "per_core": r0["drawings"] / wall / procs,
+                           "stage": {s: statistics.median(r["stage"][s] for r in runs) for s in STAGES},
+                           "rss_mb": max(r["rss_mb"] for r in runs), "ompl": f"{r0['ompl']}/{r0['transits']}"}
+        # memory: a run with half the drawings; peak RSS should not grow with the count
+        half = bench_library(chunks[: max(1, len(chunks) // 2)], cfg, 1, tmp)
+        flow_wall = None
+        if not args.skip_flow:
+            from flows.local_api import prefect_api
+
+            with prefect_api():
+                flows = [bench_flow(tmp / "flow_source", cats, {"execution": {"workers": 2, "batch_size": args.batch_size}}, tmp)
+                         for _ in range(args.repeats)]
+            flow_wall = statistics.median(flows)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+    print(f"\nbuild benchmark: {rows['1 process']['drawings']} real raw drawings from {len(cats)} categories, "
+          f"batches of {args.batch_size}, median of {args.repeats}\n")
+    head = f"{'mode':26} {'drawings':>8} {'valid':>6} {'wall s':>7} {'dr/s':>7} {'dr/s/core':>9} " + \
+           " ".join(f"{s[:10]:>10}" for s in STAGES) + f" {'peak RSS MB':>11} {'OMPL transits':>14}"
+    print(head)
+    print("-" * len(head))
+    for label, r in rows.items():
+        total = sum(r["stage"].values())
+        split = " ".join(f"{100 * r['stage'][s] / total:9.1f}%" for s in STAGES)
+        print(f"{label:26} {r['drawings']:8d} {r['valid']:6d} {r['wall']:7.2f} {r['per_s']:7.1f} {r['per_core']:9.1f} "
+              f"{split} {r['rss_mb']:11.0f} {r['ompl']:>14}")
+    one, two = rows["1 process"], rows["2 processes"]
+    print(f"\nspeed-up 1 -> 2 processes: {one['wall'] / two['wall']:.2f}x")
+    print(f"peak RSS, 1 process: {half['drawings']} drawings {half['rss_mb']:.0f} MB, "
+          f"{one['drawings']} drawings {one['rss_mb']:.0f} MB")
+    if flow_wall is not None:
+        print(f"Prefect flow (download + ingest + waypoints + planning on 2 processes + report): "
+              f"{flow_wall:.2f} s; library on 2 processes {two['wall']:.2f} s; "
+              f"orchestration overhead {100 * (1 - two['wall'] / flow_wall):.1f}% of the flow's wall time")
+    print(json.dumps({k: {kk: vv for kk, vv in v.items()} for k, v in rows.items()}, default=float))
+
+
+if __name__ == "__main__":
+    main()
