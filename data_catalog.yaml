@@ -111,3 +111,5 @@ run:
     batch_size: 64                  # drawings per planning task
     workers: 2                      # processes for planning tasks
     dask_address: null              # tcp://host:8786 to run planning on an existing Dask cluster
+  shards:
+    shard_size: 1024                # trajectories per HDF5 shard

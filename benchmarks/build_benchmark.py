@@ -1,13 +1,16 @@
-"""Build benchmark: raw ndjson in -> validated 512-step trajectory out, on 1 and 2 processes.
+"""Build benchmark: ndjson in -> validated 512-step trajectory out, on 1 and 2 processes.
 
-    python benchmarks/build_benchmark.py [--source DIR] [--categories 32] [--per-category 16]
-                                         [--batch-size 64] [--repeats 3] [--skip-flow]
+    python benchmarks/build_benchmark.py [--format simplified|raw] [--source DIR] [--categories 8]
+                                         [--per-category 64] [--batch-size 64] [--repeats 3] [--skip-flow]
 
 Prints a table: drawings/s (total and per core), the time split per stage, peak RSS per
 worker process, the same with OMPL forced on every transit, and the Prefect flow's wall time
 on the same input (orchestration overhead = 1 - library wall / flow wall). Medians over
 --repeats runs; the machines are shared and noisy, so compare ratios.
-Default source: ../shared/data/quickdraw (raw files) when present, else the embedded sample.
+Default input: ../shared/data/quickdraw-large (simplified, 800 per category) for --format
+simplified, ../shared/data/quickdraw (about 28 per category) for --format raw; else the
+embedded sample. Every stage runs from the ndjson file: parse + validate (+ raw normalisation),
+waypoints, IK + planning + resampling, pybullet validation of all 512 states, FK + write.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from trajectory_lib.quickdraw import ingest_file, quickdraw_categories, read_dra
 STAGES = ("parse", "waypoints", "ik_plan_resample", "validate", "fk_write")
 
 
-def run_chunk(raw_file: str, category: str, cfg_dict: dict, workdir: str) -> dict:
+def run_chunk(raw_file: str, category: str, fmt: str, cfg_dict: dict, workdir: str) -> dict:
     """One batch end to end in this process; returns per-stage seconds and peak RSS."""
     from trajectory_lib.pipeline import plan_and_validate
 
@@ -43,7 +46,7 @@ def run_chunk(raw_file: str, category: str, cfg_dict: dict, workdir: str) -> dic
     work = Path(workdir)
     t0 = time.perf_counter()
     stem = Path(raw_file).stem
-    ingest_file(raw_file, "raw", category, drawings_out=work / f"{stem}.d", quarantine_out=work / f"{stem}.q",
+    ingest_file(raw_file, fmt, category, drawings_out=work / f"{stem}.d", quarantine_out=work / f"{stem}.q",
                 per_class=None, rdp_epsilon=cfg.ingest.rdp_epsilon)
     t1 = time.perf_counter()
     ws = build_waypoint_set(read_drawings(work / f"{stem}.d"), 0, cfg.canvas, cfg.pen)
@@ -57,13 +60,14 @@ def run_chunk(raw_file: str, category: str, cfg_dict: dict, workdir: str) -> dic
             "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "pid": os.getpid()}
 
 
-def make_input(source: Path, n_categories: int, per_category: int, batch_size: int, out: Path) -> list[tuple[str, str]]:
-    """Split real raw files into batch files of <= batch_size drawings: [(path, category)]."""
-    raw = source / "raw" if (source / "raw").is_dir() else source
+def make_input(source: Path, fmt: str, n_categories: int, per_category: int, batch_size: int,
+               out: Path) -> list[tuple[str, str]]:
+    """Split real files into batch files of <= batch_size drawings: [(path, category)]."""
+    raw = source / fmt if (source / fmt).is_dir() else source
     cats = sorted(p.stem for p in raw.glob("*.ndjson") if p.stem in quickdraw_categories())[:n_categories]
     chunks, folder = [], out / "chunks"
     folder.mkdir(parents=True)
-    flow_src = out / "flow_source" / "raw"
+    flow_src = out / "flow_source" / fmt
     flow_src.mkdir(parents=True)
     for c in cats:
         lines = (raw / f"{c}.ndjson").read_bytes().splitlines(keepends=True)[:per_category]
@@ -75,12 +79,12 @@ def make_input(source: Path, n_categories: int, per_category: int, batch_size: i
     return chunks
 
 
-def bench_library(chunks, cfg: RunConfig, processes: int, workdir: Path) -> dict:
+def bench_library(chunks, fmt: str, cfg: RunConfig, processes: int, workdir: Path) -> dict:
     work = workdir / f"lib-{processes}-{time.monotonic_ns()}"
     work.mkdir()
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=processes) as pool:
-        results = list(pool.map(run_chunk, *zip(*[(f, c, cfg.to_dict(), str(work)) for f, c in chunks])))
+        results = list(pool.map(run_chunk, *zip(*[(f, c, fmt, cfg.to_dict(), str(work)) for f, c in chunks])))
     wall = time.perf_counter() - t0
     shutil.rmtree(work)
     n = sum(r["drawings"] for r in results)
@@ -93,12 +97,12 @@ def bench_library(chunks, cfg: RunConfig, processes: int, workdir: Path) -> dict
             "stage": stage, "rss_mb": max(peak.values())}
 
 
-def bench_flow(flow_source: Path, categories: list[str], cfg_overrides: dict, workdir: Path) -> float:
+def bench_flow(flow_source: Path, fmt: str, categories: list[str], cfg_overrides: dict, workdir: Path) -> float:
     from flows.build_dataset import build_dataset
 
     root = workdir / f"flow-{time.monotonic_ns()}"
     t0 = time.perf_counter()
-    build_dataset(source=str(flow_source), format="raw", categories=categories, per_class=None,
+    build_dataset(source=str(flow_source), format=fmt, categories=categories, per_class=None,
                   data_root=str(root), overrides=cfg_overrides)
     wall = time.perf_counter() - t0
     shutil.rmtree(root)
@@ -107,19 +111,21 @@ def bench_flow(flow_source: Path, categories: list[str], cfg_overrides: dict, wo
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    shared = ROOT.parent / "shared" / "data" / "quickdraw"
-    ap.add_argument("--source", type=Path, default=shared if shared.is_dir() else sample_source())
-    ap.add_argument("--categories", type=int, default=32)
-    ap.add_argument("--per-category", type=int, default=16)
+    ap.add_argument("--format", choices=("simplified", "raw"), default="simplified")
+    ap.add_argument("--source", type=Path)
+    ap.add_argument("--categories", type=int, default=8)
+    ap.add_argument("--per-category", type=int, default=64)
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--skip-flow", action="store_true")
     args = ap.parse_args()
+    shared = ROOT.parent / "shared" / "data" / ("quickdraw-large" if args.format == "simplified" else "quickdraw")
+    source = args.source or (shared if shared.is_dir() else sample_source())
 
     cfg = RunConfig()
     tmp = Path(tempfile.mkdtemp(prefix="trajbench-"))
     try:
-        chunks = make_input(args.source, args.categories, args.per_category, args.batch_size, tmp)
+        chunks = make_input(source, args.format, args.categories, args.per_category, args.batch_size, tmp)
         cats = sorted({c for _, c in chunks})
         rows = {}
         for label, procs, c, sub in (("1 process", 1, cfg, chunks), ("2 processes", 2, cfg, chunks),
@@ -127,7 +133,7 @@ def main() -> None:
                                       replace(cfg, planning=replace(cfg.planning, force_ompl=True)), chunks[: max(1, len(chunks) // 4)]),
                                      ("2 processes, OMPL forced", 2,
                                       replace(cfg, planning=replace(cfg.planning, force_ompl=True)), chunks[: max(2, len(chunks) // 4)])):
-            runs = [bench_library(sub, c, procs, tmp) for _ in range(args.repeats)]
+            runs = [bench_library(sub, args.format, c, procs, tmp) for _ in range(args.repeats)]
             wall = statistics.median(r["wall"] for r in runs)
             r0 = runs[0]
             rows[label] = {"procs": procs, "wall": wall, "drawings": r0["drawings"], "valid": r0["valid"],
@@ -135,19 +141,19 @@ def main() -> None:
                            "stage": {s: statistics.median(r["stage"][s] for r in runs) for s in STAGES},
                            "rss_mb": max(r["rss_mb"] for r in runs), "ompl": f"{r0['ompl']}/{r0['transits']}"}
         # memory: a run with half the drawings; peak RSS should not grow with the count
-        half = bench_library(chunks[: max(1, len(chunks) // 2)], cfg, 1, tmp)
+        half = bench_library(chunks[: max(1, len(chunks) // 2)], args.format, cfg, 1, tmp)
         flow_wall = None
         if not args.skip_flow:
             from flows.local_api import prefect_api
 
             with prefect_api():
-                flows = [bench_flow(tmp / "flow_source", cats, {"execution": {"workers": 2, "batch_size": args.batch_size}}, tmp)
+                flows = [bench_flow(tmp / "flow_source", args.format, cats, {"execution": {"workers": 2, "batch_size": args.batch_size}}, tmp)
                          for _ in range(args.repeats)]
             flow_wall = statistics.median(flows)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
-    print(f"\nbuild benchmark: {rows['1 process']['drawings']} real raw drawings from {len(cats)} categories, "
+    print(f"\nbuild benchmark: {rows['1 process']['drawings']} real {args.format} drawings from {len(cats)} categories, "
           f"batches of {args.batch_size}, median of {args.repeats}\n")
     head = f"{'mode':26} {'drawings':>8} {'valid':>6} {'wall s':>7} {'dr/s':>7} {'dr/s/core':>9} " + \
            " ".join(f"{s[:10]:>10}" for s in STAGES) + f" {'peak RSS MB':>11} {'OMPL transits':>14}"

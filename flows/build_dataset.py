@@ -6,7 +6,7 @@ Steps, per category (categories run concurrently):
 3. scale the strokes to canvas waypoints in the world frame;
 4. plan and validate trajectories in batches (nested flow ``plan-trajectories``, on a process
    pool of ``run.execution.workers`` or on the Dask cluster at ``run.execution.dask_address``);
-then 5. write the build report.
+then 5. write the HDF5 shards and manifest, 6. the build report and 7. a figure of examples.
 Every task is cached across runs (content of its input files + library code + parameters),
 with results persisted under the data root, so a rerun after a failure resumes.
 A category whose file is bad fails alone; the report names it and the flow ends Failed.
@@ -22,7 +22,8 @@ from prefect.futures import wait
 from prefect.task_runners import ProcessPoolTaskRunner, TaskRunner, ThreadPoolTaskRunner
 
 from tasks.ingest import download_raw, ingest_category, scale_waypoints
-from tasks.report import write_build_report
+from tasks.report import plot_trajectories, write_build_report
+from tasks.shards import write_hdf5_shards
 from tasks.trajectories import TRAJECTORY_SECTIONS, plan_validate_batch
 from trajectory_lib.config import ExecutionSection
 from trajectory_lib.catalog import Catalog
@@ -137,18 +138,35 @@ def build_dataset(source: str | None = None, format: str | None = None, categori
         waypoint_paths.pop(c, None)
         trajectories.pop(c, None)
 
-    # 5: the report.
+    # 5: HDF5 shards of every valid trajectory, and their manifest.
+    batch_paths = sorted(b["path"] for bs in trajectories.values() for b in bs if b["valid"] > 0)
+    shard_fut = write_hdf5_shards.with_options(**storage).submit(
+        batch_paths, fmt, list(cats), traj_cfg, cfg.to_dict()["split"], cfg.shards.shard_size, root)
+    wait([shard_fut])
+    dataset = shard_fut.result() if shard_fut.state.is_completed() else {"error": _error_message(shard_fut)}
+
+    # 6: the report.
     report_fut = write_build_report.with_options(**storage).submit(
-        stats_paths, waypoint_paths, trajectories, failures, fmt, src, cfg.fingerprint(), root)
+        stats_paths, waypoint_paths, trajectories, failures, fmt, src, cfg.fingerprint(), root, dataset)
     report_path = report_fut.result()
+    first_batches = {c: bs[0]["path"] for c, bs in trajectories.items() if bs and bs[0]["valid"] > 0}
+    figure_fut = plot_trajectories.with_options(**storage).submit(first_batches, fmt, root) if first_batches else None
     states = {f"{stage}[{c}]": fut.state.name
               for stage, futs in (("download", downloads), ("ingest", ingests), ("waypoints", scales))
               for c, fut in futs.items()}
     states.update({f"plan[{b['category']}#{b['batch']}]": b["state"] for b in batches})
     states["build-report"] = report_fut.state.name
-    result = {"report": report_path, "waypoints": waypoint_paths, "failures": failures, "task_states": states,
+    states["shards"] = shard_fut.state.name
+    figure = None
+    if figure_fut is not None:
+        wait([figure_fut])
+        states["figure-trajectories"] = figure_fut.state.name
+        figure = figure_fut.result() if figure_fut.state.is_completed() else None
+    result = {"report": report_path, "figure": figure, "dataset": dataset, "waypoints": waypoint_paths, "failures": failures, "task_states": states,
               "trajectories": {c: [b["path"] for b in bs] for c, bs in trajectories.items()},
               "batches": [b for bs in trajectories.values() for b in bs]}
+    if "error" in dataset:
+        failures["<shards>"] = dataset["error"]
     if failures:
         for c, msg in failures.items():
             logger.error("category %s failed: %s", c, msg)

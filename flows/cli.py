@@ -4,6 +4,8 @@ Usage::
 
     flow run build-dataset [--source URL|DIR] [--format simplified|raw] [--categories a,b]
                            [--per-class N] [--data-root DIR] [--report PATH]
+    flow dataset info [--data-root DIR] [--format simplified|raw]     # counts, version, per-class table
+    flow dataset verify [--data-root DIR] [--format simplified|raw]   # checksums, shapes, ranges, splits
     flow stack up [--port 4200] [--data-root DIR]   # Prefect server + work pool + deployments + worker
     flow stack down
     flow stack status
@@ -11,7 +13,8 @@ Usage::
 ``flow run ...`` runs the flow in this process: against the server in ``PREFECT_API_URL`` when
 set (``flow stack up`` sets it in the Prefect profile), otherwise on a temporary local API.
 Without ``--source`` the embedded real sample (8 categories, CC BY 4.0) is used: no network.
-Exit status: 0 ok, 1 a stage failed (the report says which), 2 bad arguments.
+Exit status: 0 ok, 1 a stage failed (the report says which) or verify found a problem,
+2 bad arguments.
 """
 
 from __future__ import annotations
@@ -50,6 +53,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--dask-address", help="run the planning tasks on this Dask scheduler (tcp://host:8786)")
     b.add_argument("--force-ompl", action="store_true", default=None, help="plan every transit with OMPL")
 
+    ds = sub.add_parser("dataset", help="inspect the HDF5 dataset").add_subparsers(dest="dataset_cmd", required=True)
+    for name, text in (("info", "counts, version, per-class table"), ("verify", "checksums, shapes, ranges, splits")):
+        d = ds.add_parser(name, help=text)
+        d.add_argument("--data-root", help="data root (default: $TRAJECTORY_DATA_ROOT or ./data)")
+        d.add_argument("--format", choices=("simplified", "raw"), default="simplified")
+
     stack = sub.add_parser("stack", help="local Prefect stack").add_subparsers(dest="stack_cmd", required=True)
     up = stack.add_parser("up", help="start server, pool, deployments and a 2-slot worker")
     up.add_argument("--port", type=int, default=4200)
@@ -63,6 +72,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "run" and args.flow_name == "build-dataset":
         return _run_build_dataset(args)
+    if args.command == "dataset":
+        return _dataset(args)
     if args.command == "stack":
         from flows import stack
 
@@ -104,7 +115,41 @@ def _run_build_dataset(args: argparse.Namespace) -> int:
         Path(args.report).parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(report_path, args.report)
     _print_summary(report_path, result.get("task_states", {}))
+    if result.get("figure"):
+        print(f"figure: {result['figure']}")
     return status
+
+
+def _dataset(args: argparse.Namespace) -> int:
+    import json
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from trajectory_lib.catalog import Catalog
+    from trajectory_lib.shards import iter_info, verify
+
+    manifest_path = Catalog.load(args.data_root).path("shard_manifest", format=args.format)
+    if not manifest_path.exists():
+        print(f"flow: no dataset manifest at {manifest_path} (run `flow run build-dataset` first)", file=sys.stderr)
+        return 1
+    if args.dataset_cmd == "verify":
+        problems = verify(manifest_path)
+        for p in problems:
+            print(f"PROBLEM {p}")
+        print(f"verify {manifest_path}: {'OK' if not problems else f'{len(problems)} problem(s)'}")
+        return 1 if problems else 0
+    m = json.loads(manifest_path.read_text())
+    console = Console(width=None if sys.stdout.isatty() else 120)
+    table = Table(title=f"dataset {m['dataset_version']} ({m['n_trajectories']} trajectories, {m['n_shards']} shards, "
+                        f"{m['bytes_per_trajectory'] / 1024:.1f} KiB each)")
+    for col in ("label", "task", "train", "val", "test", "total"):
+        table.add_column(col, justify="left" if col == "task" else "right")
+    for i, (t, a, b, c) in enumerate(iter_info(m)):
+        table.add_row(str(i), t, str(a), str(b), str(c), str(a + b + c))
+    console.print(table)
+    console.print(f"manifest: {manifest_path}")
+    return 0
 
 
 def _print_summary(report_path: Path, task_states: dict[str, str]) -> None:

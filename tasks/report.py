@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 from prefect import task
 
+import trajectory_lib.plots as plots_mod
 import trajectory_lib.report as report_mod
 from tasks.caching import stage_cache_policy
 from trajectory_lib.catalog import Catalog
@@ -19,15 +20,24 @@ from trajectory_lib.catalog import Catalog
       persist_result=True)
 def write_build_report(stats_paths: dict[str, str], waypoint_paths: dict[str, str],
                        trajectories: dict[str, list[dict[str, Any]]], failures: dict[str, str],
-                       fmt: str, source: str, config_fingerprint: str, data_root: str) -> str:
+                       fmt: str, source: str, config_fingerprint: str, data_root: str,
+                       dataset: dict[str, Any] | None = None) -> str:
     stats = {cat: json.loads(Path(p).read_text()) for cat, p in stats_paths.items()}
     counts = {}
     for cat, p in waypoint_paths.items():
         with np.load(p) as z:
             counts[cat] = int(len(z["offsets"]) - 1)
     rep = report_mod.build_report(fmt, source, config_fingerprint, stats, failures, counts, trajectories)
+    rep["dataset"] = dataset
     return str(report_mod.write_json_atomic(rep, Catalog.load(data_root).path("build_report", format=fmt)))
 
 
 def load_report(path: str | Path) -> dict[str, Any]:
     return json.loads(Path(path).read_text())
+
+
+@task(task_run_name="figure-trajectories[{fmt}]",
+      cache_policy=stage_cache_policy([plots_mod], file_params=("batch_paths",)), persist_result=True)
+def plot_trajectories(batch_paths: dict[str, str], fmt: str, data_root: str) -> str:
+    out = Catalog.load(data_root).path("figures", name=f"trajectories_{fmt}")
+    return str(plots_mod.plot_trajectory_examples(batch_paths, out))

@@ -66,7 +66,7 @@ class Catalog:
         except KeyError:
             raise CatalogError(f"dataset {name!r} is not in {self.source_file}") from None
 
-    def path(self, name: str, **fields: Any) -> Path:
+    def path(self, name: str, /, **fields: Any) -> Path:
         """Absolute path of dataset ``name`` with its template ``fields`` filled in."""
         template = self.entry(name).path
         try:

@@ -78,6 +78,11 @@ class ExecutionSection:
 
 
 @dataclass(frozen=True)
+class ShardSection:
+    shard_size: int = 1024  # trajectories per HDF5 shard
+
+
+@dataclass(frozen=True)
 class RunConfig:
     ingest: IngestConfig = field(default_factory=IngestConfig)
     split: SplitConfig = field(default_factory=SplitConfig)
@@ -87,6 +92,7 @@ class RunConfig:
     planning: PlanningSection = field(default_factory=PlanningSection)
     validation: ValidationSection = field(default_factory=ValidationSection)
     execution: ExecutionSection = field(default_factory=ExecutionSection)
+    shards: ShardSection = field(default_factory=ShardSection)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None) -> "RunConfig":

@@ -24,7 +24,8 @@ Schema::
         }
       },
       "totals": {same integer counts summed over the ok categories},
-      "reconciles": bool                  # lines == accepted + quarantined + duplicates + capped + blank_lines
+      "reconciles": bool,                 # lines == accepted + quarantined + duplicates + capped + blank_lines
+      "dataset": {"manifest", "dataset_version", "n_trajectories", "n_shards"}  # the HDF5 shards
     }
 """
 

@@ -32,13 +32,21 @@ def test_rerun_hits_the_cache_for_every_task(prefect_api, source, tmp_path):
     root = tmp_path / "data"
     first = _run(source, root)
     assert set(first["task_states"].values()) == {"Completed"}
-    assert len(first["task_states"]) == 4 * len(CATS) + 1  # download, ingest, waypoints, 1 plan batch each
+    # download, ingest, waypoints, 1 plan batch per category; shards; report; figure
+    assert len(first["task_states"]) == 4 * len(CATS) + 3
+    assert Path(first["figure"]).stat().st_size > 10_000
     report = json.loads(Path(first["report"]).read_text())
     assert report["reconciles"] and all(c["status"] == "ok" for c in report["categories"].values())
     for c in report["categories"].values():
         assert c["valid"] + c["rejected"] == c["accepted"] and c["valid"] >= 0.99 * c["accepted"]
         assert c["max_tip_error_mm"] <= 1.0
     before = {p: Path(p).read_bytes() for p in first["waypoints"].values()}
+    # the last step: HDF5 shards of every valid trajectory, verified, with an info table
+    assert first["dataset"]["n_trajectories"] == sum(c["valid"] for c in report["categories"].values())
+    from flows.cli import main as cli
+
+    assert cli(["dataset", "verify", "--data-root", str(root)]) == 0
+    assert cli(["dataset", "info", "--data-root", str(root)]) == 0
 
     second = _run(source, root)
     assert set(second["task_states"].values()) == {"Cached"}, second["task_states"]
@@ -77,7 +85,7 @@ def test_a_changed_input_file_reruns_only_what_depends_on_it(prefect_api, source
     assert {states[f"{s}[alarm clock]"] for s in ("download", "ingest", "waypoints")} == {"Completed"}
     assert states["plan[alarm clock#0]"] == "Completed"
     assert states["build-report"] == "Completed"
-    others = {v for k, v in states.items() if "alarm clock" not in k and k != "build-report"}
+    others = {v for k, v in states.items() if "alarm clock" not in k and k not in ("build-report", "figure-trajectories", "shards")}
     assert others == {"Cached"}
     report = json.loads(Path(result["report"]).read_text())
     assert report["categories"]["alarm clock"]["lines"] == len(lines) - 3

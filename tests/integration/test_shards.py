@@ -1,0 +1,153 @@
+"""HDF5 shards: h5py-readable schema, atomic/resumable writing (kill -9), verify, splits, reader."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from trajectory_lib import shards as sh
+from trajectory_lib.canvas import build_waypoint_set, save_waypoint_set
+from trajectory_lib.config import RunConfig
+from trajectory_lib.pipeline import plan_and_validate
+from trajectory_lib.quickdraw import ingest_file, read_drawings
+from trajectory_lib.robot import PAPER_LOWER, PAPER_UPPER
+from trajectory_lib.trajectory_io import load_batch
+
+TASKS = ["apple", "star"]
+FRACTIONS = {"train": 0.6, "val": 0.2, "test": 0.2}
+
+
+@pytest.fixture(scope="module")
+def batches(sample_dir, tmp_path_factory) -> list[str]:
+    """Two real trajectory batches (apple = label 0, star = label 1)."""
+    tmp = tmp_path_factory.mktemp("batches")
+    cfg = RunConfig()
+    out = []
+    for label, cat in enumerate(TASKS):
+        ingest_file(sample_dir / "simplified" / f"{cat}.ndjson", "simplified", cat, drawings_out=tmp / f"{cat}.d",
+                    quarantine_out=tmp / f"{cat}.q")
+        ws = build_waypoint_set(read_drawings(tmp / f"{cat}.d"), label, cfg.canvas, cfg.pen)
+        wp = save_waypoint_set(ws, tmp / f"{cat}.npz")
+        stats = plan_and_validate(wp, 0, len(ws), cfg, tmp / f"{cat}.traj.npz")
+        assert stats["valid"] == len(ws)
+        out.append(stats["path"])
+    return out
+
+
+def _write(batches, root: Path, shard_size=8, **kw):
+    return sh.write_shards(batches, root, root / "manifest.json", tasks=TASKS, config={"test": 1},
+                           split_fractions=FRACTIONS, shard_size=shard_size, **kw)
+
+
+def test_h5py_alone_reads_a_shard_as_documented(batches, tmp_path):
+    m = _write(batches, tmp_path)
+    assert m["n_trajectories"] == 50 and m["n_shards"] == 7
+    with h5py.File(tmp_path / "shard-00000.h5", "r") as f:
+        assert f["joints"].shape == (8, 512, 7) and f["joints"].dtype == np.float32
+        assert f["pen"].dtype == np.uint8 and f["stroke"].dtype == np.int16 and f["tip_xyz"].shape == (8, 512, 3)
+        assert f.attrs["n_max"] == 512 and json.loads(f.attrs["tasks"]) == TASKS
+        np.testing.assert_allclose(f.attrs["joint_lower"], PAPER_LOWER)
+        x = f["joints"][3]
+        q = f.attrs["joint_lower"] + x * (f.attrs["joint_upper"] - f.attrs["joint_lower"])
+        key = f["key_id"][3].decode()
+        assert json.loads(f.attrs["source_checksums"]) and f.attrs["code_version"]
+    # the same trajectory as the planner's artifact, through the documented normalisation
+    b = load_batch(batches[0])
+    i = list(b.key_id).index(key)
+    np.testing.assert_allclose(q, b.joints[i], atol=1e-5)
+    assert sh.verify(tmp_path / "manifest.json") == []
+
+
+def test_kill_9_during_sharding_then_rerun_verifies_and_matches(batches, tmp_path):
+    ref = _write(batches, tmp_path / "ref", shard_size=2)
+    script = (
+        "import sys, time, json\n"
+        "from trajectory_lib import shards as sh\n"
+        f"batches = {batches!r}\n"
+        "from pathlib import Path\n"
+        "root = Path(sys.argv[1])\n"
+        "def slow(k, n):\n"
+        "    print(k, flush=True); time.sleep(0.2)\n"
+        f"sh.write_shards(batches, root, root / 'manifest.json', tasks={TASKS!r}, config={{'test': 1}},\n"
+        f"                split_fractions={FRACTIONS!r}, shard_size=2, progress=slow)\n")
+    root = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-c", script, str(root)], stdout=subprocess.PIPE, text=True)
+    for _ in range(5):
+        proc.stdout.readline()  # 5 shards done, the 6th in progress
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    finished = sorted(root.glob("shard-*.h5"))
+    assert 5 <= len(finished) < ref["n_shards"] and not (root / "manifest.json").exists()
+    for f in finished:  # every file that looks whole is whole
+        with h5py.File(f, "r") as h:
+            assert h["joints"].shape[0] == 2
+    m = _write(batches, root, shard_size=2)
+    assert sh.verify(root / "manifest.json") == []
+    assert m["counts"] == ref["counts"] and m["n_trajectories"] == ref["n_trajectories"]
+    assert m["dataset_version"] == ref["dataset_version"]
+    assert not list(root.glob("*.tmp"))
+
+
+def test_verify_reports_truncated_and_bit_flipped_shards(batches, tmp_path):
+    _write(batches, tmp_path)
+    shard = tmp_path / "shard-00001.h5"
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0x40
+    shard.write_bytes(bytes(data))
+    other = tmp_path / "shard-00002.h5"
+    other.write_bytes(other.read_bytes()[:5000])
+    problems = sh.verify(tmp_path / "manifest.json")
+    assert any("shard-00001.h5" in p and "sha256" in p for p in problems)
+    assert any("shard-00002.h5" in p and ("unreadable" in p or "sha256" in p) for p in problems)
+    from flows.cli import main
+
+    assert main(["dataset", "verify", "--data-root", str(tmp_path / "nowhere")]) == 1
+
+
+def test_adding_drawings_keeps_every_old_split(batches, tmp_path):
+    small = _write(batches[:1], tmp_path / "small")
+    big = _write(batches, tmp_path / "big")
+
+    def splits(root):
+        out = {}
+        for p in sorted(root.glob("shard-*.h5")):
+            with h5py.File(p, "r") as f:
+                out.update(zip((k.decode() for k in f["key_id"][:]), f["split"][:].tolist()))
+        return out
+
+    old, new = splits(tmp_path / "small"), splits(tmp_path / "big")
+    assert len(new) == small["n_trajectories"] + 25 and all(new[k] == s for k, s in old.items())
+    assert set(sh.split_of(["6420579601088512"], FRACTIONS).tolist()) <= {0, 1, 2}
+    keys = [str(i) for i in range(20000)]
+    frac = np.bincount(sh.split_of(keys, FRACTIONS), minlength=3) / len(keys)
+    np.testing.assert_allclose(frac, [0.6, 0.2, 0.2], atol=0.02)
+    assert big["counts"]["train"]["apple"] == small["counts"]["train"]["apple"]
+
+
+def test_reader_with_two_workers_yields_each_sample_of_a_split_once(batches, tmp_path):
+    m = _write(batches, tmp_path, shard_size=4)
+    for split in ("train", "val", "test"):
+        ds = sh.ShardDataset(tmp_path / "manifest.json", split=split, max_open_files=2)
+        expected = sum(m["counts"][split].values())
+        assert len(ds) == expected
+        loader = torch.utils.data.DataLoader(ds, batch_size=3, num_workers=2, shuffle=True)
+        seen = []
+        for batch in loader:
+            assert batch["x"].shape[1:] == (512, 7) and batch["x"].dtype == torch.float32
+            assert 0 <= batch["x"].min() and batch["x"].max() <= 1
+            seen += list(batch["key_id"])
+        assert len(seen) == expected == len(set(seen))
+    star = sh.ShardDataset(tmp_path / "manifest.json", split=None, labels=[1])
+    assert len(star) == 25 and (star.labels() == 1).all()
+    q = sh.to_radians(star[0]["x"].numpy())
+    np.testing.assert_allclose(sh.to_normalised(q), star[0]["x"].numpy(), atol=1e-6)

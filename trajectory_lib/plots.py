@@ -1,0 +1,51 @@
+"""Figures for people: what the robot draws, and how its joints move."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from trajectory_lib.trajectory_io import load_batch
+
+
+def plot_trajectory_examples(batch_paths: dict[str, str], out: str | os.PathLike[str], per_category: int = 1) -> Path:
+    """One column per category: the pen-tip path seen from above (pen down solid, pen up
+    dotted) and the 7 joint angles over the 512 steps (pen-down steps shaded)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    items = []
+    for cat, path in sorted(batch_paths.items()):
+        b = load_batch(path)
+        for n in range(min(per_category, len(b))):
+            items.append((cat, b.key_id[n], b.tip_xyz[n], b.pen[n].astype(bool), b.joints[n]))
+    cols = max(1, len(items))
+    fig, axes = plt.subplots(2, cols, figsize=(2.6 * cols, 5.2), squeeze=False)
+    for c, (cat, key, tip, pen, joints) in enumerate(items):
+        ax = axes[0, c]
+        # world x (away from the robot) up, world y to the left: the drawing as seen from behind the robot
+        for s in range(len(tip) - 1):
+            style = "-" if pen[s] and pen[s + 1] else ":"
+            ax.plot(-tip[s:s + 2, 1], tip[s:s + 2, 0], style, color="k" if style == "-" else "tab:blue", lw=1)
+        ax.set_aspect("equal")
+        ax.set_title(f"{cat}\n{key}", fontsize=8)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax = axes[1, c]
+        ax.plot(joints, lw=0.8)
+        ax.fill_between(np.arange(len(pen)), joints.min(), joints.max(), where=pen, color="0.9", step="mid")
+        ax.set_xlabel("step", fontsize=7)
+        ax.tick_params(labelsize=6)
+    axes[1, 0].set_ylabel("joint angle (rad)", fontsize=7)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, out)
+    return out
