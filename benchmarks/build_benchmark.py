@@ -79,20 +79,33 @@ def make_input(source: Path, fmt: str, n_categories: int, per_category: int, bat
     return chunks
 
 
-def bench_library(chunks, fmt: str, cfg: RunConfig, processes: int, workdir: Path) -> dict:
+def bench_library(chunks, fmt: str, cfg: RunConfig, processes: int, workdir: Path, finish: bool = False) -> dict:
+    """The pipeline without an orchestrator; with ``finish`` also the shards and the figure
+    (as the flow does), so the flow's wall time can be compared with it."""
     work = workdir / f"lib-{processes}-{time.monotonic_ns()}"
     work.mkdir()
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=processes) as pool:
         results = list(pool.map(run_chunk, *zip(*[(f, c, fmt, cfg.to_dict(), str(work)) for f, c in chunks])))
     wall = time.perf_counter() - t0
+    finish_s = 0.0
+    if finish:
+        from trajectory_lib.plots import plot_trajectory_examples
+        from trajectory_lib.shards import write_shards
+
+        t1 = time.perf_counter()
+        batches = sorted(str(p) for p in work.glob("*.traj.npz"))
+        write_shards(batches, work / "shards", work / "manifest.json", tasks=sorted({c for _, c in chunks}),
+                     config={}, split_fractions={"train": 0.8, "val": 0.1, "test": 0.1})
+        plot_trajectory_examples({Path(b).stem: b for b in batches[:8]}, work / "fig.png")
+        finish_s = time.perf_counter() - t1
     shutil.rmtree(work)
     n = sum(r["drawings"] for r in results)
     stage = {s: sum(r["timing"][s] for r in results) for s in STAGES}
     peak = {}
     for r in results:
         peak[r["pid"]] = max(peak.get(r["pid"], 0), r["rss_mb"])
-    return {"wall": wall, "drawings": n, "valid": sum(r["valid"] for r in results),
+    return {"wall": wall, "finish": finish_s, "drawings": n, "valid": sum(r["valid"] for r in results),
             "ompl": sum(r["ompl"] for r in results), "transits": sum(r["transits"] for r in results),
             "stage": stage, "rss_mb": max(peak.values())}
 
@@ -143,6 +156,9 @@ def main() -> None:
         # memory: a run with half the drawings; peak RSS should not grow with the count
         half = bench_library(chunks[: max(1, len(chunks) // 2)], args.format, cfg, 1, tmp)
         flow_wall = None
+        baseline = statistics.median(
+            (lambda r: r["wall"] + r["finish"])(bench_library(chunks, args.format, cfg, 2, tmp, finish=True))
+            for _ in range(args.repeats))
         if not args.skip_flow:
             from flows.local_api import prefect_api
 
@@ -169,9 +185,9 @@ def main() -> None:
     print(f"peak RSS, 1 process: {half['drawings']} drawings {half['rss_mb']:.0f} MB, "
           f"{one['drawings']} drawings {one['rss_mb']:.0f} MB")
     if flow_wall is not None:
-        print(f"Prefect flow (download + ingest + waypoints + planning on 2 processes + report): "
-              f"{flow_wall:.2f} s; library on 2 processes {two['wall']:.2f} s; "
-              f"orchestration overhead {100 * (1 - two['wall'] / flow_wall):.1f}% of the flow's wall time")
+        print(f"Prefect flow build-dataset (all stages, planning on 2 processes, shards, figure): {flow_wall:.2f} s; "
+              f"the same work without Prefect {baseline:.2f} s; "
+              f"orchestration overhead {100 * (1 - baseline / flow_wall):.1f}% of the flow's wall time")
     print(json.dumps({k: {kk: vv for kk, vv in v.items()} for k, v in rows.items()}, default=float))
 
 
