@@ -25,8 +25,20 @@ This module owns the on-disk format (SPEC 5). One shard, N trajectories, read wi
         ├── shard_index       int
         └── content_id        sha256 of the key_ids in order + config (resume check)
 
-Per-sample datasets are chunked one trajectory per chunk with gzip level 4 and shuffle; the
-shard benchmark (benchmarks/shard_benchmark.py) measured the options. The manifest
+Per-sample datasets are chunked one trajectory per chunk, compressed with LZF after the shuffle
+filter. Chosen by measurement (benchmarks/shard_benchmark.py, 4096 real trajectories, random
+access through ShardDataset, medians of 3 on the 2-core machine):
+
+    option                  bytes/trajectory   read tr/s (1 process)   read tr/s (2 workers)
+    none, chunk 1                22400               2297                    3375
+    lzf+shuffle, chunk 1         15609               1985                    3040
+    gzip1+shuffle, chunk 1       14120               1618                    2325
+    gzip4+shuffle, chunk 1       13931               1589                    2236
+    gzip4+shuffle, chunk 16      12990                429                     737
+
+LZF keeps 90% of the uncompressed read rate at 70% of the size; gzip saves 11% more bytes
+but reads 26% slower, and chunks of several trajectories make random access 4x slower.
+LZF is built into h5py, so any h5py reads the shards. The manifest
 (``shard_manifest`` in the catalog, JSON) lists the shards with their sha256 and counts per
 class and split, and a dataset version derived from content and configuration.
 
@@ -55,7 +67,7 @@ SHARD_FORMAT = "trajectory_lib.shard/1"
 SPLITS = ("train", "val", "test")
 N_MAX = 512
 PER_SAMPLE = ("joints", "pen", "stroke", "tip_xyz")
-DEFAULT_COMPRESSION: dict[str, Any] = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
+DEFAULT_COMPRESSION: dict[str, Any] = {"compression": "lzf", "shuffle": True}
 
 
 def split_of(key_ids: Sequence[str] | np.ndarray, fractions: dict[str, float]) -> np.ndarray:
