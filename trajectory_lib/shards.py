@@ -40,7 +40,8 @@ LZF keeps 90% of the uncompressed read rate at 70% of the size; gzip saves 11% m
 but reads 26% slower, and chunks of several trajectories make random access 4x slower.
 LZF is built into h5py, so any h5py reads the shards. The manifest
 (``shard_manifest`` in the catalog, JSON) lists the shards with their sha256 and counts per
-class and split, and a dataset version derived from content and configuration.
+class and split, and a dataset version: sha256 of the shards' content ids (their key_ids in order,
+the configuration and the storage options), so equal content gives an equal version.
 
 Writing is atomic and resumable: each shard goes to ``<name>.tmp`` and is renamed when
 complete; a rerun keeps every shard whose ``content_id`` matches and rewrites the rest, then
@@ -186,11 +187,11 @@ def _write_one(path: Path, index: int, part: list[_Row], batch_paths: Sequence[s
     str_dt = h5py.string_dtype("utf-8")
     with h5py.File(tmp, "w") as f:
         for name, data in (("joints", joints), ("pen", pen), ("stroke", stroke), ("tip_xyz", tip)):
-            f.create_dataset(name, data=data, chunks=(min(chunk_rows, n), *data.shape[1:]), **comp)
-        f.create_dataset("label", data=np.array([r.label for r in part], np.int16))
-        f.create_dataset("split", data=split_of(keys, split_fractions))
+            f.create_dataset(name, data=data, chunks=(min(chunk_rows, n), *data.shape[1:]), track_times=False, **comp)
+        f.create_dataset("label", data=np.array([r.label for r in part], np.int16), track_times=False)
+        f.create_dataset("split", data=split_of(keys, split_fractions), track_times=False)
         for name, values in (("key_id", keys), ("word", words), ("countrycode", ccs)):
-            f.create_dataset(name, data=np.array(values, dtype=object), dtype=str_dt)
+            f.create_dataset(name, data=np.array(values, dtype=object), dtype=str_dt, track_times=False)
         f.attrs.update({
             "format": SHARD_FORMAT, "joint_lower": PAPER_LOWER, "joint_upper": PAPER_UPPER, "n_max": N_MAX,
             "tasks": json.dumps(list(tasks)), "config": config_json, "code_version": __version__,
@@ -209,7 +210,7 @@ def _entry(path: Path, part: list[_Row], fractions: dict[str, float], n_tasks: i
         d = counts[SPLITS[s]]
         d[str(r.label)] = d.get(str(r.label), 0) + 1
     return {"file": path.name, "n": len(part), "bytes": path.stat().st_size, "sha256": sha256_file(path),
-            "counts": counts}
+            "content_id": _content_id(path), "counts": counts}
 
 
 def _manifest(entries: list[dict[str, Any]], tasks: Sequence[str], fractions: dict[str, float], config_json: str,
@@ -220,7 +221,8 @@ def _manifest(entries: list[dict[str, Any]], tasks: Sequence[str], fractions: di
             for label, n in by_label.items():
                 per[s][tasks[int(label)]] += n
     total = sum(e["n"] for e in entries)
-    version = hashlib.sha256(("".join(e["sha256"] for e in entries) + config_json).encode()).hexdigest()[:16]
+    # content + configuration, not file bytes (HDF5 files of equal content may differ in bytes)
+    version = hashlib.sha256(("".join(e["content_id"] for e in entries) + config_json).encode()).hexdigest()[:16]
     return {"format": SHARD_FORMAT, "dataset_version": version, "n_trajectories": total,
             "n_shards": len(entries), "shard_size": shard_size, "tasks": list(tasks), "split_fractions": fractions,
             "counts": per, "bytes": sum(e["bytes"] for e in entries),
