@@ -14,7 +14,7 @@ import trajectory_lib.quickdraw as quickdraw
 from tasks.caching import stage_cache_policy
 from trajectory_lib.catalog import Catalog
 from trajectory_lib.config import CanvasConfig, PenConfig
-from trajectory_lib.report import write_json_atomic
+from trajectory_lib.fileio import write_json_atomic
 
 
 def _source_fingerprint(params: dict[str, Any]) -> str:

@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from trajectory_lib.config import CanvasConfig, PenConfig
+from trajectory_lib.fileio import save_npz_atomic
 from trajectory_lib.quickdraw import Drawing
 
 
@@ -160,13 +161,7 @@ def build_waypoint_set(drawings: Iterable[Drawing], label: int, canvas: CanvasCo
 
 def save_waypoint_set(ws: WaypointSet, path: str | os.PathLike[str]) -> Path:
     """Write atomically (temporary name, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        np.savez(fh, **{k: getattr(ws, k) for k in ws.__dataclass_fields__})
-    os.replace(tmp, path)
-    return path
+    return save_npz_atomic(path, {k: getattr(ws, k) for k in ws.__dataclass_fields__})
 
 
 def load_waypoint_set(path: str | os.PathLike[str]) -> WaypointSet:

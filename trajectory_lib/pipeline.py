@@ -15,9 +15,9 @@ from typing import Any
 import numpy as np
 
 from trajectory_lib.canvas import load_waypoint_set
-from trajectory_lib.config import CanvasConfig, PenConfig, RunConfig
+from trajectory_lib.config import CanvasConfig, RunConfig
 from trajectory_lib.planning import PlanningConfig
-from trajectory_lib.quickdraw import sha256_file
+from trajectory_lib.fileio import sha256_file
 from trajectory_lib.robot import BatchKinematics, PandaModel
 from trajectory_lib.scene import SceneConfig
 from trajectory_lib.simulation import PybulletSession, ValidationConfig
@@ -71,13 +71,14 @@ def plan_and_validate(waypoints_path: str | Path, start: int, stop: int, cfg: Ru
         else:
             rejected.append((i, res.reason, res.detail, "validation"))
     t3 = time.perf_counter()
-    joints = np.array([planned[i].joints for i in keep]).reshape(-1, cfg_n(planned), 7)
-    tip = w.kin.tip(joints.reshape(-1, 7))[0].reshape(joints.shape[0], -1, 3) if len(keep) else np.zeros((0, joints.shape[1], 3))
+    n_max = w.builder.config.n_max
+    joints = np.array([planned[i].joints for i in keep]).reshape(-1, n_max, 7)
+    tip = w.kin.tip(joints.reshape(-1, 7))[0].reshape(-1, n_max, 3)
     methods = [planned[i].transit_methods for i in keep]
     rejected.sort()
     batch = TrajectoryBatch(
-        joints=joints, pen=np.array([planned[i].pen for i in keep], np.uint8).reshape(len(keep), -1),
-        stroke=np.array([planned[i].stroke for i in keep], np.int16).reshape(len(keep), -1),
+        joints=joints, pen=np.array([planned[i].pen for i in keep], np.uint8).reshape(len(keep), n_max),
+        stroke=np.array([planned[i].stroke for i in keep], np.int16).reshape(len(keep), n_max),
         tip_xyz=tip, label=ws.label[keep].astype(np.int16), key_id=ws.key_id[keep], word=ws.word[keep],
         countrycode=ws.countrycode[keep], max_tip_error=np.array(errors, float),
         transit_method=np.array([m for ms in methods for m in ms], np.uint8),
@@ -100,6 +101,3 @@ def plan_and_validate(waypoints_path: str | Path, start: int, stop: int, cfg: Ru
             "transits_ompl": int(batch.transit_method.sum()), "transits": int(len(batch.transit_method)),
             "max_tip_error": float(max(errors, default=0.0)), "timing": timing}
 
-
-def cfg_n(planned: dict) -> int:
-    return next(iter(planned.values())).joints.shape[0] if planned else 512

@@ -40,6 +40,8 @@ from typing import Any, BinaryIO
 import numpy as np
 import requests
 
+from trajectory_lib.fileio import sha256_file
+
 DEFAULT_BASE_URL = "https://storage.googleapis.com/quickdraw_dataset/full"
 FORMATS = ("simplified", "raw")
 SIMPLIFIED_MAX = 255.0
@@ -231,14 +233,6 @@ def _parse_content_range(value: str) -> tuple[int, int | None]:
 
 def _int_or_none(v: str | None) -> int | None:
     return int(v) if v is not None and v.isdigit() else None
-
-
-def sha256_file(path: str | os.PathLike[str]) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 # --------------------------------------------------------------------------- parsing

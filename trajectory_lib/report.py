@@ -31,10 +31,7 @@ Schema::
 
 from __future__ import annotations
 
-import json
-import os
 from collections import Counter
-from pathlib import Path
 from typing import Any
 
 from trajectory_lib import __version__
@@ -89,12 +86,3 @@ def reconciles_counts(c: dict[str, Any]) -> bool:
     if "valid" in c:
         ok &= c["waypoint_drawings"] == c["valid"] + c["rejected"] == c["accepted"]
     return ok
-
-
-def write_json_atomic(obj: Any, path: str | os.PathLike[str]) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
-    os.replace(tmp, path)
-    return path

@@ -62,6 +62,7 @@ from typing import Any
 import numpy as np
 
 from trajectory_lib import __version__
+from trajectory_lib.fileio import sha256_file
 from trajectory_lib.robot import PAPER_LOWER, PAPER_UPPER, normalise_joints
 
 SHARD_FORMAT = "trajectory_lib.shard/1"
@@ -78,14 +79,6 @@ def split_of(key_ids: Sequence[str] | np.ndarray, fractions: dict[str, float]) -
                   for k in key_ids], float)
     edges = np.cumsum([fractions["train"], fractions["val"]])
     return np.searchsorted(edges, u, side="right").clip(0, 2).astype(np.uint8)
-
-
-def sha256_file(path: str | os.PathLike[str]) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 @dataclass(frozen=True)
@@ -111,8 +104,6 @@ def write_shards(batch_paths: Sequence[str], out_dir: str | os.PathLike[str], ma
                  shard_size: int = 1024, compression: dict[str, Any] | None = None, chunk_rows: int = 1,
                  progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """Write validated trajectories (trajectory_io batches) into shards; returns the manifest."""
-    import h5py
-
     comp = DEFAULT_COMPRESSION if compression is None else compression
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

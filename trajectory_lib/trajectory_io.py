@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from trajectory_lib.fileio import save_npz_atomic
+
 
 @dataclass
 class TrajectoryBatch:
@@ -56,13 +58,7 @@ _SCALARS = ("source_sha256", "config_json", "timing_json")
 
 
 def save_batch(batch: TrajectoryBatch, path: str | os.PathLike[str]) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        np.savez(fh, **{k: getattr(batch, k) for k in batch.__dataclass_fields__})
-    os.replace(tmp, path)
-    return path
+    return save_npz_atomic(path, {k: getattr(batch, k) for k in batch.__dataclass_fields__})
 
 
 def load_batch(path: str | os.PathLike[str]) -> TrajectoryBatch:

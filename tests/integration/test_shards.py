@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import h5py
@@ -20,7 +19,7 @@ from trajectory_lib.canvas import build_waypoint_set, save_waypoint_set
 from trajectory_lib.config import RunConfig
 from trajectory_lib.pipeline import plan_and_validate
 from trajectory_lib.quickdraw import ingest_file, read_drawings
-from trajectory_lib.robot import PAPER_LOWER, PAPER_UPPER
+from trajectory_lib.robot import PAPER_LOWER
 from trajectory_lib.trajectory_io import load_batch
 
 TASKS = ["apple", "star"]

@@ -130,6 +130,18 @@ def test_unreachable_canvas_yields_ik_rejections_not_a_crash(panda, drawings):
     assert all("mm" in r.detail for r in rejections)
 
 
+def test_a_batch_of_only_rejections_is_still_written_with_its_reasons(drawings, tmp_path):
+    from trajectory_lib.canvas import save_waypoint_set
+
+    cfg = RunConfig().with_overrides(canvas={"center_xyz": (1.3, 0.0, 0.005)})
+    wp = save_waypoint_set(build_waypoint_set(drawings[:3], 0, cfg.canvas, cfg.pen), tmp_path / "w.npz")
+    stats = plan_and_validate(wp, 0, 3, cfg, tmp_path / "b.npz")
+    assert stats["valid"] == 0 and stats["rejection_reasons"] == {"ik_failed": 3}
+    batch = load_batch(tmp_path / "b.npz")
+    assert batch.joints.shape == (0, 512, 7) and list(batch.rejected_reason) == ["ik_failed"] * 3
+    assert list(batch.rejected_key_id) == [d.key_id for d in drawings[:3]]
+
+
 def test_canvas_pose_is_respected(panda, drawings):
     moved = SceneConfig(canvas=replace(CanvasConfig(), center_xyz=(0.45, 0.10, 0.005), yaw=0.4))
     ws, _, planned, rejections = _plan(panda, drawings[:3], moved)
