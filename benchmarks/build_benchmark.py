@@ -131,6 +131,7 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--skip-flow", action="store_true")
+    ap.add_argument("--overhead-only", action="store_true", help="only the flow vs the same work without Prefect")
     args = ap.parse_args()
     shared = ROOT.parent / "shared" / "data" / ("quickdraw-large" if args.format == "simplified" else "quickdraw")
     source = args.source or (shared if shared.is_dir() else sample_source())
@@ -141,11 +142,12 @@ def main() -> None:
         chunks = make_input(source, args.format, args.categories, args.per_category, args.batch_size, tmp)
         cats = sorted({c for _, c in chunks})
         rows = {}
-        for label, procs, c, sub in (("1 process", 1, cfg, chunks), ("2 processes", 2, cfg, chunks),
+        modes = () if args.overhead_only else (("1 process", 1, cfg, chunks), ("2 processes", 2, cfg, chunks),
                                      ("1 process, OMPL forced", 1,
                                       replace(cfg, planning=replace(cfg.planning, force_ompl=True)), chunks[: max(1, len(chunks) // 4)]),
                                      ("2 processes, OMPL forced", 2,
-                                      replace(cfg, planning=replace(cfg.planning, force_ompl=True)), chunks[: max(2, len(chunks) // 4)])):
+                                      replace(cfg, planning=replace(cfg.planning, force_ompl=True)), chunks[: max(2, len(chunks) // 4)]))
+        for label, procs, c, sub in modes:
             runs = [bench_library(sub, args.format, c, procs, tmp) for _ in range(args.repeats)]
             wall = statistics.median(r["wall"] for r in runs)
             r0 = runs[0]
@@ -154,7 +156,7 @@ def main() -> None:
                            "stage": {s: statistics.median(r["stage"][s] for r in runs) for s in STAGES},
                            "rss_mb": max(r["rss_mb"] for r in runs), "ompl": f"{r0['ompl']}/{r0['transits']}"}
         # memory: a run with half the drawings; peak RSS should not grow with the count
-        half = bench_library(chunks[: max(1, len(chunks) // 2)], args.format, cfg, 1, tmp)
+        half = None if args.overhead_only else bench_library(chunks[: max(1, len(chunks) // 2)], args.format, cfg, 1, tmp)
         flow_wall = None
         baseline = statistics.median(
             (lambda r: r["wall"] + r["finish"])(bench_library(chunks, args.format, cfg, 2, tmp, finish=True))
@@ -169,8 +171,12 @@ def main() -> None:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
-    print(f"\nbuild benchmark: {rows['1 process']['drawings']} real {args.format} drawings from {len(cats)} categories, "
+    print(f"\nbuild benchmark: {args.per_category} real {args.format} drawings x {len(cats)} categories, "
           f"batches of {args.batch_size}, median of {args.repeats}\n")
+    if args.overhead_only:
+        print(f"Prefect flow build-dataset: {flow_wall:.2f} s; the same work without Prefect {baseline:.2f} s; "
+              f"orchestration overhead {100 * (1 - baseline / flow_wall):.1f}% of the flow's wall time")
+        return
     head = f"{'mode':26} {'drawings':>8} {'valid':>6} {'wall s':>7} {'dr/s':>7} {'dr/s/core':>9} " + \
            " ".join(f"{s[:10]:>10}" for s in STAGES) + f" {'peak RSS MB':>11} {'OMPL transits':>14}"
     print(head)
