@@ -13,6 +13,7 @@ import trajectory_lib.plots as plots_mod
 import trajectory_lib.report as report_mod
 from tasks.caching import stage_cache_policy
 from trajectory_lib.catalog import Catalog
+from trajectory_lib.fileio import write_json_atomic
 
 
 @task(task_run_name="build-report[{fmt}]",
@@ -29,7 +30,7 @@ def write_build_report(stats_paths: dict[str, str], waypoint_paths: dict[str, st
             counts[cat] = int(len(z["offsets"]) - 1)
     rep = report_mod.build_report(fmt, source, config_fingerprint, stats, failures, counts, trajectories)
     rep["dataset"] = dataset
-    return str(report_mod.write_json_atomic(rep, Catalog.load(data_root).path("build_report", format=fmt)))
+    return str(write_json_atomic(rep, Catalog.load(data_root).path("build_report", format=fmt)))
 
 
 def load_report(path: str | Path) -> dict[str, Any]:
