@@ -10,19 +10,21 @@ import numpy as np
 from trajectory_lib.trajectory_io import load_batch
 
 
-def plot_trajectory_examples(batch_paths: dict[str, str], out: str | os.PathLike[str], per_category: int = 1) -> Path:
-    """One column per category: the pen-tip path seen from above (pen down solid, pen up
-    dotted) and the 7 joint angles over the 512 steps (pen-down steps shaded)."""
+def plot_trajectory_examples(batch_paths: dict[str, str], out: str | os.PathLike[str], per_category: int = 1,
+                             max_columns: int = 8) -> Path:
+    """One column per category (the first ``max_columns``): the pen-tip path seen from above
+    (pen down solid, pen up dotted) and the 7 joint angles over the 512 steps (pen down shaded)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     items = []
-    for cat, path in sorted(batch_paths.items()):
+    for cat, path in sorted(batch_paths.items())[:max_columns]:
         b = load_batch(path)
         for n in range(min(per_category, len(b))):
             items.append((cat, b.key_id[n], b.tip_xyz[n], b.pen[n].astype(bool), b.joints[n]))
+    items = items[:max_columns]
     cols = max(1, len(items))
     fig, axes = plt.subplots(2, cols, figsize=(2.6 * cols, 5.2), squeeze=False)
     for c, (cat, key, tip, pen, joints) in enumerate(items):
