@@ -21,6 +21,7 @@ from prefect import flow, get_run_logger
 from prefect.futures import wait
 from prefect.task_runners import ProcessPoolTaskRunner, TaskRunner, ThreadPoolTaskRunner
 
+from tasks.caching import outputs_changed
 from tasks.ingest import download_raw, ingest_category, scale_waypoints
 from tasks.report import plot_trajectories, write_build_report
 from tasks.shards import write_hdf5_shards
@@ -54,14 +55,27 @@ def planning_runner(execution: ExecutionSection) -> TaskRunner:
     return ThreadPoolTaskRunner(max_workers=1)
 
 
+def submit_all(task: Any, calls: dict[Any, dict[str, Any]]) -> dict[Any, Any]:
+    """Submit one task per call and wait. A cache hit whose output files have changed since it
+    was made (another run with other settings rewrote them) runs again with refresh_cache."""
+    futures = {k: task.submit(**kw) for k, kw in calls.items()}
+    wait(list(futures.values()))
+    stale = [k for k, f in futures.items() if f.state.name == "Cached" and outputs_changed(f.result())]
+    if stale:
+        get_run_logger().info("re-running %d cached task(s) whose outputs changed since", len(stale))
+        fresh = task.with_options(refresh_cache=True)
+        futures.update({k: fresh.submit(**calls[k]) for k in stale})
+        wait([futures[k] for k in stale])
+    return futures
+
+
 @flow(name="plan-trajectories")
 def plan_trajectories(jobs: list[dict[str, Any]], result_storage: str) -> list[dict[str, Any]]:
     """Run the batch tasks; returns one dict per job: the task's result or its error."""
-    task = plan_validate_batch.with_options(result_storage=Path(result_storage))
-    futures = [task.submit(**job) for job in jobs]
-    wait(futures)
+    futures = submit_all(plan_validate_batch.with_options(result_storage=Path(result_storage)), dict(enumerate(jobs)))
     out = []
-    for job, fut in zip(jobs, futures):
+    for i, job in enumerate(jobs):
+        fut = futures[i]
         if fut.state.is_completed():
             out.append({**fut.result(), "state": fut.state.name})
         else:
@@ -91,31 +105,31 @@ def build_dataset(source: str | None = None, format: str | None = None, categori
                   "rdp_epsilon": cfg.ingest.rdp_epsilon}
     canvas, pen = cfg.to_dict()["canvas"], cfg.to_dict()["pen"]
     logger.info("build-dataset: %d categories (%s) from %s into %s", len(cats), fmt, src, root)
-
-    # 1-3: per category, chained through futures.
-    downloads = {c: download_raw.with_options(**storage).submit(src, fmt, c, root) for c in cats}
-    ingests = {c: ingest_category.with_options(**storage).submit(downloads[c], fmt, c, ingest_cfg, root)
-               for c in cats}
-    wait(list(ingests.values()))
     failures: dict[str, str] = {}
-    stats_paths, drawings = {}, {}
-    for c in cats:
-        for fut in (downloads[c], ingests[c]):
-            if fut.state.is_failed() or fut.state.is_crashed():
+    states: dict[str, str] = {}
+
+    def collect(stage: str, futures: dict[str, Any]) -> dict[str, Any]:
+        """Results of the categories whose task completed; failures recorded with their message."""
+        ok = {}
+        for c, fut in futures.items():
+            states[f"{stage}[{c}]"] = fut.state.name
+            if fut.state.is_completed():
+                ok[c] = fut.result()
+            else:
                 failures.setdefault(c, _error_message(fut))
-        if c not in failures:
-            out = ingests[c].result()
-            stats_paths[c], drawings[c] = out["ingest_stats"], out["drawings"]
-    scales = {c: scale_waypoints.with_options(**storage).submit(drawings[c], fmt, c, cats.index(c), canvas, pen, root)
-              for c in drawings}
-    wait(list(scales.values()))
-    waypoint_paths = {}
-    for c, fut in scales.items():
-        if fut.state.is_completed():
-            waypoint_paths[c] = fut.result()
-        else:
-            failures[c] = _error_message(fut)
-            stats_paths.pop(c, None)
+        return ok
+
+    # 1. download; 2. parse, validate, quarantine, de-duplicate, cap; 3. canvas waypoints.
+    downloads = collect("download", submit_all(download_raw.with_options(**storage), {
+        c: dict(source=src, fmt=fmt, category=c, data_root=root) for c in cats}))
+    ingests = collect("ingest", submit_all(ingest_category.with_options(**storage), {
+        c: dict(raw_path=d["path"], fmt=fmt, category=c, ingest=ingest_cfg, data_root=root)
+        for c, d in downloads.items()}))
+    scales = collect("waypoints", submit_all(scale_waypoints.with_options(**storage), {
+        c: dict(drawings_path=r["drawings"], fmt=fmt, category=c, label=cats.index(c), canvas=canvas, pen=pen,
+                data_root=root) for c, r in ingests.items()}))
+    stats_paths = {c: r["ingest_stats"] for c, r in ingests.items() if c in scales}
+    waypoint_paths = {c: r["path"] for c, r in scales.items()}
 
     # 4: trajectories, in batches of seconds of work.
     traj_cfg = {k: v for k, v in cfg.to_dict().items() if k in TRAJECTORY_SECTIONS}
@@ -129,6 +143,7 @@ def build_dataset(source: str | None = None, format: str | None = None, categori
         jobs, str(storage["result_storage"])) if jobs else []
     trajectories: dict[str, list[dict[str, Any]]] = {c: [] for c in waypoint_paths}
     for b in batches:
+        states[f"plan[{b['category']}#{b['batch']}]"] = b["state"]
         if "error" in b:
             failures[b["category"]] = f"batch {b['batch']}: {b['error']}"
         else:
@@ -140,29 +155,27 @@ def build_dataset(source: str | None = None, format: str | None = None, categori
 
     # 5: HDF5 shards of every valid trajectory, and their manifest.
     batch_paths = sorted(b["path"] for bs in trajectories.values() for b in bs if b["valid"] > 0)
-    shard_fut = write_hdf5_shards.with_options(**storage).submit(
-        batch_paths, fmt, list(cats), traj_cfg, cfg.to_dict()["split"], cfg.shards.shard_size, root)
-    wait([shard_fut])
+    shard_fut = submit_all(write_hdf5_shards.with_options(**storage), {"shards": dict(
+        batch_paths=batch_paths, fmt=fmt, tasks=list(cats), config=traj_cfg, split_fractions=cfg.to_dict()["split"],
+        shard_size=cfg.shards.shard_size, data_root=root)})["shards"]
+    states["shards"] = shard_fut.state.name
     dataset = shard_fut.result() if shard_fut.state.is_completed() else {"error": _error_message(shard_fut)}
 
-    # 6: the report.
-    report_fut = write_build_report.with_options(**storage).submit(
-        stats_paths, waypoint_paths, trajectories, failures, fmt, src, cfg.fingerprint(), root, dataset)
-    report_path = report_fut.result()
-    first_batches = {c: bs[0]["path"] for c, bs in trajectories.items() if bs and bs[0]["valid"] > 0}
-    figure_fut = plot_trajectories.with_options(**storage).submit(first_batches, fmt, root) if first_batches else None
-    states = {f"{stage}[{c}]": fut.state.name
-              for stage, futs in (("download", downloads), ("ingest", ingests), ("waypoints", scales))
-              for c, fut in futs.items()}
-    states.update({f"plan[{b['category']}#{b['batch']}]": b["state"] for b in batches})
+    # 6: the report; 7: a figure of example trajectories.
+    report_fut = submit_all(write_build_report.with_options(**storage), {"report": dict(
+        stats_paths=stats_paths, waypoint_paths=waypoint_paths, trajectories=trajectories, failures=failures,
+        fmt=fmt, source=src, config_fingerprint=cfg.fingerprint(), data_root=root, dataset=dataset)})["report"]
     states["build-report"] = report_fut.state.name
-    states["shards"] = shard_fut.state.name
+    report_path = report_fut.result()["path"]
+    first_batches = {c: bs[0]["path"] for c, bs in trajectories.items() if bs and bs[0]["valid"] > 0}
     figure = None
-    if figure_fut is not None:
-        wait([figure_fut])
+    if first_batches:
+        figure_fut = submit_all(plot_trajectories.with_options(**storage), {"figure": dict(
+            batch_paths=first_batches, fmt=fmt, data_root=root)})["figure"]
         states["figure-trajectories"] = figure_fut.state.name
-        figure = figure_fut.result() if figure_fut.state.is_completed() else None
-    result = {"report": report_path, "figure": figure, "dataset": dataset, "waypoints": waypoint_paths, "failures": failures, "task_states": states,
+        figure = figure_fut.result()["path"] if figure_fut.state.is_completed() else None
+    result = {"report": report_path, "figure": figure, "dataset": dataset, "waypoints": waypoint_paths,
+              "failures": failures, "task_states": states,
               "trajectories": {c: [b["path"] for b in bs] for c, bs in trajectories.items()},
               "batches": [b for bs in trajectories.values() for b in bs]}
     if "error" in dataset:

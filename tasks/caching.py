@@ -55,3 +55,19 @@ def stage_cache_policy(modules: Iterable[ModuleType], file_params: tuple[str, ..
         return hashlib.sha256("\n".join(parts).encode()).hexdigest()
 
     return INPUTS + TASK_SOURCE + CacheKeyFnPolicy(cache_key_fn=key_fn)
+
+
+# A cached result is only a pointer to files. A later run with other settings may have rewritten
+# those files (paths do not hold every setting), so every task returns the sha256 of what it
+# wrote, and the flow re-runs a cache hit whose files changed since (flows/build_dataset.submit_all).
+OUTPUTS_KEY = "outputs"
+
+
+def with_outputs(result: dict[str, Any], *paths: str | Path) -> dict[str, Any]:
+    return {**result, OUTPUTS_KEY: {str(p): sha256_file(p) for p in paths}}
+
+
+def outputs_changed(result: Any) -> bool:
+    if not isinstance(result, dict) or OUTPUTS_KEY not in result:
+        return False
+    return any(not Path(p).is_file() or sha256_file(p) != digest for p, digest in result[OUTPUTS_KEY].items())

@@ -11,7 +11,7 @@ from prefect import get_run_logger, task
 import trajectory_lib.canvas as canvas_mod
 import trajectory_lib.config as config_mod
 import trajectory_lib.quickdraw as quickdraw
-from tasks.caching import stage_cache_policy
+from tasks.caching import stage_cache_policy, with_outputs
 from trajectory_lib.catalog import Catalog
 from trajectory_lib.config import CanvasConfig, PenConfig
 from trajectory_lib.fileio import write_json_atomic
@@ -41,18 +41,18 @@ def _retry_transient(task: Any, task_run: Any, state: Any) -> bool:
 @task(task_run_name="download[{fmt}/{category}]", retries=2, retry_delay_seconds=2,
       retry_condition_fn=_retry_transient,
       cache_policy=stage_cache_policy([quickdraw], extra=_source_fingerprint), persist_result=True)
-def download_raw(source: str, fmt: str, category: str, data_root: str) -> str:
+def download_raw(source: str, fmt: str, category: str, data_root: str) -> dict[str, Any]:
     catalog = Catalog.load(data_root)
     dest = catalog.path("raw_ndjson", format=fmt, category=category)
     result = quickdraw.download_category(source, fmt, category, dest)
     get_run_logger().info("downloaded %s (%d bytes, %d attempt(s)%s)", result.url, result.bytes,
                           result.attempts, ", resumed" if result.resumed else "")
-    return str(result.path)
+    return with_outputs({"path": str(result.path)}, result.path)
 
 
 @task(task_run_name="ingest[{fmt}/{category}]",
       cache_policy=stage_cache_policy([quickdraw], file_params=("raw_path",)), persist_result=True)
-def ingest_category(raw_path: str, fmt: str, category: str, ingest: dict[str, Any], data_root: str) -> dict[str, str]:
+def ingest_category(raw_path: str, fmt: str, category: str, ingest: dict[str, Any], data_root: str) -> dict[str, Any]:
     catalog = Catalog.load(data_root)
     paths = {name: catalog.path(name, format=fmt, category=category)
              for name in ("drawings", "quarantine", "ingest_stats")}
@@ -65,21 +65,21 @@ def ingest_category(raw_path: str, fmt: str, category: str, ingest: dict[str, An
     write_json_atomic(stats.to_dict(), paths["ingest_stats"])
     logger.info("%s: %d accepted, %d quarantined, %d duplicates, %d capped", category,
                 stats.accepted, stats.quarantined, stats.duplicates, stats.capped)
-    return {k: str(v) for k, v in paths.items()}
+    return with_outputs({k: str(v) for k, v in paths.items()}, *paths.values())
 
 
 @task(task_run_name="waypoints[{fmt}/{category}]",
       cache_policy=stage_cache_policy([canvas_mod, quickdraw, config_mod], file_params=("drawings_path",)),
       persist_result=True)
 def scale_waypoints(drawings_path: str, fmt: str, category: str, label: int, canvas: dict[str, Any],
-                    pen: dict[str, Any], data_root: str) -> str:
+                    pen: dict[str, Any], data_root: str) -> dict[str, Any]:
     catalog = Catalog.load(data_root)
     ws = canvas_mod.build_waypoint_set(quickdraw.read_drawings(drawings_path), label,
                                        CanvasConfig(**{**canvas, "center_xyz": tuple(canvas["center_xyz"])}),
                                        PenConfig(**pen))
     out = canvas_mod.save_waypoint_set(ws, catalog.path("waypoints", format=fmt, category=category))
     get_run_logger().info("%s: %d drawings -> %d waypoints", category, len(ws), len(ws.points))
-    return str(out)
+    return with_outputs({"path": str(out)}, out)
 
 
 def read_stats(path: str | Path) -> dict[str, Any]:

@@ -11,7 +11,7 @@ from prefect import task
 
 import trajectory_lib.plots as plots_mod
 import trajectory_lib.report as report_mod
-from tasks.caching import stage_cache_policy
+from tasks.caching import stage_cache_policy, with_outputs
 from trajectory_lib.catalog import Catalog
 from trajectory_lib.fileio import write_json_atomic
 
@@ -22,7 +22,7 @@ from trajectory_lib.fileio import write_json_atomic
 def write_build_report(stats_paths: dict[str, str], waypoint_paths: dict[str, str],
                        trajectories: dict[str, list[dict[str, Any]]], failures: dict[str, str],
                        fmt: str, source: str, config_fingerprint: str, data_root: str,
-                       dataset: dict[str, Any] | None = None) -> str:
+                       dataset: dict[str, Any] | None = None) -> dict[str, Any]:
     stats = {cat: json.loads(Path(p).read_text()) for cat, p in stats_paths.items()}
     counts = {}
     for cat, p in waypoint_paths.items():
@@ -30,7 +30,8 @@ def write_build_report(stats_paths: dict[str, str], waypoint_paths: dict[str, st
             counts[cat] = int(len(z["offsets"]) - 1)
     rep = report_mod.build_report(fmt, source, config_fingerprint, stats, failures, counts, trajectories)
     rep["dataset"] = dataset
-    return str(write_json_atomic(rep, Catalog.load(data_root).path("build_report", format=fmt)))
+    path = write_json_atomic(rep, Catalog.load(data_root).path("build_report", format=fmt))
+    return with_outputs({"path": str(path)}, path)
 
 
 def load_report(path: str | Path) -> dict[str, Any]:
@@ -39,6 +40,6 @@ def load_report(path: str | Path) -> dict[str, Any]:
 
 @task(task_run_name="figure-trajectories[{fmt}]",
       cache_policy=stage_cache_policy([plots_mod], file_params=("batch_paths",)), persist_result=True)
-def plot_trajectories(batch_paths: dict[str, str], fmt: str, data_root: str) -> str:
-    out = Catalog.load(data_root).path("figures", name=f"trajectories_{fmt}")
-    return str(plots_mod.plot_trajectory_examples(batch_paths, out))
+def plot_trajectories(batch_paths: dict[str, str], fmt: str, data_root: str) -> dict[str, Any]:
+    out = plots_mod.plot_trajectory_examples(batch_paths, Catalog.load(data_root).path("figures", name=f"trajectories_{fmt}"))
+    return with_outputs({"path": str(out)}, out)

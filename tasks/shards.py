@@ -8,7 +8,7 @@ from prefect import get_run_logger, task
 
 import trajectory_lib.robot as robot_mod
 import trajectory_lib.shards as shards_mod
-from tasks.caching import stage_cache_policy
+from tasks.caching import stage_cache_policy, with_outputs
 from trajectory_lib.catalog import Catalog
 
 
@@ -25,5 +25,6 @@ def write_hdf5_shards(batch_paths: list[str], fmt: str, tasks: list[str], config
         shard_size=shard_size, progress=lambda k, n: logger.info("shard %d/%d written", k, n))
     logger.info("dataset %s: %d trajectories in %d shards, %.0f bytes per trajectory", manifest["dataset_version"],
                 manifest["n_trajectories"], manifest["n_shards"], manifest["bytes_per_trajectory"])
-    return {"manifest": str(manifest_path), "dataset_version": manifest["dataset_version"],
-            "n_trajectories": manifest["n_trajectories"], "n_shards": manifest["n_shards"]}
+    return with_outputs({"manifest": str(manifest_path), "dataset_version": manifest["dataset_version"],
+                         "n_trajectories": manifest["n_trajectories"], "n_shards": manifest["n_shards"]},
+                        manifest_path, *(out_dir / e["file"] for e in manifest["shards"]))

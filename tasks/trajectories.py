@@ -16,7 +16,7 @@ import trajectory_lib.scene as scene_mod
 import trajectory_lib.simulation as simulation_mod
 import trajectory_lib.trajectory as trajectory_mod
 import trajectory_lib.trajectory_io as trajectory_io_mod
-from tasks.caching import stage_cache_policy
+from tasks.caching import stage_cache_policy, with_outputs
 from trajectory_lib.catalog import Catalog
 from trajectory_lib.config import RunConfig
 
@@ -36,4 +36,4 @@ def plan_validate_batch(waypoints_path: str, fmt: str, category: str, batch: int
     get_run_logger().info("%s #%d: %d/%d valid, rejections %s, %d/%d transits by OMPL, %.1f s", category, batch,
                           result["valid"], result["drawings"], result["rejection_reasons"] or "none",
                           result["transits_ompl"], result["transits"], sum(result["timing"].values()))
-    return {**result, "category": category, "batch": batch, "worker_pid": os.getpid()}
+    return with_outputs({**result, "category": category, "batch": batch, "worker_pid": os.getpid()}, out)

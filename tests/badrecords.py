@@ -51,6 +51,10 @@ def make_bad_file(real_file: Path, out: Path, category: str, max_line_bytes: int
         (mutate(drawing=[[[0, 300], [0, 10]]]), "out_of_range"),
         (mutate(drawing=[[[0, -1], [0, 10]]]), "out_of_range"),
         (mutate(drawing=[[[5], [5]], [[5, 5], [5, 5]]]), "single_point"),
+        (mutate(drawing=[[[0, 10 ** 400], [0, 10]]]), "out_of_range"),  # overflows a float
+        (mutate(drawing=[[[0, 1], [0, 10]]]).replace(b"[0, 1]", b"[0, 1" + b"0" * 5000 + b"]"), "invalid_json"),
+        (mutate(key_id="\ud800"), "invalid_encoding"),  # a lone surrogate: not UTF-8
+        (mutate(countrycode="\udfff"), "invalid_encoding"),
     ]
     # Give every mutated record a fresh key_id so none is mistaken for a duplicate.
     body: list[bytes] = [l for l in lines[:12]]

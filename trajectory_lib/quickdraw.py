@@ -125,6 +125,8 @@ def local_source_file(source: str | os.PathLike[str], fmt: str, category: str) -
         s = urllib.parse.unquote(urllib.parse.urlparse(s).path)
     root = Path(s).expanduser()
     if root.is_file():
+        if root.stem != category:
+            raise SourceNotFoundError(f"source {root} is the file of {root.stem!r}, not of {category!r}")
         return root
     for candidate in (root / fmt / f"{category}.ndjson", root / f"{category}.ndjson"):
         if candidate.is_file():
@@ -298,6 +300,14 @@ def _compact(a: np.ndarray) -> list[float | int]:
     return [int(v) if float(v).is_integer() else round(float(v), 3) for v in a]
 
 
+def _utf8_ok(s: str) -> bool:
+    try:
+        s.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
 def _reject_constant(name: str) -> float:
     raise RecordError(Reason.NON_FINITE, f"JSON constant {name} is not a finite number")
 
@@ -321,6 +331,9 @@ def validate_record(obj: Any, fmt: str, category: str | None, rdp_epsilon: float
     for key, types in (("countrycode", (str,)), ("timestamp", (str,)), ("recognized", (bool,))):
         if obj.get(key) is not None and not isinstance(obj[key], types):
             raise RecordError(Reason.WRONG_TYPE, f"{key} has type {type(obj[key]).__name__}")
+    for key in ("word", "key_id", "countrycode", "timestamp"):
+        if isinstance(obj.get(key), str) and not _utf8_ok(obj[key]):
+            raise RecordError(Reason.INVALID_ENCODING, f"{key} holds a lone surrogate (not UTF-8)")
     if category is not None and word != category:
         raise RecordError(Reason.WORD_MISMATCH, f"word {word!r} in the file of category {category!r}")
     if not isinstance(drawing, list):
@@ -517,13 +530,18 @@ def ingest_file(path: str | os.PathLike[str], fmt: str, category: str, *, drawin
                         raise RecordError(Reason.INVALID_ENCODING, str(exc)) from None
                     try:
                         obj = json.loads(text, parse_constant=_reject_constant)
-                    except json.JSONDecodeError as exc:
+                    except RecordError:
+                        raise  # NaN / Infinity, from _reject_constant
+                    except (json.JSONDecodeError, ValueError) as exc:  # ValueError: ints over 4300 digits
                         raise RecordError(Reason.INVALID_JSON, str(exc)) from None
                     except RecursionError:
                         raise RecordError(Reason.INVALID_JSON, "nesting too deep") from None
                     if isinstance(obj, dict):
                         object_lines += 1
-                    drawing = validate_record(obj, fmt, category, rdp_epsilon)
+                    try:
+                        drawing = validate_record(obj, fmt, category, rdp_epsilon)
+                    except OverflowError as exc:  # an integer too large for a float
+                        raise RecordError(Reason.OUT_OF_RANGE, f"number too large: {exc}") from None
                 except RecordError as err:
                     stats.quarantined += 1
                     reasons[err.reason] += 1

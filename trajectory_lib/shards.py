@@ -23,7 +23,8 @@ This module owns the on-disk format (SPEC 5). One shard, N trajectories, read wi
         ├── source_checksums  JSON {trajectory batch file name: sha256}
         ├── split_fractions   JSON {"train", "val", "test"}
         ├── shard_index       int
-        └── content_id        sha256 of the key_ids in order + config (resume check)
+        └── content_id        sha256 of the key_ids in order, the sha256 of their source batches, the
+                              configuration, tasks, splits, storage and code version (resume check)
 
 Per-sample datasets are chunked one trajectory per chunk, compressed with LZF after the shuffle
 filter. Chosen by measurement (benchmarks/shard_benchmark.py, 4096 real trajectories, random
@@ -40,8 +41,8 @@ LZF keeps 90% of the uncompressed read rate at 70% of the size; gzip saves 11% m
 but reads 26% slower, and chunks of several trajectories make random access 4x slower.
 LZF is built into h5py, so any h5py reads the shards. The manifest
 (``shard_manifest`` in the catalog, JSON) lists the shards with their sha256 and counts per
-class and split, and a dataset version: sha256 of the shards' content ids (their key_ids in order,
-the configuration and the storage options), so equal content gives an equal version.
+class and split, and a dataset version: sha256 of the shards' content ids (key_ids, the checksums
+of their source batches, configuration, storage), so equal content gives an equal version.
 
 Writing is atomic and resumable: each shard goes to ``<name>.tmp`` and is renamed when
 complete; a rerun keeps every shard whose ``content_id`` matches and rewrites the rest, then
@@ -95,7 +96,8 @@ def _index(batch_paths: Sequence[str]) -> list[_Row]:
         with np.load(path, allow_pickle=False) as z:
             for r, (label, key) in enumerate(zip(z["label"].tolist(), z["key_id"].tolist())):
                 rows.append(_Row(int(label), str(key), b, r))
-    rows.sort(key=lambda x: (x.label, x.key_id))
+    # by class, then in batch order: a shard reads each source batch file once
+    rows.sort(key=lambda x: (x.label, x.batch, x.row))
     return rows
 
 
@@ -108,20 +110,25 @@ def write_shards(batch_paths: Sequence[str], out_dir: str | os.PathLike[str], ma
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     batch_paths = sorted(batch_paths)
-    checksums = {Path(p).name: sha256_file(p) for p in batch_paths}
+    sums = [sha256_file(p) for p in batch_paths]
+    checksums = {"/".join(Path(p).parts[-2:]): h for p, h in zip(batch_paths, sums)}
     rows = _index(batch_paths)
     keys = [r.key_id for r in rows]
     dupes = [k for k, n in Counter(keys).items() if n > 1]
     if dupes:
         raise ValueError(f"{len(dupes)} key_ids appear in more than one trajectory, e.g. {dupes[:3]}")
     config_json = json.dumps(config, sort_keys=True, default=str)
+    # everything a shard's bytes depend on besides its rows: a change rewrites the shard
+    fixed = json.dumps({"config": config_json, "tasks": list(tasks), "split": split_fractions, "storage": comp,
+                        "chunk_rows": chunk_rows, "code": __version__, "format": SHARD_FORMAT,
+                        "limits": [PAPER_LOWER.tolist(), PAPER_UPPER.tolist()]}, sort_keys=True)
     n_shards = -(-len(rows) // shard_size) if rows else 0
     entries = []
     cache: dict[int, Any] = {}
     for k in range(n_shards):
         part = rows[k * shard_size:(k + 1) * shard_size]
-        content_id = hashlib.sha256(("\n".join(r.key_id for r in part) + config_json + str(chunk_rows)
-                                     + json.dumps(comp, sort_keys=True)).encode()).hexdigest()
+        sources = sorted({sums[r.batch] for r in part})  # the content of the trajectories it holds
+        content_id = hashlib.sha256(("\n".join(r.key_id for r in part) + "|".join(sources) + fixed).encode()).hexdigest()
         path = out / f"shard-{k:05d}.h5"
         if not (path.exists() and _content_id(path) == content_id):
             _write_one(path, k, part, batch_paths, cache, comp, chunk_rows, tasks, config_json, checksums,

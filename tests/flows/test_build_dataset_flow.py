@@ -99,3 +99,19 @@ def test_a_changed_setting_reruns_the_stages_that_read_it(prefect_api, source, t
     states = _run(source, root, per_class=5)["task_states"]
     assert {v for k, v in states.items() if k.startswith("download")} == {"Cached"}
     assert {v for k, v in states.items() if k.startswith("ingest")} == {"Completed"}
+
+
+def test_going_back_to_earlier_settings_never_returns_files_of_a_later_run(prefect_api, source, tmp_path):
+    root = tmp_path / "data"
+    _run(source, root, per_class=5)
+    _run(source, root, per_class=8)  # rewrites the same drawings / waypoint / batch files
+    third = _run(source, root, per_class=5)
+    report = json.loads(Path(third["report"]).read_text())
+    assert {c["accepted"] for c in report["categories"].values()} == {5}
+    assert {c["valid"] + c["rejected"] for c in report["categories"].values()} == {5}
+    with np.load(third["waypoints"]["teddy-bear"]) as z:
+        assert len(z["offsets"]) - 1 == 5
+    assert third["dataset"]["n_trajectories"] == sum(c["valid"] for c in report["categories"].values())
+    # the cache hits whose files had changed ran again
+    assert third["task_states"]["ingest[teddy-bear]"] == "Completed"
+    assert third["task_states"]["download[teddy-bear]"] == "Cached"

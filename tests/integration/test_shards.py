@@ -150,3 +150,21 @@ def test_reader_with_two_workers_yields_each_sample_of_a_split_once(batches, tmp
     assert len(star) == 25 and (star.labels() == 1).all()
     q = sh.to_radians(star[0]["x"].numpy())
     np.testing.assert_allclose(sh.to_normalised(q), star[0]["x"].numpy(), atol=1e-6)
+
+
+def test_changed_trajectories_or_split_fractions_rewrite_the_shards(batches, tmp_path):
+    m1 = _write(batches, tmp_path / "s")
+    # same key_ids, other joint values: the shards must not be kept
+    b = load_batch(batches[1])
+    b.joints = b.joints + 0.01
+    from trajectory_lib.trajectory_io import save_batch
+
+    changed = save_batch(b, tmp_path / "star" / "batch-0000.npz")
+    m2 = _write([batches[0], str(changed)], tmp_path / "s")
+    assert m2["dataset_version"] != m1["dataset_version"] and sh.verify(tmp_path / "s" / "manifest.json") == []
+    m3 = sh.write_shards([batches[0], str(changed)], tmp_path / "s", tmp_path / "s" / "manifest.json", tasks=TASKS,
+                         config={"test": 1}, split_fractions={"train": 0.5, "val": 0.25, "test": 0.25}, shard_size=8)
+    assert m3["dataset_version"] != m2["dataset_version"] and sh.verify(tmp_path / "s" / "manifest.json") == []
+    with h5py.File(tmp_path / "s" / "shard-00000.h5", "r") as f:
+        assert sorted(json.loads(f.attrs["source_checksums"])) == sorted(
+            "/".join(Path(p).parts[-2:]) for p in [batches[0], str(changed)])
