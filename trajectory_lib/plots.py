@@ -30,9 +30,12 @@ def plot_trajectory_examples(batch_paths: dict[str, str], out: str | os.PathLike
     for c, (cat, key, tip, pen, joints) in enumerate(items):
         ax = axes[0, c]
         # world x (away from the robot) up, world y to the left: the drawing as seen from behind the robot
-        for s in range(len(tip) - 1):
-            style = "-" if pen[s] and pen[s + 1] else ":"
-            ax.plot(-tip[s:s + 2, 1], tip[s:s + 2, 0], style, color="k" if style == "-" else "tab:blue", lw=1)
+        # a segment is pen-down when both of its ends are; NaN breaks the line elsewhere
+        seg_down = np.concatenate([pen[:-1] & pen[1:], [False]])
+        down = np.where((seg_down | np.concatenate([[False], seg_down[:-1]]))[:, None], tip, np.nan)
+        up = np.where((~seg_down | np.concatenate([[True], ~seg_down[:-1]]))[:, None], tip, np.nan)
+        ax.plot(-up[:, 1], up[:, 0], ":", color="tab:blue", lw=1)
+        ax.plot(-down[:, 1], down[:, 0], "-", color="k", lw=1)
         ax.set_aspect("equal")
         ax.set_title(f"{cat}\n{key}", fontsize=8)
         ax.set_xticks([])
