@@ -101,11 +101,14 @@ class TrajectoryBuilder:
         q_h, ok_h, _ = self._ik(starts + lift, q_s)
         q_e, ok_e, _ = self._ik(ends, q_s, 500)
         q_l, ok_l, _ = self._ik(ends + lift, q_e)
-        bad = ~(ok_s & ok_h & ok_e & ok_l)
+        # The provisional end and lift poses only estimate transit lengths (the real ones come from
+        # the chain along the stroke): where they fail, estimate from the hover pose instead.
+        q_l = np.where((ok_e & ok_l)[:, None], q_l, q_h)
+        bad = ~(ok_s & ok_h)
         for t in np.nonzero(bad)[0]:
             i = int(owner[t])
             if i not in rejections:
-                which = "start" if not ok_s[t] else "hover" if not ok_h[t] else "end" if not ok_e[t] else "lift"
+                which = "start" if not ok_s[t] else "hover"
                 rejections[i] = Rejection(i, "ik_failed", f"stroke {t - np.searchsorted(owner, i)} {which}: "
                                           f"no solution within {cfg.ik.tolerance * 1e3:g} mm")
         live = [i for i in live if i not in rejections]
