@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
 from typing import Any
 
 from prefect import get_run_logger, task
@@ -81,6 +79,3 @@ def scale_waypoints(drawings_path: str, fmt: str, category: str, label: int, can
     get_run_logger().info("%s: %d drawings -> %d waypoints", category, len(ws), len(ws.points))
     return with_outputs({"path": str(out)}, out)
 
-
-def read_stats(path: str | Path) -> dict[str, Any]:
-    return json.loads(Path(path).read_text())

@@ -34,9 +34,6 @@ def write_build_report(stats_paths: dict[str, str], waypoint_paths: dict[str, st
     return with_outputs({"path": str(path)}, path)
 
 
-def load_report(path: str | Path) -> dict[str, Any]:
-    return json.loads(Path(path).read_text())
-
 
 @task(task_run_name="figure-trajectories[{fmt}]",
       cache_policy=stage_cache_policy([plots_mod], file_params=("batch_paths",)), persist_result=True)

@@ -17,9 +17,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from trajectory_lib.canvas import WaypointSet
-from trajectory_lib.config import CanvasConfig, PenConfig
-from trajectory_lib.planning import PlanningConfig, PlanningError, TransitPlanner, interpolate
-from trajectory_lib.resample import (N_MAX, ResampleError, allocate, sample_path, sample_stroke)
+from trajectory_lib.config import PenConfig
+from trajectory_lib.planning import PlanningConfig, PlanningError, TransitPlanner
+from trajectory_lib.resample import N_MAX, ResampleError, allocate, largest_remainder, sample_path, sample_stroke
 from trajectory_lib.robot import Q_READY, BatchKinematics, IKSettings, PandaModel, solve_ik
 from trajectory_lib.scene import SceneConfig, SphereCollisionModel
 
@@ -161,7 +161,7 @@ class TrajectoryBuilder:
         goals = np.vstack([q_h, Q_READY[None]])
         return np.linalg.norm(goals - starts, axis=1)
 
-    def _stroke_chains(self, live, strokes, alloc, first, q_s) -> dict[int, list[tuple[np.ndarray, np.ndarray]]]:
+    def _stroke_chains(self, live, strokes, alloc, first, q_s) -> dict[int, list[tuple[np.ndarray, np.ndarray, bool]]]:
         samples, q0 = [], []
         for i in live:
             for k, (dense, vertex) in enumerate(strokes[i]):
@@ -256,8 +256,6 @@ class _TransitsTooLong:
 
 def largest_remainder_take(surplus: np.ndarray, amount: int) -> np.ndarray:
     """Take `amount` units from `surplus`, proportionally, never more than each has."""
-    from trajectory_lib.resample import largest_remainder
-
     take = np.minimum(largest_remainder(surplus, amount), surplus)
     while take.sum() < amount:
         k = int(np.argmax(surplus - take))
@@ -268,13 +266,3 @@ def largest_remainder_take(surplus: np.ndarray, amount: int) -> np.ndarray:
 def _polyline_length(points: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum()) if len(points) > 1 else 0.0
 
-
-def build_config_key(canvas: CanvasConfig, pen: PenConfig, scene: SceneConfig, config: TrajectoryConfig) -> str:
-    import json
-    from dataclasses import asdict
-
-    return json.dumps({"canvas": asdict(canvas), "pen": asdict(pen), "scene": asdict(scene),
-                       "traj": asdict(config)}, sort_keys=True, default=str)
-
-
-__all__ = ["TrajectoryBuilder", "TrajectoryConfig", "PlannedDrawing", "Rejection", "interpolate"]
