@@ -130,19 +130,16 @@ class SphereCollisionModel:
         self._by_joint = [np.nonzero(self.joint == j)[0] for j in range(8)]
         self.env_mask = ~np.isin(self.group, list(_ON_TABLE))
         self.pen_mask = self.group == "pen"
-        prox, dist = np.isin(self.group, list(_PROXIMAL)), np.isin(self.group, list(_DISTAL))
-        self.self_pairs = (np.nonzero(prox)[0], np.nonzero(dist)[0])
-        self._self_r2 = (self.radii[self.self_pairs[0]][:, None] + self.radii[self.self_pairs[1]][None]) ** 2
-        # group bounding spheres (the group's spheres are rigid in one joint frame each)
-        names = sorted(_PROXIMAL | _DISTAL)
-        self._group_idx = [np.nonzero(self.group == g)[0] for g in names]
-        reach = []
-        for idx in self._group_idx:
-            c = self.centres[idx].mean(axis=0)
-            reach.append(float((np.linalg.norm(self.centres[idx] - c, axis=1) + self.radii[idx]).max()))
-        pairs = [(i, j) for i, gi in enumerate(names) for j, gj in enumerate(names) if gi in _PROXIMAL and gj in _DISTAL]
-        self._group_pairs = (np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs]))
-        self._group_reach = np.array([reach[i] + reach[j] for i, j in pairs])
+        # self-collision, proximal vs distal groups: a bounding-sphere test per group pair, then
+        # sphere pairs only for the states where that pair's bounds overlap (most do not).
+        self._self_blocks = []
+        for gp in sorted(_PROXIMAL):
+            for gd in sorted(_DISTAL):
+                ia, ib = np.nonzero(self.group == gp)[0], np.nonzero(self.group == gd)[0]
+                reach = sum(float((np.linalg.norm(self.centres[i] - self.centres[i].mean(axis=0), axis=1)
+                                   + self.radii[i]).max()) for i in (ia, ib))
+                r2 = (self.radii[ia][:, None] + self.radii[ib][None]) ** 2
+                self._self_blocks.append((ia, ib, reach, r2))
         self.boxes = scene.boxes()
         del pin
 
@@ -156,9 +153,16 @@ class SphereCollisionModel:
             out[:, idx] = (Rs[:, j - 1] @ self.centres[idx].T).transpose(0, 2, 1) + ps[:, j - 1, None, :]
         return out
 
+    CHUNK = 1024  # states per pass: larger batches fall out of cache (measured ~1.5x slower at 24k)
+
     def violations(self, q: np.ndarray) -> np.ndarray:
         """Per state, 0 when valid, else a bit mask: 1 limits, 2 table, 4 box, 8 clearance, 16 self."""
         q = np.atleast_2d(q)
+        if len(q) > self.CHUNK:
+            return np.concatenate([self._violations(q[s:s + self.CHUNK]) for s in range(0, len(q), self.CHUNK)])
+        return self._violations(q)
+
+    def _violations(self, q: np.ndarray) -> np.ndarray:
         pad = self.scene.planner_padding
         code = np.zeros(len(q), np.int64)
         code |= np.where(((q < FEASIBLE_LOWER) | (q > FEASIBLE_UPPER)).any(axis=1), 1, 0)
@@ -181,15 +185,14 @@ class SphereCollisionModel:
                 code |= np.where(low.any(axis=1), 8, 0)
                 code |= np.where(pen.any(axis=1) & ~low.any(axis=1), 4, 0)
             code |= np.where(hit.any(axis=1), 4, 0)
-        # self-collision: bounding spheres per group first, spheres only where those overlap
-        G = np.stack([P[:, idx].mean(axis=1) for idx in self._group_idx], axis=1)  # (B, groups, 3)
-        ga, gb = self._group_pairs
-        near = (np.linalg.norm(G[:, ga] - G[:, gb], axis=2) < self._group_reach).any(axis=1)
-        if near.any():
-            a, b = self.self_pairs
-            Pa, Pb = P[near][:, a], P[near][:, b]
-            d2 = (Pa * Pa).sum(axis=2)[:, :, None] + (Pb * Pb).sum(axis=2)[:, None, :] - 2 * Pa @ Pb.transpose(0, 2, 1)
-            code[near] |= np.where((d2 < self._self_r2).any(axis=(1, 2)), 16, 0)
+        # self-collision: per group pair, bounds first (centroid = mean of the group's centres)
+        for ia, ib, reach, r2 in self._self_blocks:
+            Pa, Pb = P[:, ia], P[:, ib]
+            near = np.nonzero(np.linalg.norm(Pa.mean(axis=1) - Pb.mean(axis=1), axis=1) < reach)[0]
+            if len(near):
+                d = Pa[near][:, :, None, :] - Pb[near][:, None, :, :]
+                hit = (np.einsum("nabi,nabi->nab", d, d) < r2).any(axis=(1, 2))
+                code[near[hit]] |= 16
         return code
 
     def valid(self, q: np.ndarray) -> np.ndarray:

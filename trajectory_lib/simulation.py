@@ -29,6 +29,15 @@ ALLOWED_SELF_PAIRS = [("panda_link7", "panda_hand"), ("panda_link7", "pen"), ("p
                       ("panda_leftfinger", "pen"), ("panda_rightfinger", "pen"),
                       ("panda_leftfinger", "panda_rightfinger"), ("panda_hand", "panda_leftfinger"),
                       ("panda_hand", "panda_rightfinger"), ("panda_link6", "panda_hand")]
+# Pairs that cannot meet within the feasibility limits, so pybullet need not test them (as the
+# MoveIt Setup Assistant's "never in collision" list): none came within 10 cm in 20 000
+# uniform random configurations (benchmarks/never_colliding_pairs.py; a test re-samples).
+NEVER_COLLIDING_PAIRS = [("panda_link0", "panda_link2"), ("panda_link0", "panda_link3"),
+                         ("panda_link1", "panda_link3"), ("panda_link1", "panda_link4"),
+                         ("panda_link3", "panda_link6"), ("panda_link3", "panda_link7"),
+                         ("panda_link4", "panda_link6"), ("panda_link4", "panda_link7"),
+                         ("panda_link6", "panda_leftfinger"), ("panda_link6", "panda_rightfinger"),
+                         ("panda_link6", "pen")]
 
 
 @dataclass(frozen=True)
@@ -75,7 +84,7 @@ class PybulletSession:
         for f in ("panda_finger_joint1", "panda_finger_joint2"):
             pb.resetJointState(self.body, names[f], FINGER_OPENING, physicsClientId=cid)
         self.tip_link = self.link_index[TIP_FRAME]
-        for a, b in ALLOWED_SELF_PAIRS:
+        for a, b in ALLOWED_SELF_PAIRS + NEVER_COLLIDING_PAIRS:
             pb.setCollisionFilterPair(self.body, self.body, self.link_index[a], self.link_index[b], 0,
                                       physicsClientId=cid)
         # table: top at z = 0; the base stands on it
@@ -130,7 +139,6 @@ class PybulletSession:
         cfg = self.config
         pb, cid = self.pb, self._client
         n = len(joints)
-        tips = np.empty((n, 3))
         reason, detail = "", ""
         out_of_limits = (joints < FEASIBLE_LOWER - 1e-9) | (joints > FEASIBLE_UPPER + 1e-9)
         if out_of_limits.any():
@@ -141,15 +149,21 @@ class PybulletSession:
             s, j = np.unravel_index(np.argmax(steps), steps.shape)
             reason, detail = "joint_step", f"step {s}->{s + 1}: joint {j + 1} moves {steps[s, j]:.3f} rad"
         surface_z = self.scene.canvas.center_xyz[2]
-        body, arm, tip_link, canvas, tol = self.body, self.arm, self.tip_link, self.canvas, -cfg.penetration_tolerance
-        for s, q in enumerate(joints.tolist()):
-            pb.resetJointStatesMultiDof(body, arm, [[v] for v in q], physicsClientId=cid)
-            tips[s] = pb.getLinkState(body, tip_link, computeForwardKinematics=True, physicsClientId=cid)[4]
+        body, arm, tip_link, canvas, pen_link = self.body, self.arm, self.tip_link, self.canvas, self.pen_link
+        tol = -cfg.penetration_tolerance
+        reset, link_state = pb.resetJointStatesMultiDof, pb.getLinkState
+        detect, contact_points = pb.performCollisionDetection, pb.getContactPoints
+        # The hot loop: ~25 us a state, almost all of it inside pybullet. The reset updates the
+        # link frames, so getLinkState needs no computeForwardKinematics (tested equal).
+        tip_rows, pen_list = [], np.asarray(pen_down, bool).tolist()
+        for s, q in enumerate(joints[:, :, None].tolist()):
+            reset(body, arm, q, physicsClientId=cid)
+            tip_rows.append(link_state(body, tip_link, physicsClientId=cid)[4])
             if reason:
                 continue
-            pb.performCollisionDetection(physicsClientId=cid)
-            for c in pb.getContactPoints(bodyA=body, physicsClientId=cid):
-                if c[8] >= tol or (pen_down[s] and c[3] == self.pen_link and c[2] == canvas):
+            detect(physicsClientId=cid)
+            for c in contact_points(bodyA=body, physicsClientId=cid):
+                if c[8] >= tol or (c[3] == pen_link and c[2] == canvas and pen_list[s]):
                     continue  # touching, or the pen drawing on the canvas
                 link = self.link_name.get(c[3], str(c[3]))
                 if c[2] == body:
@@ -158,6 +172,7 @@ class PybulletSession:
                     reason, other = "collision", self.bodies.get(c[2], str(c[2]))
                 detail = f"step {s}: {link} with {other} ({c[8] * 1e3:.2f} mm)"
                 break
+        tips = np.array(tip_rows, float).reshape(n, 3)
         tip_err = np.zeros(n)
         for k, poly in enumerate(polylines):
             on_k = np.nonzero(pen_down & (stroke == k))[0]

@@ -130,11 +130,13 @@ class TrajectoryBuilder:
         for attempt in range(2):
             # 3. stroke samples, IK along every stroke as warm-started chains in lock-step.
             chains = self._stroke_chains(live, strokes, alloc, first, q_s)
-            # 4. lifts from the chain ends, transits, assembly.
+            # 4. lifts from the chain ends and the straight-transit checks, for the whole batch at
+            # once; then per drawing the transits (OMPL where straight fails) and assembly.
+            lifts = self._lifts(live, chains, q_h, first)
             redo = []
             for i in live:
                 S = len(strokes[i])
-                result = self._assemble(i, strokes[i], alloc[i], chains[i], q_h[first[i]:first[i] + S])
+                result = self._assemble(i, strokes[i], alloc[i], chains[i], q_h[first[i]:first[i] + S], *lifts[i])
                 if isinstance(result, _TransitsTooLong):
                     if attempt == 0:  # re-allocate from the real transit lengths, once
                         try:
@@ -168,24 +170,29 @@ class TrajectoryBuilder:
                 samples.append(sample_stroke(dense[vertex], int(alloc[i][0][k])))
                 q0.append(q_s[first[i] + k])
         n = np.array([len(s) for s in samples], int)
-        Q = [np.empty((len(s), 7)) for s in samples]
-        ok = np.ones(len(samples), bool)
-        if len(samples):
+        C, L = len(samples), int(n.max(initial=0))
+        # padded (chain, sample) arrays, so each lock-step step is one slice, not a Python loop
+        T = np.zeros((C, L, 3))
+        Qp = np.zeros((C, L, 7))
+        for c, smp in enumerate(samples):
+            T[c, :len(smp)] = smp
+        ok = np.ones(C, bool)
+        if C:
             q = np.array(q0)
             prev = q.copy()
-            for c in range(len(samples)):
-                Q[c][0] = q[c]
-            for j in range(1, int(n.max())):
-                active = np.nonzero(n > j)[0]
-                targets = np.array([samples[c][j] for c in active])
+            Qp[:, 0] = q
+            order = np.argsort(-n, kind="stable")  # longest first: the active set is a prefix
+            n_sorted = n[order]
+            for j in range(1, L):
+                active = order[:int(np.searchsorted(-n_sorted, -j, side="left"))]
                 # warm start extrapolated from the last two solutions: often converged at once
                 guess = q[active] + (q[active] - prev[active]) if j > 1 else q[active]
-                qa, conv, _ = self._ik(targets, guess, self.config.chain_iterations)
+                qa, conv, _ = self._ik(T[active, j], guess, self.config.chain_iterations)
                 prev[active] = q[active]
                 q[active] = qa
                 ok[active] &= conv
-                for c, qc in zip(active, qa):
-                    Q[c][j] = qc
+                Qp[active, j] = qa
+        Q = [Qp[c, :n[c]] for c in range(C)]
         out: dict[int, list] = {}
         c = 0
         for i in live:
@@ -195,22 +202,41 @@ class TrajectoryBuilder:
                 c += 1
         return out
 
-    def _assemble(self, i, strokes_i, alloc_i, chains_i, q_h) -> "PlannedDrawing | Rejection | _TransitsTooLong":
-        cfg = self.config
+    def _lifts(self, live, chains, q_h, first) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Per drawing: lift poses over the chain ends (S, 7), their convergence (S,), and for
+        each of its S + 1 transits whether the straight segment is clear (planner.straight_ok)."""
         lift = np.array([0.0, 0.0, self.pen.lift_height])
+        owner = np.array([i for i in live for _ in chains[i]], int)
+        chain_end = np.array([q[-1] for i in live for _, q, _ in chains[i]]).reshape(-1, 7)
+        ends = np.array([p[-1] for i in live for p, _, _ in chains[i]]).reshape(-1, 3)
+        q_l, ok_l, _ = self._ik(ends + lift, chain_end)
+        span = {i: (int(np.searchsorted(owner, i)), len(chains[i])) for i in live}
+        # transits: ready -> hover 0, lift k -> hover k + 1, last lift -> ready
+        starts, goals = [], []
+        for i in live:
+            a, S = span[i]
+            starts.append(np.vstack([Q_READY[None], q_l[a:a + S]]))
+            goals.append(np.vstack([q_h[first[i]:first[i] + S], Q_READY[None]]))
+        straight = self.planner.straight_ok(np.vstack(starts), np.vstack(goals)) if live else np.zeros(0, bool)
+        out, t = {}, 0
+        for i in live:
+            a, S = span[i]
+            out[i] = (q_l[a:a + S], ok_l[a:a + S], straight[t:t + S + 1])
+            t += S + 1
+        return out
+
+    def _assemble(self, i, strokes_i, alloc_i, chains_i, q_h, q_l, ok_l, straight
+                  ) -> "PlannedDrawing | Rejection | _TransitsTooLong":
+        cfg = self.config
         n_stroke, n_transit = alloc_i
         for k, (_, _, ok) in enumerate(chains_i):
             if not ok:
                 return Rejection(i, "ik_failed", f"stroke {k}: a sample has no solution within "
                                  f"{cfg.ik.tolerance * 1e3:g} mm")
-        chain_end = np.array([q[-1] for _, q, _ in chains_i])
-        ends = np.array([p[-1] for p, _, _ in chains_i])
-        q_l, ok_l, _ = self._ik(ends + lift, chain_end)
         if not ok_l.all():
             return Rejection(i, "ik_failed", f"lift after stroke {int(np.argmin(ok_l))}")
         starts = np.vstack([Q_READY[None], q_l])
         goals = np.vstack([q_h, Q_READY[None]])
-        straight = self.planner.straight_ok(starts, goals)
         paths, methods = [], []
         for t in range(len(starts)):
             try:

@@ -151,3 +151,24 @@ def test_canvas_pose_is_respected(panda, drawings):
         local = (tips - T[:3, 3]) @ T[:3, :3]
         assert np.abs(local[:, :2]).max() <= 0.15 and np.allclose(local[:, 2], 0)
     assert not rejections
+
+
+def test_pairs_skipped_by_pybullet_never_come_close_and_real_self_collisions_are_still_found(panda):
+    """NEVER_COLLIDING_PAIRS is a measured list (benchmarks/never_colliding_pairs.py): re-sample."""
+    import pybullet as pb
+
+    from trajectory_lib.robot import FEASIBLE_LOWER, FEASIBLE_UPPER
+    from trajectory_lib.simulation import NEVER_COLLIDING_PAIRS
+
+    rng = np.random.default_rng(7)
+    with PybulletSession(panda, SceneConfig(), ValidationConfig()) as sim:
+        pairs = [(sim.link_index[a], sim.link_index[b]) for a, b in NEVER_COLLIDING_PAIRS]
+        self_hits = set()
+        for q in rng.uniform(FEASIBLE_LOWER, FEASIBLE_UPPER, (3000, 7)):
+            sim.set_joints(q)
+            for a, b in pairs:
+                assert not pb.getClosestPoints(sim.body, sim.body, 0.05, a, b, physicsClientId=sim._client), \
+                    f"{sim.link_name[a]}-{sim.link_name[b]} within 5 cm at {q.tolist()}"
+            self_hits |= {(link, other) for link, other, _, body in sim.contacts() if body == sim.body}
+    assert self_hits, "random configurations should include real self-collisions"
+    assert not self_hits & (set(NEVER_COLLIDING_PAIRS) | {p[::-1] for p in NEVER_COLLIDING_PAIRS})

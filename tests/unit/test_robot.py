@@ -81,3 +81,20 @@ def test_limits_and_normalisation():
     assert (x >= 0).all() and (x <= 1).all()
     np.testing.assert_allclose(rb.normalise_joints(rb.PAPER_LOWER), 0)
     np.testing.assert_allclose(rb.normalise_joints(rb.PAPER_UPPER), 1)
+
+
+def test_sphere_model_self_collision_equals_brute_force_over_all_sphere_pairs(panda):
+    from trajectory_lib.robot import FEASIBLE_LOWER, FEASIBLE_UPPER
+    from trajectory_lib.scene import _DISTAL, _PROXIMAL, SceneConfig, SphereCollisionModel
+
+    model = SphereCollisionModel(panda, SceneConfig())
+    rng = np.random.default_rng(3)
+    q = np.vstack([rng.uniform(FEASIBLE_LOWER, FEASIBLE_UPPER, (1500, 7)), rb.Q_READY + rng.normal(0, 0.3, (1500, 7))])
+    P = model.sphere_centres(q)
+    a = np.nonzero(np.isin(model.group, list(_PROXIMAL)))[0]
+    b = np.nonzero(np.isin(model.group, list(_DISTAL)))[0]
+    d = np.linalg.norm(P[:, a, None] - P[:, None, b], axis=3)
+    brute = (d < model.radii[a][:, None] + model.radii[b][None]).any(axis=(1, 2))
+    fast = (model.violations(q) & 16) > 0  # chunked, with per-group-pair bounds
+    assert brute.sum() > 50
+    np.testing.assert_array_equal(fast, brute)
