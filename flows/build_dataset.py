@@ -1,11 +1,13 @@
 """Flow ``build-dataset``: Quick, Draw! files -> validated records -> canvas waypoints -> report.
 
-Steps, per category (categories run concurrently):
+Steps, per category, pipelined in the nested flow ``make-trajectories`` (a category's batches
+start planning while later categories still download and parse):
 1. download the category file (network retries live only here);
 2. parse, validate and quarantine; de-duplicate; apply the per-class cap;
 3. scale the strokes to canvas waypoints in the world frame;
-4. plan and validate trajectories in batches (nested flow ``plan-trajectories``, on a process
-   pool of ``run.execution.workers`` or on the Dask cluster at ``run.execution.dask_address``);
+4. plan and validate trajectories in batches: the tasks run in threads and compute in a local
+   pool of ``run.execution.workers`` processes (tasks/compute_pool.py), or all tasks run on the
+   Dask cluster at ``run.execution.dask_address``;
 then 5. write the HDF5 shards and manifest, 6. the build report and 7. a figure of examples.
 Every task is cached across runs (content of its input files + library code + parameters),
 with results persisted under the data root, so a rerun after a failure resumes.
@@ -14,21 +16,22 @@ A category whose file is bad fails alone; the report names it and the flow ends 
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
 from prefect import flow, get_run_logger
-from prefect.futures import wait
-from prefect.task_runners import ProcessPoolTaskRunner, TaskRunner, ThreadPoolTaskRunner
+from prefect.futures import as_completed, wait
+from prefect.task_runners import TaskRunner, ThreadPoolTaskRunner
 
 from tasks.caching import outputs_changed
+from tasks.compute_pool import compute_pool
 from tasks.ingest import download_raw, ingest_category, scale_waypoints
 from tasks.report import plot_trajectories, write_build_report
 from tasks.shards import write_hdf5_shards
 from tasks.trajectories import TRAJECTORY_SECTIONS, plan_validate_batch
-from trajectory_lib.config import ExecutionSection
 from trajectory_lib.catalog import Catalog
-from trajectory_lib.config import RunConfig
+from trajectory_lib.config import ExecutionSection, RunConfig
 from trajectory_lib.quickdraw import check_category, sample_source
 
 
@@ -44,43 +47,87 @@ def resolve_config(catalog: Catalog, fmt: str | None = None, categories: list[st
     return cfg.with_overrides(**(overrides or {}))
 
 
-def planning_runner(execution: ExecutionSection) -> TaskRunner:
-    """Where the batch tasks run: an existing Dask cluster, else a local process pool."""
+def trajectory_runner(execution: ExecutionSection) -> TaskRunner:
+    """Where the per-category and batch tasks run: an existing Dask cluster, else threads of
+    this process, with the batches computing in the local process pool (tasks/compute_pool.py).
+    Threads: enough that the pool always has the next batch queued while one is finishing."""
     if execution.dask_address:
         from prefect_dask import DaskTaskRunner
 
         return DaskTaskRunner(address=execution.dask_address)
-    if execution.workers > 1:
-        return ProcessPoolTaskRunner(max_workers=execution.workers)
-    return ThreadPoolTaskRunner(max_workers=1)
+    return ThreadPoolTaskRunner(max_workers=2 * execution.workers + 2)
+
+
+def settle(task: Any, kwargs: dict[str, Any], future: Any) -> Any:
+    """A finished future, or the re-run of a cache hit whose output files have changed since it
+    was made (another run with other settings rewrote them)."""
+    if future.state.name == "Cached" and outputs_changed(future.result()):
+        get_run_logger().info("re-running a cached task whose outputs changed since: %s", future.task_run_id)
+        future = task.with_options(refresh_cache=True).submit(**kwargs)
+        future.wait()
+    return future
 
 
 def submit_all(task: Any, calls: dict[Any, dict[str, Any]]) -> dict[Any, Any]:
-    """Submit one task per call and wait. A cache hit whose output files have changed since it
-    was made (another run with other settings rewrote them) runs again with refresh_cache."""
+    """Submit one task per call, wait, and settle each."""
     futures = {k: task.submit(**kw) for k, kw in calls.items()}
     wait(list(futures.values()))
-    stale = [k for k, f in futures.items() if f.state.name == "Cached" and outputs_changed(f.result())]
-    if stale:
-        get_run_logger().info("re-running %d cached task(s) whose outputs changed since", len(stale))
-        fresh = task.with_options(refresh_cache=True)
-        futures.update({k: fresh.submit(**calls[k]) for k in stale})
-        wait([futures[k] for k in stale])
-    return futures
+    return {k: settle(task, calls[k], f) for k, f in futures.items()}
 
 
-@flow(name="plan-trajectories")
-def plan_trajectories(jobs: list[dict[str, Any]], result_storage: str) -> list[dict[str, Any]]:
-    """Run the batch tasks; returns one dict per job: the task's result or its error."""
-    futures = submit_all(plan_validate_batch.with_options(result_storage=Path(result_storage)), dict(enumerate(jobs)))
-    out = []
-    for i, job in enumerate(jobs):
-        fut = futures[i]
-        if fut.state.is_completed():
-            out.append({**fut.result(), "state": fut.state.name})
+@flow(name="make-trajectories")
+def make_trajectories(source: str, fmt: str, categories: list[str], ingest: dict[str, Any],
+                      canvas: dict[str, Any], pen: dict[str, Any], trajectory_config: dict[str, Any],
+                      batch_size: int, processes: int, data_root: str, result_storage: str) -> dict[str, Any]:
+    """Download -> ingest -> waypoints -> batches, pipelined per category: a category's batches
+    start planning as soon as its waypoints exist, while later categories are still parsing.
+
+    Returns per category the ingest stats and waypoint paths, the batch results, each task's
+    final state name and the failures (category -> message)."""
+    storage = dict(result_storage=Path(result_storage))
+    tasks = {"download": download_raw.with_options(**storage), "ingest": ingest_category.with_options(**storage),
+             "waypoints": scale_waypoints.with_options(**storage), "plan": plan_validate_batch.with_options(**storage)}
+    out: dict[str, Any] = {"ingest": {}, "waypoints": {}, "batches": [], "states": {}, "failures": {}}
+    pending: dict[Any, tuple[str, str, Any, dict[str, Any]]] = {}
+
+    def submit(stage: str, name: str, kwargs: dict[str, Any]) -> None:
+        pending[tasks[stage].submit(**kwargs)] = (stage, name, tasks[stage], kwargs)
+
+    for c in categories:
+        submit("download", c, dict(source=source, fmt=fmt, category=c, data_root=data_root))
+    n_batches = 0
+    while pending:
+        future = next(iter(as_completed(list(pending))))
+        future.wait()  # as_completed can yield before the future holds its final state
+        stage, name, task, kwargs = pending.pop(future)
+        future = settle(task, kwargs, future)
+        category = kwargs["category"]
+        out["states"][f"{stage}[{name}]"] = future.state.name
+        if not future.state.is_completed():
+            out["failures"].setdefault(category, (f"batch {kwargs['batch']}: " if stage == "plan" else "")
+                                       + _error_message(future))
+            continue
+        result = future.result()
+        if stage == "download":
+            submit("ingest", category, dict(raw_path=result["path"], fmt=fmt, category=category, ingest=ingest,
+                                            data_root=data_root))
+        elif stage == "ingest":
+            out["ingest"][category] = result
+            submit("waypoints", category, dict(drawings_path=result["drawings"], fmt=fmt, category=category,
+                                               label=categories.index(category), canvas=canvas, pen=pen,
+                                               data_root=data_root))
+        elif stage == "waypoints":
+            out["waypoints"][category] = result["path"]
+            for b in range(-(-_count_drawings(result["path"]) // batch_size)):
+                submit("plan", f"{category}#{b}", dict(
+                    waypoints_path=result["path"], fmt=fmt, category=category, batch=b, start=b * batch_size,
+                    stop=(b + 1) * batch_size, trajectory_config=trajectory_config, data_root=data_root,
+                    processes=processes))
+                n_batches += 1
         else:
-            out.append({"category": job["category"], "batch": job["batch"], "state": fut.state.name,
-                        "error": _error_message(fut)})
+            out["batches"].append(result)
+    get_run_logger().info("%d categories, %d planning batches of up to %d drawings", len(categories), n_batches,
+                          batch_size)
     return out
 
 
@@ -108,46 +155,26 @@ def build_dataset(source: str | None = None, format: str | None = None, categori
     failures: dict[str, str] = {}
     states: dict[str, str] = {}
 
-    def collect(stage: str, futures: dict[str, Any]) -> dict[str, Any]:
-        """Results of the categories whose task completed; failures recorded with their message."""
-        ok = {}
-        for c, fut in futures.items():
-            states[f"{stage}[{c}]"] = fut.state.name
-            if fut.state.is_completed():
-                ok[c] = fut.result()
-            else:
-                failures.setdefault(c, _error_message(fut))
-        return ok
-
-    # 1. download; 2. parse, validate, quarantine, de-duplicate, cap; 3. canvas waypoints.
-    downloads = collect("download", submit_all(download_raw.with_options(**storage), {
-        c: dict(source=src, fmt=fmt, category=c, data_root=root) for c in cats}))
-    ingests = collect("ingest", submit_all(ingest_category.with_options(**storage), {
-        c: dict(raw_path=d["path"], fmt=fmt, category=c, ingest=ingest_cfg, data_root=root)
-        for c, d in downloads.items()}))
-    scales = collect("waypoints", submit_all(scale_waypoints.with_options(**storage), {
-        c: dict(drawings_path=r["drawings"], fmt=fmt, category=c, label=cats.index(c), canvas=canvas, pen=pen,
-                data_root=root) for c, r in ingests.items()}))
-    stats_paths = {c: r["ingest_stats"] for c, r in ingests.items() if c in scales}
-    waypoint_paths = {c: r["path"] for c, r in scales.items()}
-
-    # 4: trajectories, in batches of seconds of work.
+    # 1. download; 2. parse, validate, quarantine, de-duplicate, cap; 3. canvas waypoints;
+    # 4. trajectories in batches of seconds of work: pipelined per category in a nested flow.
     traj_cfg = {k: v for k, v in cfg.to_dict().items() if k in TRAJECTORY_SECTIONS}
-    size = cfg.execution.batch_size
-    jobs = [dict(waypoints_path=p, fmt=fmt, category=c, batch=b, start=b * size, stop=(b + 1) * size,
-                 trajectory_config=traj_cfg, data_root=root)
-            for c, p in waypoint_paths.items() for b in range(-(-_count_drawings(p) // size))]
-    logger.info("planning %d batches of up to %d drawings on %s", len(jobs), size,
-                cfg.execution.dask_address or f"{cfg.execution.workers} process(es)")
-    batches = plan_trajectories.with_options(task_runner=planning_runner(cfg.execution))(
-        jobs, str(storage["result_storage"])) if jobs else []
+    execution = cfg.execution
+    processes = 0 if execution.dask_address else execution.workers
+    if processes:  # start the pool's processes now; they get ready while the first files download
+        compute_pool(processes, json.dumps(traj_cfg, sort_keys=True))
+    logger.info("planning in batches of up to %d drawings on %s", execution.batch_size,
+                execution.dask_address or f"{execution.workers} local process(es)")
+    made = make_trajectories.with_options(task_runner=trajectory_runner(execution))(
+        source=src, fmt=fmt, categories=cats, ingest=ingest_cfg, canvas=canvas, pen=pen, trajectory_config=traj_cfg,
+        batch_size=execution.batch_size, processes=processes, data_root=root,
+        result_storage=str(storage["result_storage"]))
+    states.update(made["states"])
+    failures.update(made["failures"])
+    stats_paths = {c: r["ingest_stats"] for c, r in made["ingest"].items() if c in made["waypoints"]}
+    waypoint_paths = dict(made["waypoints"])
     trajectories: dict[str, list[dict[str, Any]]] = {c: [] for c in waypoint_paths}
-    for b in batches:
-        states[f"plan[{b['category']}#{b['batch']}]"] = b["state"]
-        if "error" in b:
-            failures[b["category"]] = f"batch {b['batch']}: {b['error']}"
-        else:
-            trajectories[b["category"]].append({k: v for k, v in b.items() if k != "state"})
+    for b in sorted(made["batches"], key=lambda r: (r["category"], r["batch"])):
+        trajectories[b["category"]].append(b)
     for c in failures:
         stats_paths.pop(c, None)
         waypoint_paths.pop(c, None)

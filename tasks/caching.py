@@ -43,8 +43,10 @@ def _content_digest(value: Any) -> str:
 
 
 def stage_cache_policy(modules: Iterable[ModuleType], file_params: tuple[str, ...] = (),
-                       extra: Callable[[dict[str, Any]], str] | None = None) -> CachePolicy:
-    """INPUTS + TASK_SOURCE + (input-file content, library code, optional extra key)."""
+                       extra: Callable[[dict[str, Any]], str] | None = None,
+                       exclude: tuple[str, ...] = ()) -> CachePolicy:
+    """INPUTS (less ``exclude``: parameters that say where to run, not what) + TASK_SOURCE +
+    (input-file content, library code, optional extra key)."""
     mods = tuple(modules)
 
     def key_fn(_ctx: Any, params: dict[str, Any]) -> str:
@@ -54,7 +56,10 @@ def stage_cache_policy(modules: Iterable[ModuleType], file_params: tuple[str, ..
             parts.append(extra(params))
         return hashlib.sha256("\n".join(parts).encode()).hexdigest()
 
-    return INPUTS + TASK_SOURCE + CacheKeyFnPolicy(cache_key_fn=key_fn)
+    inputs = INPUTS
+    for name in exclude:
+        inputs = inputs - name
+    return inputs + TASK_SOURCE + CacheKeyFnPolicy(cache_key_fn=key_fn)
 
 
 # A cached result is only a pointer to files. A later run with other settings may have rewritten

@@ -7,6 +7,7 @@ once per configuration and reused by later batches in the same worker process.
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -99,5 +100,5 @@ def plan_and_validate(waypoints_path: str | Path, start: int, stop: int, cfg: Ru
     return {"path": str(out_path), "drawings": len(indices), "planned": len(planned), "valid": len(keep),
             "rejected": len(rejected), "rejection_reasons": reasons,
             "transits_ompl": int(batch.transit_method.sum()), "transits": int(len(batch.transit_method)),
-            "max_tip_error": float(max(errors, default=0.0)), "timing": timing}
+            "max_tip_error": float(max(errors, default=0.0)), "timing": timing, "worker_pid": os.getpid()}
 
