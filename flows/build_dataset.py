@@ -17,6 +17,7 @@ A category whose file is bad fails alone; the report names it and the flow ends 
 from __future__ import annotations
 
 import json
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -50,12 +51,12 @@ def resolve_config(catalog: Catalog, fmt: str | None = None, categories: list[st
 def trajectory_runner(execution: ExecutionSection) -> TaskRunner:
     """Where the per-category and batch tasks run: an existing Dask cluster, else threads of
     this process, with the batches computing in the local process pool (tasks/compute_pool.py).
-    Threads: enough that the pool always has the next batch queued while one is finishing."""
+    Threads: one per batch in flight (2 per process) plus the categories in preparation."""
     if execution.dask_address:
         from prefect_dask import DaskTaskRunner
 
         return DaskTaskRunner(address=execution.dask_address)
-    return ThreadPoolTaskRunner(max_workers=2 * execution.workers + 2)
+    return ThreadPoolTaskRunner(max_workers=4 * execution.workers + 2)  # see make_trajectories' flow control
 
 
 def settle(task: Any, kwargs: dict[str, Any], future: Any) -> Any:
@@ -89,13 +90,27 @@ def make_trajectories(source: str, fmt: str, categories: list[str], ingest: dict
              "waypoints": scale_waypoints.with_options(**storage), "plan": plan_validate_batch.with_options(**storage)}
     out: dict[str, Any] = {"ingest": {}, "waypoints": {}, "batches": [], "states": {}, "failures": {}}
     pending: dict[Any, tuple[str, str, Any, dict[str, Any]]] = {}
+    # Flow control (local pool only): at most 2 batches per process in flight, so that threads stay
+    # free for the next categories' preparation; few categories in preparation while batches are
+    # queued, so the first batches start early, more when the pool is about to run dry.
+    plan_limit, prep_few, prep_many = (2 * processes, processes + 1, 2 * processes + 2) if processes else (10**9,) * 3
+    todo, plans = deque(categories), deque()
+    in_prep = in_plan = n_batches = 0
 
     def submit(stage: str, name: str, kwargs: dict[str, Any]) -> None:
         pending[tasks[stage].submit(**kwargs)] = (stage, name, tasks[stage], kwargs)
 
-    for c in categories:
-        submit("download", c, dict(source=source, fmt=fmt, category=c, data_root=data_root))
-    n_batches = 0
+    def top_up() -> None:
+        nonlocal in_prep, in_plan
+        while plans and in_plan < plan_limit:
+            submit("plan", *plans.popleft())
+            in_plan += 1
+        while todo and in_prep < (prep_few if len(plans) + in_plan >= plan_limit else prep_many):
+            c = todo.popleft()
+            submit("download", c, dict(source=source, fmt=fmt, category=c, data_root=data_root))
+            in_prep += 1
+
+    top_up()
     while pending:
         future = next(iter(as_completed(list(pending))))
         future.wait()  # as_completed can yield before the future holds its final state
@@ -103,29 +118,34 @@ def make_trajectories(source: str, fmt: str, categories: list[str], ingest: dict
         future = settle(task, kwargs, future)
         category = kwargs["category"]
         out["states"][f"{stage}[{name}]"] = future.state.name
-        if not future.state.is_completed():
+        ok = future.state.is_completed()
+        if stage == "plan":
+            in_plan -= 1
+        elif stage == "waypoints" or not ok:
+            in_prep -= 1
+        if not ok:
             out["failures"].setdefault(category, (f"batch {kwargs['batch']}: " if stage == "plan" else "")
                                        + _error_message(future))
-            continue
-        result = future.result()
-        if stage == "download":
-            submit("ingest", category, dict(raw_path=result["path"], fmt=fmt, category=category, ingest=ingest,
-                                            data_root=data_root))
+        elif stage == "download":
+            submit("ingest", category, dict(raw_path=future.result()["path"], fmt=fmt, category=category,
+                                            ingest=ingest, data_root=data_root))
         elif stage == "ingest":
-            out["ingest"][category] = result
-            submit("waypoints", category, dict(drawings_path=result["drawings"], fmt=fmt, category=category,
-                                               label=categories.index(category), canvas=canvas, pen=pen,
-                                               data_root=data_root))
+            out["ingest"][category] = future.result()
+            submit("waypoints", category, dict(drawings_path=future.result()["drawings"], fmt=fmt,
+                                               category=category, label=categories.index(category), canvas=canvas,
+                                               pen=pen, data_root=data_root))
         elif stage == "waypoints":
-            out["waypoints"][category] = result["path"]
-            for b in range(-(-_count_drawings(result["path"]) // batch_size)):
-                submit("plan", f"{category}#{b}", dict(
-                    waypoints_path=result["path"], fmt=fmt, category=category, batch=b, start=b * batch_size,
+            path = future.result()["path"]
+            out["waypoints"][category] = path
+            for b in range(-(-_count_drawings(path) // batch_size)):
+                plans.append((f"{category}#{b}", dict(
+                    waypoints_path=path, fmt=fmt, category=category, batch=b, start=b * batch_size,
                     stop=(b + 1) * batch_size, trajectory_config=trajectory_config, data_root=data_root,
-                    processes=processes))
+                    processes=processes)))
                 n_batches += 1
         else:
-            out["batches"].append(result)
+            out["batches"].append(future.result())
+        top_up()
     get_run_logger().info("%d categories, %d planning batches of up to %d drawings", len(categories), n_batches,
                           batch_size)
     return out
