@@ -154,24 +154,34 @@ class PybulletSession:
         reset, link_state = pb.resetJointStatesMultiDof, pb.getLinkState
         detect, contact_points = pb.performCollisionDetection, pb.getContactPoints
         # The hot loop: ~25 us a state, almost all of it inside pybullet. The reset updates the
-        # link frames, so getLinkState needs no computeForwardKinematics (tested equal).
+        # link frames, so getLinkState needs no computeForwardKinematics (tested equal). The pen
+        # may touch the canvas on pen-down steps, so there the pen-canvas pair is switched off
+        # instead of computing and then ignoring its contact.
         tip_rows, pen_list = [], np.asarray(pen_down, bool).tolist()
-        for s, q in enumerate(joints[:, :, None].tolist()):
-            reset(body, arm, q, physicsClientId=cid)
-            tip_rows.append(link_state(body, tip_link, physicsClientId=cid)[4])
-            if reason:
-                continue
-            detect(physicsClientId=cid)
-            for c in contact_points(bodyA=body, physicsClientId=cid):
-                if c[8] >= tol or (c[3] == pen_link and c[2] == canvas and pen_list[s]):
-                    continue  # touching, or the pen drawing on the canvas
-                link = self.link_name.get(c[3], str(c[3]))
-                if c[2] == body:
-                    reason, other = "self_collision", self.link_name.get(c[4], str(c[4]))
-                else:
-                    reason, other = "collision", self.bodies.get(c[2], str(c[2]))
-                detail = f"step {s}: {link} with {other} ({c[8] * 1e3:.2f} mm)"
-                break
+        pen_canvas_on = True
+        try:
+            for s, q in enumerate(joints[:, :, None].tolist()):
+                reset(body, arm, q, physicsClientId=cid)
+                tip_rows.append(link_state(body, tip_link, physicsClientId=cid)[4])
+                if reason:
+                    continue
+                if pen_list[s] == pen_canvas_on:
+                    pen_canvas_on = not pen_canvas_on
+                    pb.setCollisionFilterPair(body, canvas, pen_link, -1, int(pen_canvas_on), physicsClientId=cid)
+                detect(physicsClientId=cid)
+                for c in contact_points(bodyA=body, physicsClientId=cid):
+                    if c[8] >= tol:
+                        continue  # touching is not colliding
+                    link = self.link_name.get(c[3], str(c[3]))
+                    if c[2] == body:
+                        reason, other = "self_collision", self.link_name.get(c[4], str(c[4]))
+                    else:
+                        reason, other = "collision", self.bodies.get(c[2], str(c[2]))
+                    detail = f"step {s}: {link} with {other} ({c[8] * 1e3:.2f} mm)"
+                    break
+        finally:
+            if not pen_canvas_on:
+                pb.setCollisionFilterPair(body, canvas, pen_link, -1, 1, physicsClientId=cid)
         tips = np.array(tip_rows, float).reshape(n, 3)
         tip_err = np.zeros(n)
         for k, poly in enumerate(polylines):

@@ -172,3 +172,42 @@ def test_pairs_skipped_by_pybullet_never_come_close_and_real_self_collisions_are
             self_hits |= {(link, other) for link, other, _, body in sim.contacts() if body == sim.body}
     assert self_hits, "random configurations should include real self-collisions"
     assert not self_hits & (set(NEVER_COLLIDING_PAIRS) | {p[::-1] for p in NEVER_COLLIDING_PAIRS})
+
+
+def test_validator_rejects_each_kind_of_bad_state_with_its_reason(panda, drawings):
+    _, _, planned, _ = _plan(panda, drawings[:2])
+    p = next(iter(planned.values()))
+    down = np.nonzero(p.pen)[0]
+    k = int(down[len(down) // 2])
+    into_canvas = p.joints.copy()
+    into_canvas[k, 1] += 0.005  # shoulder forward: the pen tip goes a few mm into the canvas board
+    with PybulletSession(panda, SceneConfig(), ValidationConfig()) as sim:
+        assert sim.validate(p.joints, p.pen, p.stroke, p.polylines).valid
+        # pen-down: touching the canvas is allowed, leaving the stroke is not
+        res = sim.validate(into_canvas, p.pen, p.stroke, p.polylines)
+        assert res.reason == "tip_error", res.detail
+        pen_up = p.pen.copy()
+        pen_up[k] = False
+        res = sim.validate(into_canvas, pen_up, p.stroke, p.polylines)
+        assert res.reason == "collision" and f"step {k}: pen with canvas" in res.detail, res.detail
+        # the validator keeps no state from one trajectory to the next
+        assert sim.validate(p.joints, p.pen, p.stroke, p.polylines).valid
+        jump = p.joints.copy()
+        jump[3:, 0] += 0.5
+        assert sim.validate(jump, p.pen, p.stroke, p.polylines).reason == "joint_step"
+        beyond = p.joints.copy()
+        beyond[3, 0] = 3.0
+        assert sim.validate(beyond, p.pen, p.stroke, p.polylines).reason == "joint_limits"
+    from trajectory_lib.robot import FEASIBLE_LOWER, FEASIBLE_UPPER
+
+    with PybulletSession(panda, SceneConfig(), ValidationConfig(max_joint_step=10.0)) as sim:
+        rng = np.random.default_rng(11)
+        for q in rng.uniform(FEASIBLE_LOWER, FEASIBLE_UPPER, (2000, 7)):
+            sim.set_joints(q)
+            hits = sim.contacts()
+            if hits and all(body == sim.body for *_, body in hits):
+                break
+        folded = p.joints.copy()
+        folded[1] = q
+        res = sim.validate(folded, p.pen, p.stroke, p.polylines)
+        assert res.reason == "self_collision" and res.detail.startswith("step 1:"), res.detail
