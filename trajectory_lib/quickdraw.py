@@ -152,7 +152,7 @@ def download_category(source: str, fmt: str, category: str, dest: Path, *,
                       progress: Callable[[int, int | None], None] | None = None) -> DownloadResult:
     """Fetch one category file to ``dest`` atomically (``dest.part`` then rename).
 
-    HTTP(S): resumes an interrupted ``.part`` with a Range request, retries 5xx, timeouts and
+    HTTP(S): resumes an interrupted ``.part`` with a Range + If-Range request, retries 5xx, timeouts and
     dropped connections with exponential backoff, verifies the length against the server's.
     Local folder / ``file://``: copied the same way, length verified.
     """
@@ -177,11 +177,19 @@ def _download_http(url: str, dest: Path, part: Path, *, timeout: float, retries:
                    backoff: float, progress: Callable[[int, int | None], None] | None) -> DownloadResult:
     resumed = False
     last_error = ""
+    # The validator (ETag, else Last-Modified) of the response that began the .part sits beside
+    # it; a resume sends it as If-Range, so a file changed on the server comes back whole (200)
+    # instead of being spliced onto the old prefix. A .part without one is started over.
+    validator = part.with_name(part.name + ".validator")
     for attempt in range(1, retries + 2):
         offset = part.stat().st_size if part.exists() else 0
+        if offset and not validator.is_file():
+            part.unlink()
+            offset = 0
         headers = {"Accept-Encoding": "identity"}
         if offset:
             headers["Range"] = f"bytes={offset}-"
+            headers["If-Range"] = validator.read_text()
         try:
             with requests.get(url, stream=True, timeout=timeout, headers=headers) as r:
                 if r.status_code == 404:
@@ -200,6 +208,11 @@ def _download_http(url: str, dest: Path, part: Path, *, timeout: float, retries:
                 elif r.status_code == 200:
                     total = _int_or_none(r.headers.get("Content-Length"))
                     mode, offset = "wb", 0
+                    tag = r.headers.get("ETag") or r.headers.get("Last-Modified")
+                    if tag:
+                        validator.write_text(tag)
+                    else:
+                        validator.unlink(missing_ok=True)
                 else:
                     raise DownloadError(f"{url}: HTTP {r.status_code}")
                 written = offset
@@ -213,6 +226,7 @@ def _download_http(url: str, dest: Path, part: Path, *, timeout: float, retries:
             if total is not None and size != total:
                 raise _Retryable(f"incomplete: {size} of {total} bytes")
             os.replace(part, dest)
+            validator.unlink(missing_ok=True)
             return DownloadResult(dest, url, size, attempt, resumed)
         except (_Retryable, requests.Timeout, requests.ConnectionError,
                 requests.exceptions.ChunkedEncodingError) as exc:

@@ -40,8 +40,9 @@ class _Handler(http.server.BaseHTTPRequestHandler):
         if not file.is_file():
             return self._send(404, b"not found")
         data = file.read_bytes()
+        etag = f'"{hash(data)}"'
         rng = self.headers.get("Range")
-        if rng and not head:
+        if rng and not head and self.headers.get("If-Range") in (None, etag):
             start = int(rng.split("=")[1].split("-")[0])
             self.send_response(206)
             self.send_header("Content-Range", f"bytes {start}-{len(data) - 1}/{len(data)}")
@@ -50,14 +51,16 @@ class _Handler(http.server.BaseHTTPRequestHandler):
             self.send_response(200)
             body = data
         self.send_header("Content-Length", str(len(body)))
-        self.send_header("ETag", f'"{hash(data)}"')
+        self.send_header("ETag", etag)
         self.end_headers()
         if head:
             return
-        if behaviour == "cut":
+        if behaviour in ("cut", "cut_then_change"):
             self.wfile.write(body[: len(body) // 3])
             self.wfile.flush()
             self.close_connection = True
+            if behaviour == "cut_then_change":  # the file is replaced on the server meanwhile
+                file.write_bytes(data[::-1])
             return
         self.wfile.write(body)
 
@@ -100,9 +103,35 @@ def test_resume_of_a_part_file_left_by_a_killed_process(server, sample_dir, tmp_
     handler, url = server
     data = (sample_dir / "simplified" / "cat.ndjson").read_bytes()
     (tmp_path / "cat.ndjson.part").write_bytes(data[:1000])
+    (tmp_path / "cat.ndjson.part.validator").write_text(f'"{hash(data)}"')  # as the killed process left it
     res = qd.download_category(url, "simplified", "cat", tmp_path / "cat.ndjson")
     assert res.resumed and (tmp_path / "cat.ndjson").read_bytes() == data
     assert handler.log[-1][1] == "bytes=1000-"
+    assert not (tmp_path / "cat.ndjson.part.validator").exists()
+
+
+def test_a_part_file_without_its_validator_is_fetched_again_whole(server, sample_dir, tmp_path):
+    handler, url = server
+    data = (sample_dir / "simplified" / "cat.ndjson").read_bytes()
+    (tmp_path / "cat.ndjson.part").write_bytes(b"not a prefix of anything")
+    res = qd.download_category(url, "simplified", "cat", tmp_path / "cat.ndjson")
+    assert not res.resumed and (tmp_path / "cat.ndjson").read_bytes() == data
+    assert handler.log[-1][1] is None
+
+
+def test_a_file_changed_on_the_server_between_attempts_is_not_spliced(server, sample_dir, tmp_path):
+    handler, url = server
+    served = tmp_path / "served"
+    (served / "raw").mkdir(parents=True)
+    original = (sample_dir / "raw" / "apple.ndjson").read_bytes()
+    (served / "raw" / "apple.ndjson").write_bytes(original)
+    handler.root = served
+    handler.plan["/full/raw/apple.ndjson"] = ["cut_then_change"]
+    res = qd.download_category(url, "raw", "apple", tmp_path / "a.ndjson", backoff=0.01)
+    assert (tmp_path / "a.ndjson").read_bytes() == original[::-1]  # the new file, whole
+    assert res.attempts == 2 and not res.resumed
+    ranges = [r for p, r in handler.log if p == "/full/raw/apple.ndjson"]
+    assert ranges[1] is not None  # it did ask to resume; If-Range made the server send it all
 
 
 def test_404_fails_at_once_without_retries(server, tmp_path):
