@@ -172,6 +172,13 @@ class KinematicsScratch:
                                                  self.robot.tip_frame_id, pin.LOCAL_WORLD_ALIGNED))
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis (length 3), broadcasting; np.cross without its axis juggling."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def _rot_z(q: np.ndarray) -> np.ndarray:
     c, s = np.cos(q), np.sin(q)
     R = np.zeros(q.shape + (3, 3))
@@ -214,7 +221,7 @@ class BatchKinematics:
         axis = (R7 @ self.tip_R)[:, :, 2]
         z = Rs[:, :, :, 2]  # joint axes in world (B, 7, 3)
         J = np.empty((q.shape[0], 6, N_JOINTS))
-        J[:, :3] = np.cross(z, tip[:, None, :] - ps).transpose(0, 2, 1)
+        J[:, :3] = _cross(z, tip[:, None, :] - ps).transpose(0, 2, 1)
         J[:, 3:] = z.transpose(0, 2, 1)
         return tip, axis, J
 
@@ -260,15 +267,15 @@ def solve_ik(kin: BatchKinematics, targets: np.ndarray, q0: np.ndarray, settings
         active, qa, e, J6, axis = active[keep], qa[keep], e[keep], J6[keep], axis[keep]
         # d(axis)/dq_i = w_i x axis; keep its x, y rows.
         Jw = J6[:, 3:]  # (A, 3, 7)
-        Ja = np.cross(Jw.transpose(0, 2, 1), axis[:, None, :]).transpose(0, 2, 1)[:, :2]
+        Ja = _cross(Jw.transpose(0, 2, 1), axis[:, None, :]).transpose(0, 2, 1)[:, :2]
         J = np.concatenate([J6[:, :3], Ja], axis=1)  # (A, 5, 7)
         Jt = J.transpose(0, 2, 1)
         JJt = J @ Jt + lam2 * eye5
-        dq = -(Jt @ np.linalg.solve(JJt, e[:, :, None]))[:, :, 0]
-        # null-space posture bias: (I - J+ J) k (posture - q)
+        # DLS step -J+ e plus the null-space posture bias (I - J+ J) k (posture - q): one solve
         bias = settings.posture_gain * (posture - qa)
-        proj = bias - (Jt @ np.linalg.solve(JJt, (J @ bias[:, :, None])))[:, :, 0]
-        dq += proj
+        rhs = np.concatenate([e[:, :, None], J @ bias[:, :, None]], axis=2)  # (A, 5, 2)
+        sol = Jt @ np.linalg.solve(JJt, rhs)  # (A, 7, 2)
+        dq = -sol[:, :, 0] + (bias - sol[:, :, 1])
         scale = np.maximum(1.0, np.abs(dq).max(axis=1) / settings.max_step)
         q[active] = np.clip(qa + dq / scale[:, None], lower, upper)
     return q, done, err

@@ -151,37 +151,43 @@ class PybulletSession:
         surface_z = self.scene.canvas.center_xyz[2]
         body, arm, tip_link, canvas, pen_link = self.body, self.arm, self.tip_link, self.canvas, self.pen_link
         tol = -cfg.penetration_tolerance
+        pen_down = np.asarray(pen_down, bool)
         reset, link_state = pb.resetJointStatesMultiDof, pb.getLinkState
         detect, contact_points = pb.performCollisionDetection, pb.getContactPoints
-        # The hot loop: ~25 us a state, almost all of it inside pybullet. The reset updates the
+        # The hot loop, ~25 us a state, almost all of it inside pybullet. The reset updates the
         # link frames, so getLinkState needs no computeForwardKinematics (tested equal). The pen
-        # may touch the canvas on pen-down steps, so there the pen-canvas pair is switched off
-        # instead of computing and then ignoring its contact.
-        tip_rows, pen_list = [], np.asarray(pen_down, bool).tolist()
-        pen_canvas_on = True
-        try:
-            for s, q in enumerate(joints[:, :, None].tolist()):
-                reset(body, arm, q, physicsClientId=cid)
-                tip_rows.append(link_state(body, tip_link, physicsClientId=cid)[4])
+        # may touch the canvas on pen-down steps, so over each run of pen-down steps the
+        # pen-canvas pair is switched off instead of computing and then ignoring its contact.
+        Q = joints[:, :, None].tolist()
+        tip_rows: list = []
+        tips_append = tip_rows.append
+        s = 0
+        if not reason:
+            edges = np.flatnonzero(np.diff(pen_down.astype(np.int8))) + 1
+            for a, b in zip(np.concatenate([[0], edges]).tolist(), np.concatenate([edges, [n]]).tolist()):
+                down = bool(pen_down[a])
+                if down:
+                    pb.setCollisionFilterPair(body, canvas, pen_link, -1, 0, physicsClientId=cid)
+                try:
+                    for s in range(a, b):
+                        reset(body, arm, Q[s], physicsClientId=cid)
+                        tips_append(link_state(body, tip_link, physicsClientId=cid)[4])
+                        detect(physicsClientId=cid)
+                        found = contact_points(bodyA=body, physicsClientId=cid)
+                        if found and min(c[8] for c in found) < tol:
+                            reason, detail = self._collision(found, s, tol)
+                            break
+                finally:
+                    if down:
+                        pb.setCollisionFilterPair(body, canvas, pen_link, -1, 1, physicsClientId=cid)
                 if reason:
-                    continue
-                if pen_list[s] == pen_canvas_on:
-                    pen_canvas_on = not pen_canvas_on
-                    pb.setCollisionFilterPair(body, canvas, pen_link, -1, int(pen_canvas_on), physicsClientId=cid)
-                detect(physicsClientId=cid)
-                for c in contact_points(bodyA=body, physicsClientId=cid):
-                    if c[8] >= tol:
-                        continue  # touching is not colliding
-                    link = self.link_name.get(c[3], str(c[3]))
-                    if c[2] == body:
-                        reason, other = "self_collision", self.link_name.get(c[4], str(c[4]))
-                    else:
-                        reason, other = "collision", self.bodies.get(c[2], str(c[2]))
-                    detail = f"step {s}: {link} with {other} ({c[8] * 1e3:.2f} mm)"
+                    s += 1
                     break
-        finally:
-            if not pen_canvas_on:
-                pb.setCollisionFilterPair(body, canvas, pen_link, -1, 1, physicsClientId=cid)
+            else:
+                s = n
+        for q in Q[s:]:  # the rest, for the tip positions only
+            reset(body, arm, q, physicsClientId=cid)
+            tips_append(link_state(body, tip_link, physicsClientId=cid)[4])
         tips = np.array(tip_rows, float).reshape(n, 3)
         tip_err = np.zeros(n)
         for k, poly in enumerate(polylines):
@@ -199,6 +205,15 @@ class PybulletSession:
             s = int(np.nonzero(up)[0][np.argmin(height)])
             reason, detail = "pen_up_clearance", f"step {s}: tip {min_clear * 1e3:.2f} mm above the surface"
         return ValidationResult(not reason, reason, detail, max_err, min_clear, tips)
+
+    def _collision(self, contacts: tuple, step: int, tol: float) -> tuple[str, str]:
+        c = min(contacts, key=lambda c: c[8])
+        link = self.link_name.get(c[3], str(c[3]))
+        if c[2] == self.body:
+            reason, other = "self_collision", self.link_name.get(c[4], str(c[4]))
+        else:
+            reason, other = "collision", self.bodies.get(c[2], str(c[2]))
+        return reason, f"step {step}: {link} with {other} ({c[8] * 1e3:.2f} mm)"
 
     def _over_canvas(self, p: np.ndarray) -> np.ndarray:
         c = self.scene.canvas
