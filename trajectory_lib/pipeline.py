@@ -19,7 +19,7 @@ from trajectory_lib.canvas import load_waypoint_set
 from trajectory_lib.config import CanvasConfig, RunConfig
 from trajectory_lib.planning import PlanningConfig
 from trajectory_lib.fileio import sha256_file
-from trajectory_lib.robot import BatchKinematics, PandaModel
+from trajectory_lib.robot import PandaModel
 from trajectory_lib.scene import SceneConfig
 from trajectory_lib.simulation import PybulletSession, ValidationConfig
 from trajectory_lib.trajectory import TrajectoryBuilder, TrajectoryConfig
@@ -36,7 +36,6 @@ class _Worker:
         traj = TrajectoryConfig(planning=PlanningConfig(**asdict(cfg.planning)),
                                 max_joint_step=cfg.validation.max_joint_step)
         self.builder = TrajectoryBuilder(self.robot, self.scene, cfg.pen, traj)
-        self.kin = BatchKinematics(self.robot)
         self.sim = PybulletSession(self.robot, self.scene, ValidationConfig(
             max_tip_error=cfg.validation.max_tip_error, max_joint_step=cfg.validation.max_joint_step,
             pen_up_clearance=cfg.scene.pen_up_clearance)).__enter__()
@@ -59,7 +58,7 @@ def plan_and_validate(waypoints_path: str | Path, start: int, stop: int, cfg: Ru
     t1 = time.perf_counter()
     planned, rejections = w.builder.build(ws, indices)
     t2 = time.perf_counter()
-    keep, errors = [], []
+    keep, errors, tips = [], [], []
     rejected = [(int(r.index), r.reason, r.detail, "planning") for r in rejections]
     for i in indices:
         if i not in planned:
@@ -69,12 +68,13 @@ def plan_and_validate(waypoints_path: str | Path, start: int, stop: int, cfg: Ru
         if res.valid:
             keep.append(i)
             errors.append(res.max_tip_error)
+            tips.append(res.tip_xyz)
         else:
             rejected.append((i, res.reason, res.detail, "validation"))
     t3 = time.perf_counter()
     n_max = w.builder.config.n_max
     joints = np.array([planned[i].joints for i in keep]).reshape(-1, n_max, 7)
-    tip = w.kin.tip(joints.reshape(-1, 7))[0].reshape(-1, n_max, 3)
+    tip = np.array(tips, float).reshape(-1, n_max, 3)  # pybullet's, from the validation replay
     methods = [planned[i].transit_methods for i in keep]
     rejected.sort()
     batch = TrajectoryBatch(

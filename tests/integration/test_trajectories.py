@@ -81,6 +81,11 @@ def test_stored_trajectory_replayed_in_pybullet_reproduces_its_tip_xyz(panda, dr
         for n in range(len(batch)):
             for s in range(0, 512, 7):
                 assert np.linalg.norm(sim.tip_position(batch.joints[n, s]) - batch.tip_xyz[n, s]) < 1e-6
+    # and the stored tips (pybullet's) equal the Pinocchio model's FK of the stored joints
+    from trajectory_lib.robot import BatchKinematics
+
+    fk = BatchKinematics(panda).tip(batch.joints.reshape(-1, 7))[0].reshape(batch.tip_xyz.shape)
+    assert np.abs(fk - batch.tip_xyz).max() < 1e-6
 
 
 def _two_strokes_either_side() -> Drawing:
