@@ -5,8 +5,9 @@
 
 Prints a table: drawings/s (total and per core), the time split per stage, peak RSS per
 worker process, the same with OMPL forced on every transit, and the Prefect flow's wall time
-on the same input (orchestration overhead = 1 - library wall / flow wall). Medians over
---repeats runs; the machines are shared and noisy, so compare ratios.
+on the same input (orchestration overhead = 1 - library wall / flow wall). --repeats rounds,
+each running every mode once (so a slow spell of the shared machine hits all modes alike);
+walls are medians over rounds, ratios are taken within a round and their median is printed.
 Default input: ../shared/data/quickdraw-large (simplified, 800 per category) for --format
 simplified, ../shared/data/quickdraw (about 28 per category) for --format raw; else the
 embedded sample. Every stage runs from the ndjson file: parse + validate (+ raw normalisation),
@@ -16,6 +17,7 @@ waypoints, IK + planning + resampling, pybullet validation of all 512 states, FK
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import resource
@@ -142,40 +144,57 @@ def main() -> None:
         chunks = make_input(source, args.format, args.categories, args.per_category, args.batch_size, tmp)
         cats = sorted({c for _, c in chunks})
         rows = {}
-        modes = () if args.overhead_only else (("1 process", 1, cfg, chunks), ("2 processes", 2, cfg, chunks),
-                                     ("1 process, OMPL forced", 1,
-                                      replace(cfg, planning=replace(cfg.planning, force_ompl=True)), chunks[: max(1, len(chunks) // 4)]),
-                                     ("2 processes, OMPL forced", 2,
-                                      replace(cfg, planning=replace(cfg.planning, force_ompl=True)), chunks[: max(2, len(chunks) // 4)]))
-        for label, procs, c, sub in modes:
-            runs = [bench_library(sub, args.format, c, procs, tmp) for _ in range(args.repeats)]
-            wall = statistics.median(r["wall"] for r in runs)
-            r0 = runs[0]
-            rows[label] = {"procs": procs, "wall": wall, "drawings": r0["drawings"], "valid": r0["valid"],
-                           "per_s": r0["drawings"] / wall, "per_core": r0["drawings"] / wall / procs,
-                           "stage": {s: statistics.median(r["stage"][s] for r in runs) for s in STAGES},
-                           "rss_mb": max(r["rss_mb"] for r in runs), "ompl": f"{r0['ompl']}/{r0['transits']}"}
-        # memory: a run with half the drawings; peak RSS should not grow with the count
-        half = None if args.overhead_only else bench_library(chunks[: max(1, len(chunks) // 2)], args.format, cfg, 1, tmp)
-        flow_wall = None
-        baseline = statistics.median(
-            (lambda r: r["wall"] + r["finish"])(bench_library(chunks, args.format, cfg, 2, tmp, finish=True))
-            for _ in range(args.repeats))
-        if not args.skip_flow:
+        forced = replace(cfg, planning=replace(cfg.planning, force_ompl=True))
+        quarter = chunks[: max(2, len(chunks) // 4)]
+        modes = [] if args.overhead_only else [
+            ("1 process", 1, cfg, chunks), ("2 processes", 2, cfg, chunks),
+            ("1 process, OMPL forced", 1, forced, quarter), ("2 processes, OMPL forced", 2, forced, quarter)]
+        runs: dict[str, list[dict]] = {label: [] for label, *_ in modes}
+        baselines, flows = [], []
+        if args.skip_flow:
+            api = contextlib.nullcontext()
+        else:
             from flows.local_api import prefect_api
 
-            with prefect_api():
-                flows = [bench_flow(tmp / "flow_source", args.format, cats, {"execution": {"workers": 2, "batch_size": args.batch_size}}, tmp)
-                         for _ in range(args.repeats)]
-            flow_wall = statistics.median(flows)
+            api = prefect_api()
+        with api:
+            # Rounds: every mode once per round, so a slow spell of the shared machine hits all
+            # modes alike; ratios (speed-up, overhead) are taken within a round.
+            for _ in range(args.repeats):
+                for label, procs, c, sub in modes:
+                    runs[label].append(bench_library(sub, args.format, c, procs, tmp))
+                base = bench_library(chunks, args.format, cfg, 2, tmp, finish=True)
+                baselines.append(base["wall"] + base["finish"])
+                if not args.skip_flow:
+                    flows.append(bench_flow(tmp / "flow_source", args.format, cats,
+                                            {"execution": {"workers": 2, "batch_size": args.batch_size}}, tmp))
+        for label, procs, _, _ in modes:
+            rs = runs[label]
+            wall = statistics.median(r["wall"] for r in rs)
+            r0 = rs[0]
+            rows[label] = {"procs": procs, "wall": wall, "drawings": r0["drawings"], "valid": r0["valid"],
+                           "per_s": r0["drawings"] / wall, "per_core": r0["drawings"] / wall / procs,
+                           "stage": {s: statistics.median(r["stage"][s] for r in rs) for s in STAGES},
+                           "rss_mb": max(r["rss_mb"] for r in rs), "ompl": f"{r0['ompl']}/{r0['transits']}"}
+        # memory: a run with half the drawings; peak RSS should not grow with the count
+        half = None if args.overhead_only else bench_library(chunks[: max(1, len(chunks) // 2)], args.format, cfg, 1, tmp)
+        baseline = statistics.median(baselines)
+        flow_wall = statistics.median(flows) if flows else None
+        overheads = [1 - b / f for b, f in zip(baselines, flows)]
+        speedups = [] if args.overhead_only else [
+            a["wall"] / b["wall"] for a, b in zip(runs["1 process"], runs["2 processes"])]
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
     print(f"\nbuild benchmark: {args.per_category} real {args.format} drawings x {len(cats)} categories, "
           f"batches of {args.batch_size}, median of {args.repeats}\n")
+    def spread(xs: list[float], fmt: str) -> str:
+        return f"median {fmt.format(statistics.median(xs))} (per round: {', '.join(fmt.format(x) for x in xs)})"
+
     if args.overhead_only:
-        print(f"Prefect flow build-dataset: {flow_wall:.2f} s; the same work without Prefect {baseline:.2f} s; "
-              f"orchestration overhead {100 * (1 - baseline / flow_wall):.1f}% of the flow's wall time")
+        print(f"Prefect flow build-dataset: {flow_wall:.2f} s; the same work without Prefect {baseline:.2f} s "
+              f"(medians); orchestration overhead {spread([100 * o for o in overheads], '{:.1f}%')} of the flow's "
+              f"wall time")
         return
     head = f"{'mode':26} {'drawings':>8} {'valid':>6} {'wall s':>7} {'dr/s':>7} {'dr/s/core':>9} " + \
            " ".join(f"{s[:10]:>10}" for s in STAGES) + f" {'peak RSS MB':>11} {'OMPL transits':>14}"
@@ -186,14 +205,14 @@ def main() -> None:
         split = " ".join(f"{100 * r['stage'][s] / total:9.1f}%" for s in STAGES)
         print(f"{label:26} {r['drawings']:8d} {r['valid']:6d} {r['wall']:7.2f} {r['per_s']:7.1f} {r['per_core']:9.1f} "
               f"{split} {r['rss_mb']:11.0f} {r['ompl']:>14}")
-    one, two = rows["1 process"], rows["2 processes"]
-    print(f"\nspeed-up 1 -> 2 processes: {one['wall'] / two['wall']:.2f}x")
+    one = rows["1 process"]
+    print(f"\nspeed-up 1 -> 2 processes: {spread(speedups, '{:.2f}x')}")
     print(f"peak RSS, 1 process: {half['drawings']} drawings {half['rss_mb']:.0f} MB, "
           f"{one['drawings']} drawings {one['rss_mb']:.0f} MB")
     if flow_wall is not None:
         print(f"Prefect flow build-dataset (all stages, planning on 2 processes, shards, figure): {flow_wall:.2f} s; "
-              f"the same work without Prefect {baseline:.2f} s; "
-              f"orchestration overhead {100 * (1 - baseline / flow_wall):.1f}% of the flow's wall time")
+              f"the same work without Prefect {baseline:.2f} s (medians); "
+              f"orchestration overhead {spread([100 * o for o in overheads], '{:.1f}%')} of the flow's wall time")
     print(json.dumps({k: {kk: vv for kk, vv in v.items()} for k, v in rows.items()}, default=float))
 
 

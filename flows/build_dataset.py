@@ -51,12 +51,13 @@ def resolve_config(catalog: Catalog, fmt: str | None = None, categories: list[st
 def trajectory_runner(execution: ExecutionSection) -> TaskRunner:
     """Where the per-category and batch tasks run: an existing Dask cluster, else threads of
     this process, with the batches computing in the local process pool (tasks/compute_pool.py).
-    Threads: one per batch in flight (2 per process) plus the categories in preparation."""
+    Threads: one per batch in flight (2 per process) plus the categories in preparation (<= 1 more
+    than processes)."""
     if execution.dask_address:
         from prefect_dask import DaskTaskRunner
 
         return DaskTaskRunner(address=execution.dask_address)
-    return ThreadPoolTaskRunner(max_workers=4 * execution.workers + 2)  # see make_trajectories' flow control
+    return ThreadPoolTaskRunner(max_workers=3 * execution.workers + 2)  # see make_trajectories' flow control
 
 
 def settle(task: Any, kwargs: dict[str, Any], future: Any) -> Any:
@@ -90,12 +91,21 @@ def make_trajectories(source: str, fmt: str, categories: list[str], ingest: dict
              "waypoints": scale_waypoints.with_options(**storage), "plan": plan_validate_batch.with_options(**storage)}
     out: dict[str, Any] = {"ingest": {}, "waypoints": {}, "batches": [], "states": {}, "failures": {}}
     pending: dict[Any, tuple[str, str, Any, dict[str, Any]]] = {}
-    # Flow control (local pool only): at most 2 batches per process in flight, so that threads stay
-    # free for the next categories' preparation; few categories in preparation while batches are
-    # queued, so the first batches start early, more when the pool is about to run dry.
-    plan_limit, prep_few, prep_many = (2 * processes, processes + 1, 2 * processes + 2) if processes else (10**9,) * 3
+    # Flow control (local pool only). At most 2 batches per process in flight, so threads stay free
+    # for the next categories' preparation. Preparation runs in threads of this process, where
+    # concurrent categories only slow each other down (the GIL, and the 2 cores are computing):
+    # one category until the first batches exist, then one per process (one more when the
+    # batches are about to run dry).
+    plan_limit = 2 * processes if processes else 10**9
     todo, plans = deque(categories), deque()
     in_prep = in_plan = n_batches = 0
+
+    def prep_limit() -> int:
+        if not processes:
+            return 10**9
+        if n_batches == 0:
+            return 1
+        return processes if len(plans) + in_plan >= plan_limit else processes + 1
 
     def submit(stage: str, name: str, kwargs: dict[str, Any]) -> None:
         pending[tasks[stage].submit(**kwargs)] = (stage, name, tasks[stage], kwargs)
@@ -105,7 +115,7 @@ def make_trajectories(source: str, fmt: str, categories: list[str], ingest: dict
         while plans and in_plan < plan_limit:
             submit("plan", *plans.popleft())
             in_plan += 1
-        while todo and in_prep < (prep_few if len(plans) + in_plan >= plan_limit else prep_many):
+        while todo and in_prep < prep_limit():
             c = todo.popleft()
             submit("download", c, dict(source=source, fmt=fmt, category=c, data_root=data_root))
             in_prep += 1
