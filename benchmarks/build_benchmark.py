@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import multiprocessing
 import os
 import resource
 import shutil
@@ -87,7 +88,8 @@ def bench_library(chunks, fmt: str, cfg: RunConfig, processes: int, workdir: Pat
     work = workdir / f"lib-{processes}-{time.monotonic_ns()}"
     work.mkdir()
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=processes) as pool:
+    # the same kind of pool as the flow's (tasks/compute_pool.py): forkserver, library preloaded
+    with ProcessPoolExecutor(max_workers=processes, mp_context=multiprocessing.get_context("forkserver")) as pool:
         results = list(pool.map(run_chunk, *zip(*[(f, c, fmt, cfg.to_dict(), str(work)) for f, c in chunks])))
     wall = time.perf_counter() - t0
     finish_s = 0.0
@@ -114,12 +116,14 @@ def bench_library(chunks, fmt: str, cfg: RunConfig, processes: int, workdir: Pat
 
 def bench_flow(flow_source: Path, fmt: str, categories: list[str], cfg_overrides: dict, workdir: Path) -> float:
     from flows.build_dataset import build_dataset
+    from tasks.compute_pool import shutdown
 
     root = workdir / f"flow-{time.monotonic_ns()}"
     t0 = time.perf_counter()
     build_dataset(source=str(flow_source), format=fmt, categories=categories, per_class=None,
                   data_root=str(root), overrides=cfg_overrides)
     wall = time.perf_counter() - t0
+    shutdown()  # the next round starts its pool afresh, as every new flow-run process does
     shutil.rmtree(root)
     return wall
 
@@ -157,7 +161,13 @@ def main() -> None:
             from flows.local_api import prefect_api
 
             api = prefect_api()
+        multiprocessing.set_forkserver_preload(["trajectory_lib.pipeline"])
         with api:
+            # Warm-up, untimed: one-off imports and Prefect's first-flow-run costs are not the work.
+            bench_library(chunks[:1], args.format, cfg, 1, tmp)
+            if not args.skip_flow:
+                bench_flow(tmp / "flow_source", args.format, cats[:1],
+                           {"execution": {"workers": 1, "batch_size": args.batch_size}}, tmp)
             # Rounds: every mode once per round, so a slow spell of the shared machine hits all
             # modes alike; ratios (speed-up, overhead) are taken within a round.
             for _ in range(args.repeats):

@@ -127,7 +127,7 @@ def _dataset(args: argparse.Namespace) -> int:
     from rich.table import Table
 
     from trajectory_lib.catalog import Catalog
-    from trajectory_lib.shards import iter_info, verify
+    from trajectory_lib.shards import iter_info, stray_files, verify
 
     manifest_path = Catalog.load(args.data_root).path("shard_manifest", format=args.format)
     if not manifest_path.exists():
@@ -137,6 +137,10 @@ def _dataset(args: argparse.Namespace) -> int:
         problems = verify(manifest_path)
         for p in problems:
             print(f"PROBLEM {p}")
+        strays = stray_files(manifest_path)
+        if strays:
+            print(f"note: {len(strays)} shard file(s) not in the manifest, left by an interrupted rewrite "
+                  f"(the dataset is whole; the next build removes them): {', '.join(p.name for p in strays[:3])}")
         print(f"verify {manifest_path}: {'OK' if not problems else f'{len(problems)} problem(s)'}")
         return 1 if problems else 0
     m = json.loads(manifest_path.read_text())

@@ -71,6 +71,10 @@ def run_in_pool(workers: int, fn: Callable[..., Any], *args: Any, warm_config_js
 
 
 @atexit.register
-def _shutdown() -> None:
-    if _pool is not None:
-        _pool.shutdown(wait=True, cancel_futures=True)
+def shutdown() -> None:
+    """Stop the pool's processes (the next call makes a new pool)."""
+    global _pool, _pool_workers
+    with _lock:
+        if _pool is not None:
+            _pool.shutdown(wait=True, cancel_futures=True)
+        _pool, _pool_workers = None, 0

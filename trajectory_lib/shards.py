@@ -2,7 +2,7 @@
 
 This module owns the on-disk format (SPEC 5). One shard, N trajectories, read with h5py alone::
 
-    shard-00000.h5
+    shard-00000-<content_id[:12]>.h5
     ├── joints       (N, 512, 7) float32  joint angles normalised to [0, 1]:
     │                                     x = (q - joint_lower) / (joint_upper - joint_lower)
     ├── pen          (N, 512)    uint8    1 = pen down
@@ -44,9 +44,12 @@ LZF is built into h5py, so any h5py reads the shards. The manifest
 class and split, and a dataset version: sha256 of the shards' content ids (key_ids, the checksums
 of their source batches, configuration, storage), so equal content gives an equal version.
 
-Writing is atomic and resumable: each shard goes to ``<name>.tmp`` and is renamed when
-complete; a rerun keeps every shard whose ``content_id`` matches and rewrites the rest, then
-writes the manifest last.
+Writing is atomic and resumable: a shard's file name holds its ``content_id``
+(``shard-<index>-<content_id[:12]>.h5``); it is written to ``<name>.tmp`` and renamed when
+complete. A rerun keeps every shard whose content matches and writes the others under new names,
+then the manifest (atomically), and only then deletes the files the new manifest does not name.
+So a reader or ``verify`` that follows a manifest always finds that manifest's shards whole, even
+when a rewrite was killed half-way (its new files are then strays; ``stray_files`` lists them).
 """
 
 from __future__ import annotations
@@ -129,21 +132,30 @@ def write_shards(batch_paths: Sequence[str], out_dir: str | os.PathLike[str], ma
         part = rows[k * shard_size:(k + 1) * shard_size]
         sources = sorted({sums[r.batch] for r in part})  # the content of the trajectories it holds
         content_id = hashlib.sha256(("\n".join(r.key_id for r in part) + "|".join(sources) + fixed).encode()).hexdigest()
-        path = out / f"shard-{k:05d}.h5"
+        # content-named: a rewrite never touches a file the current manifest names
+        path = out / f"shard-{k:05d}-{content_id[:12]}.h5"
         if not (path.exists() and _content_id(path) == content_id):
             _write_one(path, k, part, batch_paths, cache, comp, chunk_rows, tasks, config_json, checksums,
                        split_fractions, content_id)
         entries.append(_entry(path, part, split_fractions, len(tasks)))
         if progress:
             progress(k + 1, n_shards)
-    for stale in list(out.glob("shard-*.h5")) + list(out.glob("*.tmp")):
-        if stale.suffix == ".tmp" or int(stale.stem.split("-")[1]) >= n_shards:
-            stale.unlink()
     manifest = _manifest(entries, tasks, split_fractions, config_json, comp, shard_size, chunk_rows)
     tmp = Path(str(manifest_path) + ".tmp")
     tmp.write_text(json.dumps(manifest, indent=2) + "\n")
     os.replace(tmp, manifest_path)
+    # only now the files of the previous version go (until here its manifest still held)
+    for stale in stray_files(manifest_path) + list(out.glob("*.tmp")):
+        stale.unlink(missing_ok=True)
     return manifest
+
+
+def stray_files(manifest_path: str | os.PathLike[str]) -> list[Path]:
+    """Shard files next to the manifest that it does not name: left by a rewrite that stopped
+    before its manifest was written (the old manifest and its shards are still whole)."""
+    manifest_path = Path(manifest_path)
+    named = {e["file"] for e in json.loads(manifest_path.read_text())["shards"]}
+    return sorted(p for p in manifest_path.parent.glob("shard-*.h5") if p.name not in named)
 
 
 def _content_id(path: Path) -> str | None:
@@ -263,8 +275,6 @@ def verify(manifest_path: str | os.PathLike[str]) -> list[str]:
         for t in tasks:
             if totals[s][t] != manifest["counts"][s][t]:
                 problems.append(f"counts: {s}/{t} has {totals[s][t]}, manifest says {manifest['counts'][s][t]}")
-    for stray in sorted(set(p.name for p in folder.glob("shard-*.h5")) - {e["file"] for e in manifest["shards"]}):
-        problems.append(f"{stray}: shard not in the manifest")
     return problems
 
 

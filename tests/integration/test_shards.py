@@ -43,6 +43,10 @@ def batches(sample_dir, tmp_path_factory) -> list[str]:
     return out
 
 
+def _shard_file(root: Path, k: int) -> str:
+    return json.loads((root / "manifest.json").read_text())["shards"][k]["file"]
+
+
 def _write(batches, root: Path, shard_size=8, **kw):
     return sh.write_shards(batches, root, root / "manifest.json", tasks=TASKS, config={"test": 1},
                            split_fractions=FRACTIONS, shard_size=shard_size, **kw)
@@ -51,7 +55,7 @@ def _write(batches, root: Path, shard_size=8, **kw):
 def test_h5py_alone_reads_a_shard_as_documented(batches, tmp_path):
     m = _write(batches, tmp_path)
     assert m["n_trajectories"] == 50 and m["n_shards"] == 7
-    with h5py.File(tmp_path / "shard-00000.h5", "r") as f:
+    with h5py.File(tmp_path / _shard_file(tmp_path, 0), "r") as f:
         assert f["joints"].shape == (8, 512, 7) and f["joints"].dtype == np.float32
         assert f["pen"].dtype == np.uint8 and f["stroke"].dtype == np.int16 and f["tip_xyz"].shape == (8, 512, 3)
         assert f.attrs["n_max"] == 512 and json.loads(f.attrs["tasks"]) == TASKS
@@ -99,15 +103,15 @@ def test_kill_9_during_sharding_then_rerun_verifies_and_matches(batches, tmp_pat
 
 def test_verify_reports_truncated_and_bit_flipped_shards(batches, tmp_path):
     _write(batches, tmp_path)
-    shard = tmp_path / "shard-00001.h5"
+    shard = tmp_path / _shard_file(tmp_path, 1)
     data = bytearray(shard.read_bytes())
     data[len(data) // 2] ^= 0x40
     shard.write_bytes(bytes(data))
-    other = tmp_path / "shard-00002.h5"
+    other = tmp_path / _shard_file(tmp_path, 2)
     other.write_bytes(other.read_bytes()[:5000])
     problems = sh.verify(tmp_path / "manifest.json")
-    assert any("shard-00001.h5" in p and "sha256" in p for p in problems)
-    assert any("shard-00002.h5" in p and ("unreadable" in p or "sha256" in p) for p in problems)
+    assert any(shard.name in p and "sha256" in p for p in problems)
+    assert any(other.name in p and ("unreadable" in p or "sha256" in p) for p in problems)
     from flows.cli import main
 
     assert main(["dataset", "verify", "--data-root", str(tmp_path / "nowhere")]) == 1
@@ -165,6 +169,42 @@ def test_changed_trajectories_or_split_fractions_rewrite_the_shards(batches, tmp
     m3 = sh.write_shards([batches[0], str(changed)], tmp_path / "s", tmp_path / "s" / "manifest.json", tasks=TASKS,
                          config={"test": 1}, split_fractions={"train": 0.5, "val": 0.25, "test": 0.25}, shard_size=8)
     assert m3["dataset_version"] != m2["dataset_version"] and sh.verify(tmp_path / "s" / "manifest.json") == []
-    with h5py.File(tmp_path / "s" / "shard-00000.h5", "r") as f:
+    with h5py.File(tmp_path / "s" / _shard_file(tmp_path / "s", 0), "r") as f:
         assert sorted(json.loads(f.attrs["source_checksums"])) == sorted(
             "/".join(Path(p).parts[-2:]) for p in [batches[0], str(changed)])
+
+
+def test_a_rewrite_killed_half_way_leaves_the_previous_dataset_whole(batches, tmp_path):
+    root = tmp_path / "d"
+    old = _write(batches, root, shard_size=2)
+    old_manifest = (root / "manifest.json").read_text()
+    ds = sh.ShardDataset(root / "manifest.json", split=None)
+    before = [ds[i]["key_id"] for i in range(len(ds))]
+    ds.close()
+    # the same data with other split fractions: every shard changes; kill the rewrite half-way
+    script = (
+        "import sys, time\n"
+        "from trajectory_lib import shards as sh\n"
+        f"batches = {batches!r}\n"
+        "from pathlib import Path\n"
+        "root = Path(sys.argv[1])\n"
+        "def slow(k, n):\n"
+        "    print(k, flush=True); time.sleep(0.2)\n"
+        f"sh.write_shards(batches, root, root / 'manifest.json', tasks={TASKS!r}, config={{'test': 1}},\n"
+        "                split_fractions={'train': 0.5, 'val': 0.25, 'test': 0.25}, shard_size=2, progress=slow)\n")
+    proc = subprocess.Popen([sys.executable, "-c", script, str(root)], stdout=subprocess.PIPE, text=True)
+    for _ in range(3):
+        proc.stdout.readline()
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert (root / "manifest.json").read_text() == old_manifest
+    assert sh.verify(root / "manifest.json") == []  # the old version, whole
+    assert len(sh.stray_files(root / "manifest.json")) >= 3  # the new version's first shards
+    ds = sh.ShardDataset(root / "manifest.json", split=None)
+    assert [ds[i]["key_id"] for i in range(len(ds))] == before
+    ds.close()
+    new = sh.write_shards(batches, root, root / "manifest.json", tasks=TASKS, config={"test": 1},
+                          split_fractions={"train": 0.5, "val": 0.25, "test": 0.25}, shard_size=2)
+    assert new["dataset_version"] != old["dataset_version"]
+    assert sh.verify(root / "manifest.json") == [] and sh.stray_files(root / "manifest.json") == []
+    assert sorted(p.name for p in root.glob("shard-*.h5")) == sorted(e["file"] for e in new["shards"])
