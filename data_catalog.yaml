@@ -108,7 +108,7 @@ run:
     max_tip_error: 0.001            # m, pen-down tip to the commanded stroke
     max_joint_step: 0.25            # rad per joint between consecutive steps
   execution:
-    batch_size: 64                  # drawings per planning task
+    batch_size: 128                 # drawings per planning task
     workers: 2                      # processes for planning tasks
     dask_address: null              # tcp://host:8786 to run planning on an existing Dask cluster
   shards:

@@ -1,7 +1,7 @@
 """Build benchmark: ndjson in -> validated 512-step trajectory out, on 1 and 2 processes.
 
     python benchmarks/build_benchmark.py [--format simplified|raw] [--source DIR] [--categories 8]
-                                         [--per-category 64] [--batch-size 64] [--repeats 3] [--skip-flow]
+                                         [--per-category 64] [--batch-size 128] [--repeats 3] [--skip-flow]
 
 Prints a table: drawings/s (total and per core), the time split per stage, peak RSS per
 worker process, the same with OMPL forced on every transit, and the Prefect flow's wall time
@@ -134,7 +134,7 @@ def main() -> None:
     ap.add_argument("--source", type=Path)
     ap.add_argument("--categories", type=int, default=8)
     ap.add_argument("--per-category", type=int, default=64)
-    ap.add_argument("--batch-size", type=int, default=64)
+    ap.add_argument("--batch-size", type=int, default=128)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--skip-flow", action="store_true")
     ap.add_argument("--overhead-only", action="store_true", help="only the flow vs the same work without Prefect")

@@ -49,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--data-root", help="data root (default: $TRAJECTORY_DATA_ROOT or ./data)")
     b.add_argument("--report", help="also copy the build report here")
     b.add_argument("--workers", type=int, help="processes for the planning tasks (default 2)")
-    b.add_argument("--batch-size", type=int, help="drawings per planning task (default 64)")
+    b.add_argument("--batch-size", type=int, help="drawings per planning task (default 128)")
     b.add_argument("--dask-address", help="run the planning tasks on this Dask scheduler (tcp://host:8786)")
     b.add_argument("--force-ompl", action="store_true", default=None, help="plan every transit with OMPL")
 

@@ -72,7 +72,7 @@ class ValidationSection:
 
 @dataclass(frozen=True)
 class ExecutionSection:
-    batch_size: int = 64  # drawings per planning task (seconds of work each)
+    batch_size: int = 128  # drawings per planning task (seconds of work each; fewer tasks, less orchestration)
     workers: int = 2  # processes for the planning tasks (the workers have 2 cores)
     dask_address: str | None = None  # e.g. tcp://scheduler:8786: run batch tasks on that Dask cluster
 
