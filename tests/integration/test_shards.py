@@ -43,6 +43,24 @@ def batches(sample_dir, tmp_path_factory) -> list[str]:
     return out
 
 
+def _kill_while_writing(batches, root: Path, fractions: dict[str, float], after_shards: int) -> None:
+    """kill -9 a process writing shards of 2 once it has reported `after_shards` of them."""
+    script = (
+        "import sys, time\n"
+        "from pathlib import Path\n"
+        "from trajectory_lib import shards as sh\n"
+        "root = Path(sys.argv[1])\n"
+        "def slow(k, n):\n"
+        "    print(k, flush=True); time.sleep(0.2)\n"
+        f"sh.write_shards({batches!r}, root, root / 'manifest.json', tasks={TASKS!r}, config={{'test': 1}},\n"
+        f"                split_fractions={fractions!r}, shard_size=2, progress=slow)\n")
+    proc = subprocess.Popen([sys.executable, "-c", script, str(root)], stdout=subprocess.PIPE, text=True)
+    for _ in range(after_shards):
+        proc.stdout.readline()
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+
+
 def _shard_file(root: Path, k: int) -> str:
     return json.loads((root / "manifest.json").read_text())["shards"][k]["file"]
 
@@ -73,22 +91,8 @@ def test_h5py_alone_reads_a_shard_as_documented(batches, tmp_path):
 
 def test_kill_9_during_sharding_then_rerun_verifies_and_matches(batches, tmp_path):
     ref = _write(batches, tmp_path / "ref", shard_size=2)
-    script = (
-        "import sys, time, json\n"
-        "from trajectory_lib import shards as sh\n"
-        f"batches = {batches!r}\n"
-        "from pathlib import Path\n"
-        "root = Path(sys.argv[1])\n"
-        "def slow(k, n):\n"
-        "    print(k, flush=True); time.sleep(0.2)\n"
-        f"sh.write_shards(batches, root, root / 'manifest.json', tasks={TASKS!r}, config={{'test': 1}},\n"
-        f"                split_fractions={FRACTIONS!r}, shard_size=2, progress=slow)\n")
     root = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-c", script, str(root)], stdout=subprocess.PIPE, text=True)
-    for _ in range(5):
-        proc.stdout.readline()  # 5 shards done, the 6th in progress
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    _kill_while_writing(batches, root, FRACTIONS, after_shards=5)  # 5 shards done, the 6th in progress
     finished = sorted(root.glob("shard-*.h5"))
     assert 5 <= len(finished) < ref["n_shards"] and not (root / "manifest.json").exists()
     for f in finished:  # every file that looks whole is whole
@@ -182,21 +186,7 @@ def test_a_rewrite_killed_half_way_leaves_the_previous_dataset_whole(batches, tm
     before = [ds[i]["key_id"] for i in range(len(ds))]
     ds.close()
     # the same data with other split fractions: every shard changes; kill the rewrite half-way
-    script = (
-        "import sys, time\n"
-        "from trajectory_lib import shards as sh\n"
-        f"batches = {batches!r}\n"
-        "from pathlib import Path\n"
-        "root = Path(sys.argv[1])\n"
-        "def slow(k, n):\n"
-        "    print(k, flush=True); time.sleep(0.2)\n"
-        f"sh.write_shards(batches, root, root / 'manifest.json', tasks={TASKS!r}, config={{'test': 1}},\n"
-        "                split_fractions={'train': 0.5, 'val': 0.25, 'test': 0.25}, shard_size=2, progress=slow)\n")
-    proc = subprocess.Popen([sys.executable, "-c", script, str(root)], stdout=subprocess.PIPE, text=True)
-    for _ in range(3):
-        proc.stdout.readline()
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    _kill_while_writing(batches, root, {"train": 0.5, "val": 0.25, "test": 0.25}, after_shards=3)
     assert (root / "manifest.json").read_text() == old_manifest
     assert sh.verify(root / "manifest.json") == []  # the old version, whole
     assert len(sh.stray_files(root / "manifest.json")) >= 3  # the new version's first shards
