@@ -38,8 +38,7 @@ def compute_pool(workers: int, warm_config_json: str = "{}") -> ProcessPoolExecu
     global _pool, _pool_workers
     with _lock:
         if _pool is None or _pool_workers != workers:
-            if _pool is not None:
-                _pool.shutdown(wait=False, cancel_futures=True)
+            _discard(wait=False)
             ctx = multiprocessing.get_context("forkserver")
             ctx.set_forkserver_preload(_PRELOAD)
             _pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_warm,
@@ -58,23 +57,25 @@ def _noop() -> None:
 def run_in_pool(workers: int, fn: Callable[..., Any], *args: Any, warm_config_json: str = "{}") -> Any:
     """fn(*args) in the pool; a crashed worker process raises BrokenProcessPool and the pool is
     remade for the next call (the task's retry then runs on fresh processes)."""
-    global _pool
     fut: Future = compute_pool(workers, warm_config_json).submit(fn, *args)
     try:
         return fut.result()
     except BrokenProcessPool:
         with _lock:
-            if _pool is not None:
-                _pool.shutdown(wait=False, cancel_futures=True)
-            _pool = None
+            _discard(wait=False)
         raise
 
 
 @atexit.register
 def shutdown() -> None:
     """Stop the pool's processes (the next call makes a new pool)."""
-    global _pool, _pool_workers
     with _lock:
-        if _pool is not None:
-            _pool.shutdown(wait=True, cancel_futures=True)
-        _pool, _pool_workers = None, 0
+        _discard(wait=True)
+
+
+def _discard(wait: bool) -> None:
+    """Drop the pool (the caller holds _lock)."""
+    global _pool, _pool_workers
+    if _pool is not None:
+        _pool.shutdown(wait=wait, cancel_futures=True)
+    _pool, _pool_workers = None, 0

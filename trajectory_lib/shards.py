@@ -145,7 +145,7 @@ def write_shards(batch_paths: Sequence[str], out_dir: str | os.PathLike[str], ma
     tmp.write_text(json.dumps(manifest, indent=2) + "\n")
     os.replace(tmp, manifest_path)
     # only now the files of the previous version go (until here its manifest still held)
-    for stale in stray_files(manifest_path) + list(out.glob("*.tmp")):
+    for stale in _unnamed_shards(out, {e["file"] for e in entries}) + list(out.glob("*.tmp")):
         stale.unlink(missing_ok=True)
     return manifest
 
@@ -154,8 +154,11 @@ def stray_files(manifest_path: str | os.PathLike[str]) -> list[Path]:
     """Shard files next to the manifest that it does not name: left by a rewrite that stopped
     before its manifest was written (the old manifest and its shards are still whole)."""
     manifest_path = Path(manifest_path)
-    named = {e["file"] for e in json.loads(manifest_path.read_text())["shards"]}
-    return sorted(p for p in manifest_path.parent.glob("shard-*.h5") if p.name not in named)
+    return _unnamed_shards(manifest_path.parent, {e["file"] for e in json.loads(manifest_path.read_text())["shards"]})
+
+
+def _unnamed_shards(folder: Path, named: set[str]) -> list[Path]:
+    return sorted(p for p in folder.glob("shard-*.h5") if p.name not in named)
 
 
 def _content_id(path: Path) -> str | None:

@@ -130,9 +130,13 @@ class PybulletSession:
         tol = -self.config.penetration_tolerance
         for c in pb.getContactPoints(bodyA=self.body, physicsClientId=cid):
             if c[8] < tol:
-                other = self.link_name.get(c[4], str(c[4])) if c[2] == self.body else self.bodies.get(c[2], str(c[2]))
-                out.append((self.link_name.get(c[3], str(c[3])), other, c[8], c[2]))
+                out.append((*self._names(c), c[8], c[2]))
         return out
+
+    def _names(self, c: tuple) -> tuple[str, str]:
+        """(robot link, what it touches) of a pybullet contact point."""
+        other = self.link_name.get(c[4], str(c[4])) if c[2] == self.body else self.bodies.get(c[2], str(c[2]))
+        return self.link_name.get(c[3], str(c[3])), other
 
     def validate(self, joints: np.ndarray, pen_down: np.ndarray, stroke: np.ndarray,
                  polylines: list[np.ndarray]) -> ValidationResult:
@@ -175,7 +179,7 @@ class PybulletSession:
                         detect(physicsClientId=cid)
                         found = contact_points(bodyA=body, physicsClientId=cid)
                         if found and min(c[8] for c in found) < tol:
-                            reason, detail = self._collision(found, s, tol)
+                            reason, detail = self._collision(found, s)
                             break
                 finally:
                     if down:
@@ -206,13 +210,10 @@ class PybulletSession:
             reason, detail = "pen_up_clearance", f"step {s}: tip {min_clear * 1e3:.2f} mm above the surface"
         return ValidationResult(not reason, reason, detail, max_err, min_clear, tips)
 
-    def _collision(self, contacts: tuple, step: int, tol: float) -> tuple[str, str]:
+    def _collision(self, contacts: tuple, step: int) -> tuple[str, str]:
         c = min(contacts, key=lambda c: c[8])
-        link = self.link_name.get(c[3], str(c[3]))
-        if c[2] == self.body:
-            reason, other = "self_collision", self.link_name.get(c[4], str(c[4]))
-        else:
-            reason, other = "collision", self.bodies.get(c[2], str(c[2]))
+        link, other = self._names(c)
+        reason = "self_collision" if c[2] == self.body else "collision"
         return reason, f"step {step}: {link} with {other} ({c[8] * 1e3:.2f} mm)"
 
     def _over_canvas(self, p: np.ndarray) -> np.ndarray:

@@ -159,8 +159,7 @@ class TrajectoryBuilder:
         return planned, sorted(rejections.values(), key=lambda r: r.index)
 
     def _transit_lengths(self, q_h: np.ndarray, q_l: np.ndarray) -> np.ndarray:
-        starts = np.vstack([Q_READY[None], q_l])
-        goals = np.vstack([q_h, Q_READY[None]])
+        starts, goals = transit_ends(q_h, q_l)
         return np.linalg.norm(goals - starts, axis=1)
 
     def _stroke_chains(self, live, strokes, alloc, first, q_s) -> dict[int, list[tuple[np.ndarray, np.ndarray, bool]]]:
@@ -206,22 +205,22 @@ class TrajectoryBuilder:
         """Per drawing: lift poses over the chain ends (S, 7), their convergence (S,), and for
         each of its S + 1 transits whether the straight segment is clear (planner.straight_ok)."""
         lift = np.array([0.0, 0.0, self.pen.lift_height])
-        owner = np.array([i for i in live for _ in chains[i]], int)
         chain_end = np.array([q[-1] for i in live for _, q, _ in chains[i]]).reshape(-1, 7)
         ends = np.array([p[-1] for i in live for p, _, _ in chains[i]]).reshape(-1, 3)
         q_l, ok_l, _ = self._ik(ends + lift, chain_end)
-        span = {i: (int(np.searchsorted(owner, i)), len(chains[i])) for i in live}
-        # transits: ready -> hover 0, lift k -> hover k + 1, last lift -> ready
-        starts, goals = [], []
+        lifts, ends_of = {}, []
+        a = 0
         for i in live:
-            a, S = span[i]
-            starts.append(np.vstack([Q_READY[None], q_l[a:a + S]]))
-            goals.append(np.vstack([q_h[first[i]:first[i] + S], Q_READY[None]]))
-        straight = self.planner.straight_ok(np.vstack(starts), np.vstack(goals)) if live else np.zeros(0, bool)
+            S = len(chains[i])
+            lifts[i] = (q_l[a:a + S], ok_l[a:a + S])
+            ends_of.append(transit_ends(q_h[first[i]:first[i] + S], lifts[i][0]))
+            a += S
+        straight = (self.planner.straight_ok(np.vstack([s for s, _ in ends_of]), np.vstack([g for _, g in ends_of]))
+                    if live else np.zeros(0, bool))
         out, t = {}, 0
         for i in live:
-            a, S = span[i]
-            out[i] = (q_l[a:a + S], ok_l[a:a + S], straight[t:t + S + 1])
+            S = len(chains[i])
+            out[i] = (*lifts[i], straight[t:t + S + 1])
             t += S + 1
         return out
 
@@ -235,8 +234,7 @@ class TrajectoryBuilder:
                                  f"{cfg.ik.tolerance * 1e3:g} mm")
         if not ok_l.all():
             return Rejection(i, "ik_failed", f"lift after stroke {int(np.argmin(ok_l))}")
-        starts = np.vstack([Q_READY[None], q_l])
-        goals = np.vstack([q_h, Q_READY[None]])
+        starts, goals = transit_ends(q_h, q_l)
         paths, methods = [], []
         for t in range(len(starts)):
             try:
@@ -278,6 +276,12 @@ class TrajectoryBuilder:
 @dataclass(frozen=True)
 class _TransitsTooLong:
     lengths: np.ndarray  # real transit lengths, rad
+
+
+def transit_ends(q_h: np.ndarray, q_l: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Starts and goals of a drawing's S + 1 transits from its S hover and S lift poses:
+    ready -> hover 0, lift k -> hover k + 1, last lift -> ready."""
+    return np.vstack([Q_READY[None], q_l]), np.vstack([q_h, Q_READY[None]])
 
 
 def largest_remainder_take(surplus: np.ndarray, amount: int) -> np.ndarray:
