@@ -31,17 +31,17 @@ datasets:
     layer: 03_primary
     path: 03_primary/waypoints/{format}/{category}.npz
     format: npz
-    description: Canvas waypoints in the world frame (metres), pen state and stroke index; schema in trajectory_lib/canvas.py.
+    description: Canvas waypoints in the world frame (metres), pen state and stroke index; schema in trajectory_lib/sketches/canvas.py.
   trajectories:
     layer: 04_feature
     path: 04_feature/trajectories/{format}/{category}/batch-{batch:04d}.npz
     format: npz
-    description: Planned and validated 512-step joint trajectories per batch; schema in trajectory_lib/trajectory_io.py.
+    description: Planned and validated 512-step joint trajectories per batch; schema in trajectory_lib/dataset/trajectory_io.py.
   hdf5_shards:
     layer: 05_model_input
     path: 05_model_input/shards/{format}/shard-{index:05d}.h5
     format: hdf5
-    description: Training shards; schema in trajectory_lib/shards.py.
+    description: Training shards; schema in trajectory_lib/dataset/shards.py.
   shard_manifest:
     layer: 05_model_input
     path: 05_model_input/shards/{format}/manifest.json

@@ -34,9 +34,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from trajectory_lib.canvas import build_waypoint_set, save_waypoint_set  # noqa: E402
-from trajectory_lib.config import RunConfig  # noqa: E402
-from trajectory_lib.quickdraw import ingest_file, quickdraw_categories, read_drawings, sample_source  # noqa: E402
+from trajectory_lib.sketches.canvas import build_waypoint_set, save_waypoint_set  # noqa: E402
+from trajectory_lib.core.config import RunConfig  # noqa: E402
+from trajectory_lib.sketches.quickdraw import ingest_file, quickdraw_categories, read_drawings, sample_source  # noqa: E402
 
 STAGES = ("parse", "waypoints", "ik_plan_resample", "validate", "fk_write")
 
@@ -94,8 +94,8 @@ def bench_library(chunks, fmt: str, cfg: RunConfig, processes: int, workdir: Pat
     wall = time.perf_counter() - t0
     finish_s = 0.0
     if finish:
-        from trajectory_lib.plots import plot_trajectory_examples
-        from trajectory_lib.shards import write_shards
+        from trajectory_lib.reporting.plots import plot_trajectory_examples
+        from trajectory_lib.dataset.shards import write_shards
 
         t1 = time.perf_counter()
         batches = sorted(str(p) for p in work.glob("*.traj.npz"))

@@ -21,10 +21,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from trajectory_lib.canvas import load_waypoint_set  # noqa: E402
-from trajectory_lib.catalog import Catalog  # noqa: E402
-from trajectory_lib.simulation import points_polyline_distance  # noqa: E402
-from trajectory_lib.trajectory_io import load_batch  # noqa: E402
+from trajectory_lib.sketches.canvas import load_waypoint_set  # noqa: E402
+from trajectory_lib.core.catalog import Catalog  # noqa: E402
+from trajectory_lib.simulation.checks import points_polyline_distance  # noqa: E402
+from trajectory_lib.dataset.trajectory_io import load_batch  # noqa: E402
 
 
 def main() -> int:

@@ -1,4 +1,4 @@
-"""Which Panda + pen link pairs can never meet? (the list behind simulation.NEVER_COLLIDING_PAIRS)
+"""Which Panda + pen link pairs can never meet? (the list behind simulation.world.NEVER_COLLIDING_PAIRS)
 
     python benchmarks/never_colliding_pairs.py [--samples 20000] [--seed 1]
 
@@ -19,9 +19,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from trajectory_lib.robot import FEASIBLE_LOWER, FEASIBLE_UPPER, PandaModel  # noqa: E402
-from trajectory_lib.scene import SceneConfig  # noqa: E402
-from trajectory_lib.simulation import ALLOWED_SELF_PAIRS, NEVER_COLLIDING_PAIRS, PybulletSession, ValidationConfig  # noqa: E402
+from trajectory_lib.robot.panda import FEASIBLE_LOWER, FEASIBLE_UPPER, PandaModel  # noqa: E402
+from trajectory_lib.planning.scene import SceneConfig  # noqa: E402
+from trajectory_lib.simulation.validator import ValidationConfig, validation_session  # noqa: E402
+from trajectory_lib.simulation.world import ALLOWED_SELF_PAIRS, NEVER_COLLIDING_PAIRS  # noqa: E402
 
 
 def main() -> None:
@@ -31,10 +32,10 @@ def main() -> None:
     args = ap.parse_args()
     import pybullet as pb
 
-    with PybulletSession(PandaModel(), SceneConfig(), ValidationConfig()) as sim:
-        cid, body = sim._client, sim.body
-        shaped = [j for j in sorted(sim.link_name) if pb.getCollisionShapeData(body, j, physicsClientId=cid)]
-        allowed = {frozenset((sim.link_index[a], sim.link_index[b])) for a, b in ALLOWED_SELF_PAIRS}
+    with validation_session(PandaModel(), SceneConfig(), ValidationConfig()) as sim:
+        cid, body = sim.world.client, sim.world.body
+        shaped = [j for j in sorted(sim.world.link_name) if pb.getCollisionShapeData(body, j, physicsClientId=cid)]
+        allowed = {frozenset((sim.world.link_index[a], sim.world.link_index[b])) for a, b in ALLOWED_SELF_PAIRS}
         parent = {j: pb.getJointInfo(body, j, physicsClientId=cid)[16] for j in shaped if j >= 0}
         pairs = [(a, b) for i, a in enumerate(shaped) for b in shaped[i + 1:]
                  if frozenset((a, b)) not in allowed and parent.get(b) != a and parent.get(a) != b]
@@ -42,7 +43,7 @@ def main() -> None:
         t0 = time.perf_counter()
         q_all = np.random.default_rng(args.seed).uniform(FEASIBLE_LOWER, FEASIBLE_UPPER, (args.samples, 7))
         for q in q_all:
-            sim.set_joints(q)
+            sim.world.set_joints(q)
             for a, b in pairs:
                 found = pb.getClosestPoints(body, body, 0.10, a, b, physicsClientId=cid)
                 if found:
@@ -52,7 +53,7 @@ def main() -> None:
     print(f"\n{args.samples} uniform configurations, {len(pairs)} link pairs, {wall:.1f} s\n")
     print(f"{'link a':18} {'link b':18} {'closest m':>10}  in NEVER_COLLIDING_PAIRS")
     for (a, b), d in sorted(closest.items(), key=lambda x: x[1]):
-        na, nb = sim.link_name[a], sim.link_name[b]
+        na, nb = sim.world.link_name[a], sim.world.link_name[b]
         print(f"{na:18} {nb:18} {d:10.4f}  {'yes' if frozenset((na, nb)) in listed else ''}")
 
 

@@ -24,10 +24,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from trajectory_lib.canvas import build_waypoint_set  # noqa: E402
-from trajectory_lib.config import RunConfig  # noqa: E402
+from trajectory_lib.sketches.canvas import build_waypoint_set  # noqa: E402
+from trajectory_lib.core.config import RunConfig  # noqa: E402
 from trajectory_lib.pipeline import worker_for  # noqa: E402
-from trajectory_lib.quickdraw import ingest_file, read_drawings, sample_source  # noqa: E402
+from trajectory_lib.sketches.quickdraw import ingest_file, read_drawings, sample_source  # noqa: E402
 
 
 def main() -> None:
@@ -47,8 +47,8 @@ def main() -> None:
         ws = build_waypoint_set(list(read_drawings(Path(tmp) / "d"))[: args.drawings], 0, cfg.canvas, cfg.pen)
     planned, _ = w.builder.build(ws, list(range(len(ws))))
     ps = list(planned.values())
-    sim, pb = w.sim, w.sim.pb
-    cid, body, arm, tip = sim._client, sim.body, sim.arm, sim.tip_link
+    sim, pb = w.sim, w.sim.world.pb
+    cid, body, arm, tip = sim.world.client, sim.world.body, sim.world.arm, sim.world.tip_link
     Q = [p.joints[:, :, None].tolist() for p in ps]
     n_states = sum(len(q) for q in Q)
 
@@ -60,14 +60,14 @@ def main() -> None:
         reset, link_state = pb.resetJointStatesMultiDof, pb.getLinkState
         detect, contacts = pb.performCollisionDetection, pb.getContactPoints
         # pen-canvas off throughout (the validator has it off only on pen-down steps): a lower bound
-        pb.setCollisionFilterPair(body, sim.canvas, sim.pen_link, -1, 0, physicsClientId=cid)
+        pb.setCollisionFilterPair(body, sim.world.canvas, sim.world.pen_link, -1, 0, physicsClientId=cid)
         for states in Q:
             for q in states:
                 reset(body, arm, q, physicsClientId=cid)
                 link_state(body, tip, physicsClientId=cid)
                 detect(physicsClientId=cid)
                 contacts(bodyA=body, physicsClientId=cid)
-        pb.setCollisionFilterPair(body, sim.canvas, sim.pen_link, -1, 1, physicsClientId=cid)
+        pb.setCollisionFilterPair(body, sim.world.canvas, sim.world.pen_link, -1, 1, physicsClientId=cid)
 
     def reset_only() -> None:
         for states in Q:

@@ -28,8 +28,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from trajectory_lib import shards as sh  # noqa: E402
-from trajectory_lib.trajectory_io import TrajectoryBatch, load_batch, save_batch  # noqa: E402
+from trajectory_lib.dataset import shards as sh  # noqa: E402
+from trajectory_lib.dataset.trajectory_io import TrajectoryBatch, load_batch, save_batch  # noqa: E402
 
 OPTIONS = {
     "none, chunk 1": ({}, 1),
@@ -43,10 +43,10 @@ SAMPLE_BYTES = 512 * 7 * 4 + 512 + 512 * 2 + 512 * 3 * 4  # decoded per trajecto
 
 def real_batches(n: int, tmp: Path) -> list[str]:
     """Plan the embedded sample once, then replicate the real trajectories with new key_ids."""
-    from trajectory_lib.canvas import build_waypoint_set, save_waypoint_set
-    from trajectory_lib.config import RunConfig
+    from trajectory_lib.sketches.canvas import build_waypoint_set, save_waypoint_set
+    from trajectory_lib.core.config import RunConfig
     from trajectory_lib.pipeline import plan_and_validate
-    from trajectory_lib.quickdraw import ingest_file, read_drawings, sample_source
+    from trajectory_lib.sketches.quickdraw import ingest_file, read_drawings, sample_source
 
     cfg = RunConfig()
     src = sample_source() / "simplified"
@@ -97,7 +97,7 @@ def read_bench(root: Path, workers: int) -> float:
 
 RSS_CHILD = """
 import sys, resource, torch
-from trajectory_lib.shards import ShardDataset
+from trajectory_lib.dataset.shards import ShardDataset
 ds = ShardDataset(sys.argv[1], split=None, max_open_files=1)
 for batch in torch.utils.data.DataLoader(ds, batch_size=64, shuffle=True, num_workers=0):
     pass

@@ -31,9 +31,9 @@ from tasks.ingest import download_raw, ingest_category, scale_waypoints
 from tasks.report import plot_trajectories, write_build_report
 from tasks.shards import write_hdf5_shards
 from tasks.trajectories import TRAJECTORY_SECTIONS, plan_validate_batch
-from trajectory_lib.catalog import Catalog
-from trajectory_lib.config import ExecutionSection, RunConfig
-from trajectory_lib.quickdraw import check_category, sample_source
+from trajectory_lib.core.catalog import Catalog
+from trajectory_lib.core.config import ExecutionSection, RunConfig
+from trajectory_lib.sketches.quickdraw import check_category, sample_source
 
 
 class BuildFailed(RuntimeError):
@@ -42,10 +42,7 @@ class BuildFailed(RuntimeError):
 
 def resolve_config(catalog: Catalog, fmt: str | None = None, categories: list[str] | None = None,
                    per_class: int | None = None, overrides: dict[str, dict[str, Any]] | None = None) -> RunConfig:
-    cfg = RunConfig.from_dict(catalog.run_defaults)
-    cfg = cfg.with_overrides(ingest={"format": fmt, "categories": tuple(categories) if categories else None,
-                                     "per_class": per_class})
-    return cfg.with_overrides(**(overrides or {}))
+    return RunConfig.resolve(catalog.run_defaults, fmt, categories, per_class, overrides)
 
 
 def trajectory_runner(execution: ExecutionSection) -> TaskRunner:
@@ -210,13 +207,22 @@ def build_dataset(source: str | None = None, format: str | None = None, categori
         waypoint_paths.pop(c, None)
         trajectories.pop(c, None)
 
-    # 5: HDF5 shards of every valid trajectory, and their manifest.
+    # 5: HDF5 shards of every valid trajectory, and their manifest. Only a complete build is
+    # published: with a failed category the dataset would lose that class, so the last good
+    # published dataset stays as it is (a smaller task list is a choice made with --categories).
     batch_paths = sorted(b["path"] for bs in trajectories.values() for b in bs if b["valid"] > 0)
-    shard_fut = submit_all(write_hdf5_shards.with_options(**storage), {"shards": dict(
-        batch_paths=batch_paths, fmt=fmt, tasks=list(cats), config=traj_cfg, split_fractions=cfg.to_dict()["split"],
-        shard_size=cfg.shards.shard_size, data_root=root)})["shards"]
-    states["shards"] = shard_fut.state.name
-    dataset = shard_fut.result() if shard_fut.state.is_completed() else {"error": _error_message(shard_fut)}
+    if failures:
+        dataset: dict[str, Any] = {"published": False, "reason": f"{len(failures)} of {len(cats)} categories failed; "
+                                   "the published dataset was left as it was",
+                                   "previous_version": _published_version(catalog, fmt)}
+        states["shards"] = "Skipped"
+    else:
+        shard_fut = submit_all(write_hdf5_shards.with_options(**storage), {"shards": dict(
+            batch_paths=batch_paths, fmt=fmt, tasks=list(cats), config=traj_cfg,
+            split_fractions=cfg.to_dict()["split"], shard_size=cfg.shards.shard_size, data_root=root)})["shards"]
+        states["shards"] = shard_fut.state.name
+        dataset = ({"published": True, **shard_fut.result()} if shard_fut.state.is_completed()
+                   else {"published": False, "error": _error_message(shard_fut)})
 
     # 6: the report; 7: a figure of example trajectories.
     report_fut = submit_all(write_build_report.with_options(**storage), {"report": dict(
@@ -243,6 +249,13 @@ def build_dataset(source: str | None = None, format: str | None = None, categori
         raise BuildFailed(f"{len(failures)} categor{'y' if len(failures) == 1 else 'ies'} failed "
                           f"({', '.join(sorted(failures))}); report at {report_path}")
     return result
+
+
+def _published_version(catalog: Catalog, fmt: str) -> str | None:
+    try:
+        return json.loads(catalog.path("shard_manifest", format=fmt).read_text())["dataset_version"]
+    except (OSError, ValueError, KeyError):
+        return None
 
 
 def _count_drawings(waypoints_path: str) -> int:

@@ -23,6 +23,7 @@ import argparse
 import os
 import shutil
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -82,34 +83,58 @@ def main(argv: list[str] | None = None) -> int:
     raise AssertionError(args)
 
 
-def _run_build_dataset(args: argparse.Namespace) -> int:
-    from flows.build_dataset import BuildFailed, build_dataset
-    from flows.local_api import prefect_api
-    from trajectory_lib.catalog import Catalog
-    from trajectory_lib.quickdraw import InvalidCategoryError, check_category
+def _check_build_args(args: argparse.Namespace) -> str | None:
+    """Every argument and the configuration they make, checked before a server or process
+    starts: None, or one line naming what is wrong."""
+    from trajectory_lib.core.catalog import Catalog, CatalogError
+    from trajectory_lib.core.config import ConfigError, RunConfig
+    from trajectory_lib.sketches.quickdraw import InvalidCategoryError, check_category, is_remote, local_source_root
 
     try:
-        for c in args.categories or []:
+        catalog = Catalog.load(args.data_root)
+        cfg = RunConfig.resolve(catalog.run_defaults, args.format, args.categories, args.per_class,
+                                _build_overrides(args))
+        for c in cfg.ingest.categories:
             check_category(c)
-    except InvalidCategoryError as exc:
-        print(f"flow: {exc}", file=sys.stderr)
+    except (ConfigError, InvalidCategoryError, CatalogError, OSError) as exc:
+        return str(exc.args[0]) if exc.args else str(exc)  # KeyError's str() would add quotes
+    if args.source and not is_remote(args.source):
+        root = local_source_root(args.source)
+        if not root.exists():
+            return f"--source {args.source}: no such file or folder"
+    return None
+
+
+def _build_overrides(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
+    return {"execution": {"workers": args.workers, "batch_size": args.batch_size, "dask_address": args.dask_address},
+            "planning": {"force_ompl": args.force_ompl}}
+
+
+def _run_build_dataset(args: argparse.Namespace) -> int:
+    problem = _check_build_args(args)
+    if problem:
+        print(f"flow: {problem}", file=sys.stderr)
         return 2
+    from flows.build_dataset import BuildFailed, build_dataset
+    from flows.local_api import prefect_api
+    from trajectory_lib.core.catalog import Catalog
+
     catalog = Catalog.load(args.data_root)
     fmt = args.format or catalog.run_defaults.get("ingest", {}).get("format", "simplified")
     status = 0
     result: dict[str, Any] = {}
-    overrides = {"execution": {"workers": args.workers, "batch_size": args.batch_size,
-                               "dask_address": args.dask_address},
-                 "planning": {"force_ompl": args.force_ompl}}
+    report_path = catalog.path("build_report", format=fmt)
+    started = time.time()
     try:
         with prefect_api():
             result = build_dataset(source=args.source, format=args.format, categories=args.categories,
-                                   per_class=args.per_class, data_root=str(catalog.data_root), overrides=overrides)
+                                   per_class=args.per_class, data_root=str(catalog.data_root),
+                                   overrides=_build_overrides(args))
     except BuildFailed as exc:
         print(f"flow: {exc}", file=sys.stderr)
         status = 1
-    report_path = catalog.path("build_report", format=fmt)
-    if not report_path.exists():
+    if not report_path.exists() or report_path.stat().st_mtime < started - 1:
+        print("flow: the build stopped before writing its report", file=sys.stderr)
         return status or 1
     if args.report:
         Path(args.report).parent.mkdir(parents=True, exist_ok=True)
@@ -126,8 +151,8 @@ def _dataset(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from trajectory_lib.catalog import Catalog
-    from trajectory_lib.shards import iter_info, stray_files, verify
+    from trajectory_lib.core.catalog import Catalog
+    from trajectory_lib.dataset.shards import iter_info, stray_files, verify
 
     manifest_path = Catalog.load(args.data_root).path("shard_manifest", format=args.format)
     if not manifest_path.exists():
@@ -169,10 +194,10 @@ def _print_summary(report_path: Path, task_states: dict[str, str]) -> None:
     table.add_column("status")
     for c in cols:
         table.add_column(c.replace("_", " "), justify="right")
-    table.add_column("quarantine / rejection reasons")
+    table.add_column("quarantine / rejection reasons", overflow="fold")
     for cat, row in rep["categories"].items():
         if row["status"] != "ok":
-            table.add_row(cat, f"[red]{row['status']}[/red]", *[""] * len(cols), row.get("error", "")[:80])
+            table.add_row(cat, f"[red]{row['status']}[/red]", *[""] * len(cols), row.get("error", ""))
             continue
         table.add_row(cat, "ok", *[str(row.get(c, "")) for c in cols], _reasons(row))
     tot = rep["totals"]
@@ -188,7 +213,22 @@ def _print_summary(report_path: Path, task_states: dict[str, str]) -> None:
         errs = [r["max_tip_error_mm"] for r in rep["categories"].values() if "max_tip_error_mm" in r]
         console.print(f"transits: {tot['transits']} ({tot['transits_ompl']} by OMPL); "
                       f"max pen-down tip error {max(errs, default=0):.3f} mm")
-    console.print(f"counts reconcile: {rep['reconciles']}; report: {report_path}")
+    failed = sorted(c for c, row in rep["categories"].items() if row["status"] != "ok")
+    ok = len(rep["categories"]) - len(failed)
+    if failed:
+        console.print(f"[red]{len(failed)} of {len(rep['categories'])} categories failed[/red] ({', '.join(failed)}); "
+                      f"the counts of the {ok} that ran {'reconcile' if rep['reconciles'] else 'DO NOT reconcile'}")
+    else:
+        console.print(f"counts reconcile: {rep['reconciles']}")
+    dataset = rep.get("dataset") or {}
+    if dataset.get("published"):
+        console.print(f"dataset {dataset['dataset_version']}: {dataset['n_trajectories']} trajectories in "
+                      f"{dataset['n_shards']} shards ({dataset['manifest']})")
+    elif dataset:
+        previous = dataset.get("previous_version")
+        console.print(f"[red]dataset not published[/red]: {dataset.get('reason') or dataset.get('error')}"
+                      + (f" (still version {previous})" if previous else " (no dataset published yet)"))
+    console.print(f"report: {report_path}")
 
 
 def _reasons(row: dict[str, Any]) -> str:

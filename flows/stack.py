@@ -19,7 +19,7 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
-from trajectory_lib.catalog import DATA_ROOT_ENV, PROJECT_ROOT, Catalog
+from trajectory_lib.core.catalog import DATA_ROOT_ENV, PROJECT_ROOT, Catalog
 
 POOL_NAME = "trajectory-process"
 WORKER_SLOTS = 2  # the workers of this project have 2 cores

@@ -19,7 +19,7 @@ from typing import Any
 
 from prefect.cache_policies import INPUTS, TASK_SOURCE, CacheKeyFnPolicy, CachePolicy
 
-from trajectory_lib.fileio import sha256_file
+from trajectory_lib.core.fileio import sha256_file
 
 
 @lru_cache(maxsize=None)

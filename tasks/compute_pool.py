@@ -27,7 +27,7 @@ _pool_workers = 0
 def _warm(cfg_json: str) -> None:
     import json
 
-    from trajectory_lib.config import RunConfig
+    from trajectory_lib.core.config import RunConfig
     from trajectory_lib.pipeline import worker_for
 
     worker_for(RunConfig.from_dict(json.loads(cfg_json)))

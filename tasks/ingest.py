@@ -6,13 +6,13 @@ from typing import Any
 
 from prefect import get_run_logger, task
 
-import trajectory_lib.canvas as canvas_mod
-import trajectory_lib.config as config_mod
-import trajectory_lib.quickdraw as quickdraw
+import trajectory_lib.sketches.canvas as canvas_mod
+import trajectory_lib.core.config as config_mod
+import trajectory_lib.sketches.quickdraw as quickdraw
 from tasks.caching import stage_cache_policy, with_outputs
-from trajectory_lib.catalog import Catalog
-from trajectory_lib.config import CanvasConfig, PenConfig
-from trajectory_lib.fileio import write_json_atomic
+from trajectory_lib.core.catalog import Catalog
+from trajectory_lib.core.config import CanvasConfig, PenConfig
+from trajectory_lib.core.fileio import write_json_atomic
 
 
 def _source_fingerprint(params: dict[str, Any]) -> str:

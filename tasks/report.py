@@ -9,11 +9,11 @@ from typing import Any
 import numpy as np
 from prefect import task
 
-import trajectory_lib.plots as plots_mod
-import trajectory_lib.report as report_mod
+import trajectory_lib.reporting.plots as plots_mod
+import trajectory_lib.reporting.report as report_mod
 from tasks.caching import stage_cache_policy, with_outputs
-from trajectory_lib.catalog import Catalog
-from trajectory_lib.fileio import write_json_atomic
+from trajectory_lib.core.catalog import Catalog
+from trajectory_lib.core.fileio import write_json_atomic
 
 
 @task(task_run_name="build-report[{fmt}]",

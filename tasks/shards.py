@@ -6,10 +6,10 @@ from typing import Any
 
 from prefect import get_run_logger, task
 
-import trajectory_lib.robot as robot_mod
-import trajectory_lib.shards as shards_mod
+import trajectory_lib.robot.panda as robot_mod
+import trajectory_lib.dataset.shards as shards_mod
 from tasks.caching import stage_cache_policy, with_outputs
-from trajectory_lib.catalog import Catalog
+from trajectory_lib.core.catalog import Catalog
 
 
 @task(task_run_name="shards[{fmt}]",

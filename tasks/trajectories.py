@@ -7,24 +7,30 @@ from typing import Any
 
 from prefect import get_run_logger, task
 
-import trajectory_lib.canvas as canvas_mod
+import trajectory_lib.core.config as config_mod
+import trajectory_lib.core.fileio as fileio_mod
+import trajectory_lib.dataset.trajectory_io as trajectory_io_mod
 import trajectory_lib.pipeline as pipeline_mod
-import trajectory_lib.planning as planning_mod
-import trajectory_lib.resample as resample_mod
-import trajectory_lib.robot as robot_mod
-import trajectory_lib.scene as scene_mod
-import trajectory_lib.simulation as simulation_mod
-import trajectory_lib.trajectory as trajectory_mod
-import trajectory_lib.trajectory_io as trajectory_io_mod
+import trajectory_lib.planning.builder as builder_mod
+import trajectory_lib.planning.resample as resample_mod
+import trajectory_lib.planning.scene as scene_mod
+import trajectory_lib.planning.transits as transits_mod
+import trajectory_lib.robot.kinematics as kinematics_mod
+import trajectory_lib.robot.panda as panda_mod
+import trajectory_lib.simulation.checks as checks_mod
+import trajectory_lib.simulation.validator as validator_mod
+import trajectory_lib.simulation.world as world_mod
+import trajectory_lib.sketches.canvas as canvas_mod
 from tasks.caching import stage_cache_policy, with_outputs
 from tasks.compute_pool import run_in_pool
-from trajectory_lib.catalog import Catalog
-from trajectory_lib.config import RunConfig
+from trajectory_lib.core.catalog import Catalog
+from trajectory_lib.core.config import RunConfig
 
 # The run-configuration sections that change a trajectory; the others stay out of the key.
 TRAJECTORY_SECTIONS = ("canvas", "pen", "scene", "planning", "validation")
-_MODULES = [canvas_mod, pipeline_mod, planning_mod, resample_mod, robot_mod, scene_mod, simulation_mod,
-            trajectory_mod, trajectory_io_mod]
+# every library module a batch's result depends on: a change to any re-plans the batches
+_MODULES = [config_mod, fileio_mod, trajectory_io_mod, pipeline_mod, builder_mod, resample_mod, scene_mod,
+            transits_mod, kinematics_mod, panda_mod, checks_mod, validator_mod, world_mod, canvas_mod]
 
 
 def trajectory_run_config(trajectory_config: dict[str, Any]) -> RunConfig:

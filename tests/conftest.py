@@ -19,7 +19,7 @@ def fixtures_dir() -> Path:
 
 @pytest.fixture(scope="session")
 def sample_dir() -> Path:
-    from trajectory_lib.quickdraw import sample_source
+    from trajectory_lib.sketches.quickdraw import sample_source
 
     return sample_source()
 

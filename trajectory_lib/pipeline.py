@@ -15,15 +15,16 @@ from typing import Any
 
 import numpy as np
 
-from trajectory_lib.canvas import load_waypoint_set
-from trajectory_lib.config import CanvasConfig, RunConfig
-from trajectory_lib.planning import PlanningConfig
-from trajectory_lib.fileio import sha256_file
-from trajectory_lib.robot import PandaModel
-from trajectory_lib.scene import SceneConfig
-from trajectory_lib.simulation import PybulletSession, ValidationConfig
-from trajectory_lib.trajectory import TrajectoryBuilder, TrajectoryConfig
-from trajectory_lib.trajectory_io import TrajectoryBatch, save_batch
+from trajectory_lib.sketches.canvas import load_waypoint_set
+from trajectory_lib.core.config import CanvasConfig, RunConfig
+from trajectory_lib.planning.transits import PlanningConfig
+from trajectory_lib.core.fileio import sha256_file
+from trajectory_lib.robot.panda import PandaModel
+from trajectory_lib.planning.scene import SceneConfig
+from trajectory_lib.simulation.validator import ValidationConfig, Validator
+from trajectory_lib.simulation.world import PybulletWorld
+from trajectory_lib.planning.builder import TrajectoryBuilder, TrajectoryConfig
+from trajectory_lib.dataset.trajectory_io import TrajectoryBatch, save_batch
 
 _WORKERS: dict[str, "_Worker"] = {}
 
@@ -36,9 +37,12 @@ class _Worker:
         traj = TrajectoryConfig(planning=PlanningConfig(**asdict(cfg.planning)),
                                 max_joint_step=cfg.validation.max_joint_step)
         self.builder = TrajectoryBuilder(self.robot, self.scene, cfg.pen, traj)
-        self.sim = PybulletSession(self.robot, self.scene, ValidationConfig(
-            max_tip_error=cfg.validation.max_tip_error, max_joint_step=cfg.validation.max_joint_step,
-            pen_up_clearance=cfg.scene.pen_up_clearance)).__enter__()
+        validation = ValidationConfig(max_tip_error=cfg.validation.max_tip_error,
+                                      max_joint_step=cfg.validation.max_joint_step,
+                                      pen_up_clearance=cfg.scene.pen_up_clearance)
+        # lives as long as the worker process (pybullet disconnects at exit)
+        self.world = PybulletWorld(self.robot, self.scene, validation.penetration_tolerance).__enter__()
+        self.sim = Validator(self.world, validation)
 
 
 def worker_for(cfg: RunConfig) -> _Worker:
@@ -88,12 +92,11 @@ def plan_and_validate(waypoints_path: str | Path, start: int, stop: int, cfg: Ru
         rejected_reason=np.array([r[1] for r in rejected], dtype=str),
         rejected_detail=np.array([r[2] for r in rejected], dtype=str),
         rejected_stage=np.array([r[3] for r in rejected], dtype=str),
-        source_sha256=sha256_file(waypoints_path), config_json=json.dumps(cfg.to_dict(), sort_keys=True, default=str),
-        timing_json="")
-    t4 = time.perf_counter()
-    timing = {"setup_load": t1 - t0, "ik_plan_resample": t2 - t1, "validate": t3 - t2, "fk_write": t4 - t3}
-    batch.timing_json = json.dumps(timing)
+        source_sha256=sha256_file(waypoints_path), config_json=json.dumps(cfg.to_dict(), sort_keys=True, default=str))
     save_batch(batch, out_path)
+    t4 = time.perf_counter()
+    # timings go to the task result, never into the artifact: equal inputs give equal bytes
+    timing = {"setup_load": t1 - t0, "ik_plan_resample": t2 - t1, "validate": t3 - t2, "fk_write": t4 - t3}
     reasons: dict[str, int] = {}
     for r in rejected:
         reasons[r[1]] = reasons.get(r[1], 0) + 1

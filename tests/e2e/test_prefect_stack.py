@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from trajectory_lib.catalog import PROJECT_ROOT
+from trajectory_lib.core.catalog import PROJECT_ROOT
 
 pytestmark = pytest.mark.e2e
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from trajectory_lib import quickdraw as qd
+from trajectory_lib.sketches import quickdraw as qd
 
 
 class _Handler(http.server.BaseHTTPRequestHandler):

@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 import torch
 
-from trajectory_lib import shards as sh
-from trajectory_lib.canvas import build_waypoint_set, save_waypoint_set
-from trajectory_lib.config import RunConfig
+from trajectory_lib.dataset import shards as sh
+from trajectory_lib.sketches.canvas import build_waypoint_set, save_waypoint_set
+from trajectory_lib.core.config import RunConfig
 from trajectory_lib.pipeline import plan_and_validate
-from trajectory_lib.quickdraw import ingest_file, read_drawings
-from trajectory_lib.robot import PAPER_LOWER
-from trajectory_lib.trajectory_io import load_batch
+from trajectory_lib.sketches.quickdraw import ingest_file, read_drawings
+from trajectory_lib.robot.panda import PAPER_LOWER
+from trajectory_lib.dataset.trajectory_io import load_batch
 
 TASKS = ["apple", "star"]
 FRACTIONS = {"train": 0.6, "val": 0.2, "test": 0.2}
@@ -48,7 +48,7 @@ def _kill_while_writing(batches, root: Path, fractions: dict[str, float], after_
     script = (
         "import sys, time\n"
         "from pathlib import Path\n"
-        "from trajectory_lib import shards as sh\n"
+        "from trajectory_lib.dataset import shards as sh\n"
         "root = Path(sys.argv[1])\n"
         "def slow(k, n):\n"
         "    print(k, flush=True); time.sleep(0.2)\n"
@@ -165,7 +165,7 @@ def test_changed_trajectories_or_split_fractions_rewrite_the_shards(batches, tmp
     # same key_ids, other joint values: the shards must not be kept
     b = load_batch(batches[1])
     b.joints = b.joints + 0.01
-    from trajectory_lib.trajectory_io import save_batch
+    from trajectory_lib.dataset.trajectory_io import save_batch
 
     changed = save_batch(b, tmp_path / "star" / "batch-0000.npz")
     m2 = _write([batches[0], str(changed)], tmp_path / "s")

@@ -7,16 +7,16 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from trajectory_lib.canvas import build_waypoint_set, world_T_canvas
-from trajectory_lib.config import CanvasConfig, PenConfig, RunConfig
+from trajectory_lib.sketches.canvas import build_waypoint_set, world_T_canvas
+from trajectory_lib.core.config import CanvasConfig, PenConfig, RunConfig
 from trajectory_lib.pipeline import plan_and_validate
-from trajectory_lib.planning import PlanningConfig, TransitMethod, interpolate
-from trajectory_lib.quickdraw import Drawing, ingest_file, read_drawings
-from trajectory_lib.robot import Q_READY, PandaModel
-from trajectory_lib.scene import BoxObstacle, SceneConfig
-from trajectory_lib.simulation import PybulletSession, ValidationConfig
-from trajectory_lib.trajectory import TrajectoryBuilder, TrajectoryConfig
-from trajectory_lib.trajectory_io import load_batch
+from trajectory_lib.planning.transits import PlanningConfig, TransitMethod, interpolate
+from trajectory_lib.sketches.quickdraw import Drawing, ingest_file, read_drawings
+from trajectory_lib.robot.panda import Q_READY, PandaModel
+from trajectory_lib.planning.scene import BoxObstacle, SceneConfig
+from trajectory_lib.simulation.validator import ValidationConfig, validation_session
+from trajectory_lib.planning.builder import TrajectoryBuilder, TrajectoryConfig
+from trajectory_lib.dataset.trajectory_io import load_batch
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +46,7 @@ def _plan(panda, drawings, scene=SceneConfig(), planning=PlanningConfig()):
 def test_real_drawings_become_valid_512_step_trajectories(panda, drawings):
     ws, _, planned, rejections = _plan(panda, drawings)
     assert rejections == [] and len(planned) == len(drawings)
-    with PybulletSession(panda, SceneConfig(), ValidationConfig()) as sim:
+    with validation_session(panda, SceneConfig(), ValidationConfig()) as sim:
         for i, p in planned.items():
             assert p.joints.shape == (512, 7)
             np.testing.assert_allclose(p.joints[[0, -1]], [Q_READY, Q_READY])
@@ -68,7 +68,7 @@ def test_real_drawings_become_valid_512_step_trajectories(panda, drawings):
 def test_stored_trajectory_replayed_in_pybullet_reproduces_its_tip_xyz(panda, drawings, tmp_path):
     cfg = RunConfig()
     ws = build_waypoint_set(drawings[:6], 2, cfg.canvas, cfg.pen)
-    from trajectory_lib.canvas import save_waypoint_set
+    from trajectory_lib.sketches.canvas import save_waypoint_set
 
     wp = save_waypoint_set(ws, tmp_path / "w.npz")
     stats = plan_and_validate(wp, 0, 6, cfg, tmp_path / "batch.npz")
@@ -77,12 +77,12 @@ def test_stored_trajectory_replayed_in_pybullet_reproduces_its_tip_xyz(panda, dr
     assert batch.joints.shape == (6, 512, 7) and batch.tip_xyz.shape == (6, 512, 3)
     assert list(batch.key_id) == [d.key_id for d in drawings[:6]] and (batch.label == 2).all()
     assert batch.transit_offsets[-1] == len(batch.transit_method)
-    with PybulletSession(panda, SceneConfig(), ValidationConfig()) as sim:
+    with validation_session(panda, SceneConfig(), ValidationConfig()) as sim:
         for n in range(len(batch)):
             for s in range(0, 512, 7):
-                assert np.linalg.norm(sim.tip_position(batch.joints[n, s]) - batch.tip_xyz[n, s]) < 1e-6
+                assert np.linalg.norm(sim.world.tip_position(batch.joints[n, s]) - batch.tip_xyz[n, s]) < 1e-6
     # and the stored tips (pybullet's) equal the Pinocchio model's FK of the stored joints
-    from trajectory_lib.robot import BatchKinematics
+    from trajectory_lib.robot.kinematics import BatchKinematics
 
     fk = BatchKinematics(panda).tip(batch.joints.reshape(-1, 7))[0].reshape(batch.tip_xyz.shape)
     assert np.abs(fk - batch.tip_xyz).max() < 1e-6
@@ -103,7 +103,7 @@ def test_obstacle_across_the_canvas_makes_ompl_find_a_valid_path(panda):
     assert rejections == []
     p = planned[0]
     assert p.transit_methods[1] == TransitMethod.OMPL  # the transit over the wall
-    with PybulletSession(panda, scene, ValidationConfig()) as sim:
+    with validation_session(panda, scene, ValidationConfig()) as sim:
         res = sim.validate(p.joints, p.pen, p.stroke, p.polylines)
         assert res.valid, (res.reason, res.detail)
         # the straight joint segment for that transit really collides (pybullet agrees)
@@ -113,15 +113,15 @@ def test_obstacle_across_the_canvas_makes_ompl_find_a_valid_path(panda):
         assert not builder.planner.straight_ok(p.joints[[lift_end]], p.joints[[hover_next]])[0]
         hits = []
         for q in straight:
-            sim.set_joints(q)
-            hits += [c for c in sim.contacts() if c[1] == "obstacle0"]
+            sim.world.set_joints(q)
+            hits += [c for c in sim.world.contacts() if c[1] == "obstacle0"]
         assert hits
 
 
 def test_forced_ompl_plans_every_transit_and_stays_valid(panda, drawings):
     ws, _, planned, rejections = _plan(panda, drawings[:4], planning=PlanningConfig(force_ompl=True))
     assert rejections == []
-    with PybulletSession(panda, SceneConfig(), ValidationConfig()) as sim:
+    with validation_session(panda, SceneConfig(), ValidationConfig()) as sim:
         for p in planned.values():
             assert set(p.transit_methods) == {TransitMethod.OMPL}
             assert sim.validate(p.joints, p.pen, p.stroke, p.polylines).valid
@@ -136,7 +136,7 @@ def test_unreachable_canvas_yields_ik_rejections_not_a_crash(panda, drawings):
 
 
 def test_a_batch_of_only_rejections_is_still_written_with_its_reasons(drawings, tmp_path):
-    from trajectory_lib.canvas import save_waypoint_set
+    from trajectory_lib.sketches.canvas import save_waypoint_set
 
     cfg = RunConfig().with_overrides(canvas={"center_xyz": (1.3, 0.0, 0.005)})
     wp = save_waypoint_set(build_waypoint_set(drawings[:3], 0, cfg.canvas, cfg.pen), tmp_path / "w.npz")
@@ -162,19 +162,19 @@ def test_pairs_skipped_by_pybullet_never_come_close_and_real_self_collisions_are
     """NEVER_COLLIDING_PAIRS is a measured list (benchmarks/never_colliding_pairs.py): re-sample."""
     import pybullet as pb
 
-    from trajectory_lib.robot import FEASIBLE_LOWER, FEASIBLE_UPPER
-    from trajectory_lib.simulation import NEVER_COLLIDING_PAIRS
+    from trajectory_lib.robot.panda import FEASIBLE_LOWER, FEASIBLE_UPPER
+    from trajectory_lib.simulation.world import NEVER_COLLIDING_PAIRS
 
     rng = np.random.default_rng(7)
-    with PybulletSession(panda, SceneConfig(), ValidationConfig()) as sim:
-        pairs = [(sim.link_index[a], sim.link_index[b]) for a, b in NEVER_COLLIDING_PAIRS]
+    with validation_session(panda, SceneConfig(), ValidationConfig()) as sim:
+        pairs = [(sim.world.link_index[a], sim.world.link_index[b]) for a, b in NEVER_COLLIDING_PAIRS]
         self_hits = set()
         for q in rng.uniform(FEASIBLE_LOWER, FEASIBLE_UPPER, (3000, 7)):
-            sim.set_joints(q)
+            sim.world.set_joints(q)
             for a, b in pairs:
-                assert not pb.getClosestPoints(sim.body, sim.body, 0.05, a, b, physicsClientId=sim._client), \
-                    f"{sim.link_name[a]}-{sim.link_name[b]} within 5 cm at {q.tolist()}"
-            self_hits |= {(link, other) for link, other, _, body in sim.contacts() if body == sim.body}
+                assert not pb.getClosestPoints(sim.world.body, sim.world.body, 0.05, a, b, physicsClientId=sim.world.client), \
+                    f"{sim.world.link_name[a]}-{sim.world.link_name[b]} within 5 cm at {q.tolist()}"
+            self_hits |= {(link, other) for link, other, _, body in sim.world.contacts() if body == sim.world.body}
     assert self_hits, "random configurations should include real self-collisions"
     assert not self_hits & (set(NEVER_COLLIDING_PAIRS) | {p[::-1] for p in NEVER_COLLIDING_PAIRS})
 
@@ -186,7 +186,7 @@ def test_validator_rejects_each_kind_of_bad_state_with_its_reason(panda, drawing
     k = int(down[len(down) // 2])
     into_canvas = p.joints.copy()
     into_canvas[k, 1] += 0.005  # shoulder forward: the pen tip goes a few mm into the canvas board
-    with PybulletSession(panda, SceneConfig(), ValidationConfig()) as sim:
+    with validation_session(panda, SceneConfig(), ValidationConfig()) as sim:
         assert sim.validate(p.joints, p.pen, p.stroke, p.polylines).valid
         # pen-down: touching the canvas is allowed, leaving the stroke is not
         res = sim.validate(into_canvas, p.pen, p.stroke, p.polylines)
@@ -203,14 +203,14 @@ def test_validator_rejects_each_kind_of_bad_state_with_its_reason(panda, drawing
         beyond = p.joints.copy()
         beyond[3, 0] = 3.0
         assert sim.validate(beyond, p.pen, p.stroke, p.polylines).reason == "joint_limits"
-    from trajectory_lib.robot import FEASIBLE_LOWER, FEASIBLE_UPPER
+    from trajectory_lib.robot.panda import FEASIBLE_LOWER, FEASIBLE_UPPER
 
-    with PybulletSession(panda, SceneConfig(), ValidationConfig(max_joint_step=10.0)) as sim:
+    with validation_session(panda, SceneConfig(), ValidationConfig(max_joint_step=10.0)) as sim:
         rng = np.random.default_rng(11)
         for q in rng.uniform(FEASIBLE_LOWER, FEASIBLE_UPPER, (2000, 7)):
-            sim.set_joints(q)
-            hits = sim.contacts()
-            if hits and all(body == sim.body for *_, body in hits):
+            sim.world.set_joints(q)
+            hits = sim.world.contacts()
+            if hits and all(body == sim.world.body for *_, body in hits):
                 break
         folded = p.joints.copy()
         folded[1] = q

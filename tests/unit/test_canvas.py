@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from trajectory_lib import canvas as cv
-from trajectory_lib.config import CanvasConfig, PenConfig
-from trajectory_lib.quickdraw import read_drawings, ingest_file
+from trajectory_lib.sketches import canvas as cv
+from trajectory_lib.core.config import CanvasConfig, PenConfig
+from trajectory_lib.sketches.quickdraw import read_drawings, ingest_file
 
 
 @pytest.fixture(scope="module")

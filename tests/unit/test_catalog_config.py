@@ -2,8 +2,8 @@ from __future__ import annotations
 
 import pytest
 
-from trajectory_lib.catalog import Catalog, CatalogError
-from trajectory_lib.config import DEFAULT_CATEGORIES, RunConfig
+from trajectory_lib.core.catalog import Catalog, CatalogError
+from trajectory_lib.core.config import DEFAULT_CATEGORIES, RunConfig
 
 
 def test_catalog_resolves_every_dataset_under_one_root(tmp_path, monkeypatch):

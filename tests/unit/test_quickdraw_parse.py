@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from tests.badrecords import make_bad_file
-from trajectory_lib import quickdraw as qd
+from trajectory_lib.sketches import quickdraw as qd
 
 
 def _ingest(path: Path, tmp: Path, fmt="simplified", category="apple", **kw) -> qd.IngestStats:

@@ -3,7 +3,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from trajectory_lib import resample as rs
+from trajectory_lib.planning import resample as rs
 
 
 def test_allocation_fills_exactly_n_max_with_minimums():

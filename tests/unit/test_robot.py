@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from trajectory_lib import robot as rb
-from trajectory_lib.scene import SceneConfig
-from trajectory_lib.simulation import PybulletSession, ValidationConfig
+from trajectory_lib.robot import kinematics as kn
+from trajectory_lib.robot import panda as rb
+from trajectory_lib.planning.scene import SceneConfig
+from trajectory_lib.simulation.validator import ValidationConfig, validation_session
 
 
 @pytest.fixture(scope="module")
@@ -21,15 +22,15 @@ def _random_q(n, seed=0):
 
 def test_pinocchio_fk_equals_pybullet_fk(panda):
     scratch = panda.scratch()
-    with PybulletSession(panda, SceneConfig(), ValidationConfig()) as sim:
+    with validation_session(panda, SceneConfig(), ValidationConfig()) as sim:
         for q in _random_q(100):
             for frame in (rb.TIP_FRAME, rb.FLANGE_FRAME, "panda_link4"):
                 p_pin, _ = scratch.frame_placement(q, frame)
-                assert np.linalg.norm(p_pin - sim.link_position(q, frame)) < 1e-6
+                assert np.linalg.norm(p_pin - sim.world.link_position(q, frame)) < 1e-6
 
 
 def test_batched_fk_and_jacobian_equal_pinocchio(panda):
-    scratch, kin = panda.scratch(), rb.BatchKinematics(panda)
+    scratch, kin = panda.scratch(), kn.BatchKinematics(panda)
     Q = _random_q(50, seed=1)
     tips, Rs = kin.tip(Q)
     _, axes, J = kin.tip_and_jacobian(Q)
@@ -42,7 +43,7 @@ def test_batched_fk_and_jacobian_equal_pinocchio(panda):
 
 
 def test_jacobian_matches_finite_differences(panda):
-    kin = rb.BatchKinematics(panda)
+    kin = kn.BatchKinematics(panda)
     q = _random_q(1, seed=2)
     _, _, J = kin.tip_and_jacobian(q)
     eps = 1e-7
@@ -54,11 +55,11 @@ def test_jacobian_matches_finite_differences(panda):
 
 
 def test_ik_reaches_canvas_points_with_the_pen_vertical(panda):
-    kin = rb.BatchKinematics(panda)
+    kin = kn.BatchKinematics(panda)
     rng = np.random.default_rng(3)
     targets = np.column_stack([rng.uniform(0.37, 0.63, 200), rng.uniform(-0.13, 0.13, 200), np.full(200, 0.005)])
-    settings = rb.IKSettings()
-    q, ok, err = rb.solve_ik(kin, targets, np.repeat(rb.Q_READY[None], 200, 0), settings, max_iterations=500)
+    settings = kn.IKSettings()
+    q, ok, err = kn.solve_ik(kin, targets, np.repeat(rb.Q_READY[None], 200, 0), settings, max_iterations=500)
     assert ok.all() and err.max() <= settings.tolerance
     tip, R = kin.tip(q)
     assert np.linalg.norm(tip - targets, axis=1).max() <= 1e-4
@@ -67,8 +68,8 @@ def test_ik_reaches_canvas_points_with_the_pen_vertical(panda):
 
 
 def test_ik_reports_unreachable_targets_instead_of_raising(panda):
-    kin = rb.BatchKinematics(panda)
-    q, ok, err = rb.solve_ik(kin, np.array([[1.5, 0.0, 0.0]]), rb.Q_READY[None], rb.IKSettings())
+    kin = kn.BatchKinematics(panda)
+    q, ok, err = kn.solve_ik(kin, np.array([[1.5, 0.0, 0.0]]), rb.Q_READY[None], kn.IKSettings())
     assert not ok[0] and err[0] > 0.3
 
 
@@ -84,8 +85,8 @@ def test_limits_and_normalisation():
 
 
 def test_sphere_model_self_collision_equals_brute_force_over_all_sphere_pairs(panda):
-    from trajectory_lib.robot import FEASIBLE_LOWER, FEASIBLE_UPPER
-    from trajectory_lib.scene import _DISTAL, _PROXIMAL, SceneConfig, SphereCollisionModel
+    from trajectory_lib.robot.panda import FEASIBLE_LOWER, FEASIBLE_UPPER
+    from trajectory_lib.planning.scene import _DISTAL, _PROXIMAL, SceneConfig, SphereCollisionModel
 
     model = SphereCollisionModel(panda, SceneConfig())
     rng = np.random.default_rng(3)

@@ -46,7 +46,8 @@ of their source batches, configuration, storage), so equal content gives an equa
 
 Writing is atomic and resumable: a shard's file name holds its ``content_id``
 (``shard-<index>-<content_id[:12]>.h5``); it is written to ``<name>.tmp`` and renamed when
-complete. A rerun keeps every shard whose content matches and writes the others under new names,
+complete. A rerun keeps every shard whose content matches and whose bytes still hash to the
+current manifest's sha256 (a damaged file is rewritten), writes the others under new names,
 then the manifest (atomically), and only then deletes the files the new manifest does not name.
 So a reader or ``verify`` that follows a manifest always finds that manifest's shards whole, even
 when a rewrite was killed half-way (its new files are then strays; ``stray_files`` lists them).
@@ -66,8 +67,9 @@ from typing import Any
 import numpy as np
 
 from trajectory_lib import __version__
-from trajectory_lib.fileio import sha256_file
-from trajectory_lib.robot import PAPER_LOWER, PAPER_UPPER, normalise_joints
+from trajectory_lib.core.fileio import sha256_file
+from trajectory_lib.core.hashing import SPLIT_DOMAIN, key_unit
+from trajectory_lib.robot.panda import PAPER_LOWER, PAPER_UPPER, normalise_joints
 
 SHARD_FORMAT = "trajectory_lib.shard/1"
 SPLITS = ("train", "val", "test")
@@ -77,10 +79,10 @@ DEFAULT_COMPRESSION: dict[str, Any] = {"compression": "lzf", "shuffle": True}
 
 
 def split_of(key_ids: Sequence[str] | np.ndarray, fractions: dict[str, float]) -> np.ndarray:
-    """0/1/2 (train/val/test) from sha256(key_id): a key_id keeps its split when data is added,
-    and the simplified and raw versions of one drawing share it."""
-    u = np.array([int.from_bytes(hashlib.sha256(str(k).encode()).digest()[:8], "big") / 2.0 ** 64
-                  for k in key_ids], float)
+    """0/1/2 (train/val/test) from the key_id's split hash (core/hashing.py): a key_id keeps its
+    split when data is added, the simplified and raw versions of one drawing share it, and it
+    is independent of the per-class cap's order (a capped build has every split)."""
+    u = np.array([key_unit(SPLIT_DOMAIN, str(k)) for k in key_ids], float)
     edges = np.cumsum([fractions["train"], fractions["val"]])
     return np.searchsorted(edges, u, side="right").clip(0, 2).astype(np.uint8)
 
@@ -125,6 +127,7 @@ def write_shards(batch_paths: Sequence[str], out_dir: str | os.PathLike[str], ma
     fixed = json.dumps({"config": config_json, "tasks": list(tasks), "split": split_fractions, "storage": comp,
                         "chunk_rows": chunk_rows, "code": __version__, "format": SHARD_FORMAT,
                         "limits": [PAPER_LOWER.tolist(), PAPER_UPPER.tolist()]}, sort_keys=True)
+    published = _published_sha256(Path(manifest_path))
     n_shards = -(-len(rows) // shard_size) if rows else 0
     entries = []
     cache: dict[int, Any] = {}
@@ -134,7 +137,7 @@ def write_shards(batch_paths: Sequence[str], out_dir: str | os.PathLike[str], ma
         content_id = hashlib.sha256(("\n".join(r.key_id for r in part) + "|".join(sources) + fixed).encode()).hexdigest()
         # content-named: a rewrite never touches a file the current manifest names
         path = out / f"shard-{k:05d}-{content_id[:12]}.h5"
-        if not (path.exists() and _content_id(path) == content_id):
+        if not _intact(path, content_id, published):
             _write_one(path, k, part, batch_paths, cache, comp, chunk_rows, tasks, config_json, checksums,
                        split_fractions, content_id)
         entries.append(_entry(path, part, split_fractions, len(tasks)))
@@ -159,6 +162,21 @@ def stray_files(manifest_path: str | os.PathLike[str]) -> list[Path]:
 
 def _unnamed_shards(folder: Path, named: set[str]) -> list[Path]:
     return sorted(p for p in folder.glob("shard-*.h5") if p.name not in named)
+
+
+def _published_sha256(manifest_path: Path) -> dict[str, str]:
+    """{shard file: sha256} of the current manifest (empty when there is none or it is unreadable)."""
+    try:
+        return {e["file"]: e["sha256"] for e in json.loads(manifest_path.read_text())["shards"]}
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+
+
+def _intact(path: Path, content_id: str, published: dict[str, str]) -> bool:
+    """Keep an existing shard only when the current manifest names it and its bytes still hash
+    to the manifest's sha256 (a flipped byte keeps its content_id attribute but not its hash)."""
+    return (path.name in published and path.exists() and sha256_file(path) == published[path.name]
+            and _content_id(path) == content_id)
 
 
 def _content_id(path: Path) -> str | None:
@@ -278,6 +296,8 @@ def verify(manifest_path: str | os.PathLike[str]) -> list[str]:
         for t in tasks:
             if totals[s][t] != manifest["counts"][s][t]:
                 problems.append(f"counts: {s}/{t} has {totals[s][t]}, manifest says {manifest['counts'][s][t]}")
+            if fractions.get(s, 0) > 0 and manifest["counts"][s][t] == 0:
+                problems.append(f"split: {s} is empty for task {t} (its fraction is {fractions[s]})")
     return problems
 
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from trajectory_lib.trajectory_io import load_batch
+from trajectory_lib.dataset.trajectory_io import load_batch
 
 
 def plot_trajectory_examples(batch_paths: dict[str, str], out: str | os.PathLike[str], per_category: int = 1,

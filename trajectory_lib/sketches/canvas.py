@@ -11,7 +11,7 @@ Waypoint sequence of one drawing, for each stroke k: a *hover* point ``lift_heig
 stroke's first point (pen up), the stroke densified to <= ``max_spacing`` (pen down; a
 one-point stroke, a dot, becomes two identical points), then a *lift* point above its last
 point (pen up). The pen-up transits between a lift and the next hover are planned in joint
-space later (trajectory_lib.planning); they have no Cartesian waypoints here.
+space later (trajectory_lib.planning.transits); they have no Cartesian waypoints here.
 
 On-disk schema (``waypoints`` in the catalog; one ``.npz`` per category, CSR layout)::
 
@@ -38,9 +38,9 @@ from pathlib import Path
 
 import numpy as np
 
-from trajectory_lib.config import CanvasConfig, PenConfig
-from trajectory_lib.fileio import save_npz_atomic
-from trajectory_lib.quickdraw import Drawing
+from trajectory_lib.core.config import CanvasConfig, PenConfig
+from trajectory_lib.core.fileio import save_npz_atomic
+from trajectory_lib.sketches.quickdraw import Drawing
 
 
 def world_T_canvas(canvas: CanvasConfig) -> np.ndarray:

@@ -22,9 +22,9 @@ from functools import lru_cache
 
 import numpy as np
 
-from trajectory_lib.config import CanvasConfig
-from trajectory_lib.robot import (FEASIBLE_LOWER, FEASIBLE_UPPER, PEN_BASE, PEN_RADIUS, BatchKinematics,
-                                  PandaModel, panda_data_dir)
+from trajectory_lib.core.config import CanvasConfig
+from trajectory_lib.robot.panda import FEASIBLE_LOWER, FEASIBLE_UPPER, PEN_BASE, PEN_RADIUS, PandaModel, panda_data_dir
+from trajectory_lib.robot.kinematics import BatchKinematics
 
 
 @dataclass(frozen=True)

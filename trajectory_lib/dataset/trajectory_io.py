@@ -14,8 +14,8 @@ Schema (N valid trajectories, R rejected drawings, T transits in all)::
     rejected_key_id, rejected_reason, rejected_detail, rejected_stage  (R,) str
     source_sha256   ()          str      of the waypoints file the batch came from
     config_json     ()          str      the configuration that made it
-    timing_json     ()          str      seconds per stage for this batch
-Written under a temporary name and renamed when complete.
+Written under a temporary name and renamed when complete, byte-for-byte reproducible (fixed zip
+timestamps, no timings): equal inputs give an equal file and an equal sha256.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from trajectory_lib.fileio import save_npz_atomic
+from trajectory_lib.core.fileio import save_npz_atomic
 
 
 @dataclass
@@ -48,13 +48,12 @@ class TrajectoryBatch:
     rejected_stage: np.ndarray
     source_sha256: str
     config_json: str
-    timing_json: str
 
     def __len__(self) -> int:
         return len(self.key_id)
 
 
-_SCALARS = ("source_sha256", "config_json", "timing_json")
+_SCALARS = ("source_sha256", "config_json")
 
 
 def save_batch(batch: TrajectoryBatch, path: str | os.PathLike[str]) -> Path:

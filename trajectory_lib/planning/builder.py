@@ -16,12 +16,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from trajectory_lib.canvas import WaypointSet
-from trajectory_lib.config import PenConfig
-from trajectory_lib.planning import PlanningConfig, PlanningError, TransitPlanner
-from trajectory_lib.resample import N_MAX, ResampleError, allocate, largest_remainder, sample_path, sample_stroke
-from trajectory_lib.robot import Q_READY, BatchKinematics, IKSettings, PandaModel, solve_ik
-from trajectory_lib.scene import SceneConfig, SphereCollisionModel
+from trajectory_lib.sketches.canvas import WaypointSet
+from trajectory_lib.core.config import PenConfig
+from trajectory_lib.planning.transits import PlanningConfig, PlanningError, TransitPlanner
+from trajectory_lib.planning.resample import N_MAX, ResampleError, allocate, largest_remainder, sample_path, sample_stroke
+from trajectory_lib.robot.panda import Q_READY, PandaModel
+from trajectory_lib.robot.kinematics import BatchKinematics, IKSettings, solve_ik
+from trajectory_lib.planning.scene import SceneConfig, SphereCollisionModel
 
 
 @dataclass(frozen=True)
@@ -43,6 +44,17 @@ class PlannedDrawing:
     target: np.ndarray  # (n_max, 3) commanded tip on pen-down steps, NaN elsewhere
     transit_methods: list[int]
     polylines: list[np.ndarray]  # commanded (densified) stroke polylines, world frame
+
+
+@dataclass
+class _Drawing:
+    """One drawing's state between the stages of TrajectoryBuilder.build."""
+    index: int  # in the waypoint set
+    strokes: list[tuple[np.ndarray, np.ndarray]]  # per stroke: dense points (m, 3), vertex mask (m,)
+    q_start: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))  # (S, 7) pen-down at stroke starts
+    q_hover: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))  # (S, 7) lift height above them
+    q_lift_estimate: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))  # (S, 7) provisional lifts
+    alloc: tuple[np.ndarray, np.ndarray] = (np.zeros(0, int), np.zeros(0, int))  # samples per stroke, transit
 
 
 @dataclass(frozen=True)
@@ -79,95 +91,121 @@ class TrajectoryBuilder:
 
     # ------------------------------------------------------------------ main entry
     def build(self, ws: WaypointSet, indices: list[int]) -> tuple[dict[int, PlannedDrawing], list[Rejection]]:
-        cfg = self.config
-        lift = np.array([0.0, 0.0, self.pen.lift_height])
-        rejections: dict[int, Rejection] = {}
-        strokes: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+        """Plan drawings ``indices`` of ``ws`` together; every one is planned or rejected."""
+        rejections: list[Rejection] = []
+        drawings = self._split_strokes(ws, indices, rejections)
+        drawings = self._key_poses(drawings, rejections)
+        drawings = self._allocate(drawings, rejections)
+        planned = self._plan(drawings, rejections)
+        return planned, sorted(rejections, key=lambda r: r.index)
+
+    # ------------------------------------------------------------------ stages of build
+    def _split_strokes(self, ws: WaypointSet, indices: list[int], rejections: list[Rejection]) -> list[_Drawing]:
+        """Strokes of each drawing; no strokes, or more than 512 steps can hold: too_many_strokes."""
+        out = []
         for i in indices:
             w = ws.drawing(i)
             n_strokes = int(w.stroke.max()) + 1 if (w.stroke >= 0).any() else 0
-            strokes[i] = [(w.points[w.stroke == k], w.vertex[w.stroke == k]) for k in range(n_strokes)]
+            strokes = [(w.points[w.stroke == k], w.vertex[w.stroke == k]) for k in range(n_strokes)]
             if n_strokes == 0:
-                rejections[i] = Rejection(i, "too_many_strokes", "drawing has no strokes")
-            elif 2 + 4 * n_strokes > cfg.n_max:
-                rejections[i] = Rejection(i, "too_many_strokes", f"{n_strokes} strokes need > {cfg.n_max} steps")
-        live = [i for i in indices if i not in rejections]
+                rejections.append(Rejection(i, "too_many_strokes", "drawing has no strokes"))
+            elif 2 + 4 * n_strokes > self.config.n_max:
+                rejections.append(Rejection(i, "too_many_strokes",
+                                            f"{n_strokes} strokes need > {self.config.n_max} steps"))
+            else:
+                out.append(_Drawing(i, strokes))
+        return out
 
-        # 1. key poses: stroke starts (from the seed), hovers, provisional ends and lifts.
-        owner = np.array([i for i in live for _ in strokes[i]], int)
-        starts = np.array([s[0][0] for i in live for s in strokes[i]]).reshape(-1, 3)
-        ends = np.array([s[0][-1] for i in live for s in strokes[i]]).reshape(-1, 3)
-        q_s, ok_s, err_s = self._ik(starts, np.repeat(self.q_seed[None], len(starts), 0), 500)
+    def _key_poses(self, drawings: list[_Drawing], rejections: list[Rejection]) -> list[_Drawing]:
+        """Stroke starts (from the seed), hovers, and provisional ends and lifts, all strokes of
+        the batch in one IK call each; a failed start or hover: ik_failed."""
+        lift = np.array([0.0, 0.0, self.pen.lift_height])
+        starts = np.array([s[0][0] for d in drawings for s in d.strokes]).reshape(-1, 3)
+        ends = np.array([s[0][-1] for d in drawings for s in d.strokes]).reshape(-1, 3)
+        q_s, ok_s, _ = self._ik(starts, np.repeat(self.q_seed[None], len(starts), 0), 500)
         q_h, ok_h, _ = self._ik(starts + lift, q_s)
         q_e, ok_e, _ = self._ik(ends, q_s, 500)
         q_l, ok_l, _ = self._ik(ends + lift, q_e)
         # The provisional end and lift poses only estimate transit lengths (the real ones come from
         # the chain along the stroke): where they fail, estimate from the hover pose instead.
         q_l = np.where((ok_e & ok_l)[:, None], q_l, q_h)
-        bad = ~(ok_s & ok_h)
-        for t in np.nonzero(bad)[0]:
-            i = int(owner[t])
-            if i not in rejections:
-                which = "start" if not ok_s[t] else "hover"
-                rejections[i] = Rejection(i, "ik_failed", f"stroke {t - np.searchsorted(owner, i)} {which}: "
-                                          f"no solution within {cfg.ik.tolerance * 1e3:g} mm")
-        live = [i for i in live if i not in rejections]
-        first = {i: int(np.searchsorted(owner, i)) for i in live}
+        out, a = [], 0
+        for d in drawings:
+            S = len(d.strokes)
+            bad = np.nonzero(~(ok_s[a:a + S] & ok_h[a:a + S]))[0]
+            if len(bad):
+                k = int(bad[0])
+                which = "start" if not ok_s[a + k] else "hover"
+                rejections.append(Rejection(d.index, "ik_failed", f"stroke {k} {which}: "
+                                            f"no solution within {self.config.ik.tolerance * 1e3:g} mm"))
+            else:
+                d.q_start, d.q_hover, d.q_lift_estimate = q_s[a:a + S], q_h[a:a + S], q_l[a:a + S]
+                out.append(d)
+            a += S
+        return out
 
-        # 2. provisional allocation from straight-transit estimates.
-        alloc: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        for i in live:
-            a, S = first[i], len(strokes[i])
-            lengths = self._transit_lengths(q_h[a:a + S], q_l[a:a + S])
+    def _allocate(self, drawings: list[_Drawing], rejections: list[Rejection]) -> list[_Drawing]:
+        """Provisional samples per stroke and transit from straight-transit estimates."""
+        out = []
+        for d in drawings:
+            lengths = self._transit_lengths(d.q_hover, d.q_lift_estimate)
             try:
-                alloc[i] = allocate(np.array([_polyline_length(p) for p, _ in strokes[i]]), lengths,
-                                    self._min_interior(lengths), cfg.n_max, cfg.transit_metres_per_rad)
+                d.alloc = self._allocation(d, lengths, self._min_interior(lengths))
+                out.append(d)
             except ResampleError as exc:
-                rejections[i] = Rejection(i, "too_many_strokes", str(exc))
-        live = [i for i in live if i not in rejections]
+                rejections.append(Rejection(d.index, "too_many_strokes", str(exc)))
+        return out
 
+    def _plan(self, drawings: list[_Drawing], rejections: list[Rejection]) -> dict[int, PlannedDrawing]:
+        """IK chains along the strokes, lifts, transits and assembly; a drawing whose real
+        transits need more steps than allocated is re-allocated and planned once more."""
         planned: dict[int, PlannedDrawing] = {}
+        live = drawings
         for attempt in range(2):
-            # 3. stroke samples, IK along every stroke as warm-started chains in lock-step.
-            chains = self._stroke_chains(live, strokes, alloc, first, q_s)
-            # 4. lifts from the chain ends and the straight-transit checks, for the whole batch at
-            # once; then per drawing the transits (OMPL where straight fails) and assembly.
-            lifts = self._lifts(live, chains, q_h, first)
+            # stroke samples, IK along every stroke as warm-started chains in lock-step; then the
+            # lifts and straight-transit checks for the whole batch at once; then per drawing the
+            # transits (OMPL where straight fails) and assembly.
+            chains = self._stroke_chains(live)
+            lifts = self._lifts(live, chains)
             redo = []
-            for i in live:
-                S = len(strokes[i])
-                result = self._assemble(i, strokes[i], alloc[i], chains[i], q_h[first[i]:first[i] + S], *lifts[i])
+            for d in live:
+                result = self._assemble(d, chains[d.index], *lifts[d.index])
                 if isinstance(result, _TransitsTooLong):
                     if attempt == 0:  # re-allocate from the real transit lengths, once
                         try:
-                            alloc[i] = allocate(np.array([_polyline_length(p) for p, _ in strokes[i]]),
-                                                result.lengths, self._min_interior(result.lengths) + 1,
-                                                cfg.n_max, cfg.transit_metres_per_rad)
-                            redo.append(i)
+                            d.alloc = self._allocation(d, result.lengths, self._min_interior(result.lengths) + 1)
+                            redo.append(d)
                             continue
                         except ResampleError:
                             pass
-                    rejections[i] = Rejection(i, "joint_step_budget",
-                                              "the transits need more of the 512 steps than are left")
+                    rejections.append(Rejection(d.index, "joint_step_budget",
+                                                "the transits need more of the 512 steps than are left"))
                 elif isinstance(result, Rejection):
-                    rejections[i] = result
+                    rejections.append(result)
                 else:
-                    planned[i] = result
+                    planned[d.index] = result
             if not redo:
                 break
             live = redo
-        return planned, sorted(rejections.values(), key=lambda r: r.index)
+        return planned
+
+    def _allocation(self, d: _Drawing, transit_lengths: np.ndarray, min_interior: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        cfg = self.config
+        return allocate(np.array([_polyline_length(p) for p, _ in d.strokes]), transit_lengths, min_interior,
+                        cfg.n_max, cfg.transit_metres_per_rad)
 
     def _transit_lengths(self, q_h: np.ndarray, q_l: np.ndarray) -> np.ndarray:
         starts, goals = transit_ends(q_h, q_l)
         return np.linalg.norm(goals - starts, axis=1)
 
-    def _stroke_chains(self, live, strokes, alloc, first, q_s) -> dict[int, list[tuple[np.ndarray, np.ndarray, bool]]]:
+    def _stroke_chains(self, live: list[_Drawing]) -> dict[int, list[tuple[np.ndarray, np.ndarray, bool]]]:
+        """Per drawing and stroke: (tip samples, joint chain, converged)."""
         samples, q0 = [], []
-        for i in live:
-            for k, (dense, vertex) in enumerate(strokes[i]):
-                samples.append(sample_stroke(dense[vertex], int(alloc[i][0][k])))
-                q0.append(q_s[first[i] + k])
+        for d in live:
+            for k, (dense, vertex) in enumerate(d.strokes):
+                samples.append(sample_stroke(dense[vertex], int(d.alloc[0][k])))
+                q0.append(d.q_start[k])
         n = np.array([len(s) for s in samples], int)
         C, L = len(samples), int(n.max(initial=0))
         # padded (chain, sample) arrays, so each lock-step step is one slice, not a Python loop
@@ -194,40 +232,44 @@ class TrajectoryBuilder:
         Q = [Qp[c, :n[c]] for c in range(C)]
         out: dict[int, list] = {}
         c = 0
-        for i in live:
-            out[i] = []
-            for _ in strokes[i]:
-                out[i].append((samples[c], Q[c], bool(ok[c])))
+        for d in live:
+            out[d.index] = []
+            for _ in d.strokes:
+                out[d.index].append((samples[c], Q[c], bool(ok[c])))
                 c += 1
         return out
 
-    def _lifts(self, live, chains, q_h, first) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    def _lifts(self, live: list[_Drawing], chains: dict[int, list]
+               ) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Per drawing: lift poses over the chain ends (S, 7), their convergence (S,), and for
         each of its S + 1 transits whether the straight segment is clear (planner.straight_ok)."""
         lift = np.array([0.0, 0.0, self.pen.lift_height])
-        chain_end = np.array([q[-1] for i in live for _, q, _ in chains[i]]).reshape(-1, 7)
-        ends = np.array([p[-1] for i in live for p, _, _ in chains[i]]).reshape(-1, 3)
+        chain_end = np.array([q[-1] for d in live for _, q, _ in chains[d.index]]).reshape(-1, 7)
+        ends = np.array([p[-1] for d in live for p, _, _ in chains[d.index]]).reshape(-1, 3)
         q_l, ok_l, _ = self._ik(ends + lift, chain_end)
         lifts, ends_of = {}, []
         a = 0
-        for i in live:
-            S = len(chains[i])
-            lifts[i] = (q_l[a:a + S], ok_l[a:a + S])
-            ends_of.append(transit_ends(q_h[first[i]:first[i] + S], lifts[i][0]))
+        for d in live:
+            S = len(d.strokes)
+            lifts[d.index] = (q_l[a:a + S], ok_l[a:a + S])
+            ends_of.append(transit_ends(d.q_hover, lifts[d.index][0]))
             a += S
         straight = (self.planner.straight_ok(np.vstack([s for s, _ in ends_of]), np.vstack([g for _, g in ends_of]))
                     if live else np.zeros(0, bool))
         out, t = {}, 0
-        for i in live:
-            S = len(chains[i])
-            out[i] = (*lifts[i], straight[t:t + S + 1])
+        for d in live:
+            S = len(d.strokes)
+            out[d.index] = (*lifts[d.index], straight[t:t + S + 1])
             t += S + 1
         return out
 
-    def _assemble(self, i, strokes_i, alloc_i, chains_i, q_h, q_l, ok_l, straight
+    def _assemble(self, d: _Drawing, chains_i: list, q_l: np.ndarray, ok_l: np.ndarray, straight: np.ndarray
                   ) -> "PlannedDrawing | Rejection | _TransitsTooLong":
+        """One drawing's transits and its 512 steps: ready, then per stroke transit, hover,
+        stroke, lift, then the last transit and ready."""
         cfg = self.config
-        n_stroke, n_transit = alloc_i
+        i, q_h = d.index, d.q_hover
+        n_stroke, n_transit = d.alloc
         for k, (_, _, ok) in enumerate(chains_i):
             if not ok:
                 return Rejection(i, "ik_failed", f"stroke {k}: a sample has no solution within "
@@ -270,7 +312,7 @@ class TrajectoryBuilder:
             raise AssertionError(f"drawing {i}: {len(J)} steps instead of {cfg.n_max}")
         return PlannedDrawing(joints=J, pen=np.array(pen, bool), stroke=np.array(stroke, np.int16),
                               target=np.vstack(target), transit_methods=methods,
-                              polylines=[p for p, _ in strokes_i])
+                              polylines=[p for p, _ in d.strokes])
 
 
 @dataclass(frozen=True)

@@ -100,7 +100,7 @@ class RunConfig:
         data = data or {}
         unknown = set(data) - {f.name for f in fields(cls)}
         if unknown:
-            raise ValueError(f"unknown run configuration sections: {sorted(unknown)}")
+            raise ConfigError(f"unknown run configuration sections: {sorted(unknown)}")
         parts = {}
         for f in fields(cls):
             sub_cls = type(getattr(cls(), f.name))
@@ -120,6 +120,18 @@ class RunConfig:
                 new = replace(new, **{section: _build(type(current), {**asdict(current), **values}, section)})
         return new
 
+    @classmethod
+    def resolve(cls, defaults: dict[str, Any] | None, fmt: str | None = None, categories: list[str] | None = None,
+                per_class: int | None = None, overrides: dict[str, dict[str, Any]] | None = None) -> "RunConfig":
+        """The catalog's defaults with the CLI / flow parameters on top; raises ConfigError (one
+        line naming field, value and allowed range) before anything starts."""
+        cfg = cls.from_dict(defaults).with_overrides(ingest={
+            "format": fmt, "categories": tuple(categories) if categories else None, "per_class": per_class})
+        for section in overrides or {}:
+            if section not in {f.name for f in fields(cls)}:
+                raise ConfigError(f"unknown run configuration section {section!r}")
+        return cfg.with_overrides(**(overrides or {}))
+
     def fingerprint(self, *sections: str) -> str:
         """sha256 of the named sections (all when none given), for cache keys and dataset versions."""
         d = self.to_dict()
@@ -127,11 +139,56 @@ class RunConfig:
         return hashlib.sha256(json.dumps(chosen, sort_keys=True).encode()).hexdigest()[:16]
 
 
+class ConfigError(ValueError):
+    """A configuration value out of its allowed range: one line naming field, value and range."""
+
+
+# Allowed ranges of the numeric fields: (kind, lower, upper, lower bound exclusive).
+_RANGES: dict[str, tuple[type, float | None, float | None, bool]] = {
+    "ingest.per_class": (int, 1, None, False), "ingest.max_line_bytes": (int, 1, None, False),
+    "ingest.rdp_epsilon": (float, 0, None, False),
+    "split.train": (float, 0, 1, False), "split.val": (float, 0, 1, False), "split.test": (float, 0, 1, False),
+    "canvas.yaw": (float, None, None, False), "canvas.size": (float, 0, None, True),
+    "canvas.thickness": (float, 0, None, True), "canvas.margin": (float, 0, None, False),
+    "pen.tip_offset": (float, 0.06, None, True), "pen.lift_height": (float, 0, None, True),
+    "pen.max_spacing": (float, 0, None, True),
+    "scene.pen_up_clearance": (float, 0, None, False), "scene.planner_padding": (float, 0, None, False),
+    "planning.time_budget": (float, 0, None, True), "planning.resolution": (float, 0, None, True),
+    "validation.max_tip_error": (float, 0, None, True), "validation.max_joint_step": (float, 0, None, True),
+    "execution.batch_size": (int, 1, None, False), "execution.workers": (int, 1, None, False),
+    "shards.shard_size": (int, 1, None, False),
+}
+
+
+def _range_text(kind: type, lo: float | None, hi: float | None, open_lo: bool) -> str:
+    what = "an integer" if kind is int else "a number"
+    if lo is not None and hi is not None:
+        return f"{what} in [{lo}, {hi}]"
+    if lo is not None:
+        return f"{what} {'>' if open_lo else '>='} {lo}"
+    return what
+
+
+def _check_range(section: str, name: str, value: Any) -> None:
+    key = f"{section}.{name}"
+    if key not in _RANGES or (value is None and key == "ingest.per_class"):
+        return
+    kind, lo, hi, open_lo = _RANGES[key]
+    ok_type = isinstance(value, int) if kind is int else isinstance(value, (int, float))
+    ok = ok_type and not isinstance(value, bool)
+    if ok:
+        ok = (lo is None or (value > lo if open_lo else value >= lo)) and (hi is None or value <= hi)
+        ok = ok and (kind is int or value == value)  # NaN
+    if not ok:
+        extra = " (or null for no cap)" if key == "ingest.per_class" else ""
+        raise ConfigError(f"run.{key} = {value!r}: must be {_range_text(kind, lo, hi, open_lo)}{extra}")
+
+
 def _build(cls: type, values: dict[str, Any], section: str) -> Any:
     names = {f.name: f for f in fields(cls)}
     unknown = set(values) - set(names)
     if unknown:
-        raise ValueError(f"unknown keys in run.{section}: {sorted(unknown)}")
+        raise ConfigError(f"unknown keys in run.{section}: {sorted(unknown)}")
     coerced = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
     obj = cls(**coerced)
     _check(obj, section)
@@ -139,30 +196,25 @@ def _build(cls: type, values: dict[str, Any], section: str) -> Any:
 
 
 def _check(obj: Any, section: str) -> None:
+    for f in fields(obj):
+        _check_range(section, f.name, getattr(obj, f.name))
     if isinstance(obj, IngestConfig):
         if obj.format not in ("simplified", "raw"):
-            raise ValueError(f"run.ingest.format must be 'simplified' or 'raw', not {obj.format!r}")
+            raise ConfigError(f"run.ingest.format = {obj.format!r}: must be 'simplified' or 'raw'")
         if not obj.categories:
-            raise ValueError("run.ingest.categories is empty")
+            raise ConfigError("run.ingest.categories = []: must name at least one category")
         if len(set(obj.categories)) != len(obj.categories):
-            raise ValueError("run.ingest.categories has duplicates")
-        if obj.per_class is not None and obj.per_class < 1:
-            raise ValueError("run.ingest.per_class must be >= 1 (or null for no cap)")
+            raise ConfigError(f"run.ingest.categories = {list(obj.categories)}: must not repeat a category")
     if isinstance(obj, SplitConfig):
-        if min(obj.train, obj.val, obj.test) < 0 or abs(obj.train + obj.val + obj.test - 1) > 1e-9:
-            raise ValueError("run.split fractions must be >= 0 and sum to 1")
+        total = obj.train + obj.val + obj.test
+        if abs(total - 1) > 1e-9:
+            raise ConfigError(f"run.split = {obj.train}/{obj.val}/{obj.test}: the fractions must sum to 1 (not {total:g})")
     if isinstance(obj, CanvasConfig):
         if obj.size <= 2 * obj.margin:
-            raise ValueError("run.canvas.size must exceed twice the margin")
+            raise ConfigError(f"run.canvas.margin = {obj.margin}: must be less than half of run.canvas.size ({obj.size})")
         if len(obj.center_xyz) != 3:
-            raise ValueError("run.canvas.center_xyz needs 3 numbers")
-    if isinstance(obj, ExecutionSection):
-        if obj.batch_size < 1 or obj.workers < 1:
-            raise ValueError("run.execution.batch_size and workers must be >= 1")
+            raise ConfigError(f"run.canvas.center_xyz = {list(obj.center_xyz)}: needs 3 numbers")
     if isinstance(obj, SceneSection):
         for o in obj.obstacles:
             if set(o) - {"center", "size", "yaw"} or len(o.get("center", ())) != 3 or len(o.get("size", ())) != 3:
-                raise ValueError(f"run.scene.obstacles: each needs center [x,y,z] and size [sx,sy,sz], got {o}")
-    if isinstance(obj, PenConfig):
-        if obj.max_spacing <= 0 or obj.lift_height <= 0:
-            raise ValueError("run.pen.max_spacing and lift_height must be > 0")
+                raise ConfigError(f"run.scene.obstacles: {o}: each needs center [x, y, z] and size [sx, sy, sz]")

@@ -16,7 +16,7 @@ import yaml
 
 DATA_ROOT_ENV = "TRAJECTORY_DATA_ROOT"
 CATALOG_ENV = "TRAJECTORY_CATALOG"
-PROJECT_ROOT = Path(__file__).resolve().parents[1]
+PROJECT_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_CATALOG_PATH = PROJECT_ROOT / "data_catalog.yaml"
 
 

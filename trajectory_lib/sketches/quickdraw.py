@@ -38,9 +38,11 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 import numpy as np
+
 import requests
 
-from trajectory_lib.fileio import sha256_file
+from trajectory_lib.core.fileio import sha256_file
+from trajectory_lib.core.hashing import CAP_DOMAIN, key_hash64
 
 DEFAULT_BASE_URL = "https://storage.googleapis.com/quickdraw_dataset/full"
 FORMATS = ("simplified", "raw")
@@ -116,14 +118,19 @@ def category_url(source: str, fmt: str, category: str) -> str:
     return f"{base}/{urllib.parse.quote(category)}.ndjson"
 
 
+def local_source_root(source: str | os.PathLike[str]) -> Path:
+    """The local folder or file a non-HTTP source names (a path or a ``file://`` URL)."""
+    s = str(source)
+    if s.startswith("file://"):
+        s = urllib.parse.unquote(urllib.parse.urlparse(s).path)
+    return Path(s).expanduser()
+
+
 def local_source_file(source: str | os.PathLike[str], fmt: str, category: str) -> Path:
     """Resolve a local folder (``DIR/{fmt}/{cat}.ndjson`` or flat ``DIR/{cat}.ndjson``),
     a ``file://`` URL of such a folder, or a single file."""
     check_category(category)
-    s = str(source)
-    if s.startswith("file://"):
-        s = urllib.parse.unquote(urllib.parse.urlparse(s).path)
-    root = Path(s).expanduser()
+    root = local_source_root(source)
     if root.is_file():
         if root.stem != category:
             raise SourceNotFoundError(f"source {root} is the file of {root.stem!r}, not of {category!r}")
@@ -486,8 +493,9 @@ def check_source_file(path: Path) -> None:
 
 def key_rank(key_id: str) -> int:
     """Deterministic rank for the per-class cap: the smallest ranks are kept, so adding data
-    only ever swaps in new drawings, never reshuffles the old choice."""
-    return int.from_bytes(hashlib.sha256(key_id.encode()).digest()[:8], "big")
+    only ever swaps in new drawings, never reshuffles the old choice. Its own hash domain,
+    independent of the split's (core/hashing.py)."""
+    return key_hash64(CAP_DOMAIN, key_id)
 
 
 def ingest_file(path: str | os.PathLike[str], fmt: str, category: str, *, drawings_out: Path,

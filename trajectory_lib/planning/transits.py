@@ -1,6 +1,6 @@
 """Pen-up transits in joint space: a straight segment where it is collision-free, else OMPL.
 
-Both are checked with the planner's sphere model (trajectory_lib.scene) at the same joint
+Both are checked with the planner's sphere model (trajectory_lib.planning.scene) at the same joint
 resolution, and the final densified path is always re-checked. The planner is any OMPL
 geometric planner, chosen by its class name (``RRTConnect`` by default).
 """
@@ -12,8 +12,8 @@ from enum import IntEnum
 
 import numpy as np
 
-from trajectory_lib.robot import FEASIBLE_LOWER, FEASIBLE_UPPER
-from trajectory_lib.scene import SphereCollisionModel
+from trajectory_lib.robot.panda import FEASIBLE_LOWER, FEASIBLE_UPPER
+from trajectory_lib.planning.scene import SphereCollisionModel
 
 
 class TransitMethod(IntEnum):
