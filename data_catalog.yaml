@@ -77,7 +77,7 @@ datasets:
 run:
   ingest:
     format: simplified            # simplified | raw
-    categories: [apple, bicycle, cat, clock, fish, flower, star, umbrella]
+    categories: [apple, ant, cactus, candle, crab, duck, face, pig]  # the 8 tasks (label = index)
     per_class: 50000              # paper: 50,000 drawings per task; deterministic by key_id hash
     max_line_bytes: 1000000       # longer lines are quarantined as line_too_long
     rdp_epsilon: 2.0              # raw -> simplified frame (SPEC 1)

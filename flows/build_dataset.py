@@ -167,11 +167,12 @@ def build_dataset(source: str | None = None, format: str | None = None, categori
     ``overrides`` replaces single run-configuration fields, e.g.
     ``{"execution": {"workers": 1}, "planning": {"force_ompl": True}}``.
     """
-    logger = get_run_logger()
+    # parameters from a deployment get the CLI's checks, before anything starts
     catalog = Catalog.load(data_root)
     cfg = resolve_config(catalog, format, categories, per_class, overrides)
     fmt = cfg.ingest.format
     cats = [check_category(c) for c in cfg.ingest.categories]
+    logger = get_run_logger()
     src = source or str(sample_source())
     root = str(catalog.data_root)
     storage = dict(result_storage=Path(catalog.path("task_results")))

@@ -86,6 +86,7 @@ def plan_and_validate(waypoints_path: str | Path, start: int, stop: int, cfg: Ru
         stroke=np.array([planned[i].stroke for i in keep], np.int16).reshape(len(keep), n_max),
         tip_xyz=tip, label=ws.label[keep].astype(np.int16), key_id=ws.key_id[keep], word=ws.word[keep],
         countrycode=ws.countrycode[keep], max_tip_error=np.array(errors, float),
+        vertices_dropped=np.array([planned[i].vertices_dropped for i in keep], np.int32),
         transit_method=np.array([m for ms in methods for m in ms], np.uint8),
         transit_offsets=np.concatenate([[0], np.cumsum([len(m) for m in methods])]).astype(np.int64),
         rejected_key_id=np.array([ws.key_id[r[0]] for r in rejected], dtype=str),
@@ -103,5 +104,8 @@ def plan_and_validate(waypoints_path: str | Path, start: int, stop: int, cfg: Ru
     return {"path": str(out_path), "drawings": len(indices), "planned": len(planned), "valid": len(keep),
             "rejected": len(rejected), "rejection_reasons": reasons,
             "transits_ompl": int(batch.transit_method.sum()), "transits": int(len(batch.transit_method)),
-            "max_tip_error": float(max(errors, default=0.0)), "timing": timing, "worker_pid": os.getpid()}
+            "max_tip_error": float(max(errors, default=0.0)),
+            "vertices_dropped": int(batch.vertices_dropped.sum()),
+            "drawings_with_dropped_vertices": int((batch.vertices_dropped > 0).sum()),
+            "timing": timing, "worker_pid": os.getpid()}
 

@@ -50,3 +50,28 @@ def test_cli_rejects_a_name_that_is_not_a_category(tmp_path):
     proc = subprocess.run([*FLOW, "run", "build-dataset", "--categories", "apple,../etc"],
                           capture_output=True, text=True, env=_env(tmp_path), timeout=60)
     assert proc.returncode == 2 and "path separator" in proc.stderr
+
+
+def test_cli_bad_arguments_get_one_line_and_exit_2_before_anything_starts(tmp_path):
+    for args, words in ((["--per-class", "-1"], ("per_class", "-1", ">= 1")),
+                        (["--workers", "0"], ("workers", "0", ">= 1")),
+                        (["--batch-size", "0"], ("batch_size", "0", ">= 1")),
+                        (["--source", str(tmp_path / "nowhere")], ("--source", "no such file or folder"))):
+        proc = subprocess.run([*FLOW, "run", "build-dataset", *args, "--data-root", str(tmp_path / "data")],
+                              capture_output=True, text=True, env=_env(tmp_path), timeout=60)
+        assert proc.returncode == 2, (args, proc.stderr[-2000:])
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and all(w in lines[0] for w in words), (args, lines)
+        assert not (tmp_path / "data").exists()  # nothing ran
+
+
+def test_flow_parameters_from_a_deployment_get_the_same_checks():
+    import pytest
+
+    from flows.build_dataset import build_dataset
+    from trajectory_lib.core.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"run\.ingest\.per_class = -1: must be an integer >= 1"):
+        build_dataset.fn(per_class=-1)
+    with pytest.raises(ConfigError, match=r"run\.execution\.workers = 0"):
+        build_dataset.fn(overrides={"execution": {"workers": 0}})

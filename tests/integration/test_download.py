@@ -101,21 +101,21 @@ def test_interrupted_transfer_is_resumed_with_range(server, sample_dir, tmp_path
 
 def test_resume_of_a_part_file_left_by_a_killed_process(server, sample_dir, tmp_path):
     handler, url = server
-    data = (sample_dir / "simplified" / "cat.ndjson").read_bytes()
-    (tmp_path / "cat.ndjson.part").write_bytes(data[:1000])
-    (tmp_path / "cat.ndjson.part.validator").write_text(f'"{hash(data)}"')  # as the killed process left it
-    res = qd.download_category(url, "simplified", "cat", tmp_path / "cat.ndjson")
-    assert res.resumed and (tmp_path / "cat.ndjson").read_bytes() == data
+    data = (sample_dir / "simplified" / "duck.ndjson").read_bytes()
+    (tmp_path / "duck.ndjson.part").write_bytes(data[:1000])
+    (tmp_path / "duck.ndjson.part.validator").write_text(f'"{hash(data)}"')  # as the killed process left it
+    res = qd.download_category(url, "simplified", "duck", tmp_path / "duck.ndjson")
+    assert res.resumed and (tmp_path / "duck.ndjson").read_bytes() == data
     assert handler.log[-1][1] == "bytes=1000-"
-    assert not (tmp_path / "cat.ndjson.part.validator").exists()
+    assert not (tmp_path / "duck.ndjson.part.validator").exists()
 
 
 def test_a_part_file_without_its_validator_is_fetched_again_whole(server, sample_dir, tmp_path):
     handler, url = server
-    data = (sample_dir / "simplified" / "cat.ndjson").read_bytes()
-    (tmp_path / "cat.ndjson.part").write_bytes(b"not a prefix of anything")
-    res = qd.download_category(url, "simplified", "cat", tmp_path / "cat.ndjson")
-    assert not res.resumed and (tmp_path / "cat.ndjson").read_bytes() == data
+    data = (sample_dir / "simplified" / "duck.ndjson").read_bytes()
+    (tmp_path / "duck.ndjson.part").write_bytes(b"not a prefix of anything")
+    res = qd.download_category(url, "simplified", "duck", tmp_path / "duck.ndjson")
+    assert not res.resumed and (tmp_path / "duck.ndjson").read_bytes() == data
     assert handler.log[-1][1] is None
 
 
@@ -155,17 +155,17 @@ def test_500_then_success_is_retried_with_backoff(server, sample_dir, tmp_path):
 
 def test_timeout_is_retried(server, sample_dir, tmp_path):
     handler, url = server
-    handler.plan["/full/simplified/fish.ndjson"] = ["sleep"]
-    res = qd.download_category(url, "simplified", "fish", tmp_path / "f.ndjson", timeout=0.5, backoff=0.01)
+    handler.plan["/full/simplified/face.ndjson"] = ["sleep"]
+    res = qd.download_category(url, "simplified", "face", tmp_path / "f.ndjson", timeout=0.5, backoff=0.01)
     assert res.attempts == 2
-    assert (tmp_path / "f.ndjson").read_bytes() == (sample_dir / "simplified" / "fish.ndjson").read_bytes()
+    assert (tmp_path / "f.ndjson").read_bytes() == (sample_dir / "simplified" / "face.ndjson").read_bytes()
 
 
 def test_persistent_500_gives_up_with_a_clear_error(server, tmp_path):
     handler, url = server
-    handler.plan["/full/simplified/star.ndjson"] = ["500"] * 10
+    handler.plan["/full/simplified/candle.ndjson"] = ["500"] * 10
     with pytest.raises(qd.DownloadError, match="gave up after 3 attempts.*HTTP 500"):
-        qd.download_category(url, "simplified", "star", tmp_path / "s.ndjson", retries=2, backoff=0.01)
+        qd.download_category(url, "simplified", "candle", tmp_path / "s.ndjson", retries=2, backoff=0.01)
     assert not (tmp_path / "s.ndjson").exists()
 
 
@@ -173,8 +173,8 @@ def test_local_folder_and_file_url_sources(sample_dir, tmp_path):
     for source in (str(sample_dir), sample_dir.as_uri(), str(sample_dir / "raw")):
         fmt = "raw"
         out = tmp_path / f"{abs(hash(source))}.ndjson"
-        qd.download_category(source, fmt, "clock", out)
-        assert out.read_bytes() == (sample_dir / "raw" / "clock.ndjson").read_bytes()
+        qd.download_category(source, fmt, "pig", out)
+        assert out.read_bytes() == (sample_dir / "raw" / "pig.ndjson").read_bytes()
     with pytest.raises(qd.SourceNotFoundError):
         qd.download_category(str(sample_dir), "raw", "zigzag", tmp_path / "z.ndjson")
 

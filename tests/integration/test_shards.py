@@ -22,20 +22,20 @@ from trajectory_lib.sketches.quickdraw import ingest_file, read_drawings
 from trajectory_lib.robot.panda import PAPER_LOWER
 from trajectory_lib.dataset.trajectory_io import load_batch
 
-TASKS = ["apple", "star"]
+TASKS = ["apple", "candle"]
 FRACTIONS = {"train": 0.6, "val": 0.2, "test": 0.2}
 
 
 @pytest.fixture(scope="module")
 def batches(sample_dir, tmp_path_factory) -> list[str]:
-    """Two real trajectory batches (apple = label 0, star = label 1)."""
+    """Two real trajectory batches (apple = label 0, candle = label 1; 25 drawings each)."""
     tmp = tmp_path_factory.mktemp("batches")
     cfg = RunConfig()
     out = []
     for label, cat in enumerate(TASKS):
         ingest_file(sample_dir / "simplified" / f"{cat}.ndjson", "simplified", cat, drawings_out=tmp / f"{cat}.d",
                     quarantine_out=tmp / f"{cat}.q")
-        ws = build_waypoint_set(read_drawings(tmp / f"{cat}.d"), label, cfg.canvas, cfg.pen)
+        ws = build_waypoint_set(list(read_drawings(tmp / f"{cat}.d"))[:25], label, cfg.canvas, cfg.pen)
         wp = save_waypoint_set(ws, tmp / f"{cat}.npz")
         stats = plan_and_validate(wp, 0, len(ws), cfg, tmp / f"{cat}.traj.npz")
         assert stats["valid"] == len(ws)
@@ -154,10 +154,10 @@ def test_reader_with_two_workers_yields_each_sample_of_a_split_once(batches, tmp
             assert 0 <= batch["x"].min() and batch["x"].max() <= 1
             seen += list(batch["key_id"])
         assert len(seen) == expected == len(set(seen))
-    star = sh.ShardDataset(tmp_path / "manifest.json", split=None, labels=[1])
-    assert len(star) == 25 and (star.labels() == 1).all()
-    q = sh.to_radians(star[0]["x"].numpy())
-    np.testing.assert_allclose(sh.to_normalised(q), star[0]["x"].numpy(), atol=1e-6)
+    candle = sh.ShardDataset(tmp_path / "manifest.json", split=None, labels=[1])
+    assert len(candle) == 25 and (candle.labels() == 1).all()
+    q = sh.to_radians(candle[0]["x"].numpy())
+    np.testing.assert_allclose(sh.to_normalised(q), candle[0]["x"].numpy(), atol=1e-6)
 
 
 def test_changed_trajectories_or_split_fractions_rewrite_the_shards(batches, tmp_path):
@@ -167,7 +167,7 @@ def test_changed_trajectories_or_split_fractions_rewrite_the_shards(batches, tmp
     b.joints = b.joints + 0.01
     from trajectory_lib.dataset.trajectory_io import save_batch
 
-    changed = save_batch(b, tmp_path / "star" / "batch-0000.npz")
+    changed = save_batch(b, tmp_path / "candle" / "batch-0000.npz")
     m2 = _write([batches[0], str(changed)], tmp_path / "s")
     assert m2["dataset_version"] != m1["dataset_version"] and sh.verify(tmp_path / "s" / "manifest.json") == []
     m3 = sh.write_shards([batches[0], str(changed)], tmp_path / "s", tmp_path / "s" / "manifest.json", tasks=TASKS,

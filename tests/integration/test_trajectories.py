@@ -28,7 +28,7 @@ def panda():
 def drawings(sample_dir, fixtures_dir, tmp_path_factory):
     out = []
     tmp = tmp_path_factory.mktemp("traj")
-    for src, cat in ((sample_dir, "bicycle"), (sample_dir, "flower"), (fixtures_dir, "The Eiffel Tower")):
+    for src, cat in ((sample_dir, "crab"), (sample_dir, "candle"), (fixtures_dir, "The Eiffel Tower")):
         ingest_file(src / "simplified" / f"{cat}.ndjson", "simplified", cat, drawings_out=tmp / f"{cat}.ndjson",
                     quarantine_out=tmp / f"{cat}.q")
         out += list(read_drawings(tmp / f"{cat}.ndjson"))[:10]
@@ -203,6 +203,13 @@ def test_validator_rejects_each_kind_of_bad_state_with_its_reason(panda, drawing
         beyond = p.joints.copy()
         beyond[3, 0] = 3.0
         assert sim.validate(beyond, p.pen, p.stroke, p.polylines).reason == "joint_limits"
+        # NaN fails every comparison, so it is caught first, before pybullet sees it
+        for bad in (np.nan, np.inf, -np.inf):
+            broken = p.joints.copy()
+            broken[7:9, 2] = bad
+            res = sim.validate(broken, p.pen, p.stroke, p.polylines)
+            assert not res.valid and res.reason == "non_finite" and res.detail.startswith("step 7: joint 3"), res
+        assert sim.validate(p.joints, p.pen, p.stroke, p.polylines).valid
     from trajectory_lib.robot.panda import FEASIBLE_LOWER, FEASIBLE_UPPER
 
     with validation_session(panda, SceneConfig(), ValidationConfig(max_joint_step=10.0)) as sim:
@@ -216,3 +223,19 @@ def test_validator_rejects_each_kind_of_bad_state_with_its_reason(panda, drawing
         folded[1] = q
         res = sim.validate(folded, p.pen, p.stroke, p.polylines)
         assert res.reason == "self_collision" and res.detail.startswith("step 1:"), res.detail
+
+
+def test_a_stroke_with_more_vertices_than_samples_reports_the_vertices_it_drops(panda):
+    """512 steps cannot hold a 700-vertex spiral: the builder keeps the most important vertices
+    and counts the rest, it never drops them silently."""
+    from trajectory_lib.sketches.quickdraw import Drawing
+
+    t = np.linspace(0, 6 * np.pi, 700)
+    xs = (128 + 120 * t / t[-1] * np.cos(t)).round(1)
+    ys = (128 + 120 * t / t[-1] * np.sin(t)).round(1)
+    spiral = Drawing(key_id="spiral", word="spiral", strokes=(np.column_stack([xs, ys]),))
+    ws, _, planned, rejections = _plan(panda, [spiral])
+    assert not rejections, rejections
+    p = planned[0]
+    vertices = int(ws.drawing(0).vertex.sum())
+    assert vertices > 512 and p.vertices_dropped == vertices - int(p.pen.sum())

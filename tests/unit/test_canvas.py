@@ -13,7 +13,7 @@ from trajectory_lib.sketches.quickdraw import read_drawings, ingest_file
 @pytest.fixture(scope="module")
 def drawings(sample_dir, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("canvas")
-    ingest_file(sample_dir / "simplified" / "bicycle.ndjson", "simplified", "bicycle",
+    ingest_file(sample_dir / "simplified" / "crab.ndjson", "simplified", "crab",
                 drawings_out=tmp / "d.ndjson", quarantine_out=tmp / "q.jsonl")
     return list(read_drawings(tmp / "d.ndjson"))
 

@@ -61,7 +61,7 @@ def test_bad_file_fails_with_a_message_naming_it(tmp_path, content, message):
 
 
 def test_per_class_cap_is_deterministic_and_stable_when_data_is_added(sample_dir, tmp_path):
-    src = sample_dir / "simplified" / "cat.ndjson"
+    src = sample_dir / "simplified" / "duck.ndjson"
     lines = src.read_bytes().splitlines(keepends=True)
     small, big = tmp_path / "small.ndjson", tmp_path / "big.ndjson"
     small.write_bytes(b"".join(lines[:15]))
@@ -70,7 +70,7 @@ def test_per_class_cap_is_deterministic_and_stable_when_data_is_added(sample_dir
     def chosen(path: Path, out: str) -> set[str]:
         d = tmp_path / out
         d.mkdir()
-        st = qd.ingest_file(path, "simplified", "cat", drawings_out=d / "d.ndjson", quarantine_out=d / "q.jsonl", per_class=5)
+        st = qd.ingest_file(path, "simplified", "duck", drawings_out=d / "d.ndjson", quarantine_out=d / "q.jsonl", per_class=5)
         assert st.accepted == 5 and st.capped == st.lines - 5 and st.reconciles()
         return {json.loads(l)["key_id"] for l in (d / "d.ndjson").read_text().splitlines()}
 

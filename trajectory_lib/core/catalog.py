@@ -2,7 +2,8 @@
 
 Data root precedence: an explicit ``data_root`` argument (the CLI's ``--data-root``) >
 ``$TRAJECTORY_DATA_ROOT`` > the catalog's ``data_root`` (relative to the catalog file).
-The catalog file itself: ``$TRAJECTORY_CATALOG`` > ``data_catalog.yaml`` at the project root.
+The catalog file itself: ``$TRAJECTORY_CATALOG`` > ``data_catalog.yaml`` at the project root >
+the copy packaged in the wheel (a non-editable install; its default data root is ``./data``).
 """
 
 from __future__ import annotations
@@ -17,7 +18,17 @@ import yaml
 DATA_ROOT_ENV = "TRAJECTORY_DATA_ROOT"
 CATALOG_ENV = "TRAJECTORY_CATALOG"
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_CATALOG_PATH = PROJECT_ROOT / "data_catalog.yaml"
+# The project's catalog in a source checkout (and an editable install); a wheel carries a copy
+# as package data (trajectory_lib/resources/data_catalog.yaml is a link to it in the repository).
+SOURCE_CATALOG_PATH = PROJECT_ROOT / "data_catalog.yaml"
+
+
+def default_catalog_path() -> Path:
+    if SOURCE_CATALOG_PATH.is_file():
+        return SOURCE_CATALOG_PATH
+    from importlib import resources
+
+    return Path(str(resources.files("trajectory_lib").joinpath("resources/data_catalog.yaml")))
 
 
 class CatalogError(KeyError):
@@ -43,7 +54,7 @@ class Catalog:
     @classmethod
     def load(cls, data_root: str | os.PathLike[str] | None = None,
              catalog_path: str | os.PathLike[str] | None = None) -> "Catalog":
-        path = Path(catalog_path or os.environ.get(CATALOG_ENV) or DEFAULT_CATALOG_PATH)
+        path = Path(catalog_path or os.environ.get(CATALOG_ENV) or default_catalog_path())
         with open(path, encoding="utf-8") as fh:
             raw = yaml.safe_load(fh)
         entries = {
@@ -54,8 +65,10 @@ class Catalog:
         root = data_root or os.environ.get(DATA_ROOT_ENV) or raw.get("data_root", "data")
         root_path = Path(root).expanduser()
         if not root_path.is_absolute():
-            # An explicit/env root is relative to the caller's cwd; the catalog's default to the file.
-            base = Path.cwd() if (data_root or os.environ.get(DATA_ROOT_ENV)) else path.parent
+            # An explicit/env root is relative to the caller's cwd; the catalog's default to the file,
+            # except for the copy inside an installed package (never write into site-packages).
+            packaged = path.resolve().parent.name == "resources" and path.resolve() != SOURCE_CATALOG_PATH.resolve()
+            base = Path.cwd() if (data_root or os.environ.get(DATA_ROOT_ENV) or packaged) else path.parent
             root_path = base / root_path
         return cls(data_root=root_path.resolve(), datasets=entries,
                    run_defaults=raw.get("run", {}), source_file=path.resolve())

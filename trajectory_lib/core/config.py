@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, Literal
 
 Format = Literal["simplified", "raw"]
-DEFAULT_CATEGORIES = ("apple", "bicycle", "cat", "clock", "fish", "flower", "star", "umbrella")
+DEFAULT_CATEGORIES = ("apple", "ant", "cactus", "candle", "crab", "duck", "face", "pig")
 
 
 @dataclass(frozen=True)

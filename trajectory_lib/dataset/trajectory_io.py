@@ -9,6 +9,8 @@ Schema (N valid trajectories, R rejected drawings, T transits in all)::
     label           (N,)        int16    task index (run.ingest.categories)
     key_id, word, countrycode  (N,) str
     max_tip_error   (N,)        float64  pybullet: max pen-down tip distance to the stroke, m
+    vertices_dropped (N,)       int32    stroke vertices that are not samples (a stroke with more
+                                         vertices than its samples keeps the most important ones)
     transit_method  (T,)        uint8    0 straight joint segment, 1 OMPL (planning.TransitMethod)
     transit_offsets (N+1,)      int64    transits of trajectory i: transit_offsets[i]:[i+1]
     rejected_key_id, rejected_reason, rejected_detail, rejected_stage  (R,) str
@@ -40,6 +42,7 @@ class TrajectoryBatch:
     word: np.ndarray
     countrycode: np.ndarray
     max_tip_error: np.ndarray
+    vertices_dropped: np.ndarray
     transit_method: np.ndarray
     transit_offsets: np.ndarray
     rejected_key_id: np.ndarray

@@ -44,6 +44,7 @@ class PlannedDrawing:
     target: np.ndarray  # (n_max, 3) commanded tip on pen-down steps, NaN elsewhere
     transit_methods: list[int]
     polylines: list[np.ndarray]  # commanded (densified) stroke polylines, world frame
+    vertices_dropped: int = 0  # stroke vertices not among the samples (more vertices than samples)
 
 
 @dataclass
@@ -312,7 +313,8 @@ class TrajectoryBuilder:
             raise AssertionError(f"drawing {i}: {len(J)} steps instead of {cfg.n_max}")
         return PlannedDrawing(joints=J, pen=np.array(pen, bool), stroke=np.array(stroke, np.int16),
                               target=np.vstack(target), transit_methods=methods,
-                              polylines=[p for p, _ in d.strokes])
+                              polylines=[p for p, _ in d.strokes],
+                              vertices_dropped=sum(max(0, int(v.sum()) - int(n)) for (_, v), n in zip(d.strokes, n_stroke)))
 
 
 @dataclass(frozen=True)

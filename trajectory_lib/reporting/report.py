@@ -19,13 +19,17 @@ Schema::
           "valid": int, "rejected": int,  # waypoint_drawings = valid + rejected
           "rejection_reasons": {reason: int},
           "transits": int, "transits_ompl": int,
+          "vertices_dropped": int,        # stroke vertices of valid drawings that are not samples
+          "drawings_with_dropped_vertices": int,  # (a stroke with more vertices than samples)
           "max_tip_error_mm": float,      # over the valid trajectories (pybullet)
           "trajectory_batches": [path, ...]
         }
       },
       "totals": {same integer counts summed over the ok categories},
       "reconciles": bool,                 # lines == accepted + quarantined + duplicates + capped + blank_lines
-      "dataset": {"manifest", "dataset_version", "n_trajectories", "n_shards"}  # the HDF5 shards
+      "dataset": {"published": true, "manifest", "dataset_version", "n_trajectories", "n_shards"}
+               | {"published": false, "reason" | "error": str, "previous_version": str | null}
+                                          # a build with a failed category publishes nothing
     }
 """
 
@@ -39,7 +43,8 @@ from trajectory_lib import __version__
 COUNT_KEYS = ("lines", "blank_lines", "accepted", "quarantined", "duplicates", "capped")
 
 
-TRAJECTORY_KEYS = ("planned", "valid", "rejected", "transits", "transits_ompl")
+TRAJECTORY_KEYS = ("planned", "valid", "rejected", "transits", "transits_ompl", "vertices_dropped",
+                   "drawings_with_dropped_vertices")
 
 
 def build_report(fmt: str, source: str, config_fingerprint: str, stats: dict[str, dict[str, Any]],
@@ -58,7 +63,7 @@ def build_report(fmt: str, source: str, config_fingerprint: str, stats: dict[str
         if trajectories is not None:
             batches = sorted(trajectories.get(cat, []), key=lambda b: b["batch"])
             for k in TRAJECTORY_KEYS:
-                s[k] = sum(b[k] for b in batches)
+                s[k] = sum(b.get(k, 0) for b in batches)
             rr: Counter[str] = Counter()
             for b in batches:
                 rr.update(b["rejection_reasons"])

@@ -54,6 +54,23 @@ def panda_data_dir() -> Path:
     return Path(pybullet_data.getDataPath()) / "franka_panda"
 
 
+def cache_dir() -> Path:
+    """Where generated files (the pen URDF) are kept: ``$TRAJECTORY_CACHE_DIR``, else the user
+    cache folder (``$XDG_CACHE_HOME`` or ``~/.cache``), else the temp folder. The folder is named
+    ``trajectory-lib``: a folder named like the package (``trajectory_lib``) in the current
+    directory would be imported as a namespace package and shadow the installed one."""
+    env = os.environ.get("TRAJECTORY_CACHE_DIR")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    out = Path(base) / "trajectory-lib"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        return out
+    except OSError:
+        return Path(tempfile.gettempdir()) / f"trajectory-lib-{os.getuid() if hasattr(os, 'getuid') else 'user'}"
+
+
 def pen_urdf(tip_offset: float = 0.20) -> Path:
     """Write (once per content) the Panda URDF with the pen; absolute mesh paths."""
     src = (panda_data_dir() / "panda.urdf").read_text()
@@ -81,7 +98,7 @@ def pen_urdf(tip_offset: float = 0.20) -> Path:
 </robot>"""
     text = src.replace("</robot>", pen, 1)
     digest = hashlib.sha256(text.encode()).hexdigest()[:12]
-    out = Path(tempfile.gettempdir()) / "trajectory_lib" / f"panda_pen_{digest}.urdf"
+    out = cache_dir() / f"panda_pen_{digest}.urdf"
     if not out.exists():
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp = out.with_name(f"{out.name}.{os.getpid()}.tmp")
