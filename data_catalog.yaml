@@ -47,11 +47,21 @@ datasets:
     path: 05_model_input/shards/{format}/manifest.json
     format: json
     description: Shard list, counts per class and split, sha256 per shard, dataset version.
-  models:
+  model_dir:
     layer: 06_models
-    path: 06_models/cvae_latent{latent}/model.safetensors
+    path: 06_models/{dataset_version}/cvae_{loss}_latent{latent}
     format: safetensors
-    description: Trained conditional VAE weights per latent size.
+    description: One training of the CVAE on one dataset version; model.safetensors (best epoch) + model.json, checkpoint.safetensors (resume point); schema in trajectory_lib/model/checkpoint.py.
+  model_registry:
+    layer: 06_models
+    path: 06_models/mlflow.db
+    format: mlflow-sqlite
+    description: MLflow tracking store and model registry (runs, versions, the champion alias); $MLFLOW_TRACKING_URI overrides it.
+  mlflow_artifacts:
+    layer: 06_models
+    path: 06_models/mlflow-artifacts
+    format: mlflow-artifacts
+    description: Artifacts of the MLflow runs logged to the default store (weights, config, loss curve).
   metric_tables:
     layer: 07_model_output
     path: 07_model_output/metrics/{table}.parquet
@@ -113,3 +123,37 @@ run:
     dask_address: null              # tcp://host:8786 to run planning on an existing Dask cluster
   shards:
     shard_size: 1024                # trajectories per HDF5 shard
+
+# CVAE training (SPEC 6; trajectory_lib/model/config.py documents every field and the choices
+# the paper leaves open). `flow train` / the train tasks read this section; CLI options override.
+train:
+  model:
+    latent: 64                      # k, one of 16, 32, 64, 128 (the paper's Models 16..128)
+    channels: [32, 64, 128, 256]    # encoder Conv1d widths (stride 2 each: 512 -> 32 steps); decoder mirrors
+    kernel: 4                       # conv / transposed-conv kernel, steps (2 x stride: no checkerboard)
+    stride: 2                       # each layer halves (encoder) / doubles (decoder) the length
+    hidden: 0                       # extra dense + ReLU layer width before the heads / after [z, y]; 0 = none
+    n_joints: 7                     # Panda joints (channels of x)
+    n_steps: 512                    # N_max; divisible by stride ** len(channels)
+    n_tasks: null                   # one-hot size; null = the dataset's task count
+  loss:
+    kind: paper                     # paper: MAE (eq. 1) + KL (eq. 2) | task-space: plus mean pen-tip distance
+    kl_weight: 1.0                  # weight of the KL term (eq. 3: 1)
+    task_space_weight: 1000.0       # per metre of mean pen-tip distance (task-space kind only)
+    # reduction: MAE summed over the 512 x 7 elements and KL summed over the latent, both averaged over the batch
+  loop:
+    epochs: 200                     # at most; early stopping usually ends sooner
+    batch_size: 64
+    learning_rate: 0.001            # RMSprop
+    rmsprop_alpha: 0.9              # squared-gradient smoothing (Keras rho)
+    rmsprop_eps: 1.0e-7             # Keras' default
+    patience: 8                     # epochs without a better validation loss before stopping
+    min_delta: 0.0                  # an improvement must beat the best validation loss by more than this
+    seed: 0                         # init, batch order and noise are functions of it (resume is bit-equal on CPU)
+    threads: 2                      # torch.set_num_threads
+    train_split: train
+    val_split: val                  # early stopping watches this split
+    device: auto                    # auto (CUDA when available) | cpu | cuda
+    preload: false                  # true: load the splits into memory; false: stream from the shards
+    block_rows: 8                   # contiguous shard rows per h5py slice read
+    progress: true                  # rich progress bar on stderr

@@ -9,7 +9,7 @@ the copy packaged in the wheel (a non-editable install; its default data root is
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +50,7 @@ class Catalog:
     datasets: dict[str, DatasetEntry]
     run_defaults: dict[str, Any]
     source_file: Path
+    train_defaults: dict[str, Any] = field(default_factory=dict)  # the catalog's ``train`` section
 
     @classmethod
     def load(cls, data_root: str | os.PathLike[str] | None = None,
@@ -71,7 +72,8 @@ class Catalog:
             base = Path.cwd() if (data_root or os.environ.get(DATA_ROOT_ENV) or packaged) else path.parent
             root_path = base / root_path
         return cls(data_root=root_path.resolve(), datasets=entries,
-                   run_defaults=raw.get("run", {}), source_file=path.resolve())
+                   run_defaults=raw.get("run", {}), source_file=path.resolve(),
+                   train_defaults=raw.get("train", {}) or {})
 
     def entry(self, name: str) -> DatasetEntry:
         try:

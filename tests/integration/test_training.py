@@ -1,0 +1,174 @@
+"""CVAE training on a tiny real dataset: batches from the shards, loss falls, kill + resume is
+bit-equal, best weights in safetensors, MLflow run + registry + champion alias (SQLite)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from trajectory_lib.core.config import RunConfig
+from trajectory_lib.dataset import shards as sh
+from trajectory_lib.model import registry
+from trajectory_lib.model.checkpoint import load_weights
+from trajectory_lib.model.config import LossConfig, ModelConfig, TrainConfig
+from trajectory_lib.model.data import ShardBatches
+from trajectory_lib.model.training import train
+from trajectory_lib.pipeline import plan_and_validate
+from trajectory_lib.sketches.canvas import build_waypoint_set, save_waypoint_set
+from trajectory_lib.sketches.quickdraw import ingest_file, read_drawings
+
+PER_CLASS = 16
+FRACTIONS = {"train": 0.6, "val": 0.2, "test": 0.2}
+TINY = ModelConfig(latent=16, channels=(8, 16, 32, 64), kernel=5)
+LOOP = TrainConfig(epochs=4, batch_size=8, block_rows=4, patience=8, seed=3, threads=2, device="cpu", progress=False)
+
+
+@pytest.fixture(scope="module")
+def dataset(sample_dir, tmp_path_factory) -> tuple[Path, list[str]]:
+    """Real trajectories of the first 16 drawings of two bundled categories, in shards of 8."""
+    tmp = tmp_path_factory.mktemp("cvae-data")
+    tasks = sorted(p.stem for p in (sample_dir / "simplified").glob("*.ndjson"))[:2]
+    cfg = RunConfig()
+    batches = []
+    for label, cat in enumerate(tasks):
+        ingest_file(sample_dir / "simplified" / f"{cat}.ndjson", "simplified", cat, drawings_out=tmp / f"{cat}.d",
+                    quarantine_out=tmp / f"{cat}.q")
+        ws = build_waypoint_set(read_drawings(tmp / f"{cat}.d"), label, cfg.canvas, cfg.pen)
+        stats = plan_and_validate(save_waypoint_set(ws, tmp / f"{cat}.npz"), 0, PER_CLASS, cfg, tmp / f"{cat}.traj.npz")
+        batches.append(stats["path"])
+    manifest = tmp / "shards" / "manifest.json"
+    sh.write_shards(batches, tmp / "shards", manifest, tasks=tasks, config={"test": 1}, split_fractions=FRACTIONS,
+                    shard_size=8)
+    return manifest, tasks
+
+
+def _rows_of(manifest: Path, split: int) -> dict[bytes, int]:
+    """key_id -> label of a split, read with h5py alone."""
+    out = {}
+    for e in json.loads(manifest.read_text())["shards"]:
+        with h5py.File(manifest.parent / e["file"], "r") as f:
+            for k, s, lab in zip(f["key_id"][:], f["split"][:], f["label"][:]):
+                if s == split:
+                    out[k] = int(lab)
+    return out
+
+
+def test_batches_cover_the_split_once_in_a_seeded_order(dataset):
+    manifest, tasks = dataset
+    src = ShardBatches(manifest, "train", 8, block_rows=3, tasks=tasks)
+    expected = _rows_of(manifest, 0)
+    assert src.n_samples == len(expected) and sorted(src.labels()) == sorted(expected.values())
+    first = [(x.clone(), y.clone()) for x, y in src.epoch(seed=1, epoch=1)]
+    xs = torch.cat([x for x, _ in first])
+    assert xs.shape == (len(expected), 512, 7) and len(first) == len(src)
+    assert len({x.numpy().tobytes() for x in xs}) == len(expected)  # every sample exactly once
+    again = list(src.epoch(seed=1, epoch=1))
+    assert all(torch.equal(a[0], b[0]) and torch.equal(a[1], b[1]) for a, b in zip(first, again))
+    other = torch.cat([x for x, _ in src.epoch(seed=1, epoch=2)])
+    assert not torch.equal(xs, other)
+    pre = ShardBatches(manifest, "train", 8, block_rows=3, preload=True)  # same batches from memory
+    assert all(torch.equal(a[0], b[0]) and torch.equal(a[1], b[1]) for a, b in zip(first, pre.epoch(1, 1)))
+    val = ShardBatches(manifest, "val", 8)
+    assert val.n_samples == len(_rows_of(manifest, 1))
+    with pytest.raises(ValueError, match="expected"):
+        ShardBatches(manifest, "train", tasks=list(reversed(tasks)))
+
+
+def test_loss_falls_and_best_weights_are_safetensors(dataset, tmp_path):
+    manifest, tasks = dataset
+    seen = []
+    result = train(TINY, LossConfig(), replace(LOOP, epochs=6), manifest, tmp_path, callbacks=[seen.append],
+                   tasks=tasks)
+    totals = [m.train["total"] for m in result.history]
+    assert [m.epoch for m in seen] == [1, 2, 3, 4, 5, 6]
+    assert totals[-1] < 0.8 * totals[0], totals
+    assert all(m.samples_per_s > 0 and np.isfinite(m.val["task_space"]) for m in seen)
+    model, meta = load_weights(result.weights)  # safetensors + JSON sidecar
+    assert meta["tasks"] == tasks and meta["epoch"] == result.best_epoch
+    assert meta["dataset_version"] == json.loads(manifest.read_text())["dataset_version"]
+    assert meta["val_loss"] == min(m.val["total"] for m in result.history)
+    for k, v in result.model.state_dict().items():  # the returned model holds the best weights
+        assert torch.equal(v, model.state_dict()[k])
+
+
+class _Kill(RuntimeError):
+    pass
+
+
+def _kill_after(epoch: int):
+    def callback(m):
+        if m.epoch == epoch:
+            raise _Kill(f"killed after epoch {epoch}")
+    return callback
+
+
+def test_killed_and_resumed_training_is_bit_equal(dataset, tmp_path):
+    manifest, _ = dataset
+    loss = LossConfig(kind="task-space")
+    ref = train(TINY, loss, LOOP, manifest, tmp_path / "ref")
+    with pytest.raises(_Kill):
+        train(TINY, loss, LOOP, manifest, tmp_path / "killed", callbacks=[_kill_after(2)])
+    resumed = train(TINY, loss, LOOP, manifest, tmp_path / "killed")
+    # a run that hit its epoch limit and is continued with a larger one
+    short = train(TINY, loss, replace(LOOP, epochs=1), manifest, tmp_path / "short")
+    assert short.epochs_run == 1
+    longer = train(TINY, loss, LOOP, manifest, tmp_path / "short")
+    for other in (resumed, longer):
+        assert other.epochs_run == ref.epochs_run == 4
+        assert [m.train for m in other.history] == [m.train for m in ref.history]
+        assert [m.val for m in other.history] == [m.val for m in ref.history]
+        for name in ("model.safetensors", "checkpoint.safetensors"):
+            a, b = load_file(ref.out_dir / name), load_file(other.out_dir / name)
+            assert a.keys() == b.keys()
+            for k in a:
+                if not k.startswith("rng."):
+                    assert torch.equal(a[k], b[k]), (name, k)
+    with pytest.raises(ValueError, match="another configuration"):
+        train(replace(TINY, latent=32), loss, LOOP, manifest, tmp_path / "ref")
+
+
+def test_registry_log_register_champion_load(dataset, tmp_path):
+    manifest, tasks = dataset
+    result = train(TINY, LossConfig(), replace(LOOP, epochs=2), manifest, tmp_path / "run")
+    uri = f"sqlite:///{tmp_path / '06_models' / 'mlflow.db'}"
+    run_id = registry.log_training(result, uri, artifact_root=tmp_path / "06_models" / "artifacts")
+    name = registry.model_name(TINY.latent, "paper")
+    assert name == "cvae-latent16" and registry.model_name(64, "task-space") == "cvae-latent64-task-space"
+    assert registry.register(run_id, name, uri) == 1
+    champ = registry.get_champion(name, uri)
+    assert champ["version"] == 1 and champ["run_id"] == run_id
+    model, meta = registry.load_model(f"models:/{name}@champion", uri, manifest_path=manifest)
+    assert meta["run_id"] == run_id and meta["tasks"] == tasks
+    for k, v in result.model.state_dict().items():
+        assert torch.equal(v, model.state_dict()[k])
+    for ref in (f"models:/{name}/1", f"runs:/{run_id}"):
+        assert registry.load_model(ref, uri)[1]["run_id"] == run_id
+    with pytest.raises(ValueError, match="trained on tasks"):
+        registry.load_model(f"models:/{name}@champion", uri, tasks=list(reversed(tasks)))
+    # promotion moves the alias; the artifacts live under the data root, not the working directory
+    assert registry.register(run_id, name, uri) == 2 and registry.get_champion(name, uri)["version"] == 2
+    assert list((tmp_path / "06_models" / "artifacts").rglob("model.safetensors"))
+    from mlflow.tracking import MlflowClient
+
+    run = MlflowClient(uri).get_run(run_id)
+    assert run.data.tags["dataset_version"] == result.dataset_version
+    assert run.data.tags["early_stopping_epoch"] == str(result.best_epoch)
+    assert run.data.params["latent"] == "16" and run.data.params["loss"] == "paper"
+    assert "val_total" in run.data.metrics
+    history = MlflowClient(uri).get_metric_history(run_id, "train_total")
+    assert [m.step for m in history] == [1, 2]
+
+
+def test_tracking_uri_prefers_the_environment(tmp_path, monkeypatch):
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    db = tmp_path / "06_models" / "mlflow.db"
+    assert registry.tracking_uri(db) == f"sqlite:///{db}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:5000")
+    assert registry.tracking_uri(db) == "http://127.0.0.1:5000"

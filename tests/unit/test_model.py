@@ -1,0 +1,195 @@
+"""CVAE model library: config checks, shapes, torch FK against Pinocchio, losses, safetensors."""
+
+from __future__ import annotations
+
+import json
+import struct
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from trajectory_lib.core.config import ConfigError
+from trajectory_lib.model.checkpoint import load_checkpoint, load_weights, save_checkpoint, save_weights
+from trajectory_lib.model.config import LATENT_SIZES, LossConfig, ModelConfig, TrainSection, model_from_dict
+from trajectory_lib.model.cvae import CVAE
+from trajectory_lib.model.losses import cvae_loss, kl_divergence
+from trajectory_lib.model.torch_fk import TorchFK
+from trajectory_lib.robot.kinematics import BatchKinematics
+from trajectory_lib.robot.panda import PAPER_LOWER, PAPER_UPPER, PandaModel
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def robot() -> PandaModel:
+    return PandaModel()
+
+
+# ----------------------------------------------------------------------------- config
+
+
+def test_config_defaults_and_one_line_errors():
+    assert TrainSection.from_dict({}) == TrainSection()
+    cases = [({"model": {"latent": 17}}, "train.model.latent = 17"),
+             ({"model": {"colour": 1}}, "unknown keys in train.model: ['colour']"),
+             ({"loss": {"kind": "mse"}}, "train.loss.kind = 'mse'"),
+             ({"loop": {"learning_rate": 0}}, "train.loop.learning_rate = 0: must be a number > 0"),
+             ({"loop": {"patience": 2.5}}, "train.loop.patience = 2.5: must be an integer >= 1"),
+             ({"loop": {"device": "tpu"}}, "train.loop.device = 'tpu'"),
+             ({"model": {"channels": [8, 8, 8, 8, 8, 8, 8, 8, 8, 8]}}, "train.model.n_steps = 512"),
+             ({"optimiser": {}}, "unknown train configuration sections")]
+    for data, message in cases:
+        with pytest.raises(ConfigError, match="^" + message.replace("[", r"\[").replace("]", r"\]")) as exc:
+            TrainSection.from_dict(data)
+        assert "\n" not in str(exc.value)
+
+
+def test_catalog_train_section_parses_when_present():
+    import yaml
+
+    catalog = yaml.safe_load((ROOT / "data_catalog.yaml").read_text())
+    if "train" not in catalog:
+        pytest.skip("data_catalog.yaml has no train section yet")
+    TrainSection.from_dict(catalog["train"])
+
+
+# ----------------------------------------------------------------------------- model
+
+
+@pytest.mark.parametrize("latent", LATENT_SIZES)
+def test_shapes_for_every_latent_size(latent):
+    torch.manual_seed(0)
+    model = CVAE(ModelConfig(latent=latent, n_tasks=8))
+    x = torch.rand(3, 512, 7)
+    label = torch.tensor([0, 3, 7])
+    x_hat, mu, logvar = model(x, label)
+    assert x_hat.shape == (3, 512, 7) and mu.shape == logvar.shape == (3, latent)
+    assert float(x_hat.detach().min()) > 0 and float(x_hat.detach().max()) < 1  # sigmoid
+    prior = model.decode(torch.randn(5, latent), model.one_hot(torch.arange(5)))
+    assert prior.shape == (5, 512, 7)
+
+
+def test_shapes_follow_the_config_not_constants():
+    model = CVAE(ModelConfig(latent=16, channels=(4, 8, 16), kernel=4, stride=2, hidden=32, n_joints=3,
+                             n_steps=64, n_tasks=2))
+    x_hat, mu, _ = model(torch.rand(2, 64, 3), torch.tensor([0, 1]))
+    assert x_hat.shape == (2, 64, 3) and mu.shape == (2, 16)
+    with pytest.raises(ValueError, match="n_tasks is None"):
+        CVAE(ModelConfig())
+    with pytest.raises(ConfigError, match="n_steps = 100"):
+        model_from_dict({"n_steps": 100})
+
+
+def test_label_changes_the_output():
+    torch.manual_seed(0)
+    model = CVAE(ModelConfig(latent=16, n_tasks=4))
+    z = torch.randn(1, 16)
+    a, b = model.decode(z, model.one_hot(torch.tensor([0]))), model.decode(z, model.one_hot(torch.tensor([1])))
+    assert not torch.equal(a, b)
+
+
+# ----------------------------------------------------------------------------- torch FK
+
+
+def test_torch_fk_equals_pinocchio_float64(robot):
+    fk = TorchFK(robot).double()
+    q = np.random.default_rng(1).uniform(PAPER_LOWER, PAPER_UPPER, (200, 7))
+    tip, R = fk.tip_pose(torch.tensor(q).reshape(4, 50, 7))
+    tip, R = tip.reshape(-1, 3).numpy(), R.reshape(-1, 3, 3).numpy()
+    scratch = robot.scratch()
+    for i in range(len(q)):
+        p_ref, R_ref = scratch.tip_pose(q[i])
+        assert np.linalg.norm(tip[i] - p_ref) < 1e-6
+        assert np.abs(R[i] - R_ref).max() < 1e-9
+    np.testing.assert_allclose(fk.tip_position(torch.tensor(q)).numpy(), BatchKinematics(robot).tip(q)[0], atol=1e-9)
+
+
+def test_torch_fk_gradient_is_the_pinocchio_jacobian(robot):
+    """Two routes to d tip / d q: autograd through TorchFK, Pinocchio's frame Jacobian."""
+    fk = TorchFK(robot).double()
+    scratch = robot.scratch()
+    for q in np.random.default_rng(2).uniform(PAPER_LOWER, PAPER_UPPER, (5, 7)):
+        J = torch.autograd.functional.jacobian(fk.tip_position, torch.tensor(q))
+        np.testing.assert_allclose(J.numpy(), scratch.tip_jacobian(q)[:3], atol=1e-9)
+
+
+def test_tip_distance_metres_and_finite_gradient(robot):
+    fk = TorchFK(robot).double()
+    x = torch.rand(2, 16, 7, dtype=torch.float64)
+    x_hat = x.clone().requires_grad_(True)
+    d = fk.tip_distance(x_hat, x)
+    d.backward()
+    assert float(d.detach()) < 1e-8 and torch.isfinite(x_hat.grad).all()  # equal tips: no NaN gradient
+    q, q2 = fk.denormalise(x), fk.denormalise(torch.rand(2, 16, 7, dtype=torch.float64))
+    ref = np.linalg.norm(BatchKinematics(robot).tip(q.reshape(-1, 7).numpy())[0]
+                         - BatchKinematics(robot).tip(q2.reshape(-1, 7).numpy())[0], axis=1).mean()
+    assert float(fk.tip_distance((q2 - fk.lower[:, 0]) / fk.span[:, 0], x)) == pytest.approx(ref, rel=1e-9)
+
+
+# ----------------------------------------------------------------------------- losses
+
+
+def test_loss_reductions_as_documented(robot):
+    torch.manual_seed(0)
+    x, x_hat = torch.rand(4, 512, 7), torch.rand(4, 512, 7)
+    mu, logvar = torch.randn(4, 16), torch.randn(4, 16)
+    parts = cvae_loss(LossConfig(kl_weight=0.5), x_hat, x, mu, logvar)
+    assert float(parts["recon"]) == pytest.approx(float((x_hat - x).abs().sum() / 4), rel=1e-5)
+    assert float(parts["mae"]) == pytest.approx(float((x_hat - x).abs().mean()), rel=1e-5)
+    normal = torch.distributions.Normal
+    ref_kl = torch.distributions.kl_divergence(normal(mu, (0.5 * logvar).exp()), normal(0.0, 1.0)).sum(1).mean()
+    assert float(parts["kl"]) == pytest.approx(float(ref_kl), rel=1e-5)
+    assert float(parts["total"]) == pytest.approx(float(parts["recon"] + 0.5 * parts["kl"]), rel=1e-6)
+    assert torch.isnan(parts["task_space"])
+    assert float(kl_divergence(torch.zeros(3, 8), torch.zeros(3, 8))) == 0.0
+    fk = TorchFK(robot)
+    ts = cvae_loss(LossConfig(kind="task-space", task_space_weight=100.0), x_hat, x, mu, logvar, fk)
+    assert 0 < float(ts["task_space"]) < 2  # metres
+    assert float(ts["total"]) == pytest.approx(float(ts["recon"] + ts["kl"] + 100 * ts["task_space"]), rel=1e-5)
+
+
+# ----------------------------------------------------------------------------- safetensors
+
+
+def _safetensors_header(path: Path) -> dict:
+    raw = path.read_bytes()
+    (n,) = struct.unpack("<Q", raw[:8])
+    return json.loads(raw[8:8 + n])
+
+
+def test_weights_and_checkpoint_round_trip_without_pickle(tmp_path):
+    torch.manual_seed(0)
+    cfg = ModelConfig(latent=16, channels=(4, 8), n_steps=32, n_tasks=2)
+    model = CVAE(cfg)
+    opt = torch.optim.RMSprop(model.parameters(), lr=1e-3)
+    x, label = torch.rand(3, 32, 7), torch.tensor([0, 1, 1])
+    for _ in range(2):
+        opt.zero_grad()
+        model(x, label)[0].sum().backward()
+        opt.step()
+    weights, sidecar = save_weights(tmp_path, model.state_dict(), {"model_config": json.loads(json.dumps(
+        cfg.__dict__)), "tasks": ["a", "b"], "epoch": 2})
+    header = _safetensors_header(weights)  # plain JSON header + raw tensor bytes: nothing to unpickle
+    assert {v["dtype"] for k, v in header.items() if k != "__metadata__"} == {"F32"}
+    loaded, meta = load_weights(weights)
+    assert meta["tasks"] == ["a", "b"] and meta["epoch"] == 2
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, loaded.state_dict()[k])
+
+    ckpt = save_checkpoint(tmp_path / "checkpoint.safetensors", model, opt, {"epoch": 2, "best": float("inf")})
+    assert not list(tmp_path.glob("*.tmp"))
+    expected = torch.rand(4)  # the RNG stream after the save
+    model2 = CVAE(replace(cfg))
+    opt2 = torch.optim.RMSprop(model2.parameters(), lr=1e-3)
+    state, best = load_checkpoint(ckpt, model2, opt2)
+    assert state == {"epoch": 2, "best": float("inf")} and best is None
+    assert torch.equal(torch.rand(4), expected)  # RNG restored to the saved state
+    saved, restored = opt.state_dict()["state"], opt2.state_dict()["state"]
+    assert saved.keys() == restored.keys()
+    for pid, a in saved.items():
+        assert a.keys() == restored[pid].keys() and all(torch.equal(a[n], restored[pid][n]) for n in a)
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, model2.state_dict()[k])

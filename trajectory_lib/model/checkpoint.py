@@ -1,0 +1,163 @@
+"""Checkpoints and exported weights in safetensors: nothing is ever unpickled (SPEC 6).
+
+Checkpoint (``checkpoint.safetensors``, rewritten after every epoch, written to a temporary
+name and renamed, so a kill leaves the previous one whole). Tensors::
+
+    model.<name>                  model state_dict
+    best.<name>                   the best weights so far (early stopping restores them)
+    optim.state.<param>.<key>     optimiser state tensors (RMSprop: step, square_avg)
+    rng.torch, rng.cuda.<i>       torch RNG states (uint8)
+
+and, in the safetensors header metadata, ``state``: JSON with the epoch, early-stopping state,
+history, optimiser param_groups and non-tensor state, numpy and Python RNG states, and the
+configuration fingerprint a resume must match.
+
+Exported weights: ``model.safetensors`` (state_dict only) with a ``model.json`` sidecar
+(format, model config, task list, dataset version, epoch, validation loss, weights sha256).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors import safe_open
+from safetensors.torch import load_file, save
+
+from trajectory_lib.core.fileio import sha256_file, write_json_atomic
+
+WEIGHTS_FORMAT = "trajectory_lib.cvae/1"
+CHECKPOINT = "checkpoint.safetensors"
+WEIGHTS = "model.safetensors"
+SIDECAR = "model.json"
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def _cpu(t: torch.Tensor) -> torch.Tensor:
+    return t.detach().to("cpu").contiguous()
+
+
+def rng_states() -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """torch (CPU, CUDA) RNG states as uint8 tensors; numpy's and Python's as JSON."""
+    tensors = {"rng.torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        for i, s in enumerate(torch.cuda.get_rng_state_all()):
+            tensors[f"rng.cuda.{i}"] = s
+    kind, key, pos, has_gauss, gauss = np.random.get_state()
+    version, internal, gauss_next = random.getstate()
+    return tensors, {"numpy": [kind, key.tolist(), pos, has_gauss, gauss],
+                     "python": [version, list(internal), gauss_next]}
+
+
+def set_rng_states(tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> None:
+    torch.set_rng_state(tensors["rng.torch"])
+    cuda = [tensors[k] for k in sorted(k for k in tensors if k.startswith("rng.cuda."))]
+    if cuda and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(cuda)
+    kind, key, pos, has_gauss, gauss = meta["numpy"]
+    np.random.set_state((kind, np.array(key, np.uint32), pos, has_gauss, gauss))
+    version, internal, gauss_next = meta["python"]
+    random.setstate((version, tuple(internal), gauss_next))
+
+
+def save_checkpoint(path: str | os.PathLike[str], model: torch.nn.Module, optimizer: torch.optim.Optimizer,
+                    state: dict[str, Any], best: dict[str, torch.Tensor] | None = None) -> Path:
+    """Model, best weights, optimiser and RNG states plus the JSON ``state``, atomically."""
+    tensors = {f"model.{k}": _cpu(v) for k, v in model.state_dict().items()}
+    for k, v in (best or {}).items():
+        tensors[f"best.{k}"] = _cpu(v)
+    opt = optimizer.state_dict()
+    opt_other: dict[str, dict[str, Any]] = {}
+    for pid, st in opt["state"].items():
+        for key, v in st.items():
+            if isinstance(v, torch.Tensor):
+                tensors[f"optim.state.{pid}.{key}"] = _cpu(v)
+            else:
+                opt_other.setdefault(str(pid), {})[key] = v
+    rng_t, rng_j = rng_states()
+    tensors.update(rng_t)
+    meta = {"state": state, "optim": {"param_groups": opt["param_groups"], "other": opt_other}, "rng": rng_j}
+    path = Path(path)
+    _write_atomic(path, save(tensors, metadata={"state": json.dumps(meta)}))
+    return path
+
+
+def read_checkpoint_state(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The JSON ``state`` of a checkpoint, without reading its tensors."""
+    with safe_open(str(path), "pt") as f:
+        return json.loads(f.metadata()["state"])["state"]
+
+
+def load_checkpoint(path: str | os.PathLike[str], model: torch.nn.Module, optimizer: torch.optim.Optimizer,
+                    restore_rng: bool = True) -> tuple[dict[str, Any], dict[str, torch.Tensor] | None]:
+    """Restore model, optimiser (and RNG) in place; returns (JSON state, best weights or None)."""
+    path = Path(path)
+    with safe_open(str(path), "pt") as f:
+        meta = json.loads(f.metadata()["state"])
+    tensors = load_file(str(path))
+    model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    best = {k[5:]: v for k, v in tensors.items() if k.startswith("best.")} or None
+    opt_state: dict[int, dict[str, Any]] = {}
+    for k, v in tensors.items():
+        if k.startswith("optim.state."):
+            pid, key = k[len("optim.state."):].split(".", 1)
+            opt_state.setdefault(int(pid), {})[key] = v
+    for pid, other in meta["optim"]["other"].items():
+        opt_state.setdefault(int(pid), {}).update(other)
+    optimizer.load_state_dict({"state": dict(sorted(opt_state.items())), "param_groups": meta["optim"]["param_groups"]})
+    if restore_rng:
+        set_rng_states({k: v for k, v in tensors.items() if k.startswith("rng.")}, meta["rng"])
+    return meta["state"], best
+
+
+def save_weights(out_dir: str | os.PathLike[str], state_dict: dict[str, torch.Tensor],
+                 metadata: dict[str, Any]) -> tuple[Path, Path]:
+    """``model.safetensors`` + ``model.json`` sidecar in ``out_dir`` (both atomic)."""
+    out = Path(out_dir)
+    weights = out / WEIGHTS
+    _write_atomic(weights, save({k: _cpu(v) for k, v in state_dict.items()}))
+    side = {"format": WEIGHTS_FORMAT, **metadata, "weights_sha256": sha256_file(weights)}
+    return weights, write_json_atomic(side, out / SIDECAR)
+
+
+def read_sidecar(weights_path: str | os.PathLike[str]) -> dict[str, Any]:
+    side = Path(weights_path).with_name(SIDECAR)
+    meta = json.loads(side.read_text())
+    if meta.get("format") != WEIGHTS_FORMAT:
+        raise ValueError(f"{side}: format {meta.get('format')!r}, expected {WEIGHTS_FORMAT!r}")
+    return meta
+
+
+def load_weights(weights_path: str | os.PathLike[str], device: str | torch.device = "cpu"
+                 ) -> tuple[torch.nn.Module, dict[str, Any]]:
+    """A CVAE from ``model.safetensors`` and its sidecar (safetensors only, no pickle);
+    checks the weights' sha256 against the sidecar. Returns (model in eval mode, sidecar)."""
+    from trajectory_lib.model.config import model_from_dict
+    from trajectory_lib.model.cvae import CVAE
+
+    meta = read_sidecar(weights_path)
+    if sha256_file(weights_path) != meta["weights_sha256"]:
+        raise ValueError(f"{weights_path}: sha256 differs from its sidecar (corrupt or replaced)")
+    model = CVAE(model_from_dict(meta["model_config"]))
+    model.load_state_dict(load_file(str(weights_path), device=str(device)))
+    return model.to(device).eval(), meta
+
+
+def config_dict(cfg: Any) -> dict[str, Any]:
+    """A config dataclass as JSON-ready dict (tuples become lists)."""
+    return json.loads(json.dumps(asdict(cfg)))

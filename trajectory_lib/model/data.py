@@ -1,0 +1,167 @@
+"""Mini-batches for training from the HDF5 shards (dataset/shards.py owns the format).
+
+Measured on the 2-core machine: through ``ShardDataset`` a sample costs ~0.4 ms of overhead;
+h5py itself reads 64 rows in 1-3 ms either as one slice or as 8 slices of 8 rows (LZF
+decoding, ~20-40 us a trajectory, dominates; reopening the dataset object per read doubled
+it). So :class:`ShardBatches` reads *blocks*:
+
+- the split's rows of each shard are cut into blocks of ``block_rows`` consecutive rows;
+- an epoch shuffles the blocks (shards are sorted by class, so a batch gathers
+  ``batch_size / block_rows`` blocks from anywhere in the dataset and mixes the classes), cuts
+  the sequence into batches and reads each block with one slice read, then shuffles the rows
+  within the batch;
+- the order is a pure function of (seed, epoch): a resumed training sees the same batches.
+
+It streams by default (only the label and split arrays are held in memory, and at most
+``max_open_files`` shard files are open); ``preload=True`` reads the split into memory once,
+for datasets that fit. benchmarks/train_benchmark.py: streaming trains at 88-92 % of the
+preloaded rate (a batch read ~3 ms against a 35-55 ms step). A reader thread gains nothing
+(h5py holds the GIL while decoding) and a reader process loses (it takes a core from the two
+training threads).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from trajectory_lib.dataset.shards import SPLITS
+
+Batch = tuple[torch.Tensor, torch.Tensor]  # x (B, T, 7) float32 normalised, label (B,) int64
+
+
+class ShardBatches:
+    """Batches of one split of a shard manifest: ``for x, label in source.epoch(seed, k)``."""
+
+    def __init__(self, manifest_path: str | os.PathLike[str], split: str = "train", batch_size: int = 64, *,
+                 block_rows: int = 8, preload: bool = False, tasks: Sequence[str] | None = None,
+                 max_open_files: int = 8):
+        import h5py
+
+        if split not in SPLITS:
+            raise ValueError(f"split {split!r}: must be one of {list(SPLITS)}")
+        self.manifest_path = Path(manifest_path)
+        manifest = json.loads(self.manifest_path.read_text())
+        self.tasks: list[str] = list(manifest["tasks"])
+        if tasks is not None and list(tasks) != self.tasks:
+            raise ValueError(f"dataset {self.manifest_path} has tasks {self.tasks}, expected {list(tasks)} "
+                             "(same names in the same order: the label is the index)")
+        self.dataset_version: str = manifest["dataset_version"]
+        self.split, self.batch_size, self.block_rows = split, batch_size, block_rows
+        self.files = [str(self.manifest_path.parent / e["file"]) for e in manifest["shards"]]
+        self.max_open_files = max_open_files
+        self._handles: dict[int, Any] = {}
+        want = SPLITS.index(split)
+        rows, labels, shard_of = [], [], []
+        self.sample_shape: tuple[int, ...] = (0, 0)  # (n_steps, n_joints), from the shards
+        for k, path in enumerate(self.files):
+            with h5py.File(path, "r") as f:
+                self._check_shard(f, path)
+                keep = np.nonzero(f["split"][:] == want)[0]
+                rows.append(keep)
+                labels.append(f["label"][:][keep].astype(np.int64))
+                shard_of.append(np.full(len(keep), k))
+                self.sample_shape = tuple(f["joints"].shape[1:])
+        self._rows = np.concatenate(rows) if rows else np.zeros(0, np.int64)
+        self._labels = np.concatenate(labels) if labels else np.zeros(0, np.int64)
+        self._shard = np.concatenate(shard_of) if shard_of else np.zeros(0, np.int64)
+        # blocks: [start, stop) into the arrays above, never crossing a shard
+        starts = []
+        for k in range(len(self.files)):
+            idx = np.nonzero(self._shard == k)[0]
+            starts += [(int(idx[i]), int(idx[min(i + block_rows, len(idx)) - 1]) + 1)
+                       for i in range(0, len(idx), block_rows)]
+        self._blocks = np.array(starts, np.int64).reshape(-1, 2)
+        self._x: np.ndarray | None = self._preload() if preload else None
+
+    def _check_shard(self, f: Any, path: str) -> None:
+        shard_tasks = json.loads(f.attrs["tasks"])
+        if shard_tasks != self.tasks:
+            raise ValueError(f"{path}: shard tasks {shard_tasks} differ from the manifest's {self.tasks}")
+
+    def __len__(self) -> int:
+        """Batches per epoch (the last one may be smaller)."""
+        return -(-len(self._rows) // self.batch_size)
+
+    @property
+    def n_samples(self) -> int:
+        return len(self._rows)
+
+    def labels(self) -> np.ndarray:
+        return self._labels.copy()
+
+    def epoch(self, seed: int, epoch: int, shuffle: bool = True) -> Iterator[Batch]:
+        """The batches of one epoch; the order depends only on (seed, epoch)."""
+        rng = np.random.default_rng([seed, epoch])
+        blocks = self._blocks[rng.permutation(len(self._blocks))] if shuffle else self._blocks
+        order = np.concatenate([np.arange(a, b) for a, b in blocks]) if len(blocks) else np.zeros(0, np.int64)
+        for i in range(0, len(order), self.batch_size):
+            sel = order[i:i + self.batch_size]
+            if shuffle:
+                sel = sel[rng.permutation(len(sel))]
+            yield self._read(sel), torch.from_numpy(self._labels[sel])
+
+    def _read(self, sel: np.ndarray) -> torch.Tensor:
+        """x for the sample indices ``sel``: one h5py slice read per contiguous run of a shard."""
+        if self._x is not None:
+            return torch.from_numpy(self._x[sel])
+        out = np.empty((len(sel), *self.sample_shape), np.float32)
+        srt = np.argsort(sel, kind="stable")
+        s = sel[srt]
+        # runs: consecutive sample indices within one shard (a block, or blocks that touch)
+        cut = np.nonzero((np.diff(s) != 1) | (np.diff(self._shard[s]) != 0))[0] + 1
+        for run_pos in np.split(np.arange(len(s)), cut):
+            idx = s[run_pos]
+            out[srt[run_pos]] = _read_rows(self._joints(int(self._shard[idx[0]])), self._rows[idx])
+        return torch.from_numpy(out)
+
+    def _preload(self) -> np.ndarray:
+        x = np.empty((len(self._rows), *self.sample_shape), np.float32)
+        for k in range(len(self.files)):
+            idx = np.nonzero(self._shard == k)[0]
+            d = self._joints(k)
+            for i in range(0, len(idx), 256):  # bounded temporary memory
+                part = idx[i:i + 256]
+                x[part] = _read_rows(d, self._rows[part])
+        self.close()
+        return x
+
+    def _joints(self, k: int) -> Any:
+        """The joints dataset of shard k (at most ``max_open_files`` files open, LRU)."""
+        import h5py
+
+        entry = self._handles.pop(k, None)
+        if entry is None:
+            if len(self._handles) >= self.max_open_files:
+                self._handles.pop(next(iter(self._handles)))[0].close()
+            f = h5py.File(self.files[k], "r")
+            entry = (f, f["joints"])
+        self._handles[k] = entry  # most recently used last
+        return entry[1]
+
+    def close(self) -> None:
+        for f, _ in self._handles.values():
+            f.close()
+        self._handles = {}
+
+    def __enter__(self) -> "ShardBatches":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _read_rows(joints: Any, rows: np.ndarray) -> np.ndarray:
+    """joints[rows] for ascending rows of one h5py dataset: one slice read when the rows are
+    dense (the span's few rows of other splits are decoded and dropped), else one read per
+    row (a sparse split such as val: decoding the rows between would cost more)."""
+    lo, hi = int(rows[0]), int(rows[-1]) + 1
+    if hi - lo <= 2 * len(rows):
+        return joints[lo:hi][rows - lo]
+    return np.stack([joints[r] for r in rows.tolist()])

@@ -1,0 +1,90 @@
+"""Which trained version carries the ``champion`` alias: the promotion rule and its record.
+
+Rule (``RULE``): a challenger becomes champion when its family has no champion, when the
+champion's task list differs from the dataset's (its labels would mean other categories), or
+when the challenger's validation loss on the *published* dataset's validation split is lower than
+the champion's on the same split, both computed here with the same loss definition, data and
+noise (training.evaluate_split). Ties keep the champion. The decision, both scores and the rule
+are recorded on the challenger's MLflow run (tags ``promotion.*``, metrics ``promotion_*``).
+Until the evaluation stage exists, the score is the validation loss; path accuracy on the val
+split will replace it there.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+from trajectory_lib.model.config import loss_from_dict
+
+RULE = ("promote if there is no champion, the champion's tasks differ from the dataset's, or the challenger's "
+        "validation loss on the published dataset's val split is lower than the champion's (ties keep the champion)")
+
+
+def champion_or_none(latent: int, loss: str, uri: str) -> dict[str, Any] | None:
+    from mlflow.exceptions import MlflowException
+
+    from trajectory_lib.model.registry import get_champion, model_name
+
+    try:
+        return get_champion(model_name(latent, loss), uri)
+    except MlflowException:
+        return None
+
+
+def score(model_uri: str, manifest_path: str | os.PathLike[str], uri: str, batch_size: int = 64,
+          split: str = "val") -> float:
+    """Validation loss of a registered model on a dataset split (its own loss definition)."""
+    from trajectory_lib.model.registry import load_model
+    from trajectory_lib.model.training import evaluate_split
+
+    model, meta = load_model(model_uri, uri, manifest_path=manifest_path)
+    return evaluate_split(model, manifest_path, loss_from_dict(meta["loss_config"]), split=split,
+                          batch_size=batch_size)["total"]
+
+
+def decide(name: str, version: int, manifest_path: str | os.PathLike[str], uri: str, batch_size: int = 64
+           ) -> dict[str, Any]:
+    """The rule applied to ``name`` v``version`` against ``name@champion``; recorded on the
+    challenger's run. Returns {promote, reason, rule, challenger_score, champion_version,
+    champion_score}."""
+    from mlflow.exceptions import MlflowException
+
+    from trajectory_lib.model.registry import CHAMPION, _client
+
+    client = _client(uri)
+    try:
+        champ = client.get_model_version_by_alias(name, CHAMPION)
+    except MlflowException:
+        champ = None
+    challenger = score(f"models:/{name}/{version}", manifest_path, uri, batch_size)
+    out: dict[str, Any] = {"rule": RULE, "challenger_version": int(version), "challenger_score": challenger,
+                           "champion_version": int(champ.version) if champ else None, "champion_score": None}
+    if champ is None:
+        out.update(promote=True, reason="no champion yet")
+    elif int(champ.version) == int(version):
+        out.update(promote=False, reason="already the champion", champion_score=challenger)
+    else:
+        try:
+            out["champion_score"] = score(f"models:/{name}/{champ.version}", manifest_path, uri, batch_size)
+        except ValueError as exc:  # the champion was trained on another task list
+            out.update(promote=True, reason=f"the champion cannot score this dataset: {exc}")
+        else:
+            better = challenger < out["champion_score"]
+            out.update(promote=better, reason=(f"validation loss {challenger:.4f} "
+                                               f"{'<' if better else '>='} champion v{champ.version}'s "
+                                               f"{out['champion_score']:.4f}"))
+    run_id = client.get_model_version(name, str(version)).run_id
+    for k in ("promote", "reason", "rule", "champion_version"):
+        client.set_tag(run_id, f"promotion.{k}", str(out[k]))
+    client.log_metric(run_id, "promotion_challenger_score", float(challenger))
+    if out["champion_score"] is not None:
+        client.log_metric(run_id, "promotion_champion_score", float(out["champion_score"]))
+    return out
+
+
+def set_champion(name: str, version: int, uri: str) -> None:
+    """Move the alias (the registry's promotion: no files are copied)."""
+    from trajectory_lib.model.registry import CHAMPION, _client
+
+    _client(uri).set_registered_model_alias(name, CHAMPION, str(version))

@@ -1,0 +1,177 @@
+"""MLflow tracking and model registry for CVAE trainings (mlflow-skinny, imported lazily).
+
+One run per training: params (the three configs, flattened), per-epoch metrics (step =
+epoch), artifacts (``model/model.safetensors`` + ``model/model.json``, ``config.json``,
+``loss_curve.png``) and tags (dataset version, code version, early-stopping epoch). One
+registered model per family, ``cvae-latent{k}`` or ``cvae-latent{k}-task-space``; promotion
+moves the ``champion`` alias. Loading reads the safetensors artifact only (never pickle,
+never mlflow.pytorch) and checks the task list against the dataset's.
+
+Store: ``$MLFLOW_TRACKING_URI`` if set, else ``sqlite:///<data_root>/06_models/mlflow.db``
+(the caller passes that default path); artifacts go under ``artifact_root`` (default: an
+``mlartifacts`` folder beside the database), never into the working directory.
+All calls go through an ``MlflowClient`` bound to the URI: no global MLflow state.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from trajectory_lib import __version__
+
+EXPERIMENT = "cvae-training"
+CHAMPION = "champion"
+
+
+def tracking_uri(default_db: str | os.PathLike[str]) -> str:
+    """``$MLFLOW_TRACKING_URI`` when set, else SQLite at ``default_db``."""
+    env = os.environ.get("MLFLOW_TRACKING_URI")
+    if env:
+        return env
+    Path(default_db).parent.mkdir(parents=True, exist_ok=True)
+    return f"sqlite:///{Path(default_db).resolve()}"
+
+
+def model_name(latent: int, loss_kind: str) -> str:
+    """Registered-model family: ``cvae-latent64`` or ``cvae-latent64-task-space``."""
+    return f"cvae-latent{latent}" + ("" if loss_kind == "paper" else f"-{loss_kind}")
+
+
+def _client(uri: str) -> Any:
+    from mlflow.tracking import MlflowClient
+
+    return MlflowClient(tracking_uri=uri, registry_uri=uri)
+
+
+def _default_artifacts(uri: str) -> Path:
+    if uri.startswith("sqlite:///"):
+        return Path(uri[len("sqlite:///"):]).parent / "mlartifacts"
+    return Path(tempfile.gettempdir()) / "trajectory_lib-mlartifacts"
+
+
+def _experiment_id(client: Any, name: str, artifact_root: Path) -> str:
+    exp = client.get_experiment_by_name(name)
+    if exp is not None:
+        return exp.experiment_id
+    artifact_root.mkdir(parents=True, exist_ok=True)
+    return client.create_experiment(name, artifact_location=artifact_root.resolve().as_uri())
+
+
+def _flatten(prefix: str, d: dict[str, Any]) -> dict[str, str]:
+    return {f"{prefix}.{k}": json.dumps(v) if isinstance(v, (list, tuple, dict)) else str(v) for k, v in d.items()}
+
+
+def log_training(result: Any, uri: str, *, artifact_root: str | os.PathLike[str] | None = None,
+                 experiment: str = EXPERIMENT, run_name: str | None = None,
+                 extra_tags: dict[str, str] | None = None) -> str:
+    """Log a TrainResult (training.py) as one MLflow run; returns the run id."""
+    from mlflow.entities import Metric, Param
+
+    from trajectory_lib.model.plots import loss_curve
+
+    client = _client(uri)
+    exp_id = _experiment_id(client, experiment, Path(artifact_root) if artifact_root else _default_artifacts(uri))
+    name = model_name(result.model_config.latent, result.loss_config.kind)
+    tags = {"dataset_version": result.dataset_version, "code_version": __version__,
+            "early_stopping_epoch": str(result.best_epoch), "stopped_early": str(result.stopped_early),
+            "model_family": name, "device": result.device, **(extra_tags or {})}
+    run = client.create_run(exp_id, run_name=run_name or name, tags=tags)
+    run_id = run.info.run_id
+    params = {**_flatten("model", asdict(result.model_config)), **_flatten("loss", asdict(result.loss_config)),
+              **_flatten("train", asdict(result.train_config)),
+              "latent": str(result.model_config.latent), "loss": result.loss_config.kind,
+              "tasks": json.dumps(result.tasks)}
+    now = int(time.time() * 1000)
+    metrics = []
+    for h in result.history:
+        values = {**{f"train_{k}": v for k, v in h.train.items()}, **{f"val_{k}": v for k, v in h.val.items()},
+                  "samples_per_s": h.samples_per_s, "epoch_seconds": h.seconds}
+        metrics += [Metric(k, float(v), now, h.epoch) for k, v in values.items() if not math.isnan(v)]
+    metrics.append(Metric("best_val_loss", float(result.best_val_loss), now, result.best_epoch))
+    for i in range(0, len(metrics), 1000):  # MLflow's batch limit
+        client.log_batch(run_id, metrics=metrics[i:i + 1000],
+                         params=[Param(k, v) for k, v in params.items()] if i == 0 else [])
+    client.log_artifact(run_id, str(result.weights), "model")
+    client.log_artifact(run_id, str(result.sidecar), "model")
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = Path(tmp) / "config.json"
+        cfg.write_text(json.dumps({"model": asdict(result.model_config), "loss": asdict(result.loss_config),
+                                   "train": asdict(result.train_config), "tasks": result.tasks,
+                                   "dataset_version": result.dataset_version}, indent=2))
+        client.log_artifact(run_id, str(cfg))
+        client.log_artifact(run_id, str(loss_curve(result.history, Path(tmp) / "loss_curve.png", title=name)))
+    client.set_tag(run_id, "mlflow.runName", run_name or name)
+    client.set_terminated(run_id)
+    return run_id
+
+
+def register(run_id: str, name: str, uri: str, alias: str | None = CHAMPION) -> int:
+    """A new version of registered model ``name`` from the run's ``model`` artifacts; moves
+    ``alias`` to it (None: register only). Returns the version number."""
+    from mlflow.exceptions import MlflowException
+
+    client = _client(uri)
+    try:
+        client.get_registered_model(name)
+    except MlflowException:
+        client.create_registered_model(name)
+    run = client.get_run(run_id)
+    mv = client.create_model_version(name, source=f"{run.info.artifact_uri}/model", run_id=run_id,
+                                     tags={"dataset_version": run.data.tags.get("dataset_version", "")})
+    if alias:
+        client.set_registered_model_alias(name, alias, mv.version)
+    return int(mv.version)
+
+
+def get_champion(name: str, uri: str) -> dict[str, Any]:
+    """The version behind ``name@champion``: {name, version, run_id, source, tags}."""
+    mv = _client(uri).get_model_version_by_alias(name, CHAMPION)
+    return {"name": name, "version": int(mv.version), "run_id": mv.run_id, "source": mv.source, "tags": dict(mv.tags)}
+
+
+def _resolve(uri_model: str, client: Any) -> str:
+    """``models:/name@alias``, ``models:/name/version`` or ``runs:/<run_id>[/model]`` -> run id."""
+    if uri_model.startswith("models:/"):
+        ref = uri_model[len("models:/"):]
+        if "@" in ref:
+            name, alias = ref.split("@", 1)
+            return client.get_model_version_by_alias(name, alias).run_id
+        name, _, version = ref.rpartition("/")
+        if not name or not version.isdigit():
+            raise ValueError(f"{uri_model!r}: expected models:/<name>@<alias> or models:/<name>/<version>")
+        return client.get_model_version(name, version).run_id
+    if uri_model.startswith("runs:/"):
+        return uri_model[len("runs:/"):].split("/", 1)[0]
+    raise ValueError(f"{uri_model!r}: expected models:/<name>@<alias>, models:/<name>/<version> or runs:/<run_id>")
+
+
+def load_model(model_uri: str, uri: str, *, tasks: Sequence[str] | None = None,
+               manifest_path: str | os.PathLike[str] | None = None, device: str = "cpu",
+               cache_dir: str | os.PathLike[str] | None = None) -> tuple[Any, dict[str, Any]]:
+    """(CVAE in eval mode, metadata) from the registry, reading ``model.safetensors`` only.
+
+    ``tasks`` or a dataset ``manifest_path``: the model's task list must equal it (the label is
+    an index into it), else ValueError. Metadata: the sidecar plus run_id and model_uri."""
+    from trajectory_lib.model.checkpoint import WEIGHTS, load_weights
+
+    client = _client(uri)
+    run_id = _resolve(model_uri, client)
+    with tempfile.TemporaryDirectory(prefix="cvae-") as tmp:
+        dst = Path(cache_dir) if cache_dir else Path(tmp)  # cache_dir: keep the downloaded files
+        dst.mkdir(parents=True, exist_ok=True)
+        local = Path(client.download_artifacts(run_id, "model", str(dst)))  # weights + sidecar only
+        model, meta = load_weights(local / WEIGHTS, device=device)
+    if manifest_path is not None:
+        tasks = json.loads(Path(manifest_path).read_text())["tasks"]
+    if tasks is not None and list(tasks) != list(meta["tasks"]):
+        raise ValueError(f"{model_uri} was trained on tasks {meta['tasks']}, the dataset has {list(tasks)}: "
+                         "labels would mean other categories")
+    return model, {**meta, "run_id": run_id, "model_uri": model_uri}

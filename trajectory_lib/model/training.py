@@ -1,0 +1,276 @@
+"""The CVAE training loop (SPEC 6): RMSprop, mini-batches, early stopping, resumable.
+
+``train(...)`` knows nothing of Prefect or MLflow: it reports each epoch to plain callbacks
+(``callback(metrics)`` or ``callback.on_epoch_end(metrics)``) and writes into ``out_dir``::
+
+    checkpoint.safetensors   after every epoch: resume point (checkpoint.py)
+    model.safetensors        the best weights so far, with model.json (sidecar)
+
+Reproducibility: the model is initialised from ``seed``; the batch order and the
+reparameterisation noise of epoch e are drawn from generators seeded by (seed, e), and the
+validation noise from (seed, "val"), so an epoch's computation depends only on the state at
+its start. A killed run resumed from its last checkpoint therefore ends bit-equal (CPU) to an
+uninterrupted one. CUDA is used when available (``device: auto``), with the same code.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import random
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from trajectory_lib import __version__
+from trajectory_lib.model.checkpoint import (CHECKPOINT, SIDECAR, WEIGHTS, config_dict, load_checkpoint,
+                                             read_checkpoint_state, save_checkpoint, save_weights)
+from trajectory_lib.model.config import LossConfig, ModelConfig, TrainConfig
+from trajectory_lib.model.cvae import CVAE
+from trajectory_lib.model.data import ShardBatches
+from trajectory_lib.model.losses import cvae_loss
+from trajectory_lib.model.torch_fk import TorchFK
+
+PARTS = ("total", "recon", "mae", "kl", "task_space")
+
+
+@dataclass(frozen=True)
+class EpochMetrics:
+    epoch: int  # 1-based
+    train: dict[str, float]  # loss parts (losses.py), sample-weighted means over the epoch
+    val: dict[str, float]  # the same on the validation split; task_space always (pen tip, m)
+    samples_per_s: float  # training samples per second of the training phase
+    seconds: float  # the whole epoch, validation included
+    best_epoch: int
+    best_val_loss: float
+    improved: bool
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "EpochMetrics":
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    out_dir: Path
+    weights: Path  # model.safetensors: the best epoch's weights
+    sidecar: Path  # model.json
+    checkpoint: Path
+    best_epoch: int
+    best_val_loss: float
+    epochs_run: int
+    stopped_early: bool
+    history: list[EpochMetrics]
+    model_config: ModelConfig
+    loss_config: LossConfig
+    train_config: TrainConfig
+    tasks: list[str]
+    dataset_version: str
+    device: str
+    model: Any = field(default=None, repr=False, compare=False)  # the CVAE holding the best weights
+
+
+Callback = Callable[[EpochMetrics], Any]
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def _seed_int(*key: int | str) -> int:
+    """A 63-bit seed from a tuple (stable across processes, unlike hash())."""
+    return int.from_bytes(hashlib.sha256(json.dumps(key).encode()).digest()[:8], "little") >> 1
+
+
+def _fingerprint(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig, dataset_version: str) -> str:
+    """What a resumed run must share with the checkpoint; epochs (may grow), threads, device,
+    preload and progress do not change the computation's definition."""
+    free = ("epochs", "threads", "device", "preload", "progress")
+    loop = {k: v for k, v in asdict(train_cfg).items() if k not in free}
+    blob = json.dumps({"model": asdict(model_cfg), "loss": asdict(loss_cfg), "loop": loop, "data": dataset_version},
+                      sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig, manifest_path: str | os.PathLike[str],
+          out_dir: str | os.PathLike[str], callbacks: Iterable[Callback] = (), resume: bool = True,
+          tasks: Sequence[str] | None = None) -> TrainResult:
+    """Train a CVAE on a shard manifest; ``tasks`` (optional) must equal the dataset's list."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(train_cfg.threads)
+    device = resolve_device(train_cfg.device)
+    cb = [getattr(c, "on_epoch_end", c) for c in callbacks]
+    bs, rows = train_cfg.batch_size, train_cfg.block_rows
+    train_data = ShardBatches(manifest_path, train_cfg.train_split, bs, block_rows=rows, preload=train_cfg.preload,
+                              tasks=tasks)
+    val_data = ShardBatches(manifest_path, train_cfg.val_split, bs, block_rows=rows, preload=train_cfg.preload,
+                            tasks=train_data.tasks)
+    if not train_data.n_samples or not val_data.n_samples:
+        raise ValueError(f"{manifest_path}: {train_cfg.train_split} has {train_data.n_samples} and "
+                         f"{train_cfg.val_split} {val_data.n_samples} trajectories; both need some")
+    model_cfg = replace(model_cfg, n_tasks=model_cfg.n_tasks or len(train_data.tasks))
+    if model_cfg.n_tasks != len(train_data.tasks):
+        raise ValueError(f"model n_tasks {model_cfg.n_tasks} != the dataset's {len(train_data.tasks)} tasks")
+    if train_data.sample_shape != (model_cfg.n_steps, model_cfg.n_joints):
+        raise ValueError(f"dataset samples are {train_data.sample_shape}, the model expects "
+                         f"{(model_cfg.n_steps, model_cfg.n_joints)}")
+
+    random.seed(train_cfg.seed)
+    np.random.seed(train_cfg.seed % 2**32)
+    torch.manual_seed(train_cfg.seed)
+    model = CVAE(model_cfg).to(device)
+    opt = torch.optim.RMSprop(model.parameters(), lr=train_cfg.learning_rate, alpha=train_cfg.rmsprop_alpha,
+                              eps=train_cfg.rmsprop_eps)
+    fk = TorchFK().to(device)
+    fp = _fingerprint(model_cfg, loss_cfg, train_cfg, train_data.dataset_version)
+    state: dict[str, Any] = {"fingerprint": fp, "epoch": 0, "best_val_loss": float("inf"), "best_epoch": 0,
+                             "bad_epochs": 0, "stopped_early": False, "history": []}
+    best: dict[str, torch.Tensor] | None = None
+    ckpt = out / CHECKPOINT
+    if resume and ckpt.exists():
+        saved_fp = read_checkpoint_state(ckpt)["fingerprint"]
+        if saved_fp != fp:
+            raise ValueError(f"{ckpt} belongs to another configuration or dataset (fingerprint "
+                             f"{saved_fp} != {fp}); use another out_dir or resume=False")
+        state, best = load_checkpoint(ckpt, model, opt)
+
+    meta = {"model_config": config_dict(model_cfg), "loss_config": config_dict(loss_cfg),
+            "train_config": config_dict(train_cfg), "tasks": train_data.tasks,
+            "dataset_version": train_data.dataset_version, "code_version": __version__}
+    history = [EpochMetrics.from_dict(h) for h in state["history"]]
+    with _progress(train_cfg.progress, len(train_data)) as bar:
+        for epoch in range(state["epoch"] + 1, train_cfg.epochs + 1):
+            if state["stopped_early"]:
+                break
+            t0 = time.perf_counter()
+            bar.start_epoch(epoch, train_cfg.epochs)
+            train_parts = _train_epoch(model, opt, train_data, loss_cfg, fk, device, train_cfg.seed, epoch, bar)
+            t_train = time.perf_counter() - t0
+            if not math.isfinite(train_parts["total"]):  # before the checkpoint: the last one stays sound
+                raise FloatingPointError(f"epoch {epoch}: training loss is {train_parts['total']}")
+            val = _evaluate(model, val_data, loss_cfg, fk, device, train_cfg.seed)
+            improved = val["total"] < state["best_val_loss"] - train_cfg.min_delta
+            if improved:
+                state.update(best_val_loss=val["total"], best_epoch=epoch, bad_epochs=0)
+                best = {k: v.detach().clone() for k, v in model.state_dict().items()}
+                save_weights(out, best, {**meta, "epoch": epoch, "val_loss": val["total"], "val": val})
+            else:
+                state["bad_epochs"] += 1
+            m = EpochMetrics(epoch, train_parts, val, train_data.n_samples / t_train, time.perf_counter() - t0,
+                             state["best_epoch"], state["best_val_loss"], bool(improved))
+            history.append(m)
+            state.update(epoch=epoch, history=[asdict(h) for h in history],
+                         stopped_early=state["bad_epochs"] >= train_cfg.patience)
+            save_checkpoint(ckpt, model, opt, state, best)
+            bar.end_epoch(m)
+            for c in cb:
+                c(m)
+    train_data.close()
+    val_data.close()
+    if best is not None:
+        model.load_state_dict(best)  # keep the best weights (early stopping)
+    return TrainResult(out, out / WEIGHTS, out / SIDECAR, ckpt, state["best_epoch"], state["best_val_loss"],
+                       state["epoch"], state["stopped_early"], history, model_cfg, loss_cfg, train_cfg,
+                       train_data.tasks, train_data.dataset_version, str(device), model)
+
+
+def _train_epoch(model: CVAE, opt: torch.optim.Optimizer, data: ShardBatches, loss_cfg: LossConfig, fk: TorchFK,
+                 device: torch.device, seed: int, epoch: int, bar: "_progress") -> dict[str, float]:
+    """One pass over the training split; batch order and noise from (seed, epoch) alone."""
+    model.train()
+    gen = torch.Generator(device).manual_seed(_seed_int(seed, epoch))
+    sums = _Sums()
+    for x, label in data.epoch(seed, epoch):
+        x, label = x.to(device, non_blocking=True), label.to(device, non_blocking=True)
+        x_hat, mu, logvar = model(x, label, generator=gen)
+        parts = cvae_loss(loss_cfg, x_hat, x, mu, logvar, fk)
+        opt.zero_grad(set_to_none=True)
+        parts["total"].backward()
+        opt.step()
+        sums.add(parts, len(x))
+        bar.advance(parts["total"])
+    return sums.means()
+
+
+class _Sums:
+    """Sample-weighted sums of the loss parts over an epoch."""
+
+    def __init__(self) -> None:
+        self.n, self.s = 0, None  # on the device: no host sync per batch
+
+    def add(self, parts: dict[str, torch.Tensor], n: int) -> None:
+        v = torch.stack([parts[k].detach().float() for k in PARTS]) * n
+        self.s = v if self.s is None else self.s + v
+        self.n += n
+
+    def means(self) -> dict[str, float]:
+        values = (self.s / max(self.n, 1)).tolist() if self.s is not None else [float("nan")] * len(PARTS)
+        return dict(zip(PARTS, values))
+
+
+def evaluate_split(model: CVAE, manifest_path: str | os.PathLike[str], loss_cfg: LossConfig, split: str = "val",
+                   batch_size: int = 64, seed: int = 0) -> dict[str, float]:
+    """Loss parts of a trained model on one split of a dataset, with the same fixed noise as the
+    loop's validation (two models scored here are compared on equal terms)."""
+    device = next(model.parameters()).device
+    with ShardBatches(manifest_path, split, batch_size, tasks=None) as data:
+        return _evaluate(model, data, loss_cfg, TorchFK().to(device), device, seed)
+
+
+@torch.no_grad()
+def _evaluate(model: CVAE, data: ShardBatches, loss_cfg: LossConfig, fk: TorchFK, device: torch.device,
+              seed: int) -> dict[str, float]:
+    """Loss parts on a split, in file order, with fixed noise (comparable across epochs)."""
+    model.eval()
+    gen = torch.Generator(device).manual_seed(_seed_int(seed, "val"))
+    sums = _Sums()
+    for x, label in data.epoch(seed, 0, shuffle=False):
+        x, label = x.to(device), label.to(device)
+        x_hat, mu, logvar = model(x, label, generator=gen)
+        sums.add(cvae_loss(loss_cfg, x_hat, x, mu, logvar, fk, with_task_space=True), len(x))
+    return sums.means()
+
+
+class _progress:
+    """A rich progress bar on stderr (one task per epoch), or nothing when disabled."""
+
+    def __init__(self, enabled: bool, batches: int):
+        self.enabled, self.batches, self.bar, self.task = enabled, batches, None, None
+
+    def __enter__(self) -> "_progress":
+        if self.enabled:
+            from rich.console import Console
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+            self.bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                                TimeRemainingColumn(), TextColumn("{task.fields[info]}"),
+                                console=Console(stderr=True), transient=False)
+            self.bar.__enter__()
+        return self
+
+    def start_epoch(self, epoch: int, epochs: int) -> None:
+        if self.bar is not None:
+            self.task = self.bar.add_task(f"epoch {epoch}/{epochs}", total=self.batches, info="")
+
+    def advance(self, loss: torch.Tensor) -> None:
+        if self.bar is not None:  # .item() (a device sync) only when shown
+            self.bar.update(self.task, advance=1, info=f"loss {loss.item():.2f}")
+
+    def end_epoch(self, m: EpochMetrics) -> None:
+        if self.bar is not None:
+            self.bar.update(self.task, info=f"train {m.train['total']:.2f} val {m.val['total']:.2f} "
+                                            f"tip {1000 * m.val['task_space']:.1f} mm {m.samples_per_s:.0f}/s")
+
+    def __exit__(self, *exc: object) -> None:
+        if self.bar is not None:
+            self.bar.__exit__(*exc)
