@@ -35,3 +35,45 @@ deployments:
       name: trajectory-process
       work_queue_name: default
     concurrency_limit: 1
+
+  - name: default
+    description: >-
+      The main job on the embedded sample: build the dataset, then train the CVAE at the four
+      latent sizes (paper loss) and register the models in MLflow.
+    entrypoint: flows/pipeline.py:pipeline
+    tags: [trajectory_lib, build, train]
+    parameters: {}
+    work_pool:
+      name: trajectory-process
+      work_queue_name: default
+    concurrency_limit: 1
+
+  - name: default
+    description: >-
+      Train the CVAE at the four latent sizes on the published dataset (the catalog's loss) and
+      register each as a version of cvae-latent{k}; the champion alias moves by the promotion
+      rule (trajectory_lib/model/promotion.py).
+    entrypoint: flows/train.py:train
+    tags: [trajectory_lib, train]
+    parameters: {}
+    work_pool:
+      name: trajectory-process
+      work_queue_name: default
+    concurrency_limit: 1
+
+  - name: scheduled
+    description: >-
+      Nightly: for every model family whose champion was trained on an older dataset version,
+      train a challenger and promote it only if its validation loss on the published dataset is
+      lower. An unchanged dataset trains nothing and says so.
+    entrypoint: flows/train.py:retrain
+    tags: [trajectory_lib, train, scheduled]
+    parameters: {}
+    schedules:
+      - cron: "0 3 * * *"
+        timezone: UTC
+        active: true
+    work_pool:
+      name: trajectory-process
+      work_queue_name: default
+    concurrency_limit: 1

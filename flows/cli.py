@@ -2,8 +2,11 @@
 
 Usage::
 
+    flow run pipeline [build-dataset and train options]   # the main job: build, then train
     flow run build-dataset [--source URL|DIR] [--format simplified|raw] [--categories a,b]
                            [--per-class N] [--data-root DIR] [--report PATH]
+    flow run train [--latent 16,32,64,128] [--loss paper|task-space] [--epochs N] [--data-root DIR]
+    flow run retrain [same options]                     # only where the dataset changed
     flow dataset info [--data-root DIR] [--format simplified|raw]     # counts, version, per-class table
     flow dataset verify [--data-root DIR] [--format simplified|raw]   # checksums, shapes, ranges, splits
     flow stack up [--port 4200] [--data-root DIR]   # Prefect server + work pool + deployments + worker
@@ -54,6 +57,18 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--dask-address", help="run the planning tasks on this Dask scheduler (tcp://host:8786)")
     b.add_argument("--force-ompl", action="store_true", default=None, help="plan every transit with OMPL")
 
+    from flows.cli_train import add_train_options
+
+    t = run.add_parser("train", help="train the CVAE on the published dataset; register in MLflow")
+    add_train_options(t)
+    r = run.add_parser("retrain", help="train a challenger where the dataset changed since the champion")
+    add_train_options(r)
+    pl = run.add_parser("pipeline", help="the main job: build the dataset, then train")
+    for action in b._actions:
+        if action.option_strings and action.dest != "help":
+            pl._add_action(action)
+    add_train_options(pl, with_data_root=False)
+
     ds = sub.add_parser("dataset", help="inspect the HDF5 dataset").add_subparsers(dest="dataset_cmd", required=True)
     for name, text in (("info", "counts, version, per-class table"), ("verify", "checksums, shapes, ranges, splits")):
         d = ds.add_parser(name, help=text)
@@ -73,6 +88,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "run" and args.flow_name == "build-dataset":
         return _run_build_dataset(args)
+    if args.command == "run" and args.flow_name in ("train", "retrain"):
+        from flows.cli_train import run_train
+
+        return run_train(args, args.flow_name)
+    if args.command == "run" and args.flow_name == "pipeline":
+        return _run_pipeline(args)
     if args.command == "dataset":
         return _dataset(args)
     if args.command == "stack":
@@ -143,6 +164,39 @@ def _run_build_dataset(args: argparse.Namespace) -> int:
     if result.get("figure"):
         print(f"figure: {result['figure']}")
     return status
+
+
+def _run_pipeline(args: argparse.Namespace) -> int:
+    """The ``pipeline`` flow (build, then train) on one Prefect API: the build's summary, then
+    the training table."""
+    from flows.cli_train import check_train_cli, print_training
+
+    problem = _check_build_args(args) or check_train_cli(argparse.Namespace(**{**vars(args), "format": "simplified"}))
+    if problem:
+        print(f"flow: {problem}", file=sys.stderr)
+        return 2
+    from flows.build_dataset import BuildFailed
+    from flows.local_api import prefect_api
+    from flows.pipeline import pipeline
+    from trajectory_lib.core.catalog import Catalog
+
+    catalog = Catalog.load(args.data_root)
+    fmt = args.format or catalog.run_defaults.get("ingest", {}).get("format", "simplified")
+    report_path = catalog.path("build_report", format=fmt)
+    try:
+        with prefect_api():
+            result = pipeline(source=args.source, format=args.format, categories=args.categories,
+                              per_class=args.per_class, data_root=str(catalog.data_root), latents=args.latent,
+                              losses=args.loss, epochs=args.epochs, overrides=_build_overrides(args))
+    except BuildFailed as exc:
+        if report_path.exists():
+            _print_summary(report_path, {})
+        print(f"flow: {exc}; nothing was trained (the published dataset and the registry are unchanged)",
+              file=sys.stderr)
+        return 1
+    _print_summary(report_path, result["build"].get("task_states", {}))
+    print_training(result["train"])
+    return 0
 
 
 def _dataset(args: argparse.Namespace) -> int:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -32,7 +33,7 @@ def _alive(pid: int) -> bool:
 
 def test_deployment_runs_to_completed_on_a_real_server(tmp_path):
     prefect = str(Path(sys.executable).parent / "prefect")
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_")}
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("PREFECT_", "MLFLOW_"))}
     env.update(PREFECT_HOME=str(tmp_path / "home"), TRAJECTORY_DATA_ROOT=str(tmp_path / "data"),
                PREFECT_SERVER_ANALYTICS_ENABLED="false")
     flow = [sys.executable, "-m", "flows.cli"]
@@ -52,8 +53,48 @@ def test_deployment_runs_to_completed_on_a_real_server(tmp_path):
         report = json.loads((tmp_path / "data" / "08_reporting" / "build_report_simplified.json").read_text())
         assert report["reconciles"] and len(report["categories"]) == 8
         assert all(c["status"] == "ok" and c["accepted"] > 0 for c in report["categories"].values())
+        _retraining_on_the_server(prefect, env, tmp_path / "data")
     finally:
         down = subprocess.run([*flow, "stack", "down"], env=env, capture_output=True, text=True, timeout=120)
     assert down.returncode == 0, down.stderr
     assert not state_file.exists()
     assert not _alive(state["server_pid"]) and not _alive(state["worker_pid"])
+
+
+def _deployment_run(prefect: str, env: dict[str, str], name: str, params: dict | None = None) -> str:
+    """Run a deployment to completion; returns its flow run's logs."""
+    cmd = [prefect, "deployment", "run", name, "--watch"] + (["--params", json.dumps(params)] if params else [])
+    run = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=400)
+    assert run.returncode == 0 and "Completed" in run.stdout, run.stdout[-4000:] + run.stderr[-4000:]
+    flow_run_id = re.search(r"UUID: ([0-9a-f-]{36})", run.stdout).group(1)
+    logs = subprocess.run([prefect, "flow-run", "logs", flow_run_id], env=env, capture_output=True, text=True,
+                          timeout=60)
+    return logs.stdout
+
+
+def _retraining_on_the_server(prefect: str, env: dict[str, str], data_root: Path) -> None:
+    """train/default and retrain/scheduled are deployed with the schedule; a retrain acts only
+    when the dataset changed, and records its promotion decision in MLflow."""
+    from mlflow import MlflowClient
+
+    listed = subprocess.run([prefect, "deployment", "ls"], env=env, capture_output=True, text=True, timeout=60)
+    for name in ("train/default", "retrain/scheduled", "pipeline/default", "build-dataset/default"):
+        assert name in listed.stdout, listed.stdout
+    inspect = subprocess.run([prefect, "deployment", "inspect", "retrain/scheduled"], env=env, capture_output=True,
+                             text=True, timeout=60)
+    assert "0 3 * * *" in inspect.stdout and "'active': True" in inspect.stdout, inspect.stdout[-3000:]
+    small = {"latents": [16], "epochs": 2}
+    _deployment_run(prefect, env, "retrain/scheduled", small)  # no champion yet: trains one
+    client = MlflowClient(f"sqlite:///{data_root / '06_models' / 'mlflow.db'}")
+    assert [int(v.version) for v in client.search_model_versions("name='cvae-latent16'")] == [1]
+    logs = _deployment_run(prefect, env, "retrain/scheduled", small)
+    assert "unchanged for every model family; nothing trained" in logs, logs[-3000:]
+    assert len(client.search_model_versions("name='cvae-latent16'")) == 1
+    _deployment_run(prefect, env, "build-dataset/default", {"per_class": 300})  # a new dataset version
+    _deployment_run(prefect, env, "retrain/scheduled", small)
+    versions = {int(v.version): v for v in client.search_model_versions("name='cvae-latent16'")}
+    assert sorted(versions) == [1, 2]
+    tags = client.get_run(versions[2].run_id).data.tags
+    assert tags["promotion.promote"] in ("True", "False") and "validation loss" in tags["promotion.rule"]
+    champion = client.get_model_version_by_alias("cvae-latent16", "champion")
+    assert int(champion.version) == (2 if tags["promotion.promote"] == "True" else 1)

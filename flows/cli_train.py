@@ -1,0 +1,93 @@
+"""``flow run train | retrain | pipeline``: the training side of the command line.
+
+Usage::
+
+    flow run train    [--latent 16,32,64,128] [--loss paper|task-space[,...]] [--epochs N] [--data-root DIR]
+    flow run retrain  [--latent ...] [--loss ...] [--epochs N] [--data-root DIR]
+    flow run pipeline [build-dataset options] [--latent ...] [--loss ...] [--epochs N]
+
+``train`` trains on the published dataset and registers every model in MLflow (SQLite under the
+data root, or ``$MLFLOW_TRACKING_URI``); ``retrain`` trains only the families whose champion is
+older than the dataset; ``pipeline`` is the main job: build the dataset, then train.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+
+def _ints(value: str) -> list[int]:
+    try:
+        return [int(v) for v in value.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{value!r}: comma-separated integers expected") from None
+
+
+def _names(value: str) -> list[str]:
+    return [v.strip() for v in value.split(",") if v.strip()]
+
+
+def add_train_options(p: argparse.ArgumentParser, with_data_root: bool = True) -> None:
+    p.add_argument("--latent", type=_ints, help="latent sizes (default 16,32,64,128)")
+    p.add_argument("--loss", type=_names, help="paper | task-space, or both comma-separated (default: the catalog's)")
+    p.add_argument("--epochs", type=int, help="at most this many epochs (early stopping may end sooner)")
+    if with_data_root:
+        p.add_argument("--data-root", help="data root (default: $TRAJECTORY_DATA_ROOT or ./data)")
+        p.add_argument("--format", choices=("simplified", "raw"), default="simplified")
+
+
+def check_train_cli(args: argparse.Namespace) -> str | None:
+    from trajectory_lib.core.catalog import Catalog
+    from trajectory_lib.core.config import ConfigError
+    from flows.train import check_train_args
+
+    try:
+        check_train_args(args.latent, args.loss, args.epochs, Catalog.load(args.data_root).train_defaults)
+    except ConfigError as exc:
+        return str(exc)
+    return None
+
+
+def run_train(args: argparse.Namespace, which: str) -> int:
+    problem = check_train_cli(args)
+    if problem:
+        print(f"flow: {problem}", file=sys.stderr)
+        return 2
+    from flows.local_api import prefect_api
+    from flows.train import NoDataset, retrain, train
+
+    fn = train if which == "train" else retrain
+    try:
+        with prefect_api():
+            result = fn(latents=args.latent, losses=args.loss, epochs=args.epochs, format=args.format,
+                        data_root=args.data_root)
+    except NoDataset as exc:
+        print(f"flow: {exc}", file=sys.stderr)
+        return 1
+    print_training(result)
+    return 0
+
+
+def print_training(result: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console(width=None if sys.stdout.isatty() else 160)
+    for u in result.get("unchanged", []):
+        console.print(f"{u['name']}: nothing to do, champion v{u['champion_version']} was trained on the published "
+                      f"dataset {u['dataset_version']}")
+    if not result["models"]:
+        if "unchanged" in result:
+            console.print(f"retrain: dataset {result['dataset_version']} unchanged; nothing trained")
+        return
+    table = Table(title=f"CVAE on dataset {result['dataset_version']}")
+    for col in ("model", "version", "epochs", "best epoch", "val loss", "samples/s", "champion", "decision"):
+        table.add_column(col, justify="left" if col in ("model", "decision") else "right", overflow="fold")
+    for m in result["models"]:
+        table.add_row(m["name"], str(m["version"]), f"{m['epochs_run']}{' (early stop)' if m['stopped_early'] else ''}",
+                      str(m["best_epoch"]), f"{m['best_val_loss']:.3f}", f"{m['samples_per_s']:.0f}",
+                      "yes" if m["promote"] or m.get("reason") == "already the champion" else "no", m["reason"])
+    console.print(table)
+    console.print(f"registry: {result['registry']}  (load with models:/<model>@champion)")

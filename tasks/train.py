@@ -1,0 +1,93 @@
+"""Tasks training the CVAE and keeping the model registry (MLflow): paths in, paths out."""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from prefect import get_run_logger, task
+from prefect.cache_policies import NO_CACHE
+
+import trajectory_lib.dataset.shards as shards_mod
+import trajectory_lib.model.checkpoint as checkpoint_mod
+import trajectory_lib.model.config as model_config_mod
+import trajectory_lib.model.cvae as cvae_mod
+import trajectory_lib.model.data as data_mod
+import trajectory_lib.model.losses as losses_mod
+import trajectory_lib.model.promotion as promotion_mod
+import trajectory_lib.model.registry as registry_mod
+import trajectory_lib.model.torch_fk as torch_fk_mod
+import trajectory_lib.model.training as training_mod
+import trajectory_lib.robot.panda as panda_mod
+from tasks.caching import stage_cache_policy, with_outputs
+from trajectory_lib.core.catalog import Catalog
+from trajectory_lib.model.config import TrainSection
+
+_MODULES = [shards_mod, checkpoint_mod, model_config_mod, cvae_mod, data_mod, losses_mod, registry_mod,
+            torch_fk_mod, training_mod, panda_mod]
+
+
+def registry_uri(catalog: Catalog) -> str:
+    """$MLFLOW_TRACKING_URI, else the SQLite store under the data root."""
+    return registry_mod.tracking_uri(catalog.path("model_registry"))
+
+
+def train_configs(train_section: dict[str, Any], latent: int, loss: str, epochs: int | None = None):
+    """(model, loss, loop) configs: the catalog's section with this run's latent, loss and epochs."""
+    section = TrainSection.from_dict(train_section)
+    loop = section.loop if epochs is None else replace(section.loop, epochs=epochs)
+    loop = replace(loop, progress=loop.progress and sys.stderr.isatty())  # no bars in worker logs
+    model_cfg = model_config_mod.model_from_dict({**section.to_dict()["model"], "latent": latent})
+    loss_cfg = model_config_mod.loss_from_dict({**section.to_dict()["loss"], "kind": loss})
+    model_config_mod.train_from_dict({k: v for k, v in loop.__dict__.items()})  # range checks of the override
+    return model_cfg, loss_cfg, loop
+
+
+@task(task_run_name="train[{loss}/latent{latent}]",
+      cache_policy=stage_cache_policy(_MODULES, file_params=("manifest_path",)), persist_result=True)
+def train_cvae(manifest_path: str, latent: int, loss: str, train_section: dict[str, Any], data_root: str,
+               epochs: int | None = None) -> dict[str, Any]:
+    """Train one CVAE (resuming its checkpoint after an interruption), log it as an MLflow run
+    and register it as a new version of its model (no alias: promotion is the flow's decision)."""
+    logger = get_run_logger()
+    catalog = Catalog.load(data_root)
+    version = json.loads(Path(manifest_path).read_text())["dataset_version"]
+    model_cfg, loss_cfg, loop = train_configs(train_section, latent, loss, epochs)
+    out_dir = catalog.path("model_dir", dataset_version=version, loss=loss, latent=latent)
+
+    def report(m: Any) -> None:
+        logger.info("latent %d %s, epoch %d: train %.3f, val %.3f (tip %.1f mm), %.0f samples/s%s", latent, loss,
+                    m.epoch, m.train["total"], m.val["total"], 1000 * m.val["task_space"], m.samples_per_s,
+                    "" if m.improved else f" (best {m.best_val_loss:.3f} at {m.best_epoch})")
+
+    result = training_mod.train(model_cfg, loss_cfg, loop, manifest_path, out_dir, callbacks=[report])
+    uri = registry_uri(catalog)
+    run_id = registry_mod.log_training(result, uri, artifact_root=catalog.path("mlflow_artifacts"))
+    name = registry_mod.model_name(latent, loss)
+    model_version = registry_mod.register(run_id, name, uri, alias=None)
+    figure = catalog.path("figures", name=f"loss_curve_{loss}_latent{latent}")
+    from trajectory_lib.model.plots import loss_curve
+
+    loss_curve(result.history, figure, title=f"{name} on dataset {version}")
+    logger.info("%s v%d (run %s): best val loss %.3f at epoch %d of %d%s", name, model_version, run_id,
+                result.best_val_loss, result.best_epoch, result.epochs_run,
+                " (early stop)" if result.stopped_early else "")
+    return with_outputs({"name": name, "version": model_version, "run_id": run_id, "latent": latent, "loss": loss,
+                         "dataset_version": version, "best_val_loss": result.best_val_loss,
+                         "best_epoch": result.best_epoch, "epochs_run": result.epochs_run,
+                         "stopped_early": result.stopped_early, "weights": str(result.weights),
+                         "loss_curve": str(figure),
+                         "samples_per_s": max((h.samples_per_s for h in result.history), default=0.0)},
+                        result.weights, figure)
+
+
+@task(task_run_name="promote[{name} v{version}]", cache_policy=NO_CACHE)
+def promote(name: str, version: int, data_root: str, decision: dict[str, Any]) -> dict[str, Any]:
+    """Move the ``champion`` alias to ``name`` v``version`` and record why on its run."""
+    uri = registry_uri(Catalog.load(data_root))
+    promotion_mod.set_champion(name, version, uri)
+    get_run_logger().info("%s@champion -> v%d (%s)", name, version, decision.get("rule", ""))
+    return {"name": name, "version": version, **decision}
