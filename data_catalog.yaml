@@ -154,6 +154,6 @@ train:
     train_split: train
     val_split: val                  # early stopping watches this split
     device: auto                    # auto (CUDA when available) | cpu | cuda
-    preload: false                  # true: load the splits into memory; false: stream from the shards
+    preload: auto                   # true: load the splits into memory; false: stream; auto: preload <= 1 GiB
     block_rows: 8                   # contiguous shard rows per h5py slice read
     progress: true                  # rich progress bar on stderr

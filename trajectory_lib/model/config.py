@@ -79,7 +79,9 @@ class TrainConfig:
     train_split: Literal["train", "val", "test"] = "train"
     val_split: Literal["train", "val", "test"] = "val"  # early stopping watches this split
     device: Literal["auto", "cpu", "cuda"] = "auto"  # auto: CUDA when available
-    preload: bool = False  # load the splits into memory; default streams from the shards
+    # true: load the splits into memory; false: stream from the shards; auto: preload a split of
+    # at most 1 GiB (streaming ran at 88-92% of the preloaded rate, benchmarks/train_benchmark.py)
+    preload: bool | Literal["auto"] = "auto"
     block_rows: int = 8  # contiguous shard rows read with one h5py slice (data.py)
     progress: bool = True  # rich progress bar on stderr
 
@@ -131,8 +133,10 @@ def train_from_dict(data: dict[str, Any] | None) -> TrainConfig:
             raise ConfigError(f"train.loop.{name} = {getattr(cfg, name)!r}: must be one of {list(SPLIT_NAMES)}")
     if cfg.device not in DEVICES:
         raise ConfigError(f"train.loop.device = {cfg.device!r}: must be one of {list(DEVICES)}")
-    if not isinstance(cfg.preload, bool) or not isinstance(cfg.progress, bool):
-        raise ConfigError(f"train.loop.preload / progress = {cfg.preload!r} / {cfg.progress!r}: must be true or false")
+    if not (isinstance(cfg.preload, bool) or cfg.preload == "auto"):
+        raise ConfigError(f"train.loop.preload = {cfg.preload!r}: must be true, false or auto")
+    if not isinstance(cfg.progress, bool):
+        raise ConfigError(f"train.loop.progress = {cfg.progress!r}: must be true or false")
     return cfg
 
 

@@ -12,9 +12,11 @@ it). So :class:`ShardBatches` reads *blocks*:
   within the batch;
 - the order is a pure function of (seed, epoch): a resumed training sees the same batches.
 
-It streams by default (only the label and split arrays are held in memory, and at most
-``max_open_files`` shard files are open); ``preload=True`` reads the split into memory once,
-for datasets that fit. benchmarks/train_benchmark.py: streaming trains at 88-92 % of the
+It streams (only the label and split arrays are held in memory, and at most ``max_open_files``
+shard files are open) or, with ``preload=True``, reads the split into memory once.
+``preload="auto"`` (the default of the training loop) preloads a split of at most
+``preload_max_bytes`` (1 GiB: ~75,000 trajectories) and streams a larger one, so a laptop-sized
+dataset trains at the in-memory rate and a paper-sized one still fits in memory. benchmarks/train_benchmark.py: streaming trains at 88-92 % of the
 preloaded rate (a batch read ~3 ms against a 35-55 ms step). A reader thread gains nothing
 (h5py holds the GIL while decoding) and a reader process loses (it takes a core from the two
 training threads).
@@ -40,7 +42,8 @@ class ShardBatches:
     """Batches of one split of a shard manifest: ``for x, label in source.epoch(seed, k)``."""
 
     def __init__(self, manifest_path: str | os.PathLike[str], split: str = "train", batch_size: int = 64, *,
-                 block_rows: int = 8, preload: bool = False, tasks: Sequence[str] | None = None,
+                 block_rows: int = 8, preload: bool | str = False, tasks: Sequence[str] | None = None,
+                 preload_max_bytes: int = 1 << 30,
                  max_open_files: int = 8):
         import h5py
 
@@ -78,6 +81,9 @@ class ShardBatches:
             starts += [(int(idx[i]), int(idx[min(i + block_rows, len(idx)) - 1]) + 1)
                        for i in range(0, len(idx), block_rows)]
         self._blocks = np.array(starts, np.int64).reshape(-1, 2)
+        if preload == "auto":
+            preload = len(self._rows) * int(np.prod(self.sample_shape or (0,))) * 4 <= preload_max_bytes
+        self.preloaded = bool(preload)
         self._x: np.ndarray | None = self._preload() if preload else None
 
     def _check_shard(self, f: Any, path: str) -> None:
