@@ -49,7 +49,7 @@ datasets:
     description: Shard list, counts per class and split, sha256 per shard, dataset version.
   model_dir:
     layer: 06_models
-    path: 06_models/{dataset_version}/cvae_{loss}_latent{latent}
+    path: 06_models/{dataset_version}/cvae_{loss}_latent{latent}_{run_key}
     format: safetensors
     description: One training of the CVAE on one dataset version; model.safetensors (best epoch) + model.json, checkpoint.safetensors (resume point); schema in trajectory_lib/model/checkpoint.py.
   model_registry:

@@ -223,7 +223,8 @@ def build_dataset(source: str | None = None, format: str | None = None, categori
             split_fractions=cfg.to_dict()["split"], shard_size=cfg.shards.shard_size, data_root=root)})["shards"]
         states["shards"] = shard_fut.state.name
         dataset = ({"published": True, **shard_fut.result()} if shard_fut.state.is_completed()
-                   else {"published": False, "error": _error_message(shard_fut)})
+                   else {"published": False, "error": _error_message(shard_fut),
+                         "previous_version": _published_version(catalog, fmt)})
 
     # 6: the report; 7: a figure of example trajectories.
     report_fut = submit_all(write_build_report.with_options(**storage), {"report": dict(

@@ -26,7 +26,6 @@ import argparse
 import os
 import shutil
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -145,7 +144,6 @@ def _run_build_dataset(args: argparse.Namespace) -> int:
     status = 0
     result: dict[str, Any] = {}
     report_path = catalog.path("build_report", format=fmt)
-    started = time.time()
     try:
         with prefect_api():
             result = build_dataset(source=args.source, format=args.format, categories=args.categories,
@@ -154,7 +152,7 @@ def _run_build_dataset(args: argparse.Namespace) -> int:
     except BuildFailed as exc:
         print(f"flow: {exc}", file=sys.stderr)
         status = 1
-    if not report_path.exists() or report_path.stat().st_mtime < started - 1:
+    if not report_path.exists():
         print("flow: the build stopped before writing its report", file=sys.stderr)
         return status or 1
     if args.report:
@@ -171,7 +169,7 @@ def _run_pipeline(args: argparse.Namespace) -> int:
     the training table."""
     from flows.cli_train import check_train_cli, print_training
 
-    problem = _check_build_args(args) or check_train_cli(argparse.Namespace(**{**vars(args), "format": "simplified"}))
+    problem = _check_build_args(args) or check_train_cli(args)
     if problem:
         print(f"flow: {problem}", file=sys.stderr)
         return 2

@@ -35,7 +35,7 @@ def add_train_options(p: argparse.ArgumentParser, with_data_root: bool = True) -
     p.add_argument("--epochs", type=int, help="at most this many epochs (early stopping may end sooner)")
     if with_data_root:
         p.add_argument("--data-root", help="data root (default: $TRAJECTORY_DATA_ROOT or ./data)")
-        p.add_argument("--format", choices=("simplified", "raw"), default="simplified")
+        p.add_argument("--format", choices=("simplified", "raw"), help="dataset format (default: the catalog's)")
 
 
 def check_train_cli(args: argparse.Namespace) -> str | None:

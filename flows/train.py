@@ -29,6 +29,7 @@ from trajectory_lib.core.config import ConfigError
 from trajectory_lib.dataset.shards import verify
 from trajectory_lib.model import promotion
 from trajectory_lib.model.config import LATENT_SIZES, LOSS_KINDS, TrainSection
+from trajectory_lib.model.registry import model_name
 
 
 class NoDataset(RuntimeError):
@@ -50,7 +51,9 @@ def check_train_args(latents: list[int] | None, losses: list[str] | None, epochs
     return lat, kinds
 
 
-def published_manifest(catalog: Catalog, fmt: str) -> Path:
+def published_manifest(catalog: Catalog, fmt: str | None) -> Path:
+    """The dataset of ``fmt`` (default: the catalog's run.ingest.format), verified."""
+    fmt = fmt or catalog.run_defaults.get("ingest", {}).get("format", "simplified")
     manifest = catalog.path("shard_manifest", format=fmt)
     if not manifest.exists():
         raise NoDataset(f"no published dataset at {manifest}: run `flow run build-dataset` first")
@@ -73,6 +76,10 @@ def _train_and_decide(catalog: Catalog, manifest: Path, latents: list[int], loss
             kwargs = dict(manifest_path=str(manifest), latent=latent, loss=loss, train_section=train_section,
                           data_root=root, epochs=epochs)
             trained = settle(train_cvae, kwargs, train_cvae.submit(**kwargs)).result()
+            if not promotion.version_is(trained["name"], trained["version"], trained["run_id"], uri):
+                # a cache hit naming a version this registry does not hold (the store was reset)
+                get_run_logger().info("%s v%d is not in %s: training again", trained["name"], trained["version"], uri)
+                trained = train_cvae.with_options(refresh_cache=True).submit(**kwargs).result()
             decision = promotion.decide(trained["name"], trained["version"], manifest, uri,
                                         batch_size=TrainSection.from_dict(train_section).loop.batch_size)
             if decision["promote"]:
@@ -83,7 +90,7 @@ def _train_and_decide(catalog: Catalog, manifest: Path, latents: list[int], loss
 
 @flow(name="train", task_runner=ThreadPoolTaskRunner(max_workers=1))
 def train(latents: list[int] | None = None, losses: list[str] | None = None, epochs: int | None = None,
-          format: str = "simplified", data_root: str | None = None) -> dict[str, Any]:
+          format: str | None = None, data_root: str | None = None) -> dict[str, Any]:
     """Train the requested latent sizes (default all four) with the catalog's loss (or each of
     ``losses``) on the published dataset; returns one entry per model with its decision."""
     catalog = Catalog.load(data_root)
@@ -98,7 +105,7 @@ def train(latents: list[int] | None = None, losses: list[str] | None = None, epo
 
 @flow(name="retrain", task_runner=ThreadPoolTaskRunner(max_workers=1))
 def retrain(latents: list[int] | None = None, losses: list[str] | None = None, epochs: int | None = None,
-            format: str = "simplified", data_root: str | None = None) -> dict[str, Any]:
+            format: str | None = None, data_root: str | None = None) -> dict[str, Any]:
     """Retrain the families whose champion is older than the published dataset."""
     catalog = Catalog.load(data_root)
     latents, losses = check_train_args(latents, losses, epochs, catalog.train_defaults)
@@ -111,14 +118,18 @@ def retrain(latents: list[int] | None = None, losses: list[str] | None = None, e
     for loss in losses:
         for latent in latents:
             champion = promotion.champion_or_none(latent, loss, uri)
-            if champion is not None and champion["tags"].get("dataset_version") == version:
-                unchanged.append({"name": champion["name"], "champion_version": champion["version"],
+            name = model_name(latent, loss)
+            done = promotion.trained_on(name, version, uri)
+            if champion is not None and (champion["tags"].get("dataset_version") == version or done):
+                unchanged.append({"name": name, "champion_version": champion["version"],
                                   "dataset_version": version, "action": "none",
-                                  "reason": "the champion was trained on the published dataset"})
+                                  "reason": ("the champion was trained on the published dataset"
+                                             if champion["tags"].get("dataset_version") == version else
+                                             f"v{done[-1]} was trained on it and not promoted")})
             else:
                 stale.append((loss, latent))
     for u in unchanged:
-        logger.info("%s: dataset %s unchanged since champion v%d was trained: nothing to do", u["name"], version,
+        logger.info("%s: nothing to do on dataset %s (%s; champion v%d)", u["name"], version, u["reason"],
                     u["champion_version"])
     models = []
     for loss, latent in stale:

@@ -8,6 +8,7 @@ from prefect import get_run_logger, task
 
 import trajectory_lib.sketches.canvas as canvas_mod
 import trajectory_lib.core.config as config_mod
+import trajectory_lib.core.hashing as hashing_mod
 import trajectory_lib.sketches.quickdraw as quickdraw
 from tasks.caching import stage_cache_policy, with_outputs
 from trajectory_lib.core.catalog import Catalog
@@ -49,7 +50,7 @@ def download_raw(source: str, fmt: str, category: str, data_root: str) -> dict[s
 
 
 @task(task_run_name="ingest[{fmt}/{category}]",
-      cache_policy=stage_cache_policy([quickdraw], file_params=("raw_path",)), persist_result=True)
+      cache_policy=stage_cache_policy([quickdraw, hashing_mod], file_params=("raw_path",)), persist_result=True)
 def ingest_category(raw_path: str, fmt: str, category: str, ingest: dict[str, Any], data_root: str) -> dict[str, Any]:
     catalog = Catalog.load(data_root)
     paths = {name: catalog.path(name, format=fmt, category=category)

@@ -6,6 +6,8 @@ from typing import Any
 
 from prefect import get_run_logger, task
 
+import trajectory_lib.core.fileio as fileio_mod
+import trajectory_lib.core.hashing as hashing_mod
 import trajectory_lib.robot.panda as robot_mod
 import trajectory_lib.dataset.shards as shards_mod
 from tasks.caching import stage_cache_policy, with_outputs
@@ -13,7 +15,7 @@ from trajectory_lib.core.catalog import Catalog
 
 
 @task(task_run_name="shards[{fmt}]",
-      cache_policy=stage_cache_policy([shards_mod, robot_mod], file_params=("batch_paths",)), persist_result=True)
+      cache_policy=stage_cache_policy([shards_mod, robot_mod, hashing_mod, fileio_mod], file_params=("batch_paths",)), persist_result=True)
 def write_hdf5_shards(batch_paths: list[str], fmt: str, tasks: list[str], config: dict[str, Any],
                       split_fractions: dict[str, float], shard_size: int, data_root: str) -> dict[str, Any]:
     catalog = Catalog.load(data_root)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -11,6 +12,7 @@ from typing import Any
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
+import trajectory_lib.core.hashing as hashing_mod
 import trajectory_lib.dataset.shards as shards_mod
 import trajectory_lib.model.checkpoint as checkpoint_mod
 import trajectory_lib.model.config as model_config_mod
@@ -26,7 +28,7 @@ from tasks.caching import stage_cache_policy, with_outputs
 from trajectory_lib.core.catalog import Catalog
 from trajectory_lib.model.config import TrainSection
 
-_MODULES = [shards_mod, checkpoint_mod, model_config_mod, cvae_mod, data_mod, losses_mod, registry_mod,
+_MODULES = [hashing_mod, shards_mod, checkpoint_mod, model_config_mod, cvae_mod, data_mod, losses_mod, registry_mod,
             torch_fk_mod, training_mod, panda_mod]
 
 
@@ -46,8 +48,14 @@ def train_configs(train_section: dict[str, Any], latent: int, loss: str, epochs:
     return model_cfg, loss_cfg, loop
 
 
+def _registry_key(params: dict[str, Any]) -> str:
+    """A cached training names a run and version of one registry: the key holds which."""
+    return registry_uri(Catalog.load(params["data_root"]))
+
+
 @task(task_run_name="train[{loss}/latent{latent}]",
-      cache_policy=stage_cache_policy(_MODULES, file_params=("manifest_path",)), persist_result=True)
+      cache_policy=stage_cache_policy(_MODULES, file_params=("manifest_path",), extra=_registry_key),
+      persist_result=True)
 def train_cvae(manifest_path: str, latent: int, loss: str, train_section: dict[str, Any], data_root: str,
                epochs: int | None = None) -> dict[str, Any]:
     """Train one CVAE (resuming its checkpoint after an interruption), log it as an MLflow run
@@ -56,7 +64,8 @@ def train_cvae(manifest_path: str, latent: int, loss: str, train_section: dict[s
     catalog = Catalog.load(data_root)
     version = json.loads(Path(manifest_path).read_text())["dataset_version"]
     model_cfg, loss_cfg, loop = train_configs(train_section, latent, loss, epochs)
-    out_dir = catalog.path("model_dir", dataset_version=version, loss=loss, latent=latent)
+    out_dir = catalog.path("model_dir", dataset_version=version, loss=loss, latent=latent,
+                           run_key=training_mod.run_key(model_cfg, loss_cfg, loop, version))
 
     def report(m: Any) -> None:
         logger.info("latent %d %s, epoch %d: train %.3f, val %.3f (tip %.1f mm), %.0f samples/s%s", latent, loss,
@@ -65,7 +74,9 @@ def train_cvae(manifest_path: str, latent: int, loss: str, train_section: dict[s
 
     result = training_mod.train(model_cfg, loss_cfg, loop, manifest_path, out_dir, callbacks=[report])
     uri = registry_uri(catalog)
-    run_id = registry_mod.log_training(result, uri, artifact_root=catalog.path("mlflow_artifacts"))
+    # artifacts under the data root only for the local default store; a server keeps its own
+    local = uri == registry_mod.tracking_uri(catalog.path("model_registry")) and "MLFLOW_TRACKING_URI" not in os.environ
+    run_id = registry_mod.log_training(result, uri, artifact_root=catalog.path("mlflow_artifacts") if local else None)
     name = registry_mod.model_name(latent, loss)
     model_version = registry_mod.register(run_id, name, uri, alias=None)
     figure = catalog.path("figures", name=f"loss_curve_{loss}_latent{latent}")
@@ -81,7 +92,7 @@ def train_cvae(manifest_path: str, latent: int, loss: str, train_section: dict[s
                          "stopped_early": result.stopped_early, "weights": str(result.weights),
                          "loss_curve": str(figure),
                          "samples_per_s": max((h.samples_per_s for h in result.history), default=0.0)},
-                        result.weights, figure)
+                        result.weights)  # the figure is the latest training's: not an output to guard
 
 
 @task(task_run_name="promote[{name} v{version}]", cache_policy=NO_CACHE)

@@ -63,11 +63,25 @@ def test_a_capped_build_has_every_split_in_its_fractions(prefect_api, source, tm
     assert verify(_manifest(root)) == []
 
 
-def test_verify_fails_when_a_split_is_empty_for_a_task(prefect_api, source, tmp_path):
+def test_a_dataset_with_an_empty_split_is_not_published_and_verify_names_it(prefect_api, source, tmp_path):
+    from trajectory_lib.dataset.shards import write_shards
+
     root = tmp_path / "data"
-    build_dataset(source=str(source), categories=CATS[:2], per_class=30, data_root=str(root),
-                  overrides={"split": {"train": 0.98, "val": 0.01, "test": 0.01}})
-    problems = verify(_manifest(root))
+    good = build_dataset(source=str(source), categories=CATS[:2], per_class=60, data_root=str(root))
+    published = _manifest(root).read_bytes()
+    skewed = {"train": 0.98, "val": 0.01, "test": 0.01}
+    with pytest.raises(BuildFailed, match="<shards>"):
+        build_dataset(source=str(source), categories=CATS[:2], per_class=30, data_root=str(root),
+                      overrides={"split": skewed})
+    assert _manifest(root).read_bytes() == published and verify(_manifest(root)) == []
+    report = json.loads(Path(good["report"]).read_text())
+    assert not report["dataset"]["published"] and "is empty for task" in report["dataset"]["error"]
+    # written anyway (require_complete=False), verify names the empty split
+    batches = sorted(str(p) for p in (root / "04_feature").rglob("batch-*.npz"))
+    other = tmp_path / "forced"
+    write_shards(batches, other, other / "manifest.json", tasks=CATS[:2], config={}, split_fractions=skewed,
+                 require_complete=False)
+    problems = verify(other / "manifest.json")
     assert any(p.startswith("split: val is empty for task") or p.startswith("split: test is empty for task")
                for p in problems), problems
 

@@ -67,7 +67,7 @@ from typing import Any
 import numpy as np
 
 from trajectory_lib import __version__
-from trajectory_lib.core.fileio import sha256_file
+from trajectory_lib.core.fileio import sha256_file, write_json_atomic
 from trajectory_lib.core.hashing import SPLIT_DOMAIN, key_unit
 from trajectory_lib.robot.panda import PAPER_LOWER, PAPER_UPPER, normalise_joints
 
@@ -106,14 +106,49 @@ def _index(batch_paths: Sequence[str]) -> list[_Row]:
     return rows
 
 
+class IncompleteDataset(ValueError):
+    """The new dataset would lack a task or a split: it is not published (the old one stays)."""
+
+
+def completeness_problems(counts: dict[str, dict[str, int]], tasks: Sequence[str],
+                          fractions: dict[str, float]) -> list[str]:
+    """A task without trajectories, or a split of non-zero fraction empty for a task."""
+    out = []
+    for t in tasks:
+        n = sum(counts[s][t] for s in SPLITS)
+        if n == 0:
+            out.append(f"task {t} has no valid trajectory")
+            continue
+        out += [f"split: {s} is empty for task {t} ({n} trajectories, fraction {fractions[s]})"
+                for s in SPLITS if fractions.get(s, 0) > 0 and counts[s][t] == 0]
+    return out
+
+
 def write_shards(batch_paths: Sequence[str], out_dir: str | os.PathLike[str], manifest_path: str | os.PathLike[str],
                  *, tasks: Sequence[str], config: dict[str, Any], split_fractions: dict[str, float],
                  shard_size: int = 1024, compression: dict[str, Any] | None = None, chunk_rows: int = 1,
-                 progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
-    """Write validated trajectories (trajectory_io batches) into shards; returns the manifest."""
-    comp = DEFAULT_COMPRESSION if compression is None else compression
+                 progress: Callable[[int, int], None] | None = None, require_complete: bool = True) -> dict[str, Any]:
+    """Write validated trajectories (trajectory_io batches) into shards; returns the manifest.
+
+    Publishes (replaces the manifest, then removes the old version's files) only a dataset in
+    which every task has trajectories in every split of non-zero fraction (``require_complete``);
+    otherwise raises IncompleteDataset and the published dataset stays as it was. One writer at
+    a time per folder (an exclusive lock on ``.lock``): a second one waits."""
+    import fcntl
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    with open(out / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        return _write_locked(batch_paths, out, Path(manifest_path), tasks, config, split_fractions, shard_size,
+                             compression, chunk_rows, progress, require_complete)
+
+
+def _write_locked(batch_paths: Sequence[str], out: Path, manifest_path: Path, tasks: Sequence[str],
+                  config: dict[str, Any], split_fractions: dict[str, float], shard_size: int,
+                  compression: dict[str, Any] | None, chunk_rows: int, progress: Callable[[int, int], None] | None,
+                  require_complete: bool) -> dict[str, Any]:
+    comp = DEFAULT_COMPRESSION if compression is None else compression
     batch_paths = sorted(batch_paths)
     sums = [sha256_file(p) for p in batch_paths]
     checksums = {"/".join(Path(p).parts[-2:]): h for p, h in zip(batch_paths, sums)}
@@ -144,13 +179,27 @@ def write_shards(batch_paths: Sequence[str], out_dir: str | os.PathLike[str], ma
         if progress:
             progress(k + 1, n_shards)
     manifest = _manifest(entries, tasks, split_fractions, config_json, comp, shard_size, chunk_rows)
-    tmp = Path(str(manifest_path) + ".tmp")
-    tmp.write_text(json.dumps(manifest, indent=2) + "\n")
-    os.replace(tmp, manifest_path)
+    problems = completeness_problems(manifest["counts"], tasks, split_fractions) if require_complete else []
+    if problems:
+        for new_file in _unnamed_shards(out, set(published)):  # what this attempt wrote
+            new_file.unlink(missing_ok=True)
+        raise IncompleteDataset(f"not published ({'; '.join(problems[:3])}"
+                                f"{f'; {len(problems) - 3} more' if len(problems) > 3 else ''}): use more drawings "
+                                "per class or other split fractions; the published dataset was left as it was")
+    write_json_atomic(manifest, manifest_path)  # fsynced before the old files go
+    _fsync_dir(out)
     # only now the files of the previous version go (until here its manifest still held)
     for stale in _unnamed_shards(out, {e["file"] for e in entries}) + list(out.glob("*.tmp")):
         stale.unlink(missing_ok=True)
     return manifest
+
+
+def _fsync_dir(folder: Path) -> None:
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def stray_files(manifest_path: str | os.PathLike[str]) -> list[Path]:
@@ -296,8 +345,7 @@ def verify(manifest_path: str | os.PathLike[str]) -> list[str]:
         for t in tasks:
             if totals[s][t] != manifest["counts"][s][t]:
                 problems.append(f"counts: {s}/{t} has {totals[s][t]}, manifest says {manifest['counts'][s][t]}")
-            if fractions.get(s, 0) > 0 and manifest["counts"][s][t] == 0:
-                problems.append(f"split: {s} is empty for task {t} (its fraction is {fractions[s]})")
+    problems += completeness_problems(manifest["counts"], tasks, fractions)
     return problems
 
 

@@ -3,8 +3,9 @@
 Rule (``RULE``): a challenger becomes champion when its family has no champion, when the
 champion's task list differs from the dataset's (its labels would mean other categories), or
 when the challenger's validation loss on the *published* dataset's validation split is lower than
-the champion's on the same split, both computed here with the same loss definition, data and
-noise (training.evaluate_split). Ties keep the champion. The decision, both scores and the rule
+the champion's on the same split, both computed here with the challenger's loss definition and
+the same data and noise (training.evaluate_split). Ties keep the champion. The decision, both
+scores and the rule
 are recorded on the challenger's MLflow run (tags ``promotion.*``, metrics ``promotion_*``).
 Until the evaluation stage exists, the score is the validation loss; path accuracy on the val
 split will replace it there.
@@ -22,25 +23,45 @@ RULE = ("promote if there is no champion, the champion's tasks differ from the d
 
 
 def champion_or_none(latent: int, loss: str, uri: str) -> dict[str, Any] | None:
+    """The family's champion, None when it has none (any other registry error is raised)."""
     from mlflow.exceptions import MlflowException
 
-    from trajectory_lib.model.registry import get_champion, model_name
+    from trajectory_lib.model.registry import get_champion, is_missing, model_name
 
     try:
         return get_champion(model_name(latent, loss), uri)
-    except MlflowException:
-        return None
+    except MlflowException as exc:
+        if is_missing(exc):
+            return None
+        raise
 
 
-def score(model_uri: str, manifest_path: str | os.PathLike[str], uri: str, batch_size: int = 64,
-          split: str = "val") -> float:
-    """Validation loss of a registered model on a dataset split (its own loss definition)."""
+def trained_on(name: str, dataset_version: str, uri: str) -> list[int]:
+    """Versions of ``name`` trained on ``dataset_version`` (a challenger that lost counts: the
+    nightly retrain does not train it again)."""
+    from mlflow.exceptions import MlflowException
+
+    from trajectory_lib.model.registry import _client, is_missing
+
+    try:
+        versions = _client(uri).search_model_versions(f"name='{name}'")
+    except MlflowException as exc:
+        if is_missing(exc):
+            return []
+        raise
+    return sorted(int(v.version) for v in versions if v.tags.get("dataset_version") == dataset_version)
+
+
+def score(model_uri: str, manifest_path: str | os.PathLike[str], uri: str, loss_config: dict[str, Any] | None = None,
+          batch_size: int = 64, split: str = "val") -> tuple[float, dict[str, Any]]:
+    """(validation loss, the loss config used) of a registered model on a dataset split, with
+    ``loss_config`` (default: the model's own)."""
     from trajectory_lib.model.registry import load_model
     from trajectory_lib.model.training import evaluate_split
 
     model, meta = load_model(model_uri, uri, manifest_path=manifest_path)
-    return evaluate_split(model, manifest_path, loss_from_dict(meta["loss_config"]), split=split,
-                          batch_size=batch_size)["total"]
+    cfg = loss_config or meta["loss_config"]
+    return evaluate_split(model, manifest_path, loss_from_dict(cfg), split=split, batch_size=batch_size)["total"], cfg
 
 
 def decide(name: str, version: int, manifest_path: str | os.PathLike[str], uri: str, batch_size: int = 64
@@ -50,14 +71,17 @@ def decide(name: str, version: int, manifest_path: str | os.PathLike[str], uri: 
     champion_score}."""
     from mlflow.exceptions import MlflowException
 
-    from trajectory_lib.model.registry import CHAMPION, _client
+    from trajectory_lib.model.registry import CHAMPION, TaskMismatch, _client, is_missing
 
     client = _client(uri)
     try:
         champ = client.get_model_version_by_alias(name, CHAMPION)
-    except MlflowException:
+    except MlflowException as exc:
+        if not is_missing(exc):
+            raise  # trouble reaching the registry is not "no champion"
         champ = None
-    challenger = score(f"models:/{name}/{version}", manifest_path, uri, batch_size)
+    # both scored with the challenger's loss definition (one yardstick)
+    challenger, loss_cfg = score(f"models:/{name}/{version}", manifest_path, uri, batch_size=batch_size)
     out: dict[str, Any] = {"rule": RULE, "challenger_version": int(version), "challenger_score": challenger,
                            "champion_version": int(champ.version) if champ else None, "champion_score": None}
     if champ is None:
@@ -66,8 +90,9 @@ def decide(name: str, version: int, manifest_path: str | os.PathLike[str], uri: 
         out.update(promote=False, reason="already the champion", champion_score=challenger)
     else:
         try:
-            out["champion_score"] = score(f"models:/{name}/{champ.version}", manifest_path, uri, batch_size)
-        except ValueError as exc:  # the champion was trained on another task list
+            out["champion_score"], _ = score(f"models:/{name}/{champ.version}", manifest_path, uri, loss_cfg,
+                                             batch_size=batch_size)
+        except TaskMismatch as exc:  # the champion was trained on another task list
             out.update(promote=True, reason=f"the champion cannot score this dataset: {exc}")
         else:
             better = challenger < out["champion_score"]
@@ -88,3 +113,17 @@ def set_champion(name: str, version: int, uri: str) -> None:
     from trajectory_lib.model.registry import CHAMPION, _client
 
     _client(uri).set_registered_model_alias(name, CHAMPION, str(version))
+
+
+def version_is(name: str, version: int, run_id: str, uri: str) -> bool:
+    """Whether the registry holds ``name`` v``version`` made by ``run_id``."""
+    from mlflow.exceptions import MlflowException
+
+    from trajectory_lib.model.registry import _client, is_missing
+
+    try:
+        return _client(uri).get_model_version(name, str(version)).run_id == run_id
+    except MlflowException as exc:
+        if is_missing(exc):
+            return False
+        raise

@@ -31,6 +31,16 @@ EXPERIMENT = "cvae-training"
 CHAMPION = "champion"
 
 
+class TaskMismatch(ValueError):
+    """A model and a dataset with different task lists (the label would mean another category)."""
+
+
+def is_missing(exc: Exception) -> bool:
+    """An MLflow error that means "no such model / alias", not trouble reaching the store."""
+    code = getattr(exc, "error_code", "")
+    return code == "RESOURCE_DOES_NOT_EXIST" or (code == "INVALID_PARAMETER_VALUE" and "not found" in str(exc))
+
+
 def tracking_uri(default_db: str | os.PathLike[str]) -> str:
     """``$MLFLOW_TRACKING_URI`` when set, else SQLite at ``default_db``."""
     env = os.environ.get("MLFLOW_TRACKING_URI")
@@ -172,6 +182,6 @@ def load_model(model_uri: str, uri: str, *, tasks: Sequence[str] | None = None,
     if manifest_path is not None:
         tasks = json.loads(Path(manifest_path).read_text())["tasks"]
     if tasks is not None and list(tasks) != list(meta["tasks"]):
-        raise ValueError(f"{model_uri} was trained on tasks {meta['tasks']}, the dataset has {list(tasks)}: "
+        raise TaskMismatch(f"{model_uri} was trained on tasks {meta['tasks']}, the dataset has {list(tasks)}: "
                          "labels would mean other categories")
     return model, {**meta, "run_id": run_id, "model_uri": model_uri}

@@ -91,14 +91,33 @@ def _seed_int(*key: int | str) -> int:
     return int.from_bytes(hashlib.sha256(json.dumps(key).encode()).digest()[:8], "little") >> 1
 
 
+def _code_digest() -> str:
+    """sha256 of the source of the modules that define the computation: a resumed run must
+    have been made by the same code."""
+    here = Path(__file__).parent
+    h = hashlib.sha256()
+    for name in ("config.py", "cvae.py", "data.py", "losses.py", "torch_fk.py", "training.py", "checkpoint.py"):
+        h.update((here / name).read_bytes())
+    return h.hexdigest()[:16]
+
+
 def _fingerprint(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig, dataset_version: str) -> str:
-    """What a resumed run must share with the checkpoint; epochs (may grow), threads, device,
-    preload and progress do not change the computation's definition."""
+    """What a resumed run must share with the checkpoint (configuration, dataset, code);
+    epochs (may grow), threads, device, preload and progress do not change the computation's
+    definition (threads: float sums may differ in the last bits; resume with the same count for
+    bit-equality)."""
     free = ("epochs", "threads", "device", "preload", "progress")
     loop = {k: v for k, v in asdict(train_cfg).items() if k not in free}
-    blob = json.dumps({"model": asdict(model_cfg), "loss": asdict(loss_cfg), "loop": loop, "data": dataset_version},
-                      sort_keys=True)
+    blob = json.dumps({"model": asdict(model_cfg), "loss": asdict(loss_cfg), "loop": loop, "data": dataset_version,
+                       "code": _code_digest()}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def run_key(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig, dataset_version: str) -> str:
+    """Names one training (its folder): the fingerprint plus the epoch budget, so trainings with
+    other settings, code or budgets never share a checkpoint or weights."""
+    return hashlib.sha256(f"{_fingerprint(model_cfg, loss_cfg, train_cfg, dataset_version)}/{train_cfg.epochs}"
+                          .encode()).hexdigest()[:10]
 
 
 def train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig, manifest_path: str | os.PathLike[str],
