@@ -248,8 +248,12 @@ def build_dataset(source: str | None = None, format: str | None = None, categori
     if failures:
         for c, msg in failures.items():
             logger.error("category %s failed: %s", c, msg)
-        raise BuildFailed(f"{len(failures)} categor{'y' if len(failures) == 1 else 'ies'} failed "
-                          f"({', '.join(sorted(failures))}); report at {report_path}")
+        cats_failed = sorted(c for c in failures if c != "<shards>")
+        parts = ([f"{len(cats_failed)} categor{'y' if len(cats_failed) == 1 else 'ies'} failed ({', '.join(cats_failed)})"]
+                 if cats_failed else [])
+        if "<shards>" in failures:
+            parts.append(f"the dataset was not published: {failures['<shards>']}")
+        raise BuildFailed(f"{'; '.join(parts)}; report at {report_path}")
     return result
 
 

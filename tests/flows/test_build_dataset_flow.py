@@ -93,19 +93,23 @@ def test_a_changed_input_file_reruns_only_what_depends_on_it(prefect_api, source
         assert len(z["offsets"]) - 1 == report["categories"]["alarm clock"]["accepted"]
 
 
+# 5 or 8 drawings per class cannot fill val and test: these caching tests put all in train
+ALL_TRAIN = {"split": {"train": 1.0, "val": 0.0, "test": 0.0}}
+
+
 def test_a_changed_setting_reruns_the_stages_that_read_it(prefect_api, source, tmp_path):
     root = tmp_path / "data"
-    _run(source, root)
-    states = _run(source, root, per_class=5)["task_states"]
+    _run(source, root, overrides=ALL_TRAIN)
+    states = _run(source, root, per_class=5, overrides=ALL_TRAIN)["task_states"]
     assert {v for k, v in states.items() if k.startswith("download")} == {"Cached"}
     assert {v for k, v in states.items() if k.startswith("ingest")} == {"Completed"}
 
 
 def test_going_back_to_earlier_settings_never_returns_files_of_a_later_run(prefect_api, source, tmp_path):
     root = tmp_path / "data"
-    _run(source, root, per_class=5)
-    _run(source, root, per_class=8)  # rewrites the same drawings / waypoint / batch files
-    third = _run(source, root, per_class=5)
+    _run(source, root, per_class=5, overrides=ALL_TRAIN)
+    _run(source, root, per_class=8, overrides=ALL_TRAIN)  # rewrites the same drawings / waypoint / batch files
+    third = _run(source, root, per_class=5, overrides=ALL_TRAIN)
     report = json.loads(Path(third["report"]).read_text())
     assert {c["accepted"] for c in report["categories"].values()} == {5}
     assert {c["valid"] + c["rejected"] for c in report["categories"].values()} == {5}

@@ -21,7 +21,7 @@ def test_cli_raw_format_on_a_folder_of_unseen_categories(fixtures_dir, tmp_path)
     report = tmp_path / "out" / "report.json"
     proc = subprocess.run(
         [*FLOW, "run", "build-dataset", "--source", str(fixtures_dir), "--format", "raw",
-         "--categories", "The Eiffel Tower,zigzag", "--per-class", "10",
+         "--categories", "The Eiffel Tower,zigzag", "--per-class", "20",
          "--data-root", str(tmp_path / "data"), "--report", str(report)],
         capture_output=True, text=True, env=_env(tmp_path), timeout=300)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -29,7 +29,7 @@ def test_cli_raw_format_on_a_folder_of_unseen_categories(fixtures_dir, tmp_path)
     assert rep["format"] == "raw" and rep["reconciles"]
     for cat in ("The Eiffel Tower", "zigzag"):
         row = rep["categories"][cat]
-        assert row["accepted"] == 10 and row["capped"] == row["lines"] - 10 - row["quarantined"] - row["duplicates"]
+        assert row["accepted"] == 20 and row["capped"] == row["lines"] - 20 - row["quarantined"] - row["duplicates"]
     assert (tmp_path / "data" / "03_primary" / "waypoints" / "raw" / "zigzag.npz").exists()
     assert "counts reconcile: True" in proc.stdout and "zigzag" in proc.stdout
 
@@ -75,3 +75,13 @@ def test_flow_parameters_from_a_deployment_get_the_same_checks():
         build_dataset.fn(per_class=-1)
     with pytest.raises(ConfigError, match=r"run\.execution\.workers = 0"):
         build_dataset.fn(overrides={"execution": {"workers": 0}})
+
+
+def test_cli_rerun_of_a_finished_build_exits_0_from_the_cache(fixtures_dir, tmp_path):
+    args = [*FLOW, "run", "build-dataset", "--source", str(fixtures_dir), "--categories", "teddy-bear,alarm clock",
+            "--data-root", str(tmp_path / "data")]
+    first = subprocess.run(args, capture_output=True, text=True, env=_env(tmp_path), timeout=300)
+    assert first.returncode == 0, first.stderr[-3000:]
+    again = subprocess.run(args, capture_output=True, text=True, env=_env(tmp_path), timeout=300)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "cached" in again.stdout and "counts reconcile: True" in again.stdout
