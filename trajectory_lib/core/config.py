@@ -160,28 +160,31 @@ _RANGES: dict[str, tuple[type, float | None, float | None, bool]] = {
 }
 
 
-def _range_text(kind: type, lo: float | None, hi: float | None, open_lo: bool) -> str:
-    what = "an integer" if kind is int else "a number"
-    if lo is not None and hi is not None:
-        return f"{what} in [{lo}, {hi}]"
-    if lo is not None:
-        return f"{what} {'>' if open_lo else '>='} {lo}"
-    return what
+Range = tuple[type, "float | None", "float | None", bool]  # (kind, lower, upper, lower bound exclusive)
+
+
+def check_range(section: str, key: str, value: Any, ranges: dict[str, Range], nullable: tuple[str, ...] = (),
+                note: str = "") -> None:
+    """ConfigError ``{section}.{key} = value: must be <range>`` when ``value`` is not in ``ranges[key]``
+    (of the right type, not bool, not NaN); keys not in ``ranges``, or None for a ``nullable``
+    key, pass."""
+    if key not in ranges or (value is None and key in nullable):
+        return
+    kind, lo, hi, open_lo = ranges[key]
+    ok = (isinstance(value, int) if kind is int else isinstance(value, (int, float))) and not isinstance(value, bool)
+    ok = ok and value == value  # NaN
+    ok = ok and (lo is None or (value > lo if open_lo else value >= lo)) and (hi is None or value <= hi)
+    if not ok:
+        what = "an integer" if kind is int else "a number"
+        allowed = (f"{what} in [{lo}, {hi}]" if lo is not None and hi is not None else
+                   f"{what} {'>' if open_lo else '>='} {lo}" if lo is not None else what)
+        raise ConfigError(f"{section}.{key} = {value!r}: must be {allowed}{note}")
 
 
 def _check_range(section: str, name: str, value: Any) -> None:
     key = f"{section}.{name}"
-    if key not in _RANGES or (value is None and key == "ingest.per_class"):
-        return
-    kind, lo, hi, open_lo = _RANGES[key]
-    ok_type = isinstance(value, int) if kind is int else isinstance(value, (int, float))
-    ok = ok_type and not isinstance(value, bool)
-    if ok:
-        ok = (lo is None or (value > lo if open_lo else value >= lo)) and (hi is None or value <= hi)
-        ok = ok and (kind is int or value == value)  # NaN
-    if not ok:
-        extra = " (or null for no cap)" if key == "ingest.per_class" else ""
-        raise ConfigError(f"run.{key} = {value!r}: must be {_range_text(kind, lo, hi, open_lo)}{extra}")
+    check_range("run", key, value, _RANGES, nullable=("ingest.per_class",),
+                note=" (or null for no cap)" if key == "ingest.per_class" else "")
 
 
 def _build(cls: type, values: dict[str, Any], section: str) -> Any:

@@ -27,7 +27,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Literal
 
-from trajectory_lib.core.config import ConfigError
+from trajectory_lib.core.config import ConfigError, check_range
 
 LATENT_SIZES = (16, 32, 64, 128)  # the paper's Models 16, 32, 64, 128
 LossKind = Literal["paper", "task-space"]
@@ -159,19 +159,7 @@ def _is_int(v: Any) -> bool:
 
 
 def _check_range(key: str, value: Any) -> None:
-    if key not in _RANGES or (value is None and key == "model.n_tasks"):
-        return
-    kind, lo, hi, open_lo = _RANGES[key]
-    ok = _is_int(value) if kind is int else (isinstance(value, (int, float)) and not isinstance(value, bool))
-    ok = ok and value == value  # NaN
-    ok = ok and (lo is None or (value > lo if open_lo else value >= lo)) and (hi is None or value <= hi)
-    if not ok:
-        what = "an integer" if kind is int else "a number"
-        if lo is not None and hi is not None:
-            allowed = f"{what} in [{lo}, {hi}]"
-        else:
-            allowed = f"{what} {'>' if open_lo else '>='} {lo}"
-        raise ConfigError(f"train.{key} = {value!r}: must be {allowed}")
+    check_range("train", key, value, _RANGES, nullable=("model.n_tasks",))
 
 
 def _build(cls: type, values: dict[str, Any] | None, section: str) -> Any:
