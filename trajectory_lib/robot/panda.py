@@ -99,7 +99,7 @@ def pen_urdf(tip_offset: float = 0.20) -> Path:
     text = src.replace("</robot>", pen, 1)
     digest = hashlib.sha256(text.encode()).hexdigest()[:12]
     out = cache_dir() / f"panda_pen_{digest}.urdf"
-    if not out.exists():
+    if not out.exists() or out.read_text() != text:  # never trust a file someone else left
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp = out.with_name(f"{out.name}.{os.getpid()}.tmp")
         tmp.write_text(text)
