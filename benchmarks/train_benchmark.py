@@ -134,7 +134,7 @@ def timed_epoch(model: CVAE, opt: torch.optim.Optimizer, src: ShardBatches, epoc
             totals.append(time.perf_counter() - t0)
 
 
-def epoch_rate(manifest: str, latent: int, preload: bool, threads: int, tmp: Path) -> float:
+def epoch_rate(manifest: str, latent: int, preload: bool | str, threads: int, tmp: Path) -> float:
     out = tmp / f"l{latent}-{preload}-{time.perf_counter_ns()}"
     loop = TrainConfig(epochs=2, threads=threads, device="cpu", preload=preload, progress=False)
     # the second epoch: steady state (the first also pays for new shapes, e.g. the last batch)
@@ -187,11 +187,12 @@ def main() -> None:
                     batch_t.setdefault((latent, mode), []).extend(totals)
                     read_t[mode].extend(reads)
                 rates.setdefault((latent, "train"), []).append(
-                    epoch_rate(args.manifest, latent, False, args.threads, Path(tmp)))
+                    epoch_rate(args.manifest, latent, "auto", args.threads, Path(tmp)))  # the default
                 rates.setdefault((latent, "ref"), []).append(reference_rate(latent, n_tasks, args.steps))
     print(f"\n1. training samples/s, batch 64, paper loss, {args.threads} threads (medians; {args.repeats} repeats)")
     print("   streaming / preloaded: one model, alternating epochs, 64 / median batch time (read + step)")
-    print("   train(): the library's loop, streaming, 2nd epoch; reference: straightforward Conv1d CVAE of")
+    print("   train(): the library's loop as configured by default (preload: auto), 2nd epoch; reference:")
+    print("   a straightforward Conv1d CVAE of")
     print("   equal size, bare loop on in-memory tensors")
     print(f"{'latent':>6} {'params':>10} {'streaming':>10} {'preloaded':>10} {'stream/pre':>10} "
           f"{'train()':>8} {'reference':>10} {'train/ref':>9}")

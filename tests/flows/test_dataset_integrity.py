@@ -70,7 +70,7 @@ def test_a_dataset_with_an_empty_split_is_not_published_and_verify_names_it(pref
     good = build_dataset(source=str(source), categories=CATS[:2], per_class=60, data_root=str(root))
     published = _manifest(root).read_bytes()
     skewed = {"train": 0.98, "val": 0.01, "test": 0.01}
-    with pytest.raises(BuildFailed, match="<shards>"):
+    with pytest.raises(BuildFailed, match="the dataset was not published: IncompleteDataset"):
         build_dataset(source=str(source), categories=CATS[:2], per_class=30, data_root=str(root),
                       overrides={"split": skewed})
     assert _manifest(root).read_bytes() == published and verify(_manifest(root)) == []
