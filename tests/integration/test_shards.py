@@ -122,7 +122,7 @@ def test_verify_reports_truncated_and_bit_flipped_shards(batches, tmp_path):
 
 
 def test_adding_drawings_keeps_every_old_split(batches, tmp_path):
-    small = _write(batches[:1], tmp_path / "small")
+    small = _write(batches[:1], tmp_path / "small", require_complete=False)  # one task of two
     big = _write(batches, tmp_path / "big")
 
     def splits(root):
