@@ -110,6 +110,8 @@ def _check_build_args(args: argparse.Namespace) -> str | None:
     from trajectory_lib.core.config import ConfigError, RunConfig
     from trajectory_lib.sketches.quickdraw import InvalidCategoryError, check_category, is_remote, local_source_root
 
+    if args.categories is not None and not args.categories:
+        return "--categories: an empty list (leave the option out for the catalog's tasks)"
     try:
         catalog = Catalog.load(args.data_root)
         cfg = RunConfig.resolve(catalog.run_defaults, args.format, args.categories, args.per_class,

@@ -43,6 +43,9 @@ def check_train_cli(args: argparse.Namespace) -> str | None:
     from trajectory_lib.core.config import ConfigError
     from flows.train import check_train_args
 
+    for flag, value in (("--latent", args.latent), ("--loss", args.loss)):
+        if value is not None and not value:
+            return f"{flag}: an empty list (leave the option out for the default)"
     try:
         check_train_args(args.latent, args.loss, args.epochs, Catalog.load(args.data_root).train_defaults)
     except ConfigError as exc:

@@ -85,3 +85,17 @@ def test_cli_rerun_of_a_finished_build_exits_0_from_the_cache(fixtures_dir, tmp_
     again = subprocess.run(args, capture_output=True, text=True, env=_env(tmp_path), timeout=300)
     assert again.returncode == 0, again.stderr[-3000:]
     assert "cached" in again.stdout and "counts reconcile: True" in again.stdout
+
+
+def test_empty_lists_and_bad_training_options_are_argument_errors(capsys, tmp_path):
+    from flows.cli import main
+
+    for argv, words in ((["run", "build-dataset", "--categories", ""], "--categories: an empty list"),
+                        (["run", "train", "--latent", ""], "--latent: an empty list"),
+                        (["run", "train", "--latent", "24"], "must be one of [16, 32, 64, 128]"),
+                        (["run", "train", "--loss", "mse"], "must be one of ['paper', 'task-space']"),
+                        (["run", "pipeline", "--epochs", "0"], "epochs = 0: must be an integer >= 1")):
+        assert main([*argv, "--data-root", str(tmp_path / "data")]) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and words in err[0], (argv, err)
+    assert not (tmp_path / "data").exists()
