@@ -47,13 +47,13 @@ def test_config_defaults_and_one_line_errors():
         assert "\n" not in str(exc.value)
 
 
-def test_catalog_train_section_parses_when_present():
+def test_catalog_train_section_parses():
     import yaml
 
     catalog = yaml.safe_load((ROOT / "data_catalog.yaml").read_text())
-    if "train" not in catalog:
-        pytest.skip("data_catalog.yaml has no train section yet")
-    TrainSection.from_dict(catalog["train"])
+    assert "train" in catalog, "data_catalog.yaml has no train section"
+    section = TrainSection.from_dict(catalog["train"])
+    assert section.model.latent in LATENT_SIZES and section.loss.kind == "paper"
 
 
 # ----------------------------------------------------------------------------- model
