@@ -98,9 +98,7 @@ class RunConfig:
     def from_dict(cls, data: dict[str, Any] | None) -> "RunConfig":
         """Build from a nested dict (the catalog's ``run`` section); unknown keys are errors."""
         data = data or {}
-        unknown = set(data) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ConfigError(f"unknown run configuration sections: {sorted(unknown)}")
+        reject_unknown(data, {f.name for f in fields(cls)}, "run configuration sections")
         parts = {}
         for f in fields(cls):
             sub_cls = type(getattr(cls(), f.name))
@@ -160,6 +158,13 @@ _RANGES: dict[str, tuple[type, float | None, float | None, bool]] = {
 }
 
 
+def reject_unknown(given: Any, allowed: set[str], what: str, show_allowed: bool = False) -> None:
+    """ConfigError ``unknown {what}: [...]`` naming the keys of ``given`` not in ``allowed``."""
+    unknown = set(given) - allowed
+    if unknown:
+        raise ConfigError(f"unknown {what}: {sorted(unknown)}" + (f" (allowed: {sorted(allowed)})" if show_allowed else ""))
+
+
 Range = tuple[type, "float | None", "float | None", bool]  # (kind, lower, upper, lower bound exclusive)
 
 
@@ -189,9 +194,7 @@ def _check_range(section: str, name: str, value: Any) -> None:
 
 def _build(cls: type, values: dict[str, Any], section: str) -> Any:
     names = {f.name: f for f in fields(cls)}
-    unknown = set(values) - set(names)
-    if unknown:
-        raise ConfigError(f"unknown keys in run.{section}: {sorted(unknown)}")
+    reject_unknown(values, set(names), f"keys in run.{section}")
     coerced = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
     obj = cls(**coerced)
     _check(obj, section)

@@ -27,7 +27,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Literal
 
-from trajectory_lib.core.config import ConfigError, check_range
+from trajectory_lib.core.config import ConfigError, check_range, reject_unknown
 
 LATENT_SIZES = (16, 32, 64, 128)  # the paper's Models 16, 32, 64, 128
 LossKind = Literal["paper", "task-space"]
@@ -97,9 +97,7 @@ class TrainSection:
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None) -> "TrainSection":
         data = data or {}
-        unknown = set(data) - {"model", "loss", "loop"}
-        if unknown:
-            raise ConfigError(f"unknown train configuration sections: {sorted(unknown)}")
+        reject_unknown(data, {"model", "loss", "loop"}, "train configuration sections")
         return cls(model=model_from_dict(data.get("model")), loss=loss_from_dict(data.get("loss")),
                    loop=train_from_dict(data.get("loop")))
 
@@ -165,9 +163,7 @@ def _check_range(key: str, value: Any) -> None:
 def _build(cls: type, values: dict[str, Any] | None, section: str) -> Any:
     values = values or {}
     names = {f.name for f in fields(cls)}
-    unknown = set(values) - names
-    if unknown:
-        raise ConfigError(f"unknown keys in train.{section}: {sorted(unknown)} (allowed: {sorted(names)})")
+    reject_unknown(values, names, f"keys in train.{section}", show_allowed=True)
     obj = cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
     for f in fields(obj):
         _check_range(f"{section}.{f.name}", getattr(obj, f.name))
