@@ -66,7 +66,12 @@ datasets:
     layer: 07_model_output
     path: 07_model_output/metrics/{table}.parquet
     format: parquet
-    description: ISO 9283 accuracy / repeatability tables (paper Table 2) for analysts.
+    description: ISO 9283 accuracy / repeatability tables (paper Table 2) for analysts; schemas in trajectory_lib/metrics/tables.py.
+  evaluation_parts:
+    layer: 07_model_output
+    path: 07_model_output/evaluation/{dataset_version}/{run_id}_{settings_key}
+    format: parquet
+    description: One model's evaluation (its rows of the tables, figure data, optional samples); layout in trajectory_lib/evaluation/run.py.
   build_report:
     layer: 08_reporting
     path: 08_reporting/build_report_{format}.json
@@ -157,3 +162,19 @@ train:
     preload: auto                   # true: load the splits into memory; false: stream; auto: preload <= 1 GiB
     block_rows: 8                   # contiguous shard rows per h5py slice read
     progress: true                  # rich progress bar on stderr
+
+# ISO 9283 evaluation (SPEC 7; trajectory_lib/evaluation/config.py documents every field).
+# `flow run evaluate` reads this section; CLI options override.
+evaluate:
+  commands_per_task: 10             # command paths per task (paper: 10), chosen by key_id hash
+  pose_samples: 30                  # posterior samples per command for pose characteristics (paper: 30)
+  path_samples: 10                  # attained paths per command for path characteristics (paper: 10)
+  split: test                       # where the command paths come from
+  compare_split: train              # the same summary on this split (fitting vs generalisation); null = off
+  conditions: [clean, gaussian, uniform]  # input noise studies on the normalised command (paper)
+  gaussian_variance: 0.01           # N(0, 0.01): sigma 0.1 (paper)
+  uniform_peak: 0.01                # U(-0.01, 0.01) (paper)
+  geometric_window: 32              # steps searched for a plane crossing (ISO 9283 geometric pairing)
+  interpolation_steps: 8            # alphas of the latent interpolation figure
+  batch_size: 1024                  # trajectories per decode batch
+  seed: 0                           # posterior noise; the same for every model (paired comparison)

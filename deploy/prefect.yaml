@@ -64,8 +64,8 @@ deployments:
   - name: scheduled
     description: >-
       Nightly: for every model family whose champion was trained on an older dataset version,
-      train a challenger and promote it only if its validation loss on the published dataset is
-      lower. An unchanged dataset trains nothing and says so.
+      train a challenger and promote it only if its mean path accuracy (ISO 9283) on the published
+      dataset's validation command paths is better. An unchanged dataset trains nothing and says so.
     entrypoint: flows/train.py:retrain
     tags: [trajectory_lib, train, scheduled]
     parameters: {}
@@ -73,6 +73,19 @@ deployments:
       - cron: "0 3 * * *"
         timezone: UTC
         active: true
+    work_pool:
+      name: trajectory-process
+      work_queue_name: default
+    concurrency_limit: 1
+
+  - name: default
+    description: >-
+      ISO 9283 evaluation of the champion of every trained model family on the published
+      dataset's test command paths: Parquet tables (the paper's Table 2 and more) under
+      07_model_output/metrics, figures under 08_reporting/figures, metrics on each MLflow run.
+    entrypoint: flows/evaluate.py:evaluate
+    tags: [trajectory_lib, evaluate]
+    parameters: {}
     work_pool:
       name: trajectory-process
       work_queue_name: default

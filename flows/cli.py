@@ -2,11 +2,13 @@
 
 Usage::
 
-    flow run pipeline [build-dataset and train options]   # the main job: build, then train
+    flow run pipeline [build-dataset and train options]   # the main job: build, train, evaluate
     flow run build-dataset [--source URL|DIR] [--format simplified|raw] [--categories a,b]
                            [--per-class N] [--data-root DIR] [--report PATH]
     flow run train [--latent 16,32,64,128] [--loss paper|task-space] [--epochs N] [--data-root DIR]
     flow run retrain [same options]                     # only where the dataset changed
+    flow run evaluate [--models 16,32,64,128 | --model-uri URI] [--loss paper,task-space] [--split test]
+                      [--data-root DIR] [--dump-samples PATH]   # ISO 9283 tables (Parquet), Table 2
     flow dataset info [--data-root DIR] [--format simplified|raw]     # counts, version, per-class table
     flow dataset verify [--data-root DIR] [--format simplified|raw]   # checksums, shapes, ranges, splits
     flow stack up [--port 4200] [--data-root DIR]   # Prefect server + work pool + deployments + worker
@@ -62,7 +64,11 @@ def build_parser() -> argparse.ArgumentParser:
     add_train_options(t)
     r = run.add_parser("retrain", help="train a challenger where the dataset changed since the champion")
     add_train_options(r)
-    pl = run.add_parser("pipeline", help="the main job: build the dataset, then train")
+    from flows.cli_evaluate import add_evaluate_options
+
+    ev = run.add_parser("evaluate", help="ISO 9283 accuracy / repeatability of the registered models (Table 2)")
+    add_evaluate_options(ev)
+    pl = run.add_parser("pipeline", help="the main job: build the dataset, train, evaluate")
     for action in b._actions:
         if action.option_strings and action.dest != "help":
             pl._add_action(action)
@@ -91,6 +97,10 @@ def main(argv: list[str] | None = None) -> int:
         from flows.cli_train import run_train
 
         return run_train(args, args.flow_name)
+    if args.command == "run" and args.flow_name == "evaluate":
+        from flows.cli_evaluate import run_evaluate
+
+        return run_evaluate(args)
     if args.command == "run" and args.flow_name == "pipeline":
         return _run_pipeline(args)
     if args.command == "dataset":
@@ -167,8 +177,8 @@ def _run_build_dataset(args: argparse.Namespace) -> int:
 
 
 def _run_pipeline(args: argparse.Namespace) -> int:
-    """The ``pipeline`` flow (build, then train) on one Prefect API: the build's summary, then
-    the training table."""
+    """The ``pipeline`` flow (build, train, evaluate) on one Prefect API: the build's summary,
+    the training table, then Table 2."""
     from flows.cli_train import check_train_cli, print_training
 
     problem = _check_build_args(args) or check_train_cli(args)
@@ -194,8 +204,11 @@ def _run_pipeline(args: argparse.Namespace) -> int:
         print(f"flow: {exc}; nothing was trained (the published dataset and the registry are unchanged)",
               file=sys.stderr)
         return 1
+    from flows.cli_evaluate import print_evaluation
+
     _print_summary(report_path, result["build"].get("task_states", {}))
     print_training(result["train"])
+    print_evaluation(result["evaluate"])
     return 0
 
 

@@ -2,9 +2,11 @@
 
 1. ``build-dataset`` (a nested flow: download, ingest, trajectories, shards, report);
 2. ``train`` the CVAE at the requested latent sizes (default all four) on the dataset just
-   published, promoting by the registry's rule.
+   published, promoting by the registry's rule;
+3. ``evaluate`` the champions of those families (ISO 9283, the paper's Table 2) into the
+   Parquet tables and figures.
 A failed build stops the chain before training: the published dataset and the registry stay as
-they were. (The ISO 9283 evaluation joins as step 3 when it lands.)
+they were.
 
 ``epochs`` defaults to ``MAIN_JOB_EPOCHS``: on the embedded default the four models stop early
 at 36-61 epochs when allowed 200 (10 min in all on 2 cores); 40 keeps the whole job near 8 min.
@@ -18,6 +20,7 @@ from typing import Any
 from prefect import flow
 
 from flows.build_dataset import build_dataset
+from flows.evaluate import evaluate
 from flows.train import check_train_args, train
 from trajectory_lib.core.catalog import Catalog
 
@@ -36,4 +39,6 @@ def pipeline(source: str | None = None, format: str | None = None, categories: l
                           data_root=str(catalog.data_root), overrides=overrides)
     fmt = format or catalog.run_defaults.get("ingest", {}).get("format", "simplified")
     trained = train(latents=latents, losses=losses, epochs=epochs, format=fmt, data_root=str(catalog.data_root))
-    return {"build": built, "train": trained}
+    lat, kinds = check_train_args(latents, losses, epochs, catalog.train_defaults)
+    scored = evaluate(latents=lat, losses=kinds, format=fmt, data_root=str(catalog.data_root))
+    return {"build": built, "train": trained, "evaluate": scored}

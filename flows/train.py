@@ -9,7 +9,8 @@
 
 ``retrain`` (scheduled, deploy/prefect.yaml): for each model family whose champion was trained on
 another dataset version than the published one, train a challenger and apply the same rule;
-with an unchanged dataset it trains nothing and says so. Decision, both scores and the rule go
+with an unchanged dataset it trains nothing and says so. The promotion score is the mean path
+accuracy on the validation command paths (model/promotion.py). Decision, both scores and the rule go
 to the challenger's MLflow run and to the flow's result.
 """
 
@@ -80,8 +81,7 @@ def _train_and_decide(catalog: Catalog, manifest: Path, latents: list[int], loss
                 # a cache hit naming a version this registry does not hold (the store was reset)
                 get_run_logger().info("%s v%d is not in %s: training again", trained["name"], trained["version"], uri)
                 trained = train_cvae.with_options(refresh_cache=True).submit(**kwargs).result()
-            decision = promotion.decide(trained["name"], trained["version"], manifest, uri,
-                                        batch_size=TrainSection.from_dict(train_section).loop.batch_size)
+            decision = promotion.decide(trained["name"], trained["version"], manifest, uri, catalog.evaluate_defaults)
             if decision["promote"]:
                 promote(trained["name"], trained["version"], root, decision)
             decisions.append({**trained, **decision})

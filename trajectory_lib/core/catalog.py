@@ -51,6 +51,7 @@ class Catalog:
     run_defaults: dict[str, Any]
     source_file: Path
     train_defaults: dict[str, Any] = field(default_factory=dict)  # the catalog's ``train`` section
+    evaluate_defaults: dict[str, Any] = field(default_factory=dict)  # the catalog's ``evaluate`` section
 
     @classmethod
     def load(cls, data_root: str | os.PathLike[str] | None = None,
@@ -73,7 +74,7 @@ class Catalog:
             root_path = base / root_path
         return cls(data_root=root_path.resolve(), datasets=entries,
                    run_defaults=raw.get("run", {}), source_file=path.resolve(),
-                   train_defaults=raw.get("train", {}) or {})
+                   train_defaults=raw.get("train", {}) or {}, evaluate_defaults=raw.get("evaluate", {}) or {})
 
     def entry(self, name: str) -> DatasetEntry:
         try:

@@ -2,13 +2,13 @@
 
 Rule (``RULE``): a challenger becomes champion when its family has no champion, when the
 champion's task list differs from the dataset's (its labels would mean other categories), or
-when the challenger's validation loss on the *published* dataset's validation split is lower than
-the champion's on the same split, both computed here with the challenger's loss definition and
-the same data and noise (training.evaluate_split). Ties keep the champion. The decision, both
-scores and the rule
-are recorded on the challenger's MLflow run (tags ``promotion.*``, metrics ``promotion_*``).
-Until the evaluation stage exists, the score is the validation loss; path accuracy on the val
-split will replace it there.
+when the challenger's mean path accuracy (ISO 9283 as the paper applies it, cm) on the command
+paths of the *published* dataset's validation split is lower than the champion's, both computed
+here on the same commands and the same posterior noise (evaluation/run.py
+``path_accuracy_score``). Path accuracy does not depend on the training loss, so a paper-loss
+and a task-space model are measured with one yardstick. Ties keep the champion. The decision,
+both scores and the rule are recorded on the challenger's MLflow run (tags ``promotion.*``,
+metrics ``promotion_*``).
 """
 
 from __future__ import annotations
@@ -16,10 +16,9 @@ from __future__ import annotations
 import os
 from typing import Any
 
-from trajectory_lib.model.config import loss_from_dict
-
 RULE = ("promote if there is no champion, the champion's tasks differ from the dataset's, or the challenger's "
-        "validation loss on the published dataset's val split is lower than the champion's (ties keep the champion)")
+        "mean path accuracy (cm) on the published dataset's val command paths is lower than the champion's "
+        "(ties keep the champion)")
 
 
 def champion_or_none(latent: int, loss: str, uri: str) -> dict[str, Any] | None:
@@ -52,20 +51,17 @@ def trained_on(name: str, dataset_version: str, uri: str) -> list[int]:
     return sorted(int(v.version) for v in versions if v.tags.get("dataset_version") == dataset_version)
 
 
-def score(model_uri: str, manifest_path: str | os.PathLike[str], uri: str, loss_config: dict[str, Any] | None = None,
-          batch_size: int = 64, split: str = "val") -> tuple[float, dict[str, Any]]:
-    """(validation loss, the loss config used) of a registered model on a dataset split, with
-    ``loss_config`` (default: the model's own)."""
-    from trajectory_lib.model.registry import load_model
-    from trajectory_lib.model.training import evaluate_split
+def score(model_uri: str, manifest_path: str | os.PathLike[str], uri: str, settings: dict[str, Any] | None = None,
+          split: str = "val") -> float:
+    """Mean path accuracy (cm) of a registered model on the command paths of a dataset split."""
+    from trajectory_lib.evaluation.config import EvalConfig
+    from trajectory_lib.evaluation.run import path_accuracy_score
 
-    model, meta = load_model(model_uri, uri, manifest_path=manifest_path)
-    cfg = loss_config or meta["loss_config"]
-    return evaluate_split(model, manifest_path, loss_from_dict(cfg), split=split, batch_size=batch_size)["total"], cfg
+    return path_accuracy_score(model_uri, uri, manifest_path, EvalConfig.from_dict(settings), split)[0]
 
 
-def decide(name: str, version: int, manifest_path: str | os.PathLike[str], uri: str, batch_size: int = 64
-           ) -> dict[str, Any]:
+def decide(name: str, version: int, manifest_path: str | os.PathLike[str], uri: str,
+           settings: dict[str, Any] | None = None) -> dict[str, Any]:
     """The rule applied to ``name`` v``version`` against ``name@champion``; recorded on the
     challenger's run. Returns {promote, reason, rule, challenger_score, champion_version,
     champion_score}."""
@@ -80,8 +76,7 @@ def decide(name: str, version: int, manifest_path: str | os.PathLike[str], uri: 
         if not is_missing(exc):
             raise  # trouble reaching the registry is not "no champion"
         champ = None
-    # both scored with the challenger's loss definition (one yardstick)
-    challenger, loss_cfg = score(f"models:/{name}/{version}", manifest_path, uri, batch_size=batch_size)
+    challenger = score(f"models:/{name}/{version}", manifest_path, uri, settings)
     out: dict[str, Any] = {"rule": RULE, "challenger_version": int(version), "challenger_score": challenger,
                            "champion_version": int(champ.version) if champ else None, "champion_score": None}
     if champ is None:
@@ -90,15 +85,14 @@ def decide(name: str, version: int, manifest_path: str | os.PathLike[str], uri: 
         out.update(promote=False, reason="already the champion", champion_score=challenger)
     else:
         try:
-            out["champion_score"], _ = score(f"models:/{name}/{champ.version}", manifest_path, uri, loss_cfg,
-                                             batch_size=batch_size)
+            out["champion_score"] = score(f"models:/{name}/{champ.version}", manifest_path, uri, settings)
         except TaskMismatch as exc:  # the champion was trained on another task list
             out.update(promote=True, reason=f"the champion cannot score this dataset: {exc}")
         else:
             better = challenger < out["champion_score"]
-            out.update(promote=better, reason=(f"validation loss {challenger:.4f} "
+            out.update(promote=better, reason=(f"val path accuracy {challenger:.3f} cm "
                                                f"{'<' if better else '>='} champion v{champ.version}'s "
-                                               f"{out['champion_score']:.4f}"))
+                                               f"{out['champion_score']:.3f} cm"))
     run_id = client.get_model_version(name, str(version)).run_id
     for k in ("promote", "reason", "rule", "champion_version"):
         client.set_tag(run_id, f"promotion.{k}", str(out[k]))

@@ -1,0 +1,104 @@
+"""``flow run evaluate``: the ISO 9283 evaluation from the command line.
+
+Usage::
+
+    flow run evaluate [--models 16,32,64,128 | --model-uri URI] [--loss paper,task-space]
+                      [--split test] [--data-root DIR] [--format simplified|raw] [--dump-samples PATH]
+
+Scores the champion of each requested family (default: every latent size and both losses; a
+family never trained is skipped and named) or the one ``--model-uri`` (``models:/name@alias``,
+``models:/name/3``, ``runs:/<run id>``), writes the Parquet tables and figures, and prints Table 2
+in the paper's layout with the paper's values beside ours.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+
+def add_evaluate_options(p: argparse.ArgumentParser, with_data_root: bool = True) -> None:
+    from flows.cli_train import _ints, _names
+
+    p.add_argument("--models", type=_ints, help="latent sizes whose champions to score (default 16,32,64,128)")
+    p.add_argument("--model-uri", help="score this one model instead (models:/name@alias, models:/name/N, runs:/ID)")
+    p.add_argument("--split", choices=("train", "val", "test"), help="command paths from this split (default test)")
+    p.add_argument("--dump-samples", help="write every commanded and generated trajectory to this HDF5 file")
+    if with_data_root:
+        p.add_argument("--loss", type=_names, help="paper | task-space, or both (default both)")
+        p.add_argument("--data-root", help="data root (default: $TRAJECTORY_DATA_ROOT or ./data)")
+        p.add_argument("--format", choices=("simplified", "raw"), help="dataset format (default: the catalog's)")
+
+
+def check_evaluate_cli(args: argparse.Namespace, losses: list[str] | None) -> str | None:
+    from flows.evaluate import check_evaluate_args
+    from trajectory_lib.core.catalog import Catalog
+    from trajectory_lib.core.config import ConfigError
+
+    if args.models is not None and not args.models:
+        return "--models: an empty list (leave the option out for the default)"
+    if args.models and args.model_uri:
+        return "--models and --model-uri: give one or the other"
+    try:
+        check_evaluate_args(args.models, losses, args.split, Catalog.load(args.data_root).evaluate_defaults)
+    except ConfigError as exc:
+        return str(exc)
+    return None
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    problem = check_evaluate_cli(args, args.loss)
+    if problem:
+        print(f"flow: {problem}", file=sys.stderr)
+        return 2
+    from flows.evaluate import NoModels, evaluate
+    from flows.local_api import prefect_api
+    from flows.train import NoDataset
+
+    try:
+        with prefect_api():
+            result = evaluate(latents=args.models, losses=args.loss, model_uri=args.model_uri, split=args.split,
+                              format=args.format, data_root=args.data_root, dump_samples=args.dump_samples)
+    except (NoDataset, NoModels) as exc:
+        print(f"flow: {exc}", file=sys.stderr)
+        return 1
+    print_evaluation(result)
+    return 0
+
+
+def print_evaluation(result: dict[str, Any]) -> None:
+    import pandas as pd
+    from rich.console import Console
+
+    from trajectory_lib.evaluation import table2
+
+    console = Console(width=None if sys.stdout.isatty() else 200)
+    t2 = pd.read_parquet(result["tables"]["table2"])
+    split = result["settings"]["split"]
+    for loss in [x for x in ("paper", "task-space") if x in set(t2.loss)]:
+        console.print(table2.render(t2, loss=loss, split=split))
+        compare = result["settings"].get("compare_split")
+        if compare and compare in set(t2.split):
+            c = t2[(t2.loss == loss) & (t2.condition == "clean")]
+            line = ", ".join(f"Model {k}: {c[(c.latent == k) & (c.split == compare)].path_accuracy_cm_mean.mean():.2f} "
+                             f"({compare}) vs {c[(c.latent == k) & (c.split == split)].path_accuracy_cm_mean.mean():.2f} "
+                             f"({split})" for k in sorted(set(c.latent)))
+            console.print(f"path accuracy on {compare} vs {split} command paths, cm: {line}")
+    budget = ", ".join(f"{m['model']} v{m['model_version']}: best epoch {m['best_epoch']} of {m['epochs_run']} run "
+                       f"({m['epoch_budget']} allowed{', early stop' if m['stopped_early'] else ''})"
+                       for m in result["models"])
+    console.print(f"training budget: {budget}")
+    console.print(table2.data_note(result["tasks"], result["train_per_task"], result["dataset_version"]))
+    if result["missing"]:
+        console.print(f"not evaluated (no champion): {', '.join(result['missing'])}")
+    console.print(f"tables: {', '.join(sorted(result['tables']))} in {_folder(result['tables'])}")
+    console.print(f"figures: {len(result['figures'])} in {_folder(result['figures'])}")
+    if result.get("dump"):
+        console.print(f"samples: {result['dump']}")
+
+
+def _folder(paths: dict[str, str]) -> str:
+    from pathlib import Path
+
+    return str(Path(next(iter(paths.values()))).parent)

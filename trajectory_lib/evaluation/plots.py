@@ -1,0 +1,125 @@
+"""Evaluation figures (PNG): generated vs commanded paths and joints, latent interpolation, bars."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _canvas_xy(tip: np.ndarray, world_T_canvas: np.ndarray) -> np.ndarray:
+    """World points (..., 3) -> canvas frame (..., 3): x away from the robot, z above the surface."""
+    R, t = world_T_canvas[:3, :3], world_T_canvas[:3, 3]
+    return (tip - t) @ R
+
+
+def paths_on_canvas(data: dict[str, np.ndarray], tasks: list[str], world_T_canvas: np.ndarray, title: str,
+                    out: str | os.PathLike[str]) -> Path:
+    """Per task: the command path (left) and the generated paths (right), height above the canvas
+    as colour (the paper's Fig. 5 style), seen from above with canvas +x up."""
+    plt = _plt()
+    labels = data["label"]
+    fig, axes = plt.subplots(2, len(labels), figsize=(2.4 * len(labels), 5.0), squeeze=False)
+    cmd = _canvas_xy(data["command_tip"], world_T_canvas)
+    gen = _canvas_xy(data["path_tip"], world_T_canvas)
+    vmax = float(max(np.nanmax(cmd[..., 2]), np.nanmax(gen[..., 2])))
+    sc = None
+    for c, label in enumerate(labels):
+        for r, pts in enumerate((cmd[c][None], gen[c])):
+            ax = axes[r, c]
+            for p in pts:
+                sc = ax.scatter(-p[:, 1], p[:, 0], c=p[:, 2], s=1.5, cmap="viridis", vmin=0.0, vmax=vmax)
+            ax.set_aspect("equal")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.set_title(f"{tasks[label]}: " + ("command" if r == 0 else f"{len(pts)} generated"), fontsize=8)
+    fig.suptitle(title, fontsize=9)
+    if sc is not None:
+        fig.colorbar(sc, ax=axes.ravel().tolist(), shrink=0.6, label="tip height above canvas (m)")
+    return _save(fig, out)
+
+
+def joints_vs_command(data: dict[str, np.ndarray], tasks: list[str], title: str, out: str | os.PathLike[str],
+                      which: int = 0) -> Path:
+    """The 7 joint angles of one command (black) and its generated paths (colour) over the steps."""
+    plt = _plt()
+    fig, axes = plt.subplots(7, 1, figsize=(7, 9), sharex=True)
+    q_cmd, q_gen = data["command_joints"][which], data["path_joints"][which]
+    for j, ax in enumerate(axes):
+        ax.plot(q_gen[:, :, j].T, lw=0.6, alpha=0.6)
+        ax.plot(q_cmd[:, j], "k", lw=1.2)
+        ax.set_ylabel(f"q{j + 1} (rad)", fontsize=7)
+    axes[-1].set_xlabel("step")
+    fig.suptitle(f"{title}: {tasks[data['label'][which]]}, command (black) vs {len(q_gen)} generated", fontsize=9)
+    return _save(fig, out)
+
+
+def interpolation_strip(interp: dict[str, np.ndarray], tasks: list[str], world_T_canvas: np.ndarray, title: str,
+                        out: str | os.PathLike[str], max_rows: int = 4) -> Path:
+    """z = z_i + alpha (z_j - z_i): one row per task, one column per alpha (pen-down steps only,
+    read from the tip height: within 5 mm of the surface)."""
+    plt = _plt()
+    tips, labels, alphas = interp["tip"][:max_rows], interp["label"][:max_rows], interp["alpha"]
+    fig, axes = plt.subplots(len(labels), len(alphas), figsize=(1.5 * len(alphas), 1.6 * len(labels)), squeeze=False)
+    for r, label in enumerate(labels):
+        for c, a in enumerate(alphas):
+            p = _canvas_xy(tips[r, c], world_T_canvas)
+            down = np.where((p[:, 2] < 0.005)[:, None], p, np.nan)
+            ax = axes[r, c]
+            ax.plot(-down[:, 1], down[:, 0], "k", lw=0.8)
+            ax.set_aspect("equal")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if r == 0:
+                ax.set_title(f"α={a:.2f}", fontsize=7)
+            if c == 0:
+                ax.set_ylabel(tasks[label], fontsize=7)
+    fig.suptitle(title, fontsize=9)
+    return _save(fig, out)
+
+
+def accuracy_bars(table2: pd.DataFrame, out: str | os.PathLike[str], split: str = "test") -> Path:
+    """Path accuracy and repeatability (mean ± std, cm) per task and latent size, one row per loss."""
+    plt = _plt()
+    t = table2[(table2.split == split) & (table2.condition == "clean")]
+    losses = sorted(set(t.loss), key=lambda s: s != "paper")
+    fig, axes = plt.subplots(len(losses), 2, figsize=(12, 3.2 * len(losses)), squeeze=False)
+    for r, loss in enumerate(losses):
+        tl = t[t.loss == loss]
+        tasks = tl.sort_values("label").task.unique()
+        latents = sorted(tl.latent.unique())
+        width = 0.8 / max(len(latents), 1)
+        for c, metric in enumerate(("path_accuracy_cm", "path_repeatability_cm")):
+            ax = axes[r, c]
+            for i, k in enumerate(latents):
+                rows = tl[tl.latent == k].set_index("task").reindex(tasks)
+                ax.bar(np.arange(len(tasks)) + i * width, rows[f"{metric}_mean"], width,
+                       yerr=rows[f"{metric}_std"], capsize=2, label=f"Model {k}")
+            ax.set_xticks(np.arange(len(tasks)) + width * (len(latents) - 1) / 2, tasks, rotation=30, fontsize=8)
+            ax.set_ylabel(f"{metric.replace('_cm', '').replace('_', ' ')} (cm)")
+            ax.set_title(f"{loss} loss, {split} command paths", fontsize=9)
+            ax.legend(fontsize=7)
+    return _save(fig, out)
+
+
+def _save(fig, out: str | os.PathLike[str]) -> Path:
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.stem}.tmp.png")
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    os.replace(tmp, out)
+    return out

@@ -1,0 +1,216 @@
+"""Evaluation in two steps the flow runs as tasks: score each model into a *part*, then publish.
+
+``evaluate_part`` (one model, cacheable by run id + dataset + settings) writes into its part folder::
+
+    model.json             the model's identity and training budget (schema metadata of the tables)
+    pose_steps.parquet     \\
+    paths.parquet           > rows of this model only, schemas of metrics/tables.py
+    reconstruction.parquet /
+    figures.npz            the first command of each task (commanded and generated), the
+                           latent interpolation: what the figures draw
+    samples.h5             with ``dump``: every sample (evaluation/dump.py)
+
+``publish`` concatenates the parts of every model into the tables (metrics/tables.py), draws
+the figures and returns the summary. Models are loaded through the registry only
+(``models:/...`` or ``runs:/...``, model/registry.py), which checks the task list.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import pandas as pd
+
+from trajectory_lib.evaluation.commands import CommandSet, choose_commands
+from trajectory_lib.evaluation.config import EvalConfig
+from trajectory_lib.evaluation.study import ModelEvaluation, evaluate_model
+from trajectory_lib.metrics import tables
+
+PART_TABLES = ("pose_steps", "paths", "reconstruction")
+
+
+@dataclass(frozen=True)
+class ModelRef:
+    model_uri: str  # models:/cvae-latent64@champion, models:/name/3 or runs:/<id>
+    family: str | None = None
+    latent: int | None = None
+    loss: str | None = None
+
+
+def resolve_models(latents: list[int], losses: list[str], uri: str, model_uri: str | None = None
+                   ) -> tuple[list[ModelRef], list[str]]:
+    """The champions of the requested families (or the one ``model_uri``); and the families
+    that have no champion."""
+    from trajectory_lib.model.promotion import champion_or_none
+    from trajectory_lib.model.registry import model_name
+
+    if model_uri:
+        return [ModelRef(model_uri)], []
+    found, missing = [], []
+    for loss in losses:
+        for k in latents:
+            name = model_name(k, loss)
+            if champion_or_none(k, loss, uri) is None:
+                missing.append(name)
+            else:
+                found.append(ModelRef(f"models:/{name}@champion", name, k, loss))
+    return found, missing
+
+
+def model_info(model_uri: str, uri: str, meta: dict[str, Any], manifest: dict[str, Any]) -> dict[str, Any]:
+    """Identity and training budget of a loaded model (registry version, run tags, sidecar)."""
+    from trajectory_lib.model.registry import _client, model_name
+
+    client = _client(uri)
+    run = client.get_run(meta["run_id"])
+    latent, loss = int(meta["model_config"]["latent"]), meta["loss_config"]["kind"]
+    family = run.data.tags.get("model_family") or model_name(latent, loss)
+    versions = [int(v.version) for v in client.search_model_versions(f"run_id='{meta['run_id']}'")]
+    trained_on = meta["dataset_version"]
+    counts = manifest["counts"]["train"] if trained_on == manifest["dataset_version"] else None
+    return {"model": family, "model_version": max(versions) if versions else None, "run_id": meta["run_id"],
+            "model_uri": model_uri, "latent": latent, "loss": loss, "trained_on": trained_on,
+            "best_epoch": int(meta.get("epoch", 0)), "best_val_loss": float(meta.get("val_loss", float("nan"))),
+            "epochs_run": int(run.data.metrics.get("epochs_run", 0)) or _epochs_run(client, meta["run_id"]),
+            "epoch_budget": int(meta["train_config"]["epochs"]),
+            "stopped_early": run.data.tags.get("stopped_early") == "True",
+            "train_trajectories": sum(counts.values()) if counts else None}
+
+
+def _epochs_run(client: Any, run_id: str) -> int:
+    return len(client.get_metric_history(run_id, "val_total"))
+
+
+def command_sets(manifest_path: str | os.PathLike[str], cfg: EvalConfig) -> dict[str, CommandSet]:
+    out = {cfg.split: choose_commands(manifest_path, cfg.split, cfg.commands_per_task)}
+    if cfg.compare_split and cfg.compare_split != cfg.split:
+        out[cfg.compare_split] = choose_commands(manifest_path, cfg.compare_split, cfg.commands_per_task)
+    return out
+
+
+def path_accuracy_score(model_uri: str, uri: str, manifest_path: str | os.PathLike[str], cfg: EvalConfig,
+                        split: str = "val") -> tuple[float, dict[str, Any]]:
+    """Mean path accuracy (cm, time-step pairing, clean input) over the command paths of
+    ``split``: the promotion score (model/promotion.py). Returns (score, details)."""
+    from dataclasses import replace
+
+    from trajectory_lib.model.registry import load_model
+
+    model, _ = load_model(model_uri, uri, manifest_path=manifest_path)
+    c = replace(cfg, split=split, compare_split=None, conditions=("clean",))
+    ev = evaluate_model(model, {}, {split: choose_commands(manifest_path, split, c.commands_per_task)}, c, extras=False)
+    acc = float(np.mean(ev.paths["path_accuracy_cm"]))
+    return acc, {"split": split, "commands": int(len(ev.paths["path_accuracy_cm"])),
+                 "path_repeatability_cm": float(np.mean(ev.paths["path_repeatability_cm"]))}
+
+
+def evaluate_part(model_uri: str, uri: str, manifest_path: str | os.PathLike[str], cfg: EvalConfig,
+                  part_dir: str | os.PathLike[str], dump: bool = False, log_to_run: bool = True) -> Path:
+    """Score one registered model; write its part folder (module docstring)."""
+    from trajectory_lib.model.registry import load_model
+
+    manifest = json.loads(Path(manifest_path).read_text())
+    model, meta = load_model(model_uri, uri, manifest_path=manifest_path)
+    info = model_info(model_uri, uri, meta, manifest)
+    sets = command_sets(manifest_path, cfg)
+    ev = evaluate_model(model, info, sets, cfg, keep_samples=dump)
+    part = Path(part_dir)
+    part.mkdir(parents=True, exist_ok=True)
+    keys = {k: info[k] for k in ("model", "model_version", "run_id", "latent", "loss")}
+    meta_tables = {"models": [info], "dataset_version": manifest["dataset_version"], "settings": cfg.to_dict()}
+    for name in PART_TABLES:
+        cols = getattr(ev, name)
+        df = pd.DataFrame({**{k: [v] * len(next(iter(cols.values()))) for k, v in keys.items()}, **cols})
+        tables.write_table(df, name, part / f"{name}.parquet", meta_tables)
+    _save_figure_data(ev, sets[cfg.split], cfg, part / "figures.npz")
+    if dump:
+        from trajectory_lib.evaluation.dump import write_samples
+
+        write_samples(part / "samples.h5", info["model"], keys, ev.samples, manifest["dataset_version"], cfg.to_dict())
+    if log_to_run:
+        log_metrics(info["run_id"], uri, ev, manifest["dataset_version"])
+    (part / "model.json").write_text(json.dumps(info, indent=2))
+    return part
+
+
+def _save_figure_data(ev: ModelEvaluation, cs: CommandSet, cfg: EvalConfig, out: Path) -> None:
+    """What the figures draw: the first command of each task (clean, main split) with its
+    attained paths, and the latent interpolation."""
+    first = np.array([np.nonzero(cs.label == k)[0][0] for k in range(len(cs.tasks)) if (cs.label == k).any()])
+    data = ev.figure_samples
+    np.savez(out, label=cs.label[first], command_tip=data["command_tip"][first], path_tip=data["path_tip"][first],
+             command_joints=data["command_joints"][first], path_joints=data["path_joints"][first],
+             world_T_canvas=cs.world_T_canvas, interp_alpha=ev.interpolation["alpha"],
+             interp_label=ev.interpolation["label"], interp_tip=ev.interpolation["tip"],
+             tasks=np.array(cs.tasks))
+
+
+def log_metrics(run_id: str, uri: str, ev: ModelEvaluation, dataset_version: str) -> None:
+    """Means over the command paths per split x condition, on the model's own MLflow run."""
+    import time
+
+    from mlflow.entities import Metric
+
+    from trajectory_lib.model.registry import _client
+
+    df = pd.DataFrame(ev.paths)
+    now = int(time.time() * 1000)
+    metrics = []
+    for (split, condition), g in df.groupby(["split", "condition"]):
+        for col in ("path_accuracy_cm", "path_repeatability_cm", "path_accuracy_geometric_cm",
+                    "path_repeatability_geometric_cm"):
+            v = float(g[col].mean())
+            if np.isfinite(v):
+                metrics.append(Metric(f"eval_{split}_{condition}_{col}", v, now, 0))
+    client = _client(uri)
+    client.log_batch(run_id, metrics=metrics)
+    client.set_tag(run_id, "eval.dataset_version", dataset_version)
+
+
+def publish(parts: list[str | os.PathLike[str]], table_path: Callable[[str], Path], figure_path: Callable[[str], Path],
+            dump_path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+    """Every table and figure from the models' parts; returns {tables, figures, dataset_version}."""
+    parts = [Path(p) for p in parts]
+    infos = [json.loads((p / "model.json").read_text()) for p in parts]
+    meta0 = tables.read_metadata(parts[0] / "paths.parquet")
+    meta = {"models": infos, "dataset_version": meta0["dataset_version"], "settings": meta0["settings"]}
+    frames = {n: pd.concat([pd.read_parquet(p / f"{n}.parquet") for p in parts], ignore_index=True) for n in PART_TABLES}
+    budgets = pd.DataFrame([{k: i[k] for k in ("run_id", "best_epoch", "epochs_run", "epoch_budget", "stopped_early",
+                                               "train_trajectories", "best_val_loss")} for i in infos])
+    t2 = tables.summarise(frames["paths"], budgets)
+    frames.update(table2=t2, robustness=tables.robustness(t2), loss_comparison=tables.loss_comparison(t2),
+                  train_vs_test=tables.train_vs_test(t2))
+    written = {n: str(tables.write_table(df, n, table_path(n), meta)) for n, df in frames.items()}
+    figures = _figures(parts, infos, t2, figure_path)
+    if dump_path:
+        from trajectory_lib.evaluation.dump import copy_models
+
+        Path(dump_path).unlink(missing_ok=True)
+        for p in parts:
+            copy_models(p / "samples.h5", dump_path)
+    return {"tables": written, "figures": figures, "dataset_version": meta["dataset_version"],
+            "dump": str(dump_path) if dump_path else None}
+
+
+def _figures(parts: list[Path], infos: list[dict[str, Any]], t2: pd.DataFrame, figure_path: Callable[[str], Path]
+             ) -> dict[str, str]:
+    from trajectory_lib.evaluation import plots
+
+    out = {"eval_bars": str(plots.accuracy_bars(t2, figure_path("eval_bars")))}
+    for p, info in zip(parts, infos):
+        d = dict(np.load(p / "figures.npz"))
+        tasks = [str(t) for t in d["tasks"]]
+        name = info["model"]
+        title = f"{name} v{info['model_version']}"
+        out[f"eval_paths_{name}"] = str(plots.paths_on_canvas(d, tasks, d["world_T_canvas"], title,
+                                                               figure_path(f"eval_paths_{name}")))
+        out[f"eval_joints_{name}"] = str(plots.joints_vs_command(d, tasks, title, figure_path(f"eval_joints_{name}")))
+        interp = {"alpha": d["interp_alpha"], "label": d["interp_label"], "tip": d["interp_tip"]}
+        out[f"eval_interpolation_{name}"] = str(plots.interpolation_strip(
+            interp, tasks, d["world_T_canvas"], f"{title}: latent interpolation", figure_path(f"eval_interpolation_{name}")))
+    return out

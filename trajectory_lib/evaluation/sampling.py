@@ -1,0 +1,80 @@
+"""Batched conditional generation and forward kinematics for evaluation (no per-pose loop).
+
+A command x (normalised joints) and its label go through the encoder; z = mu + sigma eps
+(eps from a seeded generator) is decoded, de-normalised and mapped by the torch FK (equal to
+Pinocchio's, tests/unit/test_model.py) to pen-tip positions and pen axes, ``batch_size``
+trajectories at a time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from trajectory_lib.metrics.iso9283 import pen_tilt_angles
+from trajectory_lib.model.torch_fk import TorchFK
+
+# trajectories per FK call: ~130 k poses keep the ~40 temporaries in cache; 1024 ran 2-3x slower
+FK_BATCH = 256
+
+
+@dataclass(frozen=True)
+class Poses:
+    joints: np.ndarray  # (..., L, 7) rad
+    tip: np.ndarray  # (..., L, 3) m, world frame
+    tilt: np.ndarray  # (..., L, 2) rad: (beta, gamma), metrics/iso9283.py pen_tilt_angles
+
+
+class Sampler:
+    """Encode / sample / decode / FK for one model, in inference mode."""
+
+    def __init__(self, model: torch.nn.Module, canvas_R_world: np.ndarray, batch_size: int = 1024):
+        self.model = model.eval()
+        self.device = next(model.parameters()).device
+        self.fk = TorchFK().to(self.device)
+        self.canvas_R_world = canvas_R_world
+        self.batch_size = batch_size
+
+    @torch.no_grad()
+    def encode(self, x: np.ndarray, label: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        xt = torch.as_tensor(x, dtype=torch.float32, device=self.device)
+        y = self.model.one_hot(torch.as_tensor(label, device=self.device))
+        return self.model.encode(xt, y)
+
+    @torch.no_grad()
+    def decode(self, z: torch.Tensor, label: np.ndarray) -> np.ndarray:
+        """z (N, k), labels (N,) -> normalised trajectories (N, L, 7), in batches."""
+        y = self.model.one_hot(torch.as_tensor(label, device=self.device))
+        out = [self.model.decode(z[i:i + self.batch_size], y[i:i + self.batch_size])
+               for i in range(0, len(z), self.batch_size)]
+        return torch.cat(out).cpu().numpy()
+
+    def posterior(self, x: np.ndarray, label: np.ndarray, n: int, generator: torch.Generator) -> np.ndarray:
+        """n samples of q(z | x, y) per command, decoded: (C, L, 7) -> (C, n, L, 7) normalised."""
+        mu, logvar = self.encode(x, label)
+        eps = torch.randn((len(mu), n, mu.shape[1]), generator=generator, device=self.device, dtype=mu.dtype)
+        z = (mu[:, None] + torch.exp(0.5 * logvar)[:, None] * eps).reshape(-1, mu.shape[1])
+        return self.decode(z, np.repeat(label, n)).reshape(len(x), n, *x.shape[1:])
+
+    def from_mean(self, x: np.ndarray, label: np.ndarray) -> np.ndarray:
+        """Reconstruction from z = mu (no sampling): (C, L, 7) normalised."""
+        mu, _ = self.encode(x, label)
+        return self.decode(mu, label)
+
+    @torch.no_grad()
+    def poses(self, x: np.ndarray) -> Poses:
+        """Normalised joints (..., L, 7) -> radians, tip positions and pen tilt angles."""
+        flat = torch.as_tensor(x.reshape(-1, *x.shape[-2:]), dtype=torch.float32, device=self.device)
+        q_all, tip_all, axis_all = [], [], []
+        for i in range(0, len(flat), FK_BATCH):
+            q = self.fk.denormalise(flat[i:i + FK_BATCH])
+            tip, R = self.fk.tip_pose(q)
+            q_all.append(q.cpu())
+            tip_all.append(tip.cpu())
+            axis_all.append(R[..., :, 2].cpu())  # the pen axis, flange -> tip
+        q, tip, axis = (torch.cat(v).double().numpy() for v in (q_all, tip_all, axis_all))
+        beta, gamma = pen_tilt_angles(axis, self.canvas_R_world)
+        shape = x.shape[:-1]
+        return Poses(q.reshape(*shape, -1), tip.reshape(*shape, 3), np.stack([beta, gamma], -1).reshape(*shape, 2))

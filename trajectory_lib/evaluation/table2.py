@@ -1,0 +1,84 @@
+"""The paper's Table 2 (published values) and ours in the paper's layout, for the terminal.
+
+Paper: Table 2, "Comparison of different latent space models Accuracy and Repeatability of
+different datasets (mean ± standard deviation, all values are in cm)", 8 tasks of 50,000
+drawings each. The paper does not say which Quick, Draw! category each task is, so our rows are
+paired with its rows by index only.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pandas as pd
+
+LATENTS = (16, 32, 64, 128)
+# (mean, std) per task 1..8, per latent size 16, 32, 64, 128
+PAPER_ACCURACY_CM = (
+    ((4.84, 3.22), (3.14, 0.99), (2.44, 0.70), (2.68, 0.70)),
+    ((3.15, 1.83), (2.63, 0.62), (2.15, 0.80), (2.45, 0.55)),
+    ((5.11, 1.69), (4.44, 2.11), (3.09, 0.79), (3.49, 1.03)),
+    ((6.38, 2.14), (4.84, 1.73), (3.50, 1.68), (4.01, 1.63)),
+    ((5.28, 2.89), (3.87, 2.02), (2.64, 0.57), (3.87, 3.16)),
+    ((4.24, 1.77), (3.26, 0.67), (2.85, 0.62), (3.14, 0.91)),
+    ((2.30, 1.45), (2.21, 0.71), (1.78, 0.53), (2.13, 0.81)),
+    ((2.61, 2.12), (2.61, 1.89), (2.08, 1.04), (2.55, 1.54)),
+)
+PAPER_REPEATABILITY_CM = (
+    ((0.52, 0.15), (0.80, 0.81), (0.86, 0.34), (1.12, 0.27)),
+    ((0.48, 0.25), (0.84, 0.34), (0.89, 0.18), (1.67, 0.84)),
+    ((0.79, 0.35), (0.83, 0.56), (0.79, 0.19), (1.21, 0.19)),
+    ((0.80, 0.55), (0.98, 0.41), (1.98, 3.85), (2.11, 2.53)),
+    ((0.61, 0.27), (0.75, 0.26), (0.68, 0.16), (3.32, 6.28)),
+    ((0.59, 0.33), (0.48, 0.17), (0.75, 0.15), (2.13, 3.18)),
+    ((0.48, 0.27), (0.63, 0.44), (0.93, 0.49), (1.30, 1.14)),
+    ((0.42, 0.17), (0.65, 0.47), (0.75, 0.24), (1.30, 0.57)),
+)
+PAPER_DRAWINGS_PER_TASK = 50_000
+
+
+def paper_means() -> dict[str, dict[int, float]]:
+    """The paper's mean over the 8 tasks per latent size (accuracy, repeatability)."""
+    out: dict[str, dict[int, float]] = {}
+    for name, table in (("accuracy", PAPER_ACCURACY_CM), ("repeatability", PAPER_REPEATABILITY_CM)):
+        out[name] = {k: sum(row[i][0] for row in table) / len(table) for i, k in enumerate(LATENTS)}
+    return out
+
+
+def render(table2: pd.DataFrame, loss: str = "paper", split: str = "test", title: str = "") -> Any:
+    """A rich Table: task rows, Model 16..128 columns, ``ours mean ± std (paper mean ± std)``."""
+    from rich.table import Table
+
+    t = table2[(table2.loss == loss) & (table2.split == split) & (table2.condition == "clean")]
+    latents = [k for k in LATENTS if k in set(t.latent)]
+    table = Table(title=title or f"Table 2 ({loss} loss, {split} command paths): path accuracy and repeatability, cm "
+                                 "- ours (paper)", show_lines=False)
+    table.add_column("task")
+    for k in latents:
+        table.add_column(f"Model {k}", justify="right")
+    tasks = t.sort_values("label")[["label", "task"]].drop_duplicates().itertuples(index=False)
+    tasks = list(tasks)
+    for block, paper, col in (("Accuracy", PAPER_ACCURACY_CM, "path_accuracy_cm"),
+                              ("Repeatability", PAPER_REPEATABILITY_CM, "path_repeatability_cm")):
+        table.add_row(f"[bold]{block}[/bold]", *[""] * len(latents))
+        for label, task in tasks:
+            cells = []
+            for k in latents:
+                r = t[(t.label == label) & (t.latent == k)].iloc[0]
+                ref = paper[label][LATENTS.index(k)] if label < len(paper) else None
+                cells.append(f"{r[f'{col}_mean']:.2f} ± {r[f'{col}_std']:.2f}"
+                             + (f" ({ref[0]:.2f} ± {ref[1]:.2f})" if ref else ""))
+            table.add_row(f"Task {label + 1} ({task})", *cells)
+        means = paper_means()["accuracy" if block == "Accuracy" else "repeatability"]
+        table.add_row("mean over tasks", *[f"{t[t.latent == k][f'{col}_mean'].mean():.2f} ({means[k]:.2f})"
+                                           for k in latents], end_section=True)
+    return table
+
+
+def data_note(tasks: list[str], train_per_task: dict[str, int], dataset_version: str) -> str:
+    """One line on how our data differ from the paper's."""
+    n = sorted(train_per_task.values())
+    span = f"{n[0]}" if n[0] == n[-1] else f"{n[0]}-{n[-1]}"
+    return (f"our data: {len(tasks)} tasks ({', '.join(tasks)}), {span} training drawings per task "
+            f"(dataset {dataset_version}); the paper: 8 unnamed tasks of {PAPER_DRAWINGS_PER_TASK:,} drawings "
+            "each, so rows are paired by index only")

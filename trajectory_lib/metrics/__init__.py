@@ -1,0 +1,1 @@
+"""ISO 9283 metrics and their tables."""
