@@ -63,8 +63,49 @@ def test_train_registers_a_champion_and_retrain_acts_only_on_a_changed_dataset(b
     assert c["version"] == 2 and c["champion_version"] == 1 and c["champion_score"] is not None
     assert c["promote"] == (c["challenger_score"] < c["champion_score"])
     tags = client.get_run(c["run_id"]).data.tags
-    assert tags["promotion.promote"] == str(c["promote"]) and "validation loss" in tags["promotion.rule"]
+    assert tags["promotion.promote"] == str(c["promote"]) and "path accuracy" in tags["promotion.rule"]
     assert get_champion("cvae-latent16", _uri(root))["version"] == (2 if c["promote"] else 1)
+
+
+def test_cli_evaluate_writes_every_table_and_figure_and_prints_table_2(built, tmp_path, capsys):
+    import pandas as pd
+    import pyarrow.parquet as pq
+    from mlflow import MlflowClient
+
+    from flows.cli import main
+    from trajectory_lib.metrics.tables import SCHEMAS, read_metadata
+
+    root = built
+    train(latents=[16, 32], epochs=1, data_root=str(root))
+    capsys.readouterr()
+    dump = tmp_path / "samples.h5"
+    assert main(["run", "evaluate", "--data-root", str(root), "--dump-samples", str(dump)]) == 0
+    out = capsys.readouterr().out
+    assert "Table 2 (paper loss, test command paths)" in out and "Model 16" in out and "Model 32" in out
+    assert "(4.84 ± 3.22)" in out  # the paper's Task 1, Model 16 beside ours
+    assert "50,000 drawings" in out and "not evaluated (no champion): cvae-latent64" in out
+    catalog = Catalog.load(root)
+    for name in SCHEMAS:
+        path = catalog.path("metric_tables", table=name)
+        table = pq.read_table(path)  # pyarrow alone
+        assert table.schema.names == SCHEMAS[name].names
+        assert {m["model"] for m in read_metadata(path)["models"]} == {"cvae-latent16", "cvae-latent32"}
+    t2 = pd.read_parquet(catalog.path("metric_tables", table="table2"))  # pandas alone
+    assert set(t2.latent) == {16, 32} and set(t2.task) == set(CATS)
+    for fig in ("eval_bars", "eval_paths_cvae-latent16", "eval_joints_cvae-latent32",
+                "eval_interpolation_cvae-latent16"):
+        assert catalog.path("figures", name=fig).stat().st_size > 5_000
+    assert dump.stat().st_size > 10_000
+    champion_run = MlflowClient(_uri(root)).get_model_version_by_alias("cvae-latent16", "champion").run_id
+    metrics = MlflowClient(_uri(root)).get_run(champion_run).data.metrics
+    assert metrics["eval_test_clean_path_accuracy_cm"] > 0
+
+
+def test_evaluate_without_models_says_so(built, capsys):
+    from flows.cli import main
+
+    assert main(["run", "evaluate", "--data-root", str(built)]) == 1
+    assert "run `flow run train` first" in capsys.readouterr().err
 
 
 def test_train_without_a_dataset_says_so(prefect_api, tmp_path, monkeypatch):

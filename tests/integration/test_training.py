@@ -13,40 +13,19 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from trajectory_lib.core.config import RunConfig
-from trajectory_lib.dataset import shards as sh
 from trajectory_lib.model import registry
 from trajectory_lib.model.checkpoint import load_weights
 from trajectory_lib.model.config import LossConfig, ModelConfig, TrainConfig
 from trajectory_lib.model.data import ShardBatches
 from trajectory_lib.model.training import train
-from trajectory_lib.pipeline import plan_and_validate
-from trajectory_lib.sketches.canvas import build_waypoint_set, save_waypoint_set
-from trajectory_lib.sketches.quickdraw import ingest_file, read_drawings
 
-PER_CLASS = 16
-FRACTIONS = {"train": 0.6, "val": 0.2, "test": 0.2}
 TINY = ModelConfig(latent=16, channels=(8, 16, 32, 64), kernel=5)
 LOOP = TrainConfig(epochs=4, batch_size=8, block_rows=4, patience=8, seed=3, threads=2, device="cpu", progress=False)
 
 
 @pytest.fixture(scope="module")
-def dataset(sample_dir, tmp_path_factory) -> tuple[Path, list[str]]:
-    """Real trajectories of the first 16 drawings of two bundled categories, in shards of 8."""
-    tmp = tmp_path_factory.mktemp("cvae-data")
-    tasks = sorted(p.stem for p in (sample_dir / "simplified").glob("*.ndjson"))[:2]
-    cfg = RunConfig()
-    batches = []
-    for label, cat in enumerate(tasks):
-        ingest_file(sample_dir / "simplified" / f"{cat}.ndjson", "simplified", cat, drawings_out=tmp / f"{cat}.d",
-                    quarantine_out=tmp / f"{cat}.q")
-        ws = build_waypoint_set(read_drawings(tmp / f"{cat}.d"), label, cfg.canvas, cfg.pen)
-        stats = plan_and_validate(save_waypoint_set(ws, tmp / f"{cat}.npz"), 0, PER_CLASS, cfg, tmp / f"{cat}.traj.npz")
-        batches.append(stats["path"])
-    manifest = tmp / "shards" / "manifest.json"
-    sh.write_shards(batches, tmp / "shards", manifest, tasks=tasks, config={"test": 1}, split_fractions=FRACTIONS,
-                    shard_size=8)
-    return manifest, tasks
+def dataset(tiny_dataset) -> tuple[Path, list[str]]:
+    return tiny_dataset
 
 
 def _rows_of(manifest: Path, split: int) -> dict[bytes, int]:

@@ -211,6 +211,8 @@ def _figures(parts: list[Path], infos: list[dict[str, Any]], t2: pd.DataFrame, f
                                                                figure_path(f"eval_paths_{name}")))
         out[f"eval_joints_{name}"] = str(plots.joints_vs_command(d, tasks, title, figure_path(f"eval_joints_{name}")))
         interp = {"alpha": d["interp_alpha"], "label": d["interp_label"], "tip": d["interp_tip"]}
+        if not len(interp["label"]):  # no task had two command paths
+            continue
         out[f"eval_interpolation_{name}"] = str(plots.interpolation_strip(
             interp, tasks, d["world_T_canvas"], f"{title}: latent interpolation", figure_path(f"eval_interpolation_{name}")))
     return out

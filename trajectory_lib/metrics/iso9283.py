@@ -41,6 +41,7 @@ from __future__ import annotations
 import numpy as np
 
 _EPS_TANGENT = 1e-9  # m per step: below this the commanded path dwells (no normal plane)
+_EPS_ON_PLANE = 1e-12  # m: rounding of a point that lies on a plane
 DEFAULT_WINDOW = 32  # steps either side searched for a plane crossing (plane_crossings)
 
 
@@ -138,6 +139,7 @@ def plane_crossings(attained: np.ndarray, commanded: np.ndarray, window: int = D
         # per coordinate: a trailing axis of 3 makes every reduction slow
         u = [a[..., k].ravel()[flat].reshape(shape) - c[:, None, None, k] for k in range(3)]  # a_j - c_i
         s = sum(u[k] * T[b][:, None, None, k] for k in range(3))  # signed distance of a_j from plane i
+        s[np.abs(s) < _EPS_ON_PLANE] = 0.0  # a point on the plane (e.g. the path's last) crosses it
         q = sum(u[k] * u[k] for k in range(3))  # |a_j - c_i|^2
         s0, s1 = s[..., :-1], s[..., 1:]
         cross = (s0 * s1 <= 0) & (s0 != s1)

@@ -1,0 +1,118 @@
+"""The ISO 9283 evaluation on a tiny real dataset and a really trained, registered model:
+FK equal to Pinocchio's, every table written and read by pandas and pyarrow alone, the dump
+round-trips to the tables' values, and the same settings give the same numbers."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+
+from trajectory_lib.evaluation import run
+from trajectory_lib.evaluation.commands import choose_commands
+from trajectory_lib.evaluation.config import EvalConfig
+from trajectory_lib.evaluation.dump import read_samples
+from trajectory_lib.evaluation.sampling import Sampler
+from trajectory_lib.metrics import iso9283, tables
+from trajectory_lib.model import registry
+from trajectory_lib.model.config import LossConfig, ModelConfig, TrainConfig
+from trajectory_lib.model.training import train
+from trajectory_lib.robot.panda import PandaModel
+
+TINY = ModelConfig(latent=16, channels=(8, 16, 32, 64), kernel=5)
+LOOP = TrainConfig(epochs=2, batch_size=8, block_rows=4, seed=1, threads=2, device="cpu", progress=False)
+CFG = EvalConfig(commands_per_task=3, pose_samples=6, path_samples=4, geometric_window=16, interpolation_steps=3)
+
+
+@pytest.fixture(scope="module")
+def registered(tiny_dataset, tmp_path_factory) -> tuple[Path, list[str], str, str]:
+    manifest, tasks = tiny_dataset
+    tmp = tmp_path_factory.mktemp("eval")
+    uri = f"sqlite:///{tmp / 'mlflow.db'}"
+    result = train(TINY, LossConfig(), LOOP, manifest, tmp / "model")
+    run_id = registry.log_training(result, uri, artifact_root=tmp / "artifacts")
+    registry.register(run_id, "cvae-latent16", uri)
+    return manifest, tasks, uri, run_id
+
+
+def test_commands_are_a_stable_choice_from_the_split(registered):
+    manifest, tasks, _, _ = registered
+    a, b = choose_commands(manifest, "test", 3), choose_commands(manifest, "test", 3)
+    assert a.key_id == b.key_id and list(a.label) == sorted(a.label)
+    assert all(n >= 1 for n in a.available.values()) and set(a.tasks) == set(tasks)
+    more = choose_commands(manifest, "test", 5)
+    for k in range(len(tasks)):  # a larger choice extends the smaller one
+        small = [key for key, lab in zip(a.key_id, a.label) if lab == k]
+        big = [key for key, lab in zip(more.key_id, more.label) if lab == k]
+        assert big[:len(small)] == small
+
+
+def test_evaluation_fk_equals_pinocchio(registered):
+    manifest, _, uri, run_id = registered
+    model, _ = registry.load_model(f"runs:/{run_id}", uri, manifest_path=manifest)
+    cs = choose_commands(manifest, "test", 2)
+    poses = Sampler(model, cs.canvas_R_world).poses(cs.x[:2])
+    scratch = PandaModel().scratch()
+    for c in range(2):
+        for i in range(0, 512, 37):
+            p_ref, R_ref = scratch.tip_pose(poses.joints[c, i])
+            assert np.linalg.norm(poses.tip[c, i] - p_ref) < 2e-6  # float32 FK
+            beta, gamma = iso9283.pen_tilt_angles(R_ref[:, 2][None], cs.canvas_R_world)
+            assert abs(poses.tilt[c, i, 0] - beta[0]) < 1e-5 and abs(poses.tilt[c, i, 1] - gamma[0]) < 1e-5
+
+
+def test_every_table_written_read_back_and_the_dump_round_trips(registered, tmp_path):
+    manifest, tasks, uri, run_id = registered
+    part = run.evaluate_part(f"runs:/{run_id}", uri, manifest, CFG, tmp_path / "part", dump=True)
+    result = run.publish([part], lambda n: tmp_path / "metrics" / f"{n}.parquet",
+                         lambda n: tmp_path / "figures" / f"{n}.png", tmp_path / "samples.h5")
+    assert set(result["tables"]) == set(tables.SCHEMAS)
+    for name, path in result["tables"].items():
+        schema = pq.read_schema(path)
+        assert [f.name for f in schema] == [f.name for f in tables.SCHEMAS[name]]
+        meta = tables.read_metadata(path)
+        assert meta["table"] == name and meta["models"][0]["run_id"] == run_id
+        assert meta["dataset_version"] and meta["settings"]["pose_samples"] == 6
+        assert len(pd.read_parquet(path)) > 0 or name == "loss_comparison"  # one loss: nothing to compare
+    t2_schema = pq.read_schema(result["tables"]["table2"])
+    assert t2_schema.field("path_accuracy_cm_mean").metadata[b"unit"] == b"cm"
+    assert pq.read_schema(result["tables"]["pose_steps"]).field("ap_beta_rad").metadata[b"unit"] == b"rad"
+    for name in result["figures"]:
+        assert Path(result["figures"][name]).stat().st_size > 5_000
+    paths = pd.read_parquet(result["tables"]["paths"])
+    steps = pd.read_parquet(result["tables"]["pose_steps"])
+    n_cmd = {s: len(choose_commands(manifest, s, 3)) for s in ("test", "train")}
+    assert len(paths) == 3 * n_cmd["test"] + n_cmd["train"]  # 3 conditions on test, clean on train
+    assert len(steps) == 512 * len(paths)
+    t2 = pd.read_parquet(result["tables"]["table2"])
+    assert set(t2.task) == set(tasks) and (t2.n_commands >= 1).all()
+    assert (t2.best_epoch >= 1).all() and (t2.epochs_run == 2).all()
+    clean = paths[(paths.split == "test") & (paths.condition == "clean")]
+    assert clean.path_accuracy_geometric_cm.notna().all()
+    assert paths[paths.condition != "clean"].path_accuracy_geometric_cm.isna().all()
+    # the geometric and time-step pairings differ but measure the same paths
+    assert (clean.path_accuracy_geometric_cm > 0).all() and (clean.path_accuracy_cm > 0).all()
+
+    # the dump recomputes the tables' values
+    s = read_samples(result["dump"], "cvae-latent16", "test", "clean")
+    acc = 100 * iso9283.pose_accuracy(np.moveaxis(s.path.tip, 1, 0), s.command.tip).max(axis=1)
+    rep = 100 * iso9283.pose_repeatability(np.moveaxis(s.path.tip, 1, 0)).max(axis=1)
+    np.testing.assert_allclose(acc, clean.path_accuracy_cm.to_numpy(), rtol=1e-12)
+    np.testing.assert_allclose(rep, clean.path_repeatability_cm.to_numpy(), rtol=1e-12)
+    ap = 100 * iso9283.pose_accuracy(np.moveaxis(s.pose.tip, 1, 0), s.command.tip)
+    st = steps[(steps.split == "test") & (steps.condition == "clean")]
+    np.testing.assert_allclose(ap.reshape(-1), st.ap_p_cm.to_numpy(), rtol=1e-12)
+    assert s.pose.joints.shape == (len(clean), 6, 512, 7) and s.key_id == list(clean.key_id)
+
+    # the same settings give the same numbers; another seed other samples
+    again = pd.read_parquet(run.evaluate_part(f"runs:/{run_id}", uri, manifest, CFG, tmp_path / "again") / "paths.parquet")
+    pd.testing.assert_frame_equal(again, paths, check_dtype=False)
+    other = run.evaluate_part(f"runs:/{run_id}", uri, manifest, replace(CFG, seed=1), tmp_path / "other")
+    assert not np.allclose(pd.read_parquet(other / "paths.parquet").path_accuracy_cm, paths.path_accuracy_cm)
+    # the promotion score is the mean val path accuracy of the same protocol
+    score, details = run.path_accuracy_score(f"runs:/{run_id}", uri, manifest, CFG)
+    assert score > 0 and details["split"] == "val" and details["commands"] >= len(tasks)
