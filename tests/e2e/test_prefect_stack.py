@@ -78,7 +78,7 @@ def _retraining_on_the_server(prefect: str, env: dict[str, str], data_root: Path
     from mlflow import MlflowClient
 
     listed = subprocess.run([prefect, "deployment", "ls"], env=env, capture_output=True, text=True, timeout=60)
-    for name in ("train/default", "retrain/scheduled", "pipeline/default", "build-dataset/default"):
+    for name in ("train/default", "retrain/scheduled", "pipeline/default", "build-dataset/default", "evaluate/default"):
         assert name in listed.stdout, listed.stdout
     inspect = subprocess.run([prefect, "deployment", "inspect", "retrain/scheduled"], env=env, capture_output=True,
                              text=True, timeout=60)
@@ -95,6 +95,12 @@ def _retraining_on_the_server(prefect: str, env: dict[str, str], data_root: Path
     versions = {int(v.version): v for v in client.search_model_versions("name='cvae-latent16'")}
     assert sorted(versions) == [1, 2]
     tags = client.get_run(versions[2].run_id).data.tags
-    assert tags["promotion.promote"] in ("True", "False") and "validation loss" in tags["promotion.rule"]
+    assert tags["promotion.promote"] in ("True", "False") and "path accuracy" in tags["promotion.rule"]
     champion = client.get_model_version_by_alias("cvae-latent16", "champion")
     assert int(champion.version) == (2 if tags["promotion.promote"] == "True" else 1)
+    # the evaluation deployment scores the champion into the Parquet tables
+    _deployment_run(prefect, env, "evaluate/default", {"latents": [16], "losses": ["paper"]})
+    import pyarrow.parquet as pq
+
+    table2 = pq.read_table(data_root / "07_model_output" / "metrics" / "table2.parquet").to_pydict()
+    assert set(table2["model"]) == {"cvae-latent16"} and set(table2["model_version"]) == {int(champion.version)}

@@ -132,3 +132,17 @@ def test_tangents_of_a_dwelling_path_come_from_the_nearest_moving_step():
     t = iso.path_tangents(cmd)
     assert np.allclose(np.linalg.norm(t[4:], axis=1), 1.0)
     assert np.allclose(iso.path_tangents(np.zeros((4, 3))), 0.0)
+
+
+def test_the_catalog_evaluate_section_parses_and_bad_values_are_one_line_errors():
+    from trajectory_lib.core.catalog import Catalog
+    from trajectory_lib.core.config import ConfigError
+    from trajectory_lib.evaluation.config import EvalConfig
+
+    cfg = EvalConfig.from_dict(Catalog.load().evaluate_defaults)
+    assert (cfg.commands_per_task, cfg.pose_samples, cfg.path_samples, cfg.split) == (10, 30, 10, "test")
+    assert cfg.conditions == ("clean", "gaussian", "uniform") and cfg.gaussian_variance == 0.01
+    for bad, match in (({"pose_samples": 1}, "pose_samples"), ({"split": "dev"}, "split"),
+                       ({"conditions": ["gaussian"]}, "clean"), ({"sample": 3}, "unknown evaluate keys")):
+        with pytest.raises(ConfigError, match=match):
+            EvalConfig.from_dict(bad)

@@ -34,15 +34,14 @@ def paths_on_canvas(data: dict[str, np.ndarray], tasks: list[str], world_T_canva
     cmd = _canvas_xy(data["command_tip"], world_T_canvas)
     gen = _canvas_xy(data["path_tip"], world_T_canvas)
     vmax = float(max(np.nanmax(cmd[..., 2]), np.nanmax(gen[..., 2])))
+    lim = _limits(np.concatenate([cmd.reshape(-1, 3), gen.reshape(-1, 3)]))
     sc = None
     for c, label in enumerate(labels):
         for r, pts in enumerate((cmd[c][None], gen[c])):
             ax = axes[r, c]
             for p in pts:
                 sc = ax.scatter(-p[:, 1], p[:, 0], c=p[:, 2], s=1.5, cmap="viridis", vmin=0.0, vmax=vmax)
-            ax.set_aspect("equal")
-            ax.set_xticks([])
-            ax.set_yticks([])
+            _frame(ax, lim)
             ax.set_title(f"{tasks[label]}: " + ("command" if r == 0 else f"{len(pts)} generated"), fontsize=8)
     fig.suptitle(title, fontsize=9)
     if sc is not None:
@@ -67,20 +66,19 @@ def joints_vs_command(data: dict[str, np.ndarray], tasks: list[str], title: str,
 
 def interpolation_strip(interp: dict[str, np.ndarray], tasks: list[str], world_T_canvas: np.ndarray, title: str,
                         out: str | os.PathLike[str], max_rows: int = 4) -> Path:
-    """z = z_i + alpha (z_j - z_i): one row per task, one column per alpha (pen-down steps only,
-    read from the tip height: within 5 mm of the surface)."""
+    """z = z_i + alpha (z_j - z_i): one row per task, one column per alpha; the tip path with
+    its height as colour, on common axes (a row that does not change: the decoder ignores z there)."""
     plt = _plt()
     tips, labels, alphas = interp["tip"][:max_rows], interp["label"][:max_rows], interp["alpha"]
     fig, axes = plt.subplots(len(labels), len(alphas), figsize=(1.5 * len(alphas), 1.6 * len(labels)), squeeze=False)
+    pts = _canvas_xy(tips, world_T_canvas)
+    lim = _limits(pts)
     for r, label in enumerate(labels):
         for c, a in enumerate(alphas):
-            p = _canvas_xy(tips[r, c], world_T_canvas)
-            down = np.where((p[:, 2] < 0.005)[:, None], p, np.nan)
+            p = pts[r, c]
             ax = axes[r, c]
-            ax.plot(-down[:, 1], down[:, 0], "k", lw=0.8)
-            ax.set_aspect("equal")
-            ax.set_xticks([])
-            ax.set_yticks([])
+            ax.scatter(-p[:, 1], p[:, 0], c=p[:, 2], s=0.8, cmap="viridis", vmin=0.0, vmax=float(pts[..., 2].max()))
+            _frame(ax, lim)
             if r == 0:
                 ax.set_title(f"α={a:.2f}", fontsize=7)
             if c == 0:
@@ -111,6 +109,21 @@ def accuracy_bars(table2: pd.DataFrame, out: str | os.PathLike[str], split: str 
             ax.set_title(f"{loss} loss, {split} command paths", fontsize=9)
             ax.legend(fontsize=7)
     return _save(fig, out)
+
+
+def _limits(pts: np.ndarray) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Common (horizontal, vertical) plot limits of canvas-frame points, seen from above."""
+    p = pts.reshape(-1, 3)
+    pad = 0.01
+    return ((float(-p[:, 1].max()) - pad, float(-p[:, 1].min()) + pad), (float(p[:, 0].min()) - pad, float(p[:, 0].max()) + pad))
+
+
+def _frame(ax, lim) -> None:
+    ax.set_xlim(*lim[0])
+    ax.set_ylim(*lim[1])
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
 
 
 def _save(fig, out: str | os.PathLike[str]) -> Path:
