@@ -72,6 +72,16 @@ datasets:
     path: 07_model_output/evaluation/{dataset_version}/{run_id}_{settings_key}
     format: parquet
     description: One model's evaluation (its rows of the tables, figure data, optional samples); layout in trajectory_lib/evaluation/run.py.
+  generation_run:
+    layer: 07_model_output
+    path: 07_model_output/generation/{model}/{task}_{source}_seed{seed}
+    format: rosbag2-mcap
+    description: "One `flow run generate`: ROS 2 bag, URDF, JSON sidecar, per-drawing feasibility, figure; layout in trajectory_lib/generation/outputs.py."
+  ros_export:
+    layer: 07_model_output
+    path: 07_model_output/ros_export/{dataset_version}_{split}
+    format: rosbag2-mcap
+    description: Dataset trajectories of one split as a ROS 2 bag (+ URDF, export.json); trajectory_lib/generation/run.py.
   build_report:
     layer: 08_reporting
     path: 08_reporting/build_report_{format}.json
@@ -178,3 +188,17 @@ evaluate:
   interpolation_steps: 8            # alphas of the latent interpolation figure
   batch_size: 1024                  # trajectories per decode batch
   seed: 0                           # posterior noise; the same for every model (paired comparison)
+
+# Generation for a robot (SPEC 8; trajectory_lib/generation/config.py). `flow run generate` reads it.
+generate:
+  n: 16                             # drawings per run
+  seed: 0
+  feasibility:                      # trajectory_lib/simulation/feasibility.py
+    max_joint_step: 0.25            # rad between consecutive steps (the build's bound)
+    pen_down_height: 0.002          # m: tip at most this above the surface (over the canvas) = pen down
+    max_penetration: 0.002          # m: deepest allowed tip below the drawing surface
+    penetration_tolerance: 0.0001   # m: contacts shallower than this are touching, not colliding
+  timing:                           # time-optimal (TOPP-RA), trajectory_lib/export/timing.py
+    velocity_limits: [2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61]   # rad/s, Franka Panda datasheet
+    acceleration_limits: [15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0]    # rad/s^2, Franka Panda datasheet
+    scale: 0.9                      # fraction of the limits used (margin between waypoints)

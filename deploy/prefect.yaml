@@ -90,3 +90,16 @@ deployments:
       name: trajectory-process
       work_queue_name: default
     concurrency_limit: 1
+
+  - name: default
+    description: >-
+      Generate 16 drawings of a task (parameter `task`, default apple) with cvae-latent64@champion,
+      check each in pybullet, time the feasible ones under the Panda's limits and write a ROS 2
+      bag (MCAP) with the URDF and a JSON sidecar; the feasibility summary table is updated.
+    entrypoint: flows/generate.py:generate
+    tags: [trajectory_lib, generate]
+    parameters: {}
+    work_pool:
+      name: trajectory-process
+      work_queue_name: default
+    concurrency_limit: 1

@@ -9,6 +9,9 @@ Usage::
     flow run retrain [same options]                     # only where the dataset changed
     flow run evaluate [--models 16,32,64,128 | --model-uri URI] [--loss paper,task-space] [--split test]
                       [--data-root DIR] [--dump-samples PATH]   # ISO 9283 tables (Parquet), Table 2
+    flow run generate --task NAME [--n 16] [--latent 64 | --model-uri URI] [--from-test K | --prior]
+                      [--seed S] [--out DIR]            # drawings checked, timed, as a ROS 2 bag
+    flow export ros [--split test] [--limit N] [--data-root DIR]   # dataset trajectories as a bag
     flow dataset info [--data-root DIR] [--format simplified|raw]     # counts, version, per-class table
     flow dataset verify [--data-root DIR] [--format simplified|raw]   # checksums, shapes, ranges, splits
     flow stack up [--port 4200] [--data-root DIR]   # Prefect server + work pool + deployments + worker
@@ -68,6 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = run.add_parser("evaluate", help="ISO 9283 accuracy / repeatability of the registered models (Table 2)")
     add_evaluate_options(ev)
+    from flows.cli_generate import add_generate_parsers
+
+    add_generate_parsers(run, sub)
     pl = run.add_parser("pipeline", help="the main job: build the dataset, train, evaluate")
     for action in b._actions:
         if action.option_strings and action.dest != "help":
@@ -101,6 +107,14 @@ def main(argv: list[str] | None = None) -> int:
         from flows.cli_evaluate import run_evaluate
 
         return run_evaluate(args)
+    if args.command == "run" and args.flow_name == "generate":
+        from flows.cli_generate import run_generate
+
+        return run_generate(args)
+    if args.command == "export":
+        from flows.cli_generate import run_export
+
+        return run_export(args)
     if args.command == "run" and args.flow_name == "pipeline":
         return _run_pipeline(args)
     if args.command == "dataset":

@@ -52,6 +52,7 @@ class Catalog:
     source_file: Path
     train_defaults: dict[str, Any] = field(default_factory=dict)  # the catalog's ``train`` section
     evaluate_defaults: dict[str, Any] = field(default_factory=dict)  # the catalog's ``evaluate`` section
+    generate_defaults: dict[str, Any] = field(default_factory=dict)  # the catalog's ``generate`` section
 
     @classmethod
     def load(cls, data_root: str | os.PathLike[str] | None = None,
@@ -74,7 +75,8 @@ class Catalog:
             root_path = base / root_path
         return cls(data_root=root_path.resolve(), datasets=entries,
                    run_defaults=raw.get("run", {}), source_file=path.resolve(),
-                   train_defaults=raw.get("train", {}) or {}, evaluate_defaults=raw.get("evaluate", {}) or {})
+                   train_defaults=raw.get("train", {}) or {}, evaluate_defaults=raw.get("evaluate", {}) or {},
+                   generate_defaults=raw.get("generate", {}) or {})
 
     def entry(self, name: str) -> DatasetEntry:
         try:

@@ -1,0 +1,100 @@
+"""``flow run generate`` and ``flow export ros``: drawings for a robot, as ROS 2 bags.
+
+Usage::
+
+    flow run generate --task NAME [--n 16] [--latent 64 | --model-uri URI] [--loss paper|task-space]
+                      [--from-test K | --prior] [--seed S] [--out DIR] [--data-root DIR]
+    flow export ros [--split test] [--limit N] [--out DIR] [--data-root DIR]
+
+``generate`` decodes n drawings of a task (from the prior, or from the posterior of the task's
+first K test drawings), checks each in pybullet (simulation/feasibility.py), time-parameterises
+the feasible ones under the Panda's limits (export/timing.py) and writes an MCAP bag with one
+``trajectory_msgs/JointTrajectory`` each, the URDF, a JSON sidecar, a table and a figure; it
+prints the feasibility rate and the rejection reasons.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def add_generate_parsers(run: argparse._SubParsersAction, sub: argparse._SubParsersAction) -> None:
+    g = run.add_parser("generate", help="generate drawings, check feasibility, time them, write a ROS 2 bag")
+    g.add_argument("--task", required=True, help="the category to draw (one of the dataset's tasks)")
+    g.add_argument("--n", type=int, help="how many drawings (default 16)")
+    which = g.add_mutually_exclusive_group()
+    which.add_argument("--latent", type=int, help="use cvae-latent<k>@champion (default 64)")
+    which.add_argument("--model-uri", help="models:/name@alias, models:/name/N or runs:/ID")
+    g.add_argument("--loss", choices=("paper", "task-space"), help="model family's loss (default paper)")
+    src = g.add_mutually_exclusive_group()
+    src.add_argument("--from-test", type=int, metavar="K", help="from the posterior of the task's first K test drawings")
+    src.add_argument("--prior", action="store_true", help="from the prior N(0, I) (the default)")
+    g.add_argument("--seed", type=int, help="random seed (default 0)")
+    g.add_argument("--out", help="output folder (default: the catalog's generation_run)")
+    g.add_argument("--data-root", help="data root (default: $TRAJECTORY_DATA_ROOT or ./data)")
+    g.add_argument("--format", choices=("simplified", "raw"), help="dataset format (default: the catalog's)")
+    ex = sub.add_parser("export", help="export dataset trajectories").add_subparsers(dest="export_cmd", required=True)
+    r = ex.add_parser("ros", help="a dataset split as a ROS 2 bag of JointTrajectory messages")
+    r.add_argument("--split", choices=("train", "val", "test"), default="test")
+    r.add_argument("--limit", type=int, help="at most this many trajectories")
+    r.add_argument("--out", help="output folder (default: the catalog's ros_export)")
+    r.add_argument("--data-root", help="data root (default: $TRAJECTORY_DATA_ROOT or ./data)")
+    r.add_argument("--format", choices=("simplified", "raw"), help="dataset format (default: the catalog's)")
+
+
+def run_generate(args: argparse.Namespace) -> int:
+    from flows.generate import check_generate_args
+    from trajectory_lib.core.catalog import Catalog
+    from trajectory_lib.core.config import ConfigError
+
+    try:
+        check_generate_args(args.task, args.n, args.latent, args.loss, args.from_test, args.seed,
+                            Catalog.load(args.data_root))
+    except ConfigError as exc:
+        print(f"flow: {exc}", file=sys.stderr)
+        return 2
+    from flows.generate import generate
+    from flows.local_api import prefect_api
+    from flows.train import NoDataset
+
+    try:
+        with prefect_api():
+            result = generate(task=args.task, n=args.n, latent=args.latent, loss=args.loss, model_uri=args.model_uri,
+                              from_test=args.from_test, seed=args.seed, out=args.out, format=args.format,
+                              data_root=args.data_root)
+    except NoDataset as exc:
+        print(f"flow: {exc}", file=sys.stderr)
+        return 1
+    except ValueError as exc:  # unknown task, task list mismatch, no champion
+        print(f"flow: {exc}", file=sys.stderr)
+        return 1
+    s = result["summary"]
+    print(f"{s['model']} v{s['model_version']}: {s['task']} ({s['source']}, seed {s['seed']}): "
+          f"{s['feasible']} of {s['n']} feasible ({100 * s['feasibility_rate']:.0f}%)"
+          + (f"; rejected: {s['reasons']}" if s["feasible"] < s["n"] else ""))
+    if s["median_duration_s"] is not None:
+        print(f"median duration at the Panda's limits: {s['median_duration_s']:.2f} s")
+    print(f"bag: {result['bag']}\nsidecar: {result['sidecar']}\ntable: {result['table']} "
+          f"(summary: {result['summary_table']})\nfigure: {result['figure']}")
+    return 0
+
+
+def run_export(args: argparse.Namespace) -> int:
+    from flows.generate import export_ros_flow
+    from flows.local_api import prefect_api
+    from flows.train import NoDataset
+
+    if args.limit is not None and args.limit < 1:
+        print("flow: --limit must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        with prefect_api():
+            result = export_ros_flow(split=args.split, limit=args.limit, out=args.out, format=args.format,
+                                     data_root=args.data_root)
+    except NoDataset as exc:
+        print(f"flow: {exc}", file=sys.stderr)
+        return 1
+    print(f"{result['n']} {args.split} trajectories of dataset {result['dataset_version']}: {result['bag']} "
+          f"(sidecar {result['sidecar']})")
+    return 0

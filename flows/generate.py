@@ -1,0 +1,72 @@
+"""Flows ``generate`` and ``export-ros``: model output and dataset trajectories as ROS 2 bags.
+
+``generate`` (steps):
+1. find the published dataset (verified) and the model: ``cvae-latent{k}@champion`` (or
+   ``model_uri``), whose task list must be the dataset's;
+2. generate ``n`` drawings of the task (prior, or posterior of ``from_test`` test drawings),
+   check each in pybullet, time the feasible ones under the Panda's limits, write the bag, URDF,
+   sidecar, table and figure, and merge the feasibility summary table.
+
+``export-ros``: the trajectories of one dataset split, timed the same way, as a bag.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from prefect import flow
+
+from flows.train import published_manifest
+from tasks.generate import export_ros, generate_drawings
+from trajectory_lib.core.catalog import Catalog
+from trajectory_lib.core.config import ConfigError
+from trajectory_lib.generation.config import GenerateConfig
+from trajectory_lib.model.config import LATENT_SIZES, LOSS_KINDS
+from trajectory_lib.model.registry import model_name
+
+
+def check_generate_args(task: str, n: int | None, latent: int | None, loss: str | None, from_test: int | None,
+                        seed: int | None, catalog: Catalog) -> tuple[dict[str, Any], str]:
+    """(settings, source label); ConfigError (one line) on a bad value."""
+    if not task:
+        raise ConfigError("task: give the category to draw (one of the dataset's tasks)")
+    if latent is not None and latent not in LATENT_SIZES:
+        raise ConfigError(f"latent = {latent!r}: must be one of {list(LATENT_SIZES)}")
+    if loss is not None and loss not in LOSS_KINDS:
+        raise ConfigError(f"loss = {loss!r}: must be one of {list(LOSS_KINDS)}")
+    if from_test is not None and (not isinstance(from_test, int) or from_test < 1):
+        raise ConfigError(f"from_test = {from_test!r}: must be an integer >= 1")
+    settings = {**catalog.generate_defaults, **({"n": n} if n is not None else {}),
+                **({"seed": seed} if seed is not None else {})}
+    GenerateConfig.from_dict(settings)
+    return settings, f"test{from_test}" if from_test else "prior"
+
+
+@flow(name="generate")
+def generate(task: str = "apple", n: int | None = None, latent: int | None = None, loss: str | None = None,
+             model_uri: str | None = None, from_test: int | None = None, seed: int | None = None,
+             out: str | None = None, format: str | None = None, data_root: str | None = None) -> dict[str, Any]:
+    """n drawings of ``task`` from ``cvae-latent{latent}@champion`` (default 64, paper loss) or
+    ``model_uri``, checked, timed and exported; returns the paths and the feasibility summary."""
+    catalog = Catalog.load(data_root)
+    settings, source = check_generate_args(task, n, latent, loss, from_test, seed, catalog)
+    manifest = published_manifest(catalog, format)
+    uri = model_uri or f"models:/{model_name(latent or 64, loss or 'paper')}@champion"
+    family = model_name(latent or 64, loss or "paper") if not model_uri else model_uri.split("/")[1].split("@")[0]
+    out_dir = out or str(catalog.path("generation_run", model=family, task=task.replace(" ", "_"), source=source,
+                                      seed=settings.get("seed", 0)))
+    return generate_drawings(uri, str(manifest), task, settings, str(catalog.data_root), out_dir, from_test)
+
+
+@flow(name="export-ros")
+def export_ros_flow(split: str = "test", limit: int | None = None, out: str | None = None, format: str | None = None,
+                    data_root: str | None = None) -> dict[str, Any]:
+    catalog = Catalog.load(data_root)
+    if split not in ("train", "val", "test"):
+        raise ConfigError(f"split = {split!r}: must be train, val or test")
+    manifest = published_manifest(catalog, format)
+    import json
+
+    version = json.loads(manifest.read_text())["dataset_version"]
+    out_dir = out or str(catalog.path("ros_export", dataset_version=version, split=split))
+    return export_ros(str(manifest), split, catalog.generate_defaults, out_dir, limit)

@@ -1,0 +1,35 @@
+"""Tasks of generation for a robot and of the ROS 2 export (not cached: each run writes a bag)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from prefect import get_run_logger, task
+from prefect.cache_policies import NO_CACHE
+
+from tasks.train import registry_uri
+from trajectory_lib.core.catalog import Catalog
+from trajectory_lib.generation.config import GenerateConfig
+from trajectory_lib.generation.run import export_dataset, generate_for_robot
+
+
+@task(task_run_name="generate[{task_name}]", cache_policy=NO_CACHE)
+def generate_drawings(model_uri: str, manifest_path: str, task_name: str, settings: dict[str, Any], data_root: str,
+                      out_dir: str, from_test: int | None = None) -> dict[str, Any]:
+    catalog = Catalog.load(data_root)
+    result = generate_for_robot(model_uri, registry_uri(catalog), manifest_path, task_name,
+                                GenerateConfig.from_dict(settings), out_dir, from_test,
+                                summary_path=catalog.path("metric_tables", table="feasibility"))
+    s = result["summary"]
+    get_run_logger().info("%s v%s, %s (%s): %d of %d feasible (%.0f%%), rejected: %s", s["model"], s["model_version"],
+                          task_name, s["source"], s["feasible"], s["n"], 100 * s["feasibility_rate"], s["reasons"])
+    return result
+
+
+@task(task_run_name="export-ros[{split}]", cache_policy=NO_CACHE)
+def export_ros(manifest_path: str, split: str, settings: dict[str, Any], out_dir: str, limit: int | None = None
+               ) -> dict[str, Any]:
+    result = export_dataset(manifest_path, split, out_dir, GenerateConfig.from_dict(settings), limit)
+    get_run_logger().info("exported %d %s trajectories of dataset %s to %s", result["n"], split,
+                          result["dataset_version"], result["bag"])
+    return result

@@ -1,0 +1,114 @@
+"""What a generation run writes (this module owns the layout)::
+
+    <out>/                       catalog ``generation_run`` (or --out)
+    ├── bag/                     ROS 2 bag (MCAP): one JointTrajectory per feasible drawing (export/ros2.py)
+    ├── panda_pen.urdf           the robot the trajectories were checked and timed for
+    ├── generation.json          sidecar: model (family, version, run id, latent, loss), task, source,
+    │                            seed, dataset version, settings, and per drawing: valid, reason,
+    │                            step, detail, duration, its message index in the bag (or null)
+    ├── feasibility.parquet      the same per drawing, schema PER_DRAWING
+    └── generated.png            the drawings on the canvas: feasible vs rejected (with reasons)
+
+and the summary table ``metric_tables/feasibility.parquet`` (schema SUMMARY): one row per model x
+task x source x seed, feasibility rate and reasons; a rerun replaces its own row, other rows stay.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from trajectory_lib.export.ros2 import TOPIC, write_bag
+from trajectory_lib.generation.generate import RobotReady
+
+FORMAT = "trajectory_lib.generation/1"
+_KEYS = [pa.field("model", pa.string()), pa.field("model_version", pa.int32()), pa.field("run_id", pa.string()),
+         pa.field("latent", pa.int16()), pa.field("loss", pa.string()), pa.field("task", pa.string()),
+         pa.field("source", pa.string()), pa.field("seed", pa.int64())]
+PER_DRAWING = pa.schema(_KEYS + [
+    pa.field("index", pa.int32()), pa.field("key_id", pa.string()), pa.field("valid", pa.bool_()),
+    pa.field("reason", pa.string()), pa.field("step", pa.int32()), pa.field("detail", pa.string()),
+    pa.field("pen_down_steps", pa.int32()),
+    pa.field("max_depth_mm", pa.float64(), metadata={"unit": "mm"}),
+    pa.field("duration_s", pa.float64(), metadata={"unit": "s", "description": "time-optimal, null if infeasible"}),
+    pa.field("bag_index", pa.int32(), metadata={"description": "message index on the bag's topic, null if not exported"})])
+SUMMARY = pa.schema(_KEYS + [
+    pa.field("n", pa.int32()), pa.field("feasible", pa.int32()), pa.field("feasibility_rate", pa.float64()),
+    pa.field("reasons", pa.string(), metadata={"description": "JSON {reason: count} of the rejected"}),
+    pa.field("median_duration_s", pa.float64(), metadata={"unit": "s"}), pa.field("dataset_version", pa.string())])
+
+
+def write_outputs(ready: RobotReady, model: dict[str, Any], out_dir: str | os.PathLike[str], urdf: str | os.PathLike[str],
+                  world_T_canvas: np.ndarray, dataset_version: str, settings: dict[str, Any],
+                  summary_path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+    """Bag, URDF, sidecar, per-drawing table, figure; merges the summary row. Returns the summary."""
+    from trajectory_lib.generation.plots import generated_on_canvas
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    g = ready.generated
+    exported = [i for i, t in enumerate(ready.timed) if t is not None]
+    bag = write_bag(out / "bag", [ready.timed[i] for i in exported])
+    bag_index = {i: k for k, i in enumerate(exported)}
+    shutil.copyfile(urdf, out / "panda_pen.urdf")
+    keys = {"model": model["model"], "model_version": model.get("model_version"), "run_id": model["run_id"],
+            "latent": model["latent"], "loss": model["loss"], "task": g.task, "source": g.source, "seed": g.seed}
+    rows = []
+    for i, f in enumerate(ready.feasibility):
+        t = ready.timed[i]
+        rows.append({**keys, "index": i, "key_id": g.key_ids[i], "valid": f.valid,
+                     "reason": f.reason or ("timing_failed" if ready.timing_errors[i] else ""), "step": f.step,
+                     "detail": f.detail or ready.timing_errors[i], "pen_down_steps": int(f.pen_down.sum()),
+                     "max_depth_mm": 1e3 * f.max_depth if np.isfinite(f.max_depth) else None,
+                     "duration_s": t.duration if t is not None else None, "bag_index": bag_index.get(i)})
+    df = pd.DataFrame(rows)
+    pq.write_table(pa.Table.from_pandas(df, schema=PER_DRAWING, preserve_index=False), out / "feasibility.parquet")
+    reasons = Counter(r["reason"] for r in rows if not r["valid"])
+    durations = [r["duration_s"] for r in rows if r["duration_s"] is not None]
+    summary = {**keys, "n": len(rows), "feasible": ready.n_feasible, "feasibility_rate": ready.n_feasible / max(len(rows), 1),
+               "reasons": json.dumps(dict(reasons)), "median_duration_s": float(np.median(durations)) if durations else None,
+               "dataset_version": dataset_version}
+    sidecar = {"format": FORMAT, "topic": TOPIC, "bag": "bag", "urdf": "panda_pen.urdf", "model": model,
+               "task": g.task, "source": g.source, "seed": g.seed, "dataset_version": dataset_version,
+               "settings": settings, "summary": summary,
+               "drawings": [{k: r[k] for k in ("index", "key_id", "valid", "reason", "step", "detail", "duration_s",
+                                               "bag_index")} for r in rows]}
+    (out / "generation.json").write_text(json.dumps(sidecar, indent=2, default=_plain))
+    figure = generated_on_canvas(ready, world_T_canvas, f"{model['model']} v{model.get('model_version')}: {g.task} "
+                                 f"({g.source}, seed {g.seed})", out / "generated.png")
+    if summary_path is not None:
+        merge_summary(summary, summary_path)
+    return {"summary": summary, "bag": str(bag), "sidecar": str(out / "generation.json"), "figure": str(figure),
+            "table": str(out / "feasibility.parquet"), "summary_table": str(summary_path) if summary_path else None}
+
+
+def merge_summary(row: dict[str, Any], path: str | os.PathLike[str]) -> Path:
+    """Replace this (run, task, source, seed)'s row of the summary table, keep the others; atomic."""
+    path = Path(path)
+    new = pd.DataFrame([row])
+    if path.exists():
+        old = pd.read_parquet(path)
+        same = ((old.run_id == row["run_id"]) & (old.task == row["task"]) & (old.source == row["source"])
+                & (old.seed == row["seed"]))
+        new = pd.concat([old[~same], new], ignore_index=True)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    meta = {b"trajectory_lib": json.dumps({"format": FORMAT, "table": "feasibility"}).encode()}
+    pq.write_table(pa.Table.from_pandas(new, schema=SUMMARY, preserve_index=False).replace_schema_metadata(meta), tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, (np.integer, np.floating)):
+        return v.item()
+    return str(v)

@@ -1,0 +1,87 @@
+"""A generation run end to end (library side of ``flow run generate``) and the dataset export
+(``flow export ros``): load through the registry, generate, check, time, write."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from trajectory_lib.core.config import CanvasConfig
+from trajectory_lib.generation.config import GenerateConfig
+from trajectory_lib.generation.generate import generate_trajectories, make_robot_ready
+from trajectory_lib.generation.outputs import write_outputs
+from trajectory_lib.planning.scene import SceneConfig
+from trajectory_lib.robot.panda import PandaModel
+from trajectory_lib.sketches.canvas import world_T_canvas
+
+
+def dataset_scene(manifest_path: str | os.PathLike[str]) -> tuple[SceneConfig, float]:
+    """The scene and pen tip offset the dataset was built in (from its shards' config)."""
+    import h5py
+
+    manifest_path = Path(manifest_path)
+    first = json.loads(manifest_path.read_text())["shards"][0]["file"]
+    with h5py.File(manifest_path.parent / first, "r") as f:
+        cfg = json.loads(f.attrs["config"])
+    canvas = CanvasConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg["canvas"].items()})
+    return SceneConfig.from_dict(canvas, cfg.get("scene", {})), float(cfg.get("pen", {}).get("tip_offset", 0.20))
+
+
+def generate_for_robot(model_uri: str, uri: str, manifest_path: str | os.PathLike[str], task: str,
+                       cfg: GenerateConfig, out_dir: str | os.PathLike[str], from_test: int | None = None,
+                       summary_path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+    from trajectory_lib.evaluation.run import model_info
+    from trajectory_lib.model.registry import load_model
+
+    manifest = json.loads(Path(manifest_path).read_text())
+    model, meta = load_model(model_uri, uri, manifest_path=manifest_path)
+    info = model_info(model_uri, uri, meta, manifest)
+    scene, tip_offset = dataset_scene(manifest_path)
+    robot = PandaModel(tip_offset=tip_offset)
+    gen = generate_trajectories(model, meta["tasks"], task, cfg.n, cfg.seed, from_test, manifest_path)
+    ready = make_robot_ready(gen, robot, scene, cfg.feasibility, cfg.timing)
+    return write_outputs(ready, info, out_dir, robot.urdf_path, world_T_canvas(scene.canvas),
+                         manifest["dataset_version"], cfg.to_dict(), summary_path)
+
+
+def export_dataset(manifest_path: str | os.PathLike[str], split: str, out_dir: str | os.PathLike[str],
+                   cfg: GenerateConfig, limit: int | None = None) -> dict[str, Any]:
+    """The trajectories of one split of the dataset as a ROS 2 bag (+ URDF + sidecar), in shard
+    order, time-parameterised like generated ones (they were validated when built)."""
+    import shutil
+
+    import h5py
+
+    from trajectory_lib.dataset.shards import SPLITS
+    from trajectory_lib.export.ros2 import TOPIC, write_bag
+    from trajectory_lib.export.timing import time_parameterise
+    from trajectory_lib.robot.panda import denormalise_joints
+
+    manifest_path = Path(manifest_path)
+    manifest = json.loads(manifest_path.read_text())
+    want = SPLITS.index(split)
+    timed, rows = [], []
+    for e in manifest["shards"]:
+        with h5py.File(manifest_path.parent / e["file"], "r") as f:
+            for r in np.nonzero(f["split"][:] == want)[0]:
+                if limit is not None and len(rows) >= limit:
+                    break
+                t = time_parameterise(denormalise_joints(f["joints"][r].astype(np.float64)), cfg.timing)
+                timed.append(t)
+                rows.append({"bag_index": len(rows), "key_id": f["key_id"][r].decode(),
+                             "task": manifest["tasks"][int(f["label"][r])], "duration_s": t.duration})
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    bag = write_bag(out / "bag", timed)
+    scene, tip_offset = dataset_scene(manifest_path)
+    shutil.copyfile(PandaModel(tip_offset=tip_offset).urdf_path, out / "panda_pen.urdf")
+    sidecar = {"format": "trajectory_lib.ros_export/1", "topic": TOPIC, "bag": "bag", "urdf": "panda_pen.urdf",
+               "dataset_version": manifest["dataset_version"], "split": split, "timing": cfg.to_dict()["timing"],
+               "drawings": rows}
+    (out / "export.json").write_text(json.dumps(sidecar, indent=2))
+    return {"bag": str(bag), "sidecar": str(out / "export.json"), "n": len(rows),
+            "dataset_version": manifest["dataset_version"]}
