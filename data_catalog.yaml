@@ -186,7 +186,7 @@ evaluate:
   uniform_peak: 0.01                # U(-0.01, 0.01) (paper)
   geometric_window: 32              # steps searched for a plane crossing (ISO 9283 geometric pairing)
   interpolation_steps: 8            # alphas of the latent interpolation figure
-  batch_size: 1024                  # trajectories per decode batch
+  batch_size: 64                    # trajectories per decode batch (64 measured fastest on 2 cores)
   seed: 0                           # posterior noise; the same for every model (paired comparison)
 
 # Generation for a robot (SPEC 8; trajectory_lib/generation/config.py). `flow run generate` reads it.

@@ -94,6 +94,7 @@ def test_every_table_written_read_back_and_the_dump_round_trips(registered, tmp_
     clean = paths[(paths.split == "test") & (paths.condition == "clean")]
     assert clean.path_accuracy_geometric_cm.notna().all()
     assert paths[paths.condition != "clean"].path_accuracy_geometric_cm.isna().all()
+    assert paths[paths.split == "train"].path_accuracy_geometric_cm.isna().all()  # the main split only
     # the geometric and time-step pairings differ but measure the same paths
     assert (clean.path_accuracy_geometric_cm > 0).all() and (clean.path_accuracy_cm > 0).all()
 

@@ -30,7 +30,7 @@ class EvalConfig:
     uniform_peak: float = 0.01  # U(-peak, peak) added to the normalised input (paper)
     geometric_window: int = 32  # steps searched for a plane crossing (metrics/iso9283.py)
     interpolation_steps: int = 8  # alpha values of the latent interpolation figure
-    batch_size: int = 1024  # trajectories per decode / FK batch (memory ~ 60 kB each)
+    batch_size: int = 64  # trajectories per decode batch (2,400 decode in 0.34 s at 64, 0.50 s at 1024)
     seed: int = 0  # command choice is by key_id hash; the posterior noise is drawn from this seed
 
     @classmethod

@@ -9,7 +9,7 @@ Layout (this module owns it; h5py alone reads it; float64 unless said)::
             ├── label            (C,)          int64, index into the dataset's tasks
             ├── key_id           (C,)          str, the command drawing
             ├── pen              (C, L)        uint8, the command's pen state
-            ├── command_joints   (C, L, 7)     rad
+            ├── command_joints   (C, L, 7)     rad, float32 (as all *_joints)
             ├── command_tip      (C, L, 3)     m, world frame
             ├── command_tilt     (C, L, 2)     rad, (beta, gamma) (metrics/iso9283.py)
             ├── pose_joints      (C, P, L, 7)  P = pose_samples posterior samples

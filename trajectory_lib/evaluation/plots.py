@@ -24,25 +24,46 @@ def _canvas_xy(tip: np.ndarray, world_T_canvas: np.ndarray) -> np.ndarray:
     return (tip - t) @ R
 
 
+def _strip(ax, panels: list[np.ndarray], titles: list[str], lim, vmax: float, gap: float = 0.02):
+    """Panels of canvas-frame points side by side on one axes (one axes per row: a figure of 30
+    small drawings costs the time of a few axes, not of 30)."""
+    (x0, x1), (y0, y1) = lim
+    width = x1 - x0 + gap
+    sc = None
+    for i, (p, title) in enumerate(zip(panels, titles)):
+        dx = i * width - x0
+        sc = ax.scatter(-p[:, 1] + dx, p[:, 0], c=p[:, 2], s=1.5, marker=".", linewidths=0, cmap="viridis",
+                        vmin=0.0, vmax=vmax)
+        ax.add_patch(_rect(x0 + dx, y0, x1 - x0, y1 - y0))
+        ax.text(x0 + dx + (x1 - x0) / 2, y1 + 0.004, title, ha="center", va="bottom", fontsize=7)
+    ax.set_xlim(-gap / 2, len(panels) * width - gap / 2)
+    ax.set_ylim(y0 - 0.005, y1 + 0.03)
+    ax.set_aspect("equal")
+    ax.set_axis_off()
+    return sc
+
+
+def _rect(x, y, w, h):
+    from matplotlib.patches import Rectangle
+
+    return Rectangle((x, y), w, h, fill=False, lw=0.6, color="0.5")
+
+
 def paths_on_canvas(data: dict[str, np.ndarray], tasks: list[str], world_T_canvas: np.ndarray, title: str,
                     out: str | os.PathLike[str]) -> Path:
-    """Per task: the command path (left) and the generated paths (right), height above the canvas
-    as colour (the paper's Fig. 5 style), seen from above with canvas +x up."""
+    """Per task: the command path (top row) and the generated paths (bottom row), height above
+    the canvas as colour (the paper's Fig. 5 style), seen from above with canvas +x up."""
     plt = _plt()
     labels = data["label"]
-    fig, axes = plt.subplots(2, len(labels), figsize=(2.4 * len(labels), 5.0), squeeze=False)
     cmd = _canvas_xy(data["command_tip"], world_T_canvas)
     gen = _canvas_xy(data["path_tip"], world_T_canvas)
     vmax = float(max(np.nanmax(cmd[..., 2]), np.nanmax(gen[..., 2])))
     lim = _limits(np.concatenate([cmd.reshape(-1, 3), gen.reshape(-1, 3)]))
-    sc = None
-    for c, label in enumerate(labels):
-        for r, pts in enumerate((cmd[c][None], gen[c])):
-            ax = axes[r, c]
-            for p in pts:
-                sc = ax.scatter(-p[:, 1], p[:, 0], c=p[:, 2], s=1.5, cmap="viridis", vmin=0.0, vmax=vmax)
-            _frame(ax, lim)
-            ax.set_title(f"{tasks[label]}: " + ("command" if r == 0 else f"{len(pts)} generated"), fontsize=8)
+    fig, axes = plt.subplots(2, 1, figsize=(2.2 * len(labels), 5.6), squeeze=False)
+    _strip(axes[0, 0], [cmd[c] for c in range(len(labels))], [f"{tasks[k]}: command" for k in labels], lim, vmax)
+    # every other step of the generated paths: the same picture at this size, half the drawing time
+    sc = _strip(axes[1, 0], [gen[c][:, ::2].reshape(-1, 3) for c in range(len(labels))],
+                [f"{tasks[k]}: {gen.shape[1]} generated" for k in labels], lim, vmax)
     fig.suptitle(title, fontsize=9)
     if sc is not None:
         fig.colorbar(sc, ax=axes.ravel().tolist(), shrink=0.6, label="tip height above canvas (m)")
@@ -66,23 +87,17 @@ def joints_vs_command(data: dict[str, np.ndarray], tasks: list[str], title: str,
 
 def interpolation_strip(interp: dict[str, np.ndarray], tasks: list[str], world_T_canvas: np.ndarray, title: str,
                         out: str | os.PathLike[str], max_rows: int = 4) -> Path:
-    """z = z_i + alpha (z_j - z_i): one row per task, one column per alpha; the tip path with
+    """z = z_i + alpha (z_j - z_i): one row per task, one drawing per alpha; the tip path with
     its height as colour, on common axes (a row that does not change: the decoder ignores z there)."""
     plt = _plt()
     tips, labels, alphas = interp["tip"][:max_rows], interp["label"][:max_rows], interp["alpha"]
-    fig, axes = plt.subplots(len(labels), len(alphas), figsize=(1.5 * len(alphas), 1.6 * len(labels)), squeeze=False)
     pts = _canvas_xy(tips, world_T_canvas)
     lim = _limits(pts)
+    vmax = float(pts[..., 2].max())
+    fig, axes = plt.subplots(len(labels), 1, figsize=(1.5 * len(alphas), 1.9 * len(labels)), squeeze=False)
     for r, label in enumerate(labels):
-        for c, a in enumerate(alphas):
-            p = pts[r, c]
-            ax = axes[r, c]
-            ax.scatter(-p[:, 1], p[:, 0], c=p[:, 2], s=0.8, cmap="viridis", vmin=0.0, vmax=float(pts[..., 2].max()))
-            _frame(ax, lim)
-            if r == 0:
-                ax.set_title(f"α={a:.2f}", fontsize=7)
-            if c == 0:
-                ax.set_ylabel(tasks[label], fontsize=7)
+        _strip(axes[r, 0], [pts[r, c] for c in range(len(alphas))],
+               [f"{tasks[label]} α={a:.2f}" for a in alphas], lim, vmax)
     fig.suptitle(title, fontsize=9)
     return _save(fig, out)
 

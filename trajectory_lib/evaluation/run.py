@@ -173,8 +173,9 @@ def log_metrics(run_id: str, uri: str, ev: ModelEvaluation, dataset_version: str
 
 
 def publish(parts: list[str | os.PathLike[str]], table_path: Callable[[str], Path], figure_path: Callable[[str], Path],
-            dump_path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
-    """Every table and figure from the models' parts; returns {tables, figures, dataset_version}."""
+            dump_path: str | os.PathLike[str] | None = None, figures: bool = True) -> dict[str, Any]:
+    """Every table and (unless ``figures=False``) figure from the models' parts; returns
+    {tables, figures, dataset_version, dump}."""
     parts = [Path(p) for p in parts]
     infos = [json.loads((p / "model.json").read_text()) for p in parts]
     meta0 = tables.read_metadata(parts[0] / "paths.parquet")
@@ -186,14 +187,14 @@ def publish(parts: list[str | os.PathLike[str]], table_path: Callable[[str], Pat
     frames.update(table2=t2, robustness=tables.robustness(t2), loss_comparison=tables.loss_comparison(t2),
                   train_vs_test=tables.train_vs_test(t2))
     written = {n: str(tables.write_table(df, n, table_path(n), meta)) for n, df in frames.items()}
-    figures = _figures(parts, infos, t2, figure_path)
+    drawn = _figures(parts, infos, t2, figure_path) if figures else {}
     if dump_path:
         from trajectory_lib.evaluation.dump import copy_models
 
         Path(dump_path).unlink(missing_ok=True)
         for p in parts:
             copy_models(p / "samples.h5", dump_path)
-    return {"tables": written, "figures": figures, "dataset_version": meta["dataset_version"],
+    return {"tables": written, "figures": drawn, "dataset_version": meta["dataset_version"],
             "dump": str(dump_path) if dump_path else None}
 
 

@@ -13,16 +13,16 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from trajectory_lib.metrics.iso9283 import pen_tilt_angles
 from trajectory_lib.model.torch_fk import TorchFK
 
-# trajectories per FK call: ~130 k poses keep the ~40 temporaries in cache; 1024 ran 2-3x slower
-FK_BATCH = 256
+# trajectories per FK call: 64 x 512 poses keep the ~40 temporaries in cache (measured on 2
+# cores: 2,400 trajectories in 0.10 s at 32-128, 0.15 s at 512)
+FK_BATCH = 64
 
 
 @dataclass(frozen=True)
 class Poses:
-    joints: np.ndarray  # (..., L, 7) rad
+    joints: np.ndarray  # (..., L, 7) rad, float32
     tip: np.ndarray  # (..., L, 3) m, world frame
     tilt: np.ndarray  # (..., L, 2) rad: (beta, gamma), metrics/iso9283.py pen_tilt_angles
 
@@ -67,14 +67,18 @@ class Sampler:
     def poses(self, x: np.ndarray) -> Poses:
         """Normalised joints (..., L, 7) -> radians, tip positions and pen tilt angles."""
         flat = torch.as_tensor(x.reshape(-1, *x.shape[-2:]), dtype=torch.float32, device=self.device)
-        q_all, tip_all, axis_all = [], [], []
+        R_c = torch.as_tensor(self.canvas_R_world, dtype=torch.float32, device=self.device)
+        q_all, tip_all, tilt_all = [], [], []
         for i in range(0, len(flat), FK_BATCH):
             q = self.fk.denormalise(flat[i:i + FK_BATCH])
             tip, R = self.fk.tip_pose(q)
+            a = R[..., :, 2]  # the pen axis (flange -> tip), world frame
+            # in the canvas frame, as in metrics/iso9283.pen_tilt_angles (component-wise: fast)
+            ax, ay, az = (a[..., 0] * R_c[k, 0] + a[..., 1] * R_c[k, 1] + a[..., 2] * R_c[k, 2] for k in range(3))
+            tilt_all.append(torch.stack([torch.atan2(ax, -az), torch.atan2(ay, -az)], dim=-1).cpu())
             q_all.append(q.cpu())
             tip_all.append(tip.cpu())
-            axis_all.append(R[..., :, 2].cpu())  # the pen axis, flange -> tip
-        q, tip, axis = (torch.cat(v).double().numpy() for v in (q_all, tip_all, axis_all))
-        beta, gamma = pen_tilt_angles(axis, self.canvas_R_world)
+        q = torch.cat(q_all).numpy()  # float32: joints are only compared in aggregate
+        tip, tilt = (torch.cat(v).numpy().astype(np.float64) for v in (tip_all, tilt_all))
         shape = x.shape[:-1]
-        return Poses(q.reshape(*shape, -1), tip.reshape(*shape, 3), np.stack([beta, gamma], -1).reshape(*shape, 2))
+        return Poses(q.reshape(*shape, -1), tip.reshape(*shape, 3), tilt.reshape(*shape, 2))

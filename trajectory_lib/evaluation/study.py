@@ -5,7 +5,8 @@ noise only on the main split):
 
 - pose characteristics at every step from ``pose_samples`` posterior samples per command
   (AP_p, RP_l, AP_beta, AP_gamma, RP_beta, RP_gamma; metrics/iso9283.py);
-- path characteristics from ``path_samples`` attained paths: time-step pairing (the paper) and
+- path characteristics from ``path_samples`` attained paths (the first of those samples: each
+  is an independent draw): time-step pairing (the paper) and, on the clean main split,
   geometric pairing (the standard), positions and orientations;
 - reconstruction on the clean input: from z = mu and from sampled z.
 
@@ -84,14 +85,16 @@ def evaluate_model(model: torch.nn.Module, model_info: dict[str, Any], command_s
         for condition in (cfg.conditions if split == main else ("clean",)):
             rng = np.random.default_rng(_seed(cfg.seed, split, condition, "noise"))
             x_in = perturb(cs.x, condition, cfg, rng)
-            gen = torch.Generator(sampler.device).manual_seed(_seed(cfg.seed, split, condition, "pose"))
-            pose = sampler.poses(sampler.posterior(x_in, cs.label, cfg.pose_samples, gen))
-            gen.manual_seed(_seed(cfg.seed, split, condition, "path"))
-            path_x = sampler.posterior(x_in, cs.label, cfg.path_samples, gen)
-            path = sampler.poses(path_x)
+            gen = torch.Generator(sampler.device).manual_seed(_seed(cfg.seed, split, condition, "samples"))
+            # one draw: all of it for the pose characteristics, its first path_samples as the
+            # attained paths (independent draws either way; a quarter less decoding and FK)
+            drawn = sampler.poses(sampler.posterior(x_in, cs.label, max(cfg.pose_samples, cfg.path_samples), gen))
+            pose = _first(drawn, cfg.pose_samples)
+            path = _first(drawn, cfg.path_samples)
             steps.append(_pose_step_rows(cs, split, condition, command, pose))
             paths.append(_path_rows(cs, split, condition, command, path,
-                                    cfg.geometric_window if condition == "clean" and extras else None))
+                                    cfg.geometric_window if condition == "clean" and split == main and extras
+                                    else None))
             if condition == "clean":
                 recon.append(_reconstruction_rows(cs, split, command, sampler, path))
                 if split == main:
@@ -103,6 +106,10 @@ def evaluate_model(model: torch.nn.Module, model_info: dict[str, Any], command_s
     if extras:
         out.interpolation = latent_interpolation(sampler, command_sets[main], cfg.interpolation_steps)
     return out
+
+
+def _first(p: Poses, n: int) -> Poses:
+    return Poses(p.joints[:, :n], p.tip[:, :n], p.tilt[:, :n])
 
 
 def _keys(cs: CommandSet, split: str, condition: str | None, repeat: int = 1) -> dict[str, np.ndarray]:
@@ -164,8 +171,8 @@ def _reconstruction_rows(cs: CommandSet, split: str, command: Poses, sampler: Sa
                          ) -> dict[str, np.ndarray]:
     x_mu = sampler.from_mean(cs.x, cs.label)
     mu = sampler.poses(x_mu)
-    err_mu = np.linalg.norm(mu.tip - command.tip, axis=-1)  # (C, L)
-    err_z = np.linalg.norm(path.tip - command.tip[:, None], axis=-1)  # (C, n, L)
+    err_mu = iso9283.norm(mu.tip - command.tip)  # (C, L)
+    err_z = iso9283.norm(path.tip - command.tip[:, None])  # (C, n, L)
     return {**_keys(cs, split, None),
             "joint_mae_normalised": np.abs(x_mu - cs.x).mean(axis=(1, 2)),
             "joint_mae_rad": np.abs(mu.joints - command.joints).mean(axis=(1, 2)),

@@ -41,7 +41,7 @@ from __future__ import annotations
 import numpy as np
 
 _EPS_TANGENT = 1e-9  # m per step: below this the commanded path dwells (no normal plane)
-_EPS_ON_PLANE = 1e-12  # m: rounding of a point that lies on a plane
+_EPS_ON_PLANE = 1e-7  # m: rounding (float32) of a point that lies on a plane
 DEFAULT_WINDOW = 32  # steps either side searched for a plane crossing (plane_crossings)
 
 
@@ -50,30 +50,39 @@ def barycentre(attained: np.ndarray) -> np.ndarray:
     return attained.mean(axis=0)
 
 
+def norm(v: np.ndarray) -> np.ndarray:
+    """Euclidean norm over the last axis (einsum: a trailing axis of 3 is slow for norm())."""
+    return np.sqrt(np.einsum("...k,...k->...", v, v))
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    """Angles to [-pi, pi)."""
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
 def pose_accuracy(attained: np.ndarray, commanded: np.ndarray) -> np.ndarray:
     """AP_p (ISO 9283 7.2.1, paper eq. 5): (n, ..., 3), (..., 3) -> (...)."""
-    return np.linalg.norm(barycentre(attained) - commanded, axis=-1)
+    return norm(barycentre(attained) - commanded)
 
 
 def orientation_accuracy(attained: np.ndarray, commanded: np.ndarray) -> np.ndarray:
     """AP_a = mean_j (a_j - a_c) (ISO 9283 7.2.1, paper eqs. 6-7), signed: (n, ...), (...) -> (...).
 
-    Differences are wrapped to (-pi, pi] so a tilt either side of +-pi is not a 2 pi error."""
-    d = np.angle(np.exp(1j * (attained - commanded)))
-    return d.mean(axis=0)
+    Differences are wrapped to [-pi, pi) so a tilt either side of +-pi is not a 2 pi error."""
+    return _wrap(attained - commanded).mean(axis=0)
 
 
 def pose_repeatability(attained: np.ndarray) -> np.ndarray:
     """RP_l = l̄ + 3 S_l (ISO 9283 7.2.2, paper eq. 8): (n, ..., 3) -> (...); needs n >= 2."""
     _need_two(attained)
-    l = np.linalg.norm(attained - barycentre(attained), axis=-1)
+    l = norm(attained - barycentre(attained))
     return l.mean(axis=0) + 3.0 * l.std(axis=0, ddof=1)
 
 
 def orientation_repeatability(attained: np.ndarray) -> np.ndarray:
     """RP_a = 3 S_a (ISO 9283 7.2.2; the paper's +-3 S_beta, +-3 S_gamma): (n, ...) -> (...)."""
     _need_two(attained)
-    centred = np.angle(np.exp(1j * (attained - attained[:1])))  # unwrap around the first sample
+    centred = _wrap(attained - attained[:1])  # unwrapped around the first sample
     return 3.0 * centred.std(axis=0, ddof=1)
 
 
@@ -134,11 +143,14 @@ def plane_crossings(attained: np.ndarray, commanded: np.ndarray, window: int = D
     flat = (np.arange(n)[None, :, None] * L + idx[:, None, :]).ravel()
     shape = (L, n, 2 * window + 1)
     for b in range(len(A)):  # one command at a time: the temporaries stay in cache
-        a = A[b] - C[b].mean(0)  # centred (the window arithmetic below is translation-free)
-        c = C[b] - C[b].mean(0)
+        # centred, float32: half the memory traffic; the arithmetic below only picks the segment
+        # and its fraction, the point itself is interpolated in float64
+        a = (A[b] - C[b].mean(0)).astype(np.float32)
+        c = (C[b] - C[b].mean(0)).astype(np.float32)
         # per coordinate: a trailing axis of 3 makes every reduction slow
         u = [a[..., k].ravel()[flat].reshape(shape) - c[:, None, None, k] for k in range(3)]  # a_j - c_i
-        s = sum(u[k] * T[b][:, None, None, k] for k in range(3))  # signed distance of a_j from plane i
+        Tb = T[b].astype(np.float32)
+        s = sum(u[k] * Tb[:, None, None, k] for k in range(3))  # signed distance of a_j from plane i
         s[np.abs(s) < _EPS_ON_PLANE] = 0.0  # a point on the plane (e.g. the path's last) crosses it
         q = sum(u[k] * u[k] for k in range(3))  # |a_j - c_i|^2
         s0, s1 = s[..., :-1], s[..., 1:]
@@ -152,9 +164,13 @@ def plane_crossings(attained: np.ndarray, commanded: np.ndarray, window: int = D
         k = dist2.argmin(-1)  # (L, n): the nearest crossing within the window
         ok = np.isfinite(np.take_along_axis(dist2, k[..., None], -1)[..., 0]).T  # (n, L)
         j = idx[np.arange(L)[:, None], k].T  # segment start (n, L)
-        fk = np.take_along_axis(f, k[..., None], -1)[..., 0].T[..., None]
         rows = np.arange(n)[:, None]
-        best = A[b][rows, j] + fk * (A[b][rows, np.minimum(j + 1, L - 1)] - A[b][rows, j])
+        p0, p1 = A[b][rows, j], A[b][rows, np.minimum(j + 1, L - 1)]  # the chosen segment, float64
+        s0_64 = ((p0 - C[b]) * T[b]).sum(-1)  # plane i of column i: (n, L)
+        s1_64 = ((p1 - C[b]) * T[b]).sum(-1)
+        den = s0_64 - s1_64
+        fk = np.clip(np.divide(s0_64, den, out=np.zeros_like(den), where=den != 0), 0.0, 1.0)[..., None]
+        best = p0 + fk * (p1 - p0)
         points[b] = np.where(ok[..., None], best, A[b])
         crossed[b] = ok
     return points.reshape(attained.shape), crossed.reshape(attained.shape[:-1])

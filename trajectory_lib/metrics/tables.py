@@ -76,8 +76,8 @@ PATHS = pa.schema(MODEL_KEYS + COMMAND_KEYS + [
            ("mean_pose_accuracy_cm", _CM, "mean over steps of AP_p"),
            ("path_ap_beta_rad", _RAD, "max over steps of |AP_beta|"), ("path_ap_gamma_rad", _RAD, "max over steps of |AP_gamma|"),
            ("path_rp_beta_rad", _RAD, "max over steps of RP_beta"), ("path_rp_gamma_rad", _RAD, "max over steps of RP_gamma"),
-           ("path_accuracy_geometric_cm", _CM, "AT_p, geometric pairing in normal planes (ISO 9283 8.2); null off the clean input"),
-           ("path_repeatability_geometric_cm", _CM, "RT_p, geometric pairing (ISO 9283 8.3); null off the clean input"),
+           ("path_accuracy_geometric_cm", _CM, "AT_p, geometric pairing in normal planes (ISO 9283 8.2); null off the clean main split"),
+           ("path_repeatability_geometric_cm", _CM, "RT_p, geometric pairing (ISO 9283 8.3); null off the clean main split"),
            ("geometric_time_step_fraction", "", "share of the planes no attained segment crossed (paired by time step)")),
     _f("worst_step", pa.int16(), "", "step of the largest AP_p")])
 
