@@ -9,8 +9,9 @@ A failed build stops the chain before training: the published dataset and the re
 they were.
 
 ``epochs`` defaults to ``MAIN_JOB_EPOCHS``: on the embedded default the four models stop early
-at 36-61 epochs when allowed 200 (10 min in all on 2 cores); 40 keeps the whole job near 8 min.
-Pass ``epochs`` (CLI ``--epochs``) for more on bigger data.
+at 36-61 epochs when allowed 200 (10 min of training on 2 cores). With 40 the whole job took
+7 min 38 s on a quiet machine and 11 min on a busier one; 30 keeps it under 10 min. Pass
+``epochs`` (CLI ``--epochs``) for more on bigger data.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from flows.evaluate import evaluate
 from flows.train import check_train_args, train
 from trajectory_lib.core.catalog import Catalog
 
-MAIN_JOB_EPOCHS = 40
+MAIN_JOB_EPOCHS = 30
 
 
 @flow(name="pipeline")

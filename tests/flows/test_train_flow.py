@@ -112,3 +112,28 @@ def test_train_without_a_dataset_says_so(prefect_api, tmp_path, monkeypatch):
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     with pytest.raises(NoDataset, match="run `flow run build-dataset` first"):
         train(latents=[16], epochs=1, data_root=str(tmp_path / "empty"))
+
+
+def test_cli_generate_writes_bag_table_figure_and_prints_the_rate(built, capsys):
+    import pandas as pd
+
+    from flows.cli import main
+    from trajectory_lib.export.ros2 import read_bag
+
+    root = built
+    train(latents=[16], epochs=1, data_root=str(root))
+    capsys.readouterr()
+    assert main(["run", "generate", "--task", CATS[0], "--n", "3", "--latent", "16", "--data-root", str(root)]) == 0
+    out = capsys.readouterr().out
+    assert f"cvae-latent16 v1: {CATS[0]} (prior, seed 0): " in out and " of 3 feasible (" in out
+    catalog = Catalog.load(root)
+    run_dir = catalog.path("generation_run", model="cvae-latent16", task=CATS[0].replace(" ", "_"), source="prior", seed=0)
+    side = json.loads((run_dir / "generation.json").read_text())
+    assert len(side["drawings"]) == 3 and (run_dir / "generated.png").exists() and (run_dir / "panda_pen.urdf").exists()
+    assert len(list(read_bag(run_dir / "bag"))) == side["summary"]["feasible"]
+    summary = pd.read_parquet(catalog.path("metric_tables", table="feasibility"))
+    assert list(summary.task) == [CATS[0]] and summary.n.iloc[0] == 3
+    assert main(["run", "generate", "--task", "not a task", "--latent", "16", "--data-root", str(root)]) == 1
+    assert "is not one of the model's tasks" in capsys.readouterr().err
+    assert main(["export", "ros", "--data-root", str(root), "--limit", "2"]) == 0
+    assert "2 test trajectories of dataset" in capsys.readouterr().out

@@ -1,0 +1,152 @@
+"""Generation for a robot on real data: feasibility rules in the build's pybullet scene, TOPP-RA
+timing within the Panda's limits, ROS 2 bags written and read back with rosbags."""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pandas as pd
+import pytest
+
+from trajectory_lib.export.ros2 import JOINT_NAMES, TOPIC, read_bag, write_bag
+from trajectory_lib.export.timing import (PANDA_ACCELERATION_LIMITS, PANDA_VELOCITY_LIMITS, TimingConfig,
+                                          time_parameterise)
+from trajectory_lib.generation.config import GenerateConfig
+from trajectory_lib.generation.run import dataset_scene, export_dataset, generate_for_robot
+from trajectory_lib.model import registry
+from trajectory_lib.model.config import LossConfig, ModelConfig, TrainConfig
+from trajectory_lib.model.training import train
+from trajectory_lib.robot.panda import FEASIBLE_UPPER, PandaModel, denormalise_joints
+from trajectory_lib.simulation.feasibility import FeasibilityConfig, feasibility_session
+
+
+def _dataset_joints(manifest, n: int = 3) -> list[np.ndarray]:
+    m = json.loads(manifest.read_text())
+    with h5py.File(manifest.parent / m["shards"][0]["file"], "r") as f:
+        return [denormalise_joints(f["joints"][i].astype(np.float64)) for i in range(n)]
+
+
+@pytest.fixture(scope="module")
+def checker(tiny_dataset):
+    manifest, _ = tiny_dataset
+    scene, tip = dataset_scene(manifest)
+    with feasibility_session(PandaModel(tip_offset=tip), scene, FeasibilityConfig()) as c:
+        yield c
+
+
+def test_dataset_trajectories_pass_and_their_pen_state_is_read_from_the_height(tiny_dataset, checker):
+    manifest, _ = tiny_dataset
+    m = json.loads(manifest.read_text())
+    with h5py.File(manifest.parent / m["shards"][0]["file"], "r") as f:
+        for i in range(3):
+            r = checker.check(denormalise_joints(f["joints"][i].astype(np.float64)))
+            assert r.valid and r.reason == "" and r.step == -1, r.detail
+            assert np.array_equal(r.pen_down, f["pen"][i].astype(bool))  # the planned pen state, recovered
+            assert r.max_depth <= 1e-3
+
+
+def test_infeasible_trajectories_are_rejected_with_the_right_reason_and_step(tiny_dataset, checker):
+    q = _dataset_joints(tiny_dataset[0], 1)[0]
+    beyond = q.copy()
+    beyond[300:, 0] = np.minimum(beyond[300:, 0] + np.linspace(0, 4, len(q) - 300), FEASIBLE_UPPER[0] + 0.3)
+    r = checker.check(beyond)
+    assert r.reason == "joint_limits" and r.step >= 300
+    jump = q.copy()
+    jump[200:, 3] += 0.4
+    r = checker.check(jump)
+    assert r.reason == "joint_step" and r.step == 199
+    nan = q.copy()
+    nan[17, 2] = np.nan
+    assert checker.check(nan).reason == "non_finite"
+    # down through the canvas and the table: lean the shoulder forward slowly (no joint step)
+    dive = q.copy()
+    dive[256:, 1] = np.minimum(dive[256:, 1] + np.arange(len(q) - 256) * 0.01, 1.7)
+    r = checker.check(dive)
+    assert r.reason in ("collision", "pen_penetration") and r.step > 256, r.detail
+    if r.reason == "collision":
+        assert "table" in r.detail or "canvas" in r.detail
+    # pressing the pen 5 mm into the canvas while drawing: penetration, not a collision
+    scene = checker.world.scene
+    pressed = q.copy()
+    down = checker.check(q).pen_down
+    k = int(np.flatnonzero(down)[len(np.flatnonzero(down)) // 2])
+    # joint 4 (elbow) bends the forearm down a little: lower the tip by a few mm at one step
+    for dq in np.linspace(0.0, 0.2, 201)[1:]:
+        pressed[k, 3] = q[k, 3] - dq
+        tip = checker.world.tip_position(pressed[k])
+        if tip[2] < scene.canvas.center_xyz[2] - 0.005:
+            break
+    r = checker.check(pressed)
+    assert r.reason in ("pen_penetration", "collision") and r.step == k, r.detail
+
+
+def test_timing_respects_the_limits_at_every_point_and_keeps_the_positions(tiny_dataset):
+    cfg = TimingConfig()
+    for q in _dataset_joints(tiny_dataset[0], 2):
+        t = time_parameterise(q, cfg)
+        assert np.all(np.diff(t.time_from_start) > 0) and t.time_from_start[0] == 0.0
+        np.testing.assert_array_equal(t.positions, q[t.index])  # every waypoint, exactly
+        assert np.all(np.abs(t.velocities) <= PANDA_VELOCITY_LIMITS * (1 + 1e-6))
+        assert np.all(np.abs(t.accelerations) <= PANDA_ACCELERATION_LIMITS * (1 + 1e-6))
+        assert np.abs(t.velocities[[0, -1]]).max() < 1e-6  # rest to rest
+        # time-optimal: some joint reaches its (scaled) velocity or acceleration bound
+        use = max((np.abs(t.velocities) / PANDA_VELOCITY_LIMITS).max(), (np.abs(t.accelerations) / PANDA_ACCELERATION_LIMITS).max())
+        assert use > 0.85 * cfg.scale
+    dwell = np.repeat(_dataset_joints(tiny_dataset[0], 1)[0][:20], 2, axis=0)  # every waypoint twice
+    t = time_parameterise(dwell, cfg)
+    assert len(t.positions) == 20 and list(t.index) == list(range(0, 40, 2))
+
+
+def test_a_bag_read_back_equals_the_arrays(tiny_dataset, tmp_path):
+    timed = [time_parameterise(q) for q in _dataset_joints(tiny_dataset[0], 3)]
+    bag = write_bag(tmp_path / "bag", timed, start_ns=10**18)
+    assert sorted(p.name for p in bag.iterdir()) == ["bag.mcap", "metadata.yaml"]
+    msgs = list(read_bag(bag))
+    assert len(msgs) == 3
+    for m, t in zip(msgs, timed):
+        assert m.joint_names == list(JOINT_NAMES)
+        np.testing.assert_array_equal(m.positions, t.positions)  # exact (float64 in CDR)
+        np.testing.assert_array_equal(m.velocities, t.velocities)
+        assert np.all(np.diff(m.time_from_start) > 0)
+        np.testing.assert_allclose(m.time_from_start, t.time_from_start, atol=1e-9)  # ns resolution
+    assert [m.timestamp_ns for m in msgs] == [10**18 + i * 10**9 for i in range(3)]
+    # any rosbags reader sees the topic and type
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([bag]) as reader:
+        assert [(c.topic, c.msgtype) for c in reader.connections] == [(TOPIC, "trajectory_msgs/msg/JointTrajectory")]
+
+
+def test_generate_for_robot_and_export_write_bag_sidecar_table_figure(tiny_dataset, tmp_path):
+    manifest, tasks = tiny_dataset
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    result = train(ModelConfig(latent=16, channels=(8, 16, 32, 64), kernel=5), LossConfig(),
+                   TrainConfig(epochs=1, batch_size=8, block_rows=4, threads=2, device="cpu", progress=False),
+                   manifest, tmp_path / "model")
+    run_id = registry.log_training(result, uri, artifact_root=tmp_path / "artifacts")
+    registry.register(run_id, "cvae-latent16", uri)
+    cfg = GenerateConfig(n=5, seed=3)
+    summary = tmp_path / "feasibility.parquet"
+    out = generate_for_robot("models:/cvae-latent16@champion", uri, manifest, tasks[0], cfg, tmp_path / "gen",
+                             from_test=2, summary_path=summary)
+    side = json.loads((tmp_path / "gen" / "generation.json").read_text())
+    assert side["model"]["run_id"] == run_id and side["task"] == tasks[0] and side["seed"] == 3
+    assert len(side["drawings"]) == 5 and (tmp_path / "gen" / "panda_pen.urdf").stat().st_size > 1000
+    per = pd.read_parquet(out["table"])
+    assert len(per) == 5 and set(per.reason) <= {"", "non_finite", "joint_limits", "joint_step", "self_collision",
+                                                 "collision", "pen_penetration", "timing_failed"}
+    assert (per.valid == (per.reason == "")).all()
+    msgs = list(read_bag(out["bag"]))
+    assert len(msgs) == int(per.bag_index.notna().sum()) == out["summary"]["feasible"]
+    assert (tmp_path / "gen" / "generated.png").stat().st_size > 5_000
+    again = generate_for_robot("models:/cvae-latent16@champion", uri, manifest, tasks[0], cfg, tmp_path / "gen2",
+                               from_test=2, summary_path=summary)
+    assert json.loads((tmp_path / "gen2" / "generation.json").read_text())["drawings"] == side["drawings"]  # seeded
+    assert len(pd.read_parquet(summary)) == 1 and again["summary"]["n"] == 5  # the rerun replaced its row
+    n_test = sum(json.loads(manifest.read_text())["counts"]["test"].values())
+    exported = export_dataset(manifest, "test", tmp_path / "export", cfg, limit=2)
+    assert exported["n"] == min(2, n_test) and len(list(read_bag(exported["bag"]))) == exported["n"]
+    everything = export_dataset(manifest, "test", tmp_path / "export_all", cfg)
+    assert everything["n"] == n_test
