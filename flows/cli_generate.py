@@ -66,8 +66,15 @@ def run_generate(args: argparse.Namespace) -> int:
     except NoDataset as exc:
         print(f"flow: {exc}", file=sys.stderr)
         return 1
-    except ValueError as exc:  # unknown task, task list mismatch, no champion
+    except ValueError as exc:  # unknown task, task list mismatch
         print(f"flow: {exc}", file=sys.stderr)
+        return 1
+    except Exception as exc:  # the registry has no such model / alias
+        from trajectory_lib.model.registry import is_missing
+
+        if not is_missing(exc):
+            raise
+        print(f"flow: {exc}; train it first (`flow run train`)", file=sys.stderr)
         return 1
     s = result["summary"]
     print(f"{s['model']} v{s['model_version']}: {s['task']} ({s['source']}, seed {s['seed']}): "
