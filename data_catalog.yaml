@@ -198,6 +198,7 @@ generate:
     pen_down_height: 0.002          # m: tip at most this above the surface (over the canvas) = pen down
     max_penetration: 0.002          # m: deepest allowed tip below the drawing surface
     penetration_tolerance: 0.0001   # m: contacts shallower than this are touching, not colliding
+    max_substep: 0.05               # rad: the motion between states is checked at sub-states this close
   timing:                           # time-optimal (TOPP-RA), trajectory_lib/export/timing.py
     velocity_limits: [2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61]   # rad/s, Franka Panda datasheet
     acceleration_limits: [15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0]    # rad/s^2, Franka Panda datasheet

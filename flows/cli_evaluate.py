@@ -40,10 +40,12 @@ def check_evaluate_cli(args: argparse.Namespace, losses: list[str] | None) -> st
         return "--models: an empty list (leave the option out for the default)"
     if args.models and args.model_uri:
         return "--models and --model-uri: give one or the other"
+    from trajectory_lib.core.catalog import CatalogError
+
     try:
         check_evaluate_args(args.models, losses, args.split, Catalog.load(args.data_root).evaluate_defaults)
-    except ConfigError as exc:
-        return str(exc)
+    except (ConfigError, CatalogError) as exc:
+        return str(exc.args[0]) if exc.args else str(exc)
     return None
 
 
@@ -60,7 +62,14 @@ def run_evaluate(args: argparse.Namespace) -> int:
         with prefect_api():
             result = evaluate(latents=args.models, losses=args.loss, model_uri=args.model_uri, split=args.split,
                               format=args.format, data_root=args.data_root, dump_samples=args.dump_samples)
-    except (NoDataset, NoModels) as exc:
+    except (NoDataset, NoModels, ValueError) as exc:  # ValueError: a malformed URI, another task list
+        print(f"flow: {exc}", file=sys.stderr)
+        return 1
+    except Exception as exc:  # the registry has no such model, version or alias
+        from trajectory_lib.model.registry import is_missing
+
+        if not is_missing(exc):
+            raise
         print(f"flow: {exc}", file=sys.stderr)
         return 1
     print_evaluation(result)

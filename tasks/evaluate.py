@@ -17,17 +17,20 @@ import trajectory_lib.evaluation.run as run_mod
 import trajectory_lib.evaluation.sampling as sampling_mod
 import trajectory_lib.evaluation.study as study_mod
 import trajectory_lib.metrics.iso9283 as iso_mod
+import trajectory_lib.dataset.shards as shards_mod
 import trajectory_lib.metrics.tables as tables_mod
+import trajectory_lib.model.checkpoint as checkpoint_mod
 import trajectory_lib.model.cvae as cvae_mod
 import trajectory_lib.model.registry as registry_mod
 import trajectory_lib.model.torch_fk as torch_fk_mod
+import trajectory_lib.sketches.canvas as canvas_mod
 from tasks.caching import stage_cache_policy, with_outputs
 from tasks.train import registry_uri
 from trajectory_lib.core.catalog import Catalog
 from trajectory_lib.evaluation.config import EvalConfig
 
 _MODULES = [commands_mod, eval_config_mod, dump_mod, run_mod, sampling_mod, study_mod, iso_mod, tables_mod, cvae_mod,
-            registry_mod, torch_fk_mod]
+            registry_mod, torch_fk_mod, shards_mod, checkpoint_mod, canvas_mod]
 
 
 def settings_key(settings: dict[str, Any]) -> str:
@@ -52,7 +55,8 @@ def evaluate_model(model_uri: str, run_id: str, family: str, manifest_path: str,
     run_mod.evaluate_part(f"runs:/{run_id}", registry_uri(catalog), manifest_path, cfg, part, dump=dump)
     info = json.loads((part / "model.json").read_text())
     get_run_logger().info("%s v%s (run %s) scored on %s", family, info["model_version"], run_id, version)
-    outputs = [part / f"{n}.parquet" for n in run_mod.PART_TABLES] + ([part / "samples.h5"] if dump else [])
+    outputs = [part / f"{n}.parquet" for n in run_mod.PART_TABLES] + [part / "figures.npz", part / "model.json"] \
+        + ([part / "samples.h5"] if dump else [])
     return with_outputs({"part": str(part), "model": info}, *outputs)
 
 

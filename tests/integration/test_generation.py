@@ -150,3 +150,37 @@ def test_generate_for_robot_and_export_write_bag_sidecar_table_figure(tiny_datas
     assert exported["n"] == min(2, n_test) and len(list(read_bag(exported["bag"]))) == exported["n"]
     everything = export_dataset(manifest, "test", tmp_path / "export_all", cfg)
     assert everything["n"] == n_test
+
+
+def test_a_collision_between_two_states_is_found(tiny_dataset):
+    """Two collision-free states whose motion sweeps the pen through a small obstacle placed
+    half-way: a state-only replay would accept it; the sub-state check rejects it between them."""
+    from dataclasses import replace
+
+    from trajectory_lib.planning.scene import BoxObstacle
+
+    manifest, _ = tiny_dataset
+    scene, tip = dataset_scene(manifest)
+    robot = PandaModel(tip_offset=tip)
+    q = _dataset_joints(manifest, 1)[0]
+    a = q[0].copy()  # the start pose: pen up, high above the canvas
+    b = a.copy()
+    b[0] += 0.20  # one step of joint 1, within the 0.25 rad bound: sub-states every 0.05 rad
+    with feasibility_session(robot, scene, FeasibilityConfig()) as free:
+        mid_tip = free.world.tip_position((a + b) / 2)
+        assert np.linalg.norm(free.world.tip_position(a) - mid_tip) > 0.025  # the box stays clear of both ends
+        assert free.check(np.stack([a, b])).valid
+    walled = replace(scene, obstacles=(BoxObstacle(center=tuple(mid_tip), size=(0.01, 0.01, 0.01)),))
+    with feasibility_session(robot, walled, FeasibilityConfig()) as chk:
+        assert chk.check(np.stack([a, a])).valid and chk.check(np.stack([b, b])).valid  # both states are free
+        r = chk.check(np.stack([a, b]))
+        assert r.reason == "collision" and r.step == 1 and "between steps 0 and 1" in r.detail, r.detail
+        assert "obstacle0" in r.detail
+
+
+def test_durations_carry_into_the_seconds():
+    from trajectory_lib.export.ros2 import _duration, _typestore
+
+    ts = _typestore()
+    assert [(d.sec, d.nanosec) for d in (_duration(ts, 1.9999999999), _duration(ts, 0.25), _duration(ts, 3.0))] == \
+        [(2, 0), (0, 250_000_000), (3, 0)]

@@ -185,15 +185,17 @@ def publish(parts: list[str | os.PathLike[str]], table_path: Callable[[str], Pat
                                                "train_trajectories", "best_val_loss")} for i in infos])
     t2 = tables.summarise(frames["paths"], budgets)
     frames.update(table2=t2, robustness=tables.robustness(t2), loss_comparison=tables.loss_comparison(t2),
-                  train_vs_test=tables.train_vs_test(t2))
+                  train_vs_test=tables.train_vs_test(t2, meta["settings"]["split"], meta["settings"].get("compare_split")))
     written = {n: str(tables.write_table(df, n, table_path(n), meta)) for n, df in frames.items()}
     drawn = _figures(parts, infos, t2, figure_path) if figures else {}
     if dump_path:
         from trajectory_lib.evaluation.dump import copy_models
 
-        Path(dump_path).unlink(missing_ok=True)
+        tmp = Path(dump_path).with_name(f".{Path(dump_path).name}.tmp")
+        tmp.unlink(missing_ok=True)
         for p in parts:
-            copy_models(p / "samples.h5", dump_path)
+            copy_models(p / "samples.h5", tmp)
+        os.replace(tmp, dump_path)  # the previous dump stays whole until the new one is
     return {"tables": written, "figures": drawn, "dataset_version": meta["dataset_version"],
             "dump": str(dump_path) if dump_path else None}
 

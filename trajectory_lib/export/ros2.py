@@ -45,8 +45,8 @@ def _typestore():
 
 
 def _duration(ts, seconds: float):
-    sec = int(np.floor(seconds))
-    return ts.types["builtin_interfaces/msg/Duration"](sec=sec, nanosec=int(round((seconds - sec) * 1e9)) % 1_000_000_000)
+    sec, nanosec = divmod(int(round(seconds * 1e9)), 1_000_000_000)  # the carry: 1.9999999999 s -> 2 s
+    return ts.types["builtin_interfaces/msg/Duration"](sec=sec, nanosec=nanosec)
 
 
 def _message(ts, traj: TimedTrajectory, stamp_ns: int):
@@ -79,10 +79,11 @@ def write_bag(path: str | os.PathLike[str], trajectories: Iterable[TimedTrajecto
         for i, traj in enumerate(trajectories):
             stamp = start_ns + i * spacing_ns
             writer.write(conn, stamp, ts.serialize_cdr(_message(ts, traj, stamp), MSGTYPE))
+    old = staging / "previous"
     if path.exists():
-        shutil.rmtree(path)
+        os.replace(path, old)  # a rename, not a delete: the old bag is whole until the new one is in place
     os.replace(tmp, path)
-    staging.rmdir()
+    shutil.rmtree(staging)
     return path
 
 

@@ -44,7 +44,8 @@ class RobotReady:
 
     @property
     def n_feasible(self) -> int:
-        return sum(f.valid for f in self.feasibility)
+        """Drawings that passed every rule *and* were time-parameterised (what reaches the bag)."""
+        return sum(t is not None for t in self.timed)
 
 
 def _seed(*key: Any) -> int:

@@ -65,7 +65,7 @@ def write_outputs(ready: RobotReady, model: dict[str, Any], out_dir: str | os.Pa
     rows = []
     for i, f in enumerate(ready.feasibility):
         t = ready.timed[i]
-        rows.append({**keys, "index": i, "key_id": g.key_ids[i], "valid": f.valid,
+        rows.append({**keys, "index": i, "key_id": g.key_ids[i], "valid": t is not None,  # checked and timed
                      "reason": f.reason or ("timing_failed" if ready.timing_errors[i] else ""), "step": f.step,
                      "detail": f.detail or ready.timing_errors[i], "pen_down_steps": int(f.pen_down.sum()),
                      "max_depth_mm": 1e3 * f.max_depth if np.isfinite(f.max_depth) else None,

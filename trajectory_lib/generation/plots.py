@@ -25,10 +25,11 @@ def generated_on_canvas(ready: RobotReady, world_T_canvas: np.ndarray, title: st
     for ax in axes.ravel():
         ax.set_axis_off()
     for i, f in enumerate(ready.feasibility):
+        ok_i = ready.timed[i] is not None
         ax = axes.ravel()[i]
         tips = f.tips if np.isfinite(f.tips).all() else np.zeros((0, 3))
         p = (tips - t) @ R
-        colour = "tab:green" if f.valid else "tab:red"
+        colour = "tab:green" if ok_i else "tab:red"
         down = np.where(f.pen_down[:, None], p, np.nan) if len(p) else p
         up = np.where(~f.pen_down[:, None], p, np.nan) if len(p) else p
         ax.plot(-up[:, 1], up[:, 0], ":", color="0.6", lw=0.6)
@@ -39,7 +40,8 @@ def generated_on_canvas(ready: RobotReady, world_T_canvas: np.ndarray, title: st
         ax.set_yticks([])
         for side in ax.spines.values():
             side.set_color(colour)
-        ax.set_title("feasible" if f.valid else f"{f.reason} @ {f.step}", fontsize=7, color=colour)
+        reason = f"{f.reason} @ {f.step}" if not f.valid else "timing_failed"
+        ax.set_title("feasible" if ok_i else reason, fontsize=7, color=colour)
     ok = ready.n_feasible
     fig.suptitle(f"{title}: {ok}/{n} feasible (green; rejected in red with reason and step)", fontsize=9)
     out = Path(out)

@@ -58,22 +58,26 @@ def export_dataset(manifest_path: str | os.PathLike[str], split: str, out_dir: s
 
     from trajectory_lib.dataset.shards import SPLITS
     from trajectory_lib.export.ros2 import TOPIC, write_bag
-    from trajectory_lib.export.timing import time_parameterise
+    from trajectory_lib.export.timing import TimingFailed, time_parameterise
     from trajectory_lib.robot.panda import denormalise_joints
 
     manifest_path = Path(manifest_path)
     manifest = json.loads(manifest_path.read_text())
     want = SPLITS.index(split)
-    timed, rows = [], []
+    timed, rows, skipped = [], [], []
     for e in manifest["shards"]:
         with h5py.File(manifest_path.parent / e["file"], "r") as f:
             for r in np.nonzero(f["split"][:] == want)[0]:
                 if limit is not None and len(rows) >= limit:
                     break
-                t = time_parameterise(denormalise_joints(f["joints"][r].astype(np.float64)), cfg.timing)
+                key, task = f["key_id"][r].decode(), manifest["tasks"][int(f["label"][r])]
+                try:
+                    t = time_parameterise(denormalise_joints(f["joints"][r].astype(np.float64)), cfg.timing)
+                except TimingFailed as exc:  # recorded, not exported: one bad row does not stop the rest
+                    skipped.append({"key_id": key, "task": task, "reason": str(exc)})
+                    continue
                 timed.append(t)
-                rows.append({"bag_index": len(rows), "key_id": f["key_id"][r].decode(),
-                             "task": manifest["tasks"][int(f["label"][r])], "duration_s": t.duration})
+                rows.append({"bag_index": len(rows), "key_id": key, "task": task, "duration_s": t.duration})
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     bag = write_bag(out / "bag", timed)
@@ -81,7 +85,7 @@ def export_dataset(manifest_path: str | os.PathLike[str], split: str, out_dir: s
     shutil.copyfile(PandaModel(tip_offset=tip_offset).urdf_path, out / "panda_pen.urdf")
     sidecar = {"format": "trajectory_lib.ros_export/1", "topic": TOPIC, "bag": "bag", "urdf": "panda_pen.urdf",
                "dataset_version": manifest["dataset_version"], "split": split, "timing": cfg.to_dict()["timing"],
-               "drawings": rows}
+               "drawings": rows, "skipped": skipped}
     (out / "export.json").write_text(json.dumps(sidecar, indent=2))
-    return {"bag": str(bag), "sidecar": str(out / "export.json"), "n": len(rows),
+    return {"bag": str(bag), "sidecar": str(out / "export.json"), "n": len(rows), "skipped": len(skipped),
             "dataset_version": manifest["dataset_version"]}

@@ -18,7 +18,8 @@ Tables::
     reconstruction    one row per model x split x command: decoded from z = mu and from sampled z
     robustness        table2's rows for the noisy inputs beside the clean ones (deltas)
     loss_comparison   per task x latent: paper loss vs task-space loss (where both exist)
-    train_vs_test     per task x model: the summary on train vs test command paths
+    train_vs_test     per task x model: the summary on the compare split's (train) vs the main
+                      split's (test) command paths
 
 Key columns (every table): model (registered family, e.g. cvae-latent64), model_version
 (registry version), run_id, latent, loss.
@@ -78,7 +79,7 @@ PATHS = pa.schema(MODEL_KEYS + COMMAND_KEYS + [
            ("path_rp_beta_rad", _RAD, "max over steps of RP_beta"), ("path_rp_gamma_rad", _RAD, "max over steps of RP_gamma"),
            ("path_accuracy_geometric_cm", _CM, "AT_p, geometric pairing in normal planes (ISO 9283 8.2); null off the clean main split"),
            ("path_repeatability_geometric_cm", _CM, "RT_p, geometric pairing (ISO 9283 8.3); null off the clean main split"),
-           ("geometric_time_step_fraction", "", "share of the planes no attained segment crossed (paired by time step)")),
+           ("geometric_time_step_fraction", "", "share of the (attained path, plane) pairs without a crossing (paired by time step)")),
     _f("worst_step", pa.int16(), "", "step of the largest AP_p")])
 
 RECONSTRUCTION = pa.schema(MODEL_KEYS + [f for f in COMMAND_KEYS if f.name != "condition"] + [
@@ -125,8 +126,10 @@ LOSS_COMPARISON = pa.schema(
     + [_f("paper_model_version", pa.int32()), _f("task_space_model_version", pa.int32())])
 TRAIN_VS_TEST = pa.schema(
     [f for f in TABLE2 if f.name in ("model", "model_version", "run_id", "latent", "loss", "task", "label")]
-    + [_f(f"{s}_{m}_mean", pa.float64(), _CM, f"{m} mean on {s} command paths")
-       for s in ("train", "test") for m in ("path_accuracy_cm", "path_repeatability_cm")])
+    + [_f("main_split", pa.string(), "", "the evaluation's split (default test)"),
+       _f("compare_split", pa.string(), "", "the split it is compared with (default train)")]
+    + [_f(f"{s}_{m}_mean", pa.float64(), _CM, f"{m} mean on the {s} split's command paths")
+       for s in ("compare", "main") for m in ("path_accuracy_cm", "path_repeatability_cm")])
 
 SCHEMAS: dict[str, pa.Schema] = {"pose_steps": POSE_STEPS, "paths": PATHS, "table2": TABLE2,
                                  "reconstruction": RECONSTRUCTION, "robustness": ROBUSTNESS,
@@ -136,7 +139,7 @@ SCHEMAS: dict[str, pa.Schema] = {"pose_steps": POSE_STEPS, "paths": PATHS, "tabl
 def summarise(paths: pd.DataFrame, budgets: pd.DataFrame) -> pd.DataFrame:
     """table2: mean and std over the command paths per model x split x condition x task."""
     keys = ["model", "model_version", "run_id", "latent", "loss", "split", "condition", "task", "label"]
-    g = paths.groupby(keys, sort=False)[list(SUMMARY_METRICS)]
+    g = paths.groupby(keys, sort=False, dropna=False)[list(SUMMARY_METRICS)]  # an unregistered run: no version
     mean, std = g.mean().add_suffix("_mean"), g.std(ddof=1).add_suffix("_std")
     out = pd.concat([g.size().rename("n_commands"), mean, std], axis=1).reset_index()
     return out.merge(budgets, on="run_id", how="left")
@@ -170,15 +173,20 @@ def loss_comparison(table2: pd.DataFrame) -> pd.DataFrame:
                          "task_space_model_version": out.model_version_ts})
 
 
-def train_vs_test(table2: pd.DataFrame) -> pd.DataFrame:
+def train_vs_test(table2: pd.DataFrame, main: str = "test", compare: str | None = "train") -> pd.DataFrame:
+    """The summary on the main split's command paths beside the compare split's (fitting vs
+    generalisation); empty when there is no compare split."""
     keys = ["model", "model_version", "run_id", "latent", "loss", "task", "label"]
     t = table2[table2.condition == "clean"]
     parts = []
-    for s in ("train", "test"):
+    for role, s in (("compare", compare), ("main", main)):
         p = t[t.split == s][keys + ["path_accuracy_cm_mean", "path_repeatability_cm_mean"]]
-        parts.append(p.rename(columns={"path_accuracy_cm_mean": f"{s}_path_accuracy_cm_mean",
-                                       "path_repeatability_cm_mean": f"{s}_path_repeatability_cm_mean"}))
-    return parts[0].merge(parts[1], on=keys)
+        parts.append(p.rename(columns={"path_accuracy_cm_mean": f"{role}_path_accuracy_cm_mean",
+                                       "path_repeatability_cm_mean": f"{role}_path_repeatability_cm_mean"}))
+    out = parts[0].merge(parts[1], on=keys)
+    out.insert(len(keys), "main_split", main)
+    out.insert(len(keys) + 1, "compare_split", compare or "")
+    return out
 
 
 def write_table(df: pd.DataFrame, name: str, path: str | os.PathLike[str], metadata: dict[str, Any]) -> Path:
