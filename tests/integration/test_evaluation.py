@@ -117,3 +117,25 @@ def test_every_table_written_read_back_and_the_dump_round_trips(registered, tmp_
     # the promotion score is the mean val path accuracy of the same protocol
     score, details = run.path_accuracy_score(f"runs:/{run_id}", uri, manifest, CFG)
     assert score > 0 and details["split"] == "val" and details["commands"] >= len(tasks)
+
+
+def test_evaluating_one_family_keeps_the_others_rows(registered, tiny_dataset, tmp_path):
+    manifest, tasks, uri, run_id = registered
+    other = train(replace(TINY, latent=32), LossConfig(), replace(LOOP, epochs=1), manifest, tmp_path / "m32")
+    run32 = registry.log_training(other, uri, artifact_root=tmp_path / "artifacts")
+    registry.register(run32, "cvae-latent32", uri)
+    quick = replace(CFG, conditions=("clean",), compare_split=None)
+    table = lambda n: tmp_path / "metrics" / f"{n}.parquet"  # noqa: E731
+    figure = lambda n: tmp_path / "figures" / f"{n}.png"  # noqa: E731
+    p16 = run.evaluate_part(f"runs:/{run_id}", uri, manifest, quick, tmp_path / "p16", log_to_run=False)
+    p32 = run.evaluate_part(f"runs:/{run32}", uri, manifest, quick, tmp_path / "p32", log_to_run=False)
+    run.publish([p16, p32], table, figure, figures=False)
+    run.publish([p32], table, figure, figures=False)  # only latent 32 again: latent 16 stays
+    t2 = pd.read_parquet(table("table2"))
+    assert set(t2.model) == {"cvae-latent16", "cvae-latent32"} and len(t2) == 2 * len(tasks)
+    assert {m["model"] for m in tables.read_metadata(table("paths"))["models"]} == {"cvae-latent16", "cvae-latent32"}
+    # other settings: the tables hold this evaluation only
+    other_cfg = replace(quick, seed=5)
+    p32b = run.evaluate_part(f"runs:/{run32}", uri, manifest, other_cfg, tmp_path / "p32b", log_to_run=False)
+    run.publish([p32b], table, figure, figures=False)
+    assert set(pd.read_parquet(table("table2")).model) == {"cvae-latent32"}

@@ -10,7 +10,8 @@
                            latent interpolation: what the figures draw
     samples.h5             with ``dump``: every sample (evaluation/dump.py)
 
-``publish`` concatenates the parts of every model into the tables (metrics/tables.py), draws
+``publish`` concatenates the parts of every model into the tables (metrics/tables.py), keeping
+the published rows of other families scored on the same dataset with the same settings, draws
 the figures and returns the summary. Models are loaded through the registry only
 (``models:/...`` or ``runs:/...``, model/registry.py), which checks the task list.
 """
@@ -181,6 +182,8 @@ def publish(parts: list[str | os.PathLike[str]], table_path: Callable[[str], Pat
     meta0 = tables.read_metadata(parts[0] / "paths.parquet")
     meta = {"models": infos, "dataset_version": meta0["dataset_version"], "settings": meta0["settings"]}
     frames = {n: pd.concat([pd.read_parquet(p / f"{n}.parquet") for p in parts], ignore_index=True) for n in PART_TABLES}
+    frames, infos = _keep_previous(frames, infos, meta, table_path)
+    meta["models"] = infos
     budgets = pd.DataFrame([{k: i[k] for k in ("run_id", "best_epoch", "epochs_run", "epoch_budget", "stopped_early",
                                                "train_trajectories", "best_val_loss")} for i in infos])
     t2 = tables.summarise(frames["paths"], budgets)
@@ -198,6 +201,33 @@ def publish(parts: list[str | os.PathLike[str]], table_path: Callable[[str], Pat
         os.replace(tmp, dump_path)  # the previous dump stays whole until the new one is
     return {"tables": written, "figures": drawn, "dataset_version": meta["dataset_version"],
             "dump": str(dump_path) if dump_path else None}
+
+
+def _keep_previous(frames: dict[str, pd.DataFrame], infos: list[dict[str, Any]], meta: dict[str, Any],
+                   table_path: Callable[[str], Path]) -> tuple[dict[str, pd.DataFrame], list[dict[str, Any]]]:
+    """The published tables' rows of *other* model families, when they were scored on the same
+    dataset with the same settings: evaluating one family does not drop the others. A family
+    scored now replaces its old rows (its champion may have moved); another dataset or other
+    settings replace everything."""
+    old_path = table_path("paths")
+    if not old_path.exists():
+        return frames, infos
+    try:
+        old_meta = tables.read_metadata(old_path)
+    except (KeyError, ValueError, OSError):  # not ours, or unreadable: replaced
+        return frames, infos
+    if old_meta.get("dataset_version") != meta["dataset_version"] or old_meta.get("settings") != meta["settings"]:
+        return frames, infos
+    now = {i["model"] for i in infos}
+    kept = [i for i in old_meta.get("models", []) if i["model"] not in now]
+    if not kept:
+        return frames, infos
+    runs = {i["run_id"] for i in kept}
+    out = {}
+    for n, df in frames.items():
+        old = pd.read_parquet(table_path(n))
+        out[n] = pd.concat([old[old.run_id.isin(runs)], df], ignore_index=True)
+    return out, kept + infos
 
 
 def _figures(parts: list[Path], infos: list[dict[str, Any]], t2: pd.DataFrame, figure_path: Callable[[str], Path]
