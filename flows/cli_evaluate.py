@@ -55,23 +55,16 @@ def run_evaluate(args: argparse.Namespace) -> int:
         print(f"flow: {problem}", file=sys.stderr)
         return 2
     from flows.evaluate import NoModels, evaluate
-    from flows.local_api import prefect_api
+    from flows.local_api import run_cli_flow
     from flows.train import NoDataset
 
-    try:
-        with prefect_api():
-            result = evaluate(latents=args.models, losses=args.loss, model_uri=args.model_uri, split=args.split,
-                              format=args.format, data_root=args.data_root, dump_samples=args.dump_samples)
-    except (NoDataset, NoModels, ValueError) as exc:  # ValueError: a malformed URI, another task list
-        print(f"flow: {exc}", file=sys.stderr)
-        return 1
-    except Exception as exc:  # the registry has no such model, version or alias
-        from trajectory_lib.model.registry import is_missing
-
-        if not is_missing(exc):
-            raise
-        print(f"flow: {exc}", file=sys.stderr)
-        return 1
+    # ValueError: a malformed URI, another task list; the registry: no such model, version or alias
+    result, status = run_cli_flow(
+        lambda: evaluate(latents=args.models, losses=args.loss, model_uri=args.model_uri, split=args.split,
+                         format=args.format, data_root=args.data_root, dump_samples=args.dump_samples),
+        (NoDataset, NoModels, ValueError), missing_hint="")
+    if status:
+        return status
     print_evaluation(result)
     return 0
 

@@ -55,27 +55,17 @@ def run_generate(args: argparse.Namespace) -> int:
         print(f"flow: {exc}", file=sys.stderr)
         return 2
     from flows.generate import generate
-    from flows.local_api import prefect_api
+    from flows.local_api import run_cli_flow
     from flows.train import NoDataset
 
-    try:
-        with prefect_api():
-            result = generate(task=args.task, n=args.n, latent=args.latent, loss=args.loss, model_uri=args.model_uri,
-                              from_test=args.from_test, seed=args.seed, out=args.out, format=args.format,
-                              data_root=args.data_root)
-    except NoDataset as exc:
-        print(f"flow: {exc}", file=sys.stderr)
-        return 1
-    except ValueError as exc:  # unknown task, task list mismatch
-        print(f"flow: {exc}", file=sys.stderr)
-        return 1
-    except Exception as exc:  # the registry has no such model / alias
-        from trajectory_lib.model.registry import is_missing
-
-        if not is_missing(exc):
-            raise
-        print(f"flow: {exc}; train it first (`flow run train`)", file=sys.stderr)
-        return 1
+    # ValueError: an unknown task, another task list
+    result, status = run_cli_flow(
+        lambda: generate(task=args.task, n=args.n, latent=args.latent, loss=args.loss, model_uri=args.model_uri,
+                         from_test=args.from_test, seed=args.seed, out=args.out, format=args.format,
+                         data_root=args.data_root),
+        (NoDataset, ValueError), missing_hint="; train it first (`flow run train`)")
+    if status:
+        return status
     s = result["summary"]
     print(f"{s['model']} v{s['model_version']}: {s['task']} ({s['source']}, seed {s['seed']}): "
           f"{s['feasible']} of {s['n']} feasible ({100 * s['feasibility_rate']:.0f}%)"
@@ -89,19 +79,16 @@ def run_generate(args: argparse.Namespace) -> int:
 
 def run_export(args: argparse.Namespace) -> int:
     from flows.generate import export_ros_flow
-    from flows.local_api import prefect_api
+    from flows.local_api import run_cli_flow
     from flows.train import NoDataset
 
     if args.limit is not None and args.limit < 1:
         print("flow: --limit must be >= 1", file=sys.stderr)
         return 2
-    try:
-        with prefect_api():
-            result = export_ros_flow(split=args.split, limit=args.limit, out=args.out, format=args.format,
-                                     data_root=args.data_root)
-    except NoDataset as exc:
-        print(f"flow: {exc}", file=sys.stderr)
-        return 1
+    result, status = run_cli_flow(lambda: export_ros_flow(split=args.split, limit=args.limit, out=args.out,
+                                                          format=args.format, data_root=args.data_root), (NoDataset,))
+    if status:
+        return status
     print(f"{result['n']} {args.split} trajectories of dataset {result['dataset_version']}: {result['bag']} "
           f"(sidecar {result['sidecar']})")
     return 0

@@ -58,17 +58,14 @@ def run_train(args: argparse.Namespace, which: str) -> int:
     if problem:
         print(f"flow: {problem}", file=sys.stderr)
         return 2
-    from flows.local_api import prefect_api
+    from flows.local_api import run_cli_flow
     from flows.train import NoDataset, retrain, train
 
     fn = train if which == "train" else retrain
-    try:
-        with prefect_api():
-            result = fn(latents=args.latent, losses=args.loss, epochs=args.epochs, format=args.format,
-                        data_root=args.data_root)
-    except NoDataset as exc:
-        print(f"flow: {exc}", file=sys.stderr)
-        return 1
+    result, status = run_cli_flow(lambda: fn(latents=args.latent, losses=args.loss, epochs=args.epochs,
+                                             format=args.format, data_root=args.data_root), (NoDataset,))
+    if status:
+        return status
     print_training(result)
     return 0
 

@@ -8,8 +8,9 @@ configured, start one temporary local server and export its URL to the environme
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from typing import Any
 
 
 @contextmanager
@@ -37,3 +38,23 @@ def prefect_api() -> Iterator[str]:
         QueueService.drain_all(timeout=10)
         os.environ.pop("PREFECT_API_URL", None)
         server.stop()
+
+
+def run_cli_flow(call: Callable[[], Any], expected: tuple[type[BaseException], ...],
+                 missing_hint: str | None = None) -> tuple[Any, int]:
+    """(result, 0) of ``call()`` on the local API; an ``expected`` error, or (with
+    ``missing_hint``) a registry error meaning "no such model", is one line on stderr and exit 1."""
+    import sys
+
+    try:
+        with prefect_api():
+            return call(), 0
+    except expected as exc:
+        print(f"flow: {exc}", file=sys.stderr)
+    except Exception as exc:
+        from trajectory_lib.model.registry import is_missing
+
+        if missing_hint is None or not is_missing(exc):
+            raise
+        print(f"flow: {exc}{missing_hint}", file=sys.stderr)
+    return None, 1

@@ -19,6 +19,7 @@ import numpy as np
 
 from trajectory_lib.core.config import CanvasConfig
 from trajectory_lib.dataset.shards import SPLITS
+from trajectory_lib.planning.scene import SceneConfig
 from trajectory_lib.sketches.canvas import world_T_canvas
 
 
@@ -55,10 +56,8 @@ def choose_commands(manifest_path: str | os.PathLike[str], split: str = "test", 
     tasks = list(manifest["tasks"])
     want = SPLITS.index(split)
     candidates: list[tuple[int, bytes, str, int, int]] = []  # (label, rank, key, shard, row)
-    config = None
     for s, entry in enumerate(manifest["shards"]):
         with h5py.File(manifest_path.parent / entry["file"], "r") as f:
-            config = config or json.loads(f.attrs["config"])
             rows = np.nonzero(f["split"][:] == want)[0]
             labels, keys = f["label"][:], f["key_id"][:]
             candidates += [(int(labels[r]), _rank(k := keys[r].decode()), k, s, int(r)) for r in rows]
@@ -79,11 +78,22 @@ def choose_commands(manifest_path: str | os.PathLike[str], split: str = "test", 
         with h5py.File(manifest_path.parent / entry["file"], "r") as f:
             for i, row in picks:
                 x[i], pen[i] = f["joints"][row], f["pen"][row]
-    T = world_T_canvas(CanvasConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                       for k, v in (config or {}).get("canvas", {}).items()}))
+    T = world_T_canvas(dataset_scene(manifest_path)[0].canvas)
     index = np.concatenate([np.arange(sum(1 for c in chosen if c[0] == k)) for k in range(len(tasks))])
     return CommandSet(split, tasks, np.array([c[0] for c in chosen], np.int64), index.astype(np.int64),
                       [c[2] for c in chosen], x, pen, T[:3, :3].T.copy(), T, manifest["dataset_version"], available)
+
+
+def dataset_scene(manifest_path: str | os.PathLike[str]) -> tuple[SceneConfig, float]:
+    """The scene and pen tip offset the dataset was built in (from its shards' config)."""
+    import h5py
+
+    manifest_path = Path(manifest_path)
+    first = json.loads(manifest_path.read_text())["shards"][0]["file"]
+    with h5py.File(manifest_path.parent / first, "r") as f:
+        cfg = json.loads(f.attrs["config"])
+    canvas = CanvasConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg["canvas"].items()})
+    return SceneConfig.from_dict(canvas, cfg.get("scene", {})), float(cfg.get("pen", {}).get("tip_offset", 0.20))
 
 
 def _sample_shape(manifest_path: Path, manifest: dict) -> tuple[int, int]:

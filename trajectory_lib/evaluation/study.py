@@ -17,8 +17,6 @@ angles in rad (column names carry the unit).
 
 from __future__ import annotations
 
-import hashlib
-import json
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -29,12 +27,9 @@ from trajectory_lib.evaluation.commands import CommandSet
 from trajectory_lib.evaluation.config import EvalConfig
 from trajectory_lib.evaluation.sampling import Poses, Sampler
 from trajectory_lib.metrics import iso9283
+from trajectory_lib.model.training import _seed_int  # one seed derivation for training and evaluation
 
 CM = 100.0  # m -> cm
-
-
-def _seed(*key: Any) -> int:
-    return int.from_bytes(hashlib.sha256(json.dumps(key).encode()).digest()[:8], "little") >> 1
 
 
 @dataclass
@@ -83,9 +78,9 @@ def evaluate_model(model: torch.nn.Module, model_info: dict[str, Any], command_s
     for split, cs in command_sets.items():
         command = sampler.poses(cs.x)
         for condition in (cfg.conditions if split == main else ("clean",)):
-            rng = np.random.default_rng(_seed(cfg.seed, split, condition, "noise"))
+            rng = np.random.default_rng(_seed_int(cfg.seed, split, condition, "noise"))
             x_in = perturb(cs.x, condition, cfg, rng)
-            gen = torch.Generator(sampler.device).manual_seed(_seed(cfg.seed, split, condition, "samples"))
+            gen = torch.Generator(sampler.device).manual_seed(_seed_int(cfg.seed, split, condition, "samples"))
             # one draw: all of it for the pose characteristics, its first path_samples as the
             # attained paths (independent draws either way; a quarter less decoding and FK)
             drawn = sampler.poses(sampler.posterior(x_in, cs.label, max(cfg.pose_samples, cfg.path_samples), gen))

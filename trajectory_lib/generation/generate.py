@@ -10,16 +10,14 @@ to radians. ``make_robot_ready``: every trajectory through the feasibility rules
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import torch
 
 from trajectory_lib.export.timing import TimedTrajectory, TimingConfig, TimingFailed, time_parameterise
+from trajectory_lib.model.training import _seed_int  # one seed derivation for training and generation
 from trajectory_lib.planning.scene import SceneConfig
 from trajectory_lib.robot.panda import PandaModel, denormalise_joints
 from trajectory_lib.simulation.feasibility import Feasibility, FeasibilityConfig, feasibility_session
@@ -48,10 +46,6 @@ class RobotReady:
         return sum(t is not None for t in self.timed)
 
 
-def _seed(*key: Any) -> int:
-    return int.from_bytes(hashlib.sha256(json.dumps(key).encode()).digest()[:8], "little") >> 1
-
-
 @torch.no_grad()
 def generate_trajectories(model: torch.nn.Module, tasks: list[str], task: str, n: int, seed: int = 0,
                           from_test: int | None = None, manifest_path: str | os.PathLike[str] | None = None
@@ -62,7 +56,7 @@ def generate_trajectories(model: torch.nn.Module, tasks: list[str], task: str, n
     label = tasks.index(task)
     model = model.eval()
     device = next(model.parameters()).device
-    gen = torch.Generator(device).manual_seed(_seed(seed, task, from_test or "prior"))
+    gen = torch.Generator(device).manual_seed(_seed_int(seed, task, from_test or "prior"))
     y = model.one_hot(torch.full((n,), label, device=device))
     k = model.cfg.latent
     keys = [""] * n

@@ -10,25 +10,12 @@ from typing import Any
 
 import numpy as np
 
-from trajectory_lib.core.config import CanvasConfig
+from trajectory_lib.evaluation.commands import dataset_scene
 from trajectory_lib.generation.config import GenerateConfig
 from trajectory_lib.generation.generate import generate_trajectories, make_robot_ready
 from trajectory_lib.generation.outputs import write_outputs
-from trajectory_lib.planning.scene import SceneConfig
 from trajectory_lib.robot.panda import PandaModel
 from trajectory_lib.sketches.canvas import world_T_canvas
-
-
-def dataset_scene(manifest_path: str | os.PathLike[str]) -> tuple[SceneConfig, float]:
-    """The scene and pen tip offset the dataset was built in (from its shards' config)."""
-    import h5py
-
-    manifest_path = Path(manifest_path)
-    first = json.loads(manifest_path.read_text())["shards"][0]["file"]
-    with h5py.File(manifest_path.parent / first, "r") as f:
-        cfg = json.loads(f.attrs["config"])
-    canvas = CanvasConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg["canvas"].items()})
-    return SceneConfig.from_dict(canvas, cfg.get("scene", {})), float(cfg.get("pen", {}).get("tip_offset", 0.20))
 
 
 def generate_for_robot(model_uri: str, uri: str, manifest_path: str | os.PathLike[str], task: str,
