@@ -47,6 +47,11 @@ datasets:
     path: 05_model_input/shards/{format}/manifest.json
     format: json
     description: Shard list, counts per class and split, sha256 per shard, dataset version.
+  training_cache:
+    layer: 05_model_input
+    path: 05_model_input/training_cache/{dataset_version}
+    format: npy
+    description: Uncompressed, memory-mapped copy of a split's joints for streaming training, one folder per dataset version (disposable, rebuilt from the shards); schema in trajectory_lib/model/data.py.
   model_dir:
     layer: 06_models
     path: 06_models/{dataset_version}/cvae_{loss}_latent{latent}_{run_key}
@@ -170,6 +175,7 @@ train:
     val_split: val                  # early stopping watches this split
     device: auto                    # auto (CUDA when available) | cpu | cuda
     preload: auto                   # true: load the splits into memory; false: stream; auto: preload <= 1 GiB
+    stream_copy: true               # streaming reads an uncompressed copy (training_cache), not the LZF shards
     block_rows: 8                   # contiguous shard rows per h5py slice read
     progress: true                  # rich progress bar on stderr
 

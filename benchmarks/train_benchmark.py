@@ -4,8 +4,9 @@
                                          [--threads 2] [--steps 24]
 
 1. For each latent size, batch 64, paper loss, 2 threads:
-   a. streaming vs preloaded: one model trains on alternating epochs of the train split drawn
-      from the shards (``ShardBatches``, default) and from memory (``preload=True``); each
+   a. streaming vs preloaded: one model trains on interleaved batches of the train split drawn
+      from the stream copy (``ShardBatches(stream_copy=...)``, what a streamed training reads),
+      from the LZF shards themselves (h5py decode per batch) and from memory (``preload=True``); each
       batch's time (read + forward + loss + backward + RMSprop) is recorded, and samples/s is 64
       over the median batch time. Alternating batches of one process is the fair comparison
       on a shared machine (separate runs differ by more than the read cost).
@@ -117,21 +118,25 @@ def reference_rate(latent: int, n_tasks: int, steps: int) -> float:
     return 64 / statistics.median(step_times(model, opt, [(x, label)] * steps, LossConfig(), TorchFK())[2:])
 
 
-def timed_epoch(model: CVAE, opt: torch.optim.Optimizer, src: ShardBatches, epoch: int
-                ) -> tuple[list[float], list[float]]:
-    """(read seconds, read + step seconds) of every full batch of one epoch."""
-    reads, totals = [], []
-    it = src.epoch(0, epoch)
-    while True:
-        t0 = time.perf_counter()
-        batch = next(it, None)
-        if batch is None:
-            return reads, totals
-        t1 = time.perf_counter()
-        step_times(model, opt, [batch], LossConfig(), None)  # the paper loss needs no FK
-        if len(batch[0]) == 64:
-            reads.append(t1 - t0)
-            totals.append(time.perf_counter() - t0)
+def timed_epochs(model: CVAE, opt: torch.optim.Optimizer, sources: dict[str, ShardBatches], epoch: int
+                 ) -> dict[str, tuple[list[float], list[float]]]:
+    """Per source, (read seconds, read + step seconds) of every full batch of one epoch, the
+    sources' batches interleaved one by one (so that machine load hits them alike)."""
+    out: dict[str, tuple[list[float], list[float]]] = {name: ([], []) for name in sources}
+    its = {name: src.epoch(0, epoch) for name, src in sources.items()}
+    while its:
+        for name in list(its):
+            t0 = time.perf_counter()
+            batch = next(its[name], None)
+            if batch is None:
+                del its[name]
+                continue
+            t1 = time.perf_counter()
+            step_times(model, opt, [batch], LossConfig(), None)  # the paper loss needs no FK
+            if len(batch[0]) == 64:
+                out[name][0].append(t1 - t0)
+                out[name][1].append(time.perf_counter() - t0)
+    return out
 
 
 def epoch_rate(manifest: str, latent: int, preload: bool | str, threads: int, tmp: Path) -> float:
@@ -169,40 +174,42 @@ def main() -> None:
     print(f"torch {torch.__version__}, {args.threads} threads, {os.cpu_count()} CPUs, manifest {args.manifest}")
 
     n_tasks = len(ShardBatches(args.manifest, "train").tasks)
-    sources = {"stream": ShardBatches(args.manifest, "train", 64),
-               "pre": ShardBatches(args.manifest, "train", 64, preload=True)}
     batch_t: dict[tuple[int, str], list[float]] = {}
-    read_t: dict[str, list[float]] = {"stream": [], "pre": []}
+    read_t: dict[str, list[float]] = {"copy": [], "shards": [], "pre": []}
     rates: dict[tuple[int, str], list[float]] = {}
     with tempfile.TemporaryDirectory() as tmp:
+        sources = {"copy": ShardBatches(args.manifest, "train", 64, stream_copy=Path(tmp) / "copy"),
+                   "shards": ShardBatches(args.manifest, "train", 64),
+                   "pre": ShardBatches(args.manifest, "train", 64, preload=True)}
         epoch_rate(args.manifest, latents[0], True, args.threads, Path(tmp))  # warm-up (imports, oneDNN)
         for latent in latents:
             torch.manual_seed(0)
             model = CVAE(ModelConfig(latent=latent, n_tasks=n_tasks))
             opt = torch.optim.RMSprop(model.parameters(), lr=1e-3, alpha=0.9, eps=1e-7)
-            timed_epoch(model, opt, sources["pre"], 0)  # warm-up
+            timed_epochs(model, opt, {"pre": sources["pre"]}, 0)  # warm-up
             for r in range(args.repeats):
-                for mode, src in sources.items():
-                    reads, totals = timed_epoch(model, opt, src, r + 1)
+                for mode, (reads, totals) in timed_epochs(model, opt, sources, r + 1).items():
                     batch_t.setdefault((latent, mode), []).extend(totals)
                     read_t[mode].extend(reads)
                 rates.setdefault((latent, "train"), []).append(
                     epoch_rate(args.manifest, latent, "auto", args.threads, Path(tmp)))  # the default
                 rates.setdefault((latent, "ref"), []).append(reference_rate(latent, n_tasks, args.steps))
     print(f"\n1. training samples/s, batch 64, paper loss, {args.threads} threads (medians; {args.repeats} repeats)")
-    print("   streaming / preloaded: one model, alternating epochs, 64 / median batch time (read + step)")
+    print("   streaming (stream copy, the default) / shards (LZF decode per batch) / preloaded: one model,")
+    print("   interleaved batches, 64 / median batch time (read + step)")
     print("   train(): the library's loop as configured by default (preload: auto), 2nd epoch; reference:")
     print("   a straightforward Conv1d CVAE of")
     print("   equal size, bare loop on in-memory tensors")
-    print(f"{'latent':>6} {'params':>10} {'streaming':>10} {'preloaded':>10} {'stream/pre':>10} "
-          f"{'train()':>8} {'reference':>10} {'train/ref':>9}")
+    print(f"{'latent':>6} {'params':>10} {'streaming':>10} {'shards':>8} {'preloaded':>10} {'stream/pre':>10} "
+          f"{'shards/pre':>10} {'train()':>8} {'reference':>10} {'train/ref':>9}")
     for latent in latents:
-        s, p = (64 / statistics.median(batch_t[(latent, m)]) for m in ("stream", "pre"))
+        c, h, p = (64 / statistics.median(batch_t[(latent, m)]) for m in ("copy", "shards", "pre"))
         t, r = (statistics.median(rates[(latent, m)]) for m in ("train", "ref"))
         n = sum(q.numel() for q in CVAE(ModelConfig(latent=latent, n_tasks=n_tasks)).parameters())
-        print(f"{latent:>6} {n:>10,} {s:>10.0f} {p:>10.0f} {s / p:>10.1%} {t:>8.0f} {r:>10.0f} {t / r:>9.1%}")
-    print(f"   batch read (median): streaming {1000 * statistics.median(read_t['stream']):.2f} ms, "
-          f"preloaded {1000 * statistics.median(read_t['pre']):.2f} ms")
+        print(f"{latent:>6} {n:>10,} {c:>10.0f} {h:>8.0f} {p:>10.0f} {c / p:>10.1%} {h / p:>10.1%} {t:>8.0f} "
+              f"{r:>10.0f} {t / r:>9.1%}")
+    print("   batch read (median): " + ", ".join(f"{name} {1000 * statistics.median(read_t[m]):.2f} ms" for m, name in
+                                                 (("copy", "stream copy"), ("shards", "shards"), ("pre", "preloaded"))))
 
     src = ShardBatches(args.manifest, "train", 64, preload=True)
     batches = [b for b, _ in zip(src.epoch(0, 1), range(args.steps)) if len(b[0]) == 64]

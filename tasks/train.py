@@ -72,7 +72,10 @@ def train_cvae(manifest_path: str, latent: int, loss: str, train_section: dict[s
                     m.epoch, m.train["total"], m.val["total"], 1000 * m.val["task_space"], m.samples_per_s,
                     "" if m.improved else f" (best {m.best_val_loss:.3f} at {m.best_epoch})")
 
-    result = training_mod.train(model_cfg, loss_cfg, loop, manifest_path, out_dir, callbacks=[report])
+    copy_dir = catalog.path("training_cache", dataset_version=version)
+    data_mod.prune_stream_copies(copy_dir)  # copies of older dataset versions (only large, streamed splits have one)
+    result = training_mod.train(model_cfg, loss_cfg, loop, manifest_path, out_dir, callbacks=[report],
+                                stream_copy_dir=copy_dir)
     uri = registry_uri(catalog)
     # artifacts under the data root only for the local default store; a server keeps its own
     local = uri == registry_mod.tracking_uri(catalog.path("model_registry")) and "MLFLOW_TRACKING_URI" not in os.environ

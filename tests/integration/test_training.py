@@ -16,7 +16,7 @@ from safetensors.torch import load_file
 from trajectory_lib.model import registry
 from trajectory_lib.model.checkpoint import load_weights
 from trajectory_lib.model.config import LossConfig, ModelConfig, TrainConfig
-from trajectory_lib.model.data import ShardBatches
+from trajectory_lib.model.data import ShardBatches, prune_stream_copies
 from trajectory_lib.model.training import train
 
 TINY = ModelConfig(latent=16, channels=(8, 16, 32, 64), kernel=5)
@@ -58,6 +58,32 @@ def test_batches_cover_the_split_once_in_a_seeded_order(dataset):
     assert val.n_samples == len(_rows_of(manifest, 1))
     with pytest.raises(ValueError, match="expected"):
         ShardBatches(manifest, "train", tasks=list(reversed(tasks)))
+
+
+def test_stream_copy_gives_the_shards_batches_and_is_rewritten_when_damaged(dataset, tmp_path):
+    manifest, tasks = dataset
+    shards = ShardBatches(manifest, "train", 8, block_rows=3)
+    copied = ShardBatches(manifest, "train", 8, block_rows=3, stream_copy=tmp_path / "v1")
+    assert (shards.source, copied.source) == ("shards", "stream copy")
+    path = tmp_path / "v1" / "train.npy"
+    assert np.load(path, mmap_mode="r").shape == (shards.n_samples, 512, 7)
+    assert all(torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+               for a, b in zip(shards.epoch(1, 1), copied.epoch(1, 1)))
+    path.write_bytes(path.read_bytes()[:1000])  # a truncated copy is not a whole split: rewritten
+    again = ShardBatches(manifest, "train", 8, block_rows=3, stream_copy=tmp_path / "v1")
+    assert all(torch.equal(a[0], b[0]) for a, b in zip(shards.epoch(2, 2), again.epoch(2, 2)))
+    assert sorted(p.name for p in path.parent.iterdir()) == ["train.npy"]  # no temporary left
+    (tmp_path / "v0").mkdir()
+    assert prune_stream_copies(tmp_path / "v1") == [tmp_path / "v0"] and not (tmp_path / "v0").exists()
+    assert path.exists()
+    # a streamed training reads the copy and learns exactly what a preloaded one learns
+    loop = replace(LOOP, epochs=1)
+    streamed = train(TINY, LossConfig(), replace(loop, preload=False), manifest, tmp_path / "s", resume=False,
+                     stream_copy_dir=tmp_path / "c")
+    in_memory = train(TINY, LossConfig(), replace(loop, preload=True), manifest, tmp_path / "m", resume=False)
+    assert sorted(p.name for p in (tmp_path / "c").iterdir()) == ["train.npy", "val.npy"]
+    a, b = load_file(streamed.weights), load_file(in_memory.weights)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_loss_falls_and_best_weights_are_safetensors(dataset, tmp_path):

@@ -79,9 +79,11 @@ class TrainConfig:
     train_split: Literal["train", "val", "test"] = "train"
     val_split: Literal["train", "val", "test"] = "val"  # early stopping watches this split
     device: Literal["auto", "cpu", "cuda"] = "auto"  # auto: CUDA when available
-    # true: load the splits into memory; false: stream from the shards; auto: preload a split of
-    # at most 1 GiB (streaming ran at 88-92% of the preloaded rate, benchmarks/train_benchmark.py)
+    # true: load the splits into memory; false: stream; auto: preload a split of at most 1 GiB
     preload: bool | Literal["auto"] = "auto"
+    # streaming reads an uncompressed memory-mapped copy of each split (catalog: training_cache),
+    # decoded once per dataset version, instead of decoding LZF shards on every batch (data.py)
+    stream_copy: bool = True
     block_rows: int = 8  # contiguous shard rows read with one h5py slice (data.py)
     progress: bool = True  # rich progress bar on stderr
 
@@ -133,8 +135,9 @@ def train_from_dict(data: dict[str, Any] | None) -> TrainConfig:
         raise ConfigError(f"train.loop.device = {cfg.device!r}: must be one of {list(DEVICES)}")
     if not (isinstance(cfg.preload, bool) or cfg.preload == "auto"):
         raise ConfigError(f"train.loop.preload = {cfg.preload!r}: must be true, false or auto")
-    if not isinstance(cfg.progress, bool):
-        raise ConfigError(f"train.loop.progress = {cfg.progress!r}: must be true or false")
+    for name in ("progress", "stream_copy"):
+        if not isinstance(getattr(cfg, name), bool):
+            raise ConfigError(f"train.loop.{name} = {getattr(cfg, name)!r}: must be true or false")
     return cfg
 
 

@@ -16,10 +16,23 @@ It streams (only the label and split arrays are held in memory, and at most ``ma
 shard files are open) or, with ``preload=True``, reads the split into memory once.
 ``preload="auto"`` (the default of the training loop) preloads a split of at most
 ``preload_max_bytes`` (1 GiB: ~75,000 trajectories) and streams a larger one, so a laptop-sized
-dataset trains at the in-memory rate and a paper-sized one still fits in memory. benchmarks/train_benchmark.py: streaming trains at 88-92 % of the
-preloaded rate (a batch read ~3 ms against a 35-55 ms step). A reader thread gains nothing
-(h5py holds the GIL while decoding) and a reader process loses (it takes a core from the two
-training threads).
+dataset trains at the in-memory rate and a paper-sized one still fits in memory.
+
+Streaming from the shards pays the LZF decode on every read: a batch of 64 costs ~3 ms against a
+35-55 ms step, and it cannot overlap with the step (a reader thread gains nothing, as h5py holds
+the GIL while decoding; a reader process takes a core from the two training threads), so it
+trained at 82-103 % of the preloaded rate (benchmarks/train_benchmark.py). With ``stream_copy``
+(a folder; the training task passes the catalog's ``training_cache`` of the dataset version) a
+streaming split is first decoded once into an uncompressed ``<split>.npy`` there and then read
+memory-mapped: a batch costs ~0.1 ms, the preloaded rate, with the page cache instead of the
+process holding the data. The copy is written to a temporary name and renamed when complete;
+one whose shape or dtype is not the split's is rewritten. Its rows follow this class's order, so
+the batches are bit-equal to the shards' (tested).
+
+Stream copy format (``training_cache`` in the catalog, one folder per dataset version)::
+
+    <split>.npy   (N, 512, 7) float32, NumPy format 1.0, the split's ``joints`` rows in shard
+                  order then row order (the order of ``ShardBatches._rows``); disposable
 """
 
 from __future__ import annotations
@@ -43,8 +56,8 @@ class ShardBatches:
 
     def __init__(self, manifest_path: str | os.PathLike[str], split: str = "train", batch_size: int = 64, *,
                  block_rows: int = 8, preload: bool | str = False, tasks: Sequence[str] | None = None,
-                 preload_max_bytes: int = 1 << 30,
-                 max_open_files: int = 8):
+                 preload_max_bytes: int = 1 << 30, max_open_files: int = 8,
+                 stream_copy: str | os.PathLike[str] | None = None):
         import h5py
 
         if split not in SPLITS:
@@ -84,7 +97,13 @@ class ShardBatches:
         if preload == "auto":
             preload = len(self._rows) * int(np.prod(self.sample_shape or (0,))) * 4 <= preload_max_bytes
         self.preloaded = bool(preload)
-        self._x: np.ndarray | None = self._preload() if preload else None
+        self._x: np.ndarray | None = None
+        if preload:
+            self._x = self._fill(np.empty((len(self._rows), *self.sample_shape), np.float32))
+        elif stream_copy is not None and len(self._rows):
+            self._x = self._open_stream_copy(Path(stream_copy) / f"{split}.npy")
+        # where batches come from: "memory", "stream copy" (memory-mapped .npy) or "shards" (h5py)
+        self.source = "memory" if preload else "stream copy" if self._x is not None else "shards"
 
     def _check_shard(self, f: Any, path: str) -> None:
         shard_tasks = json.loads(f.attrs["tasks"])
@@ -116,7 +135,7 @@ class ShardBatches:
     def _read(self, sel: np.ndarray) -> torch.Tensor:
         """x for the sample indices ``sel``: one h5py slice read per contiguous run of a shard."""
         if self._x is not None:
-            return torch.from_numpy(self._x[sel])
+            return torch.from_numpy(np.asarray(self._x[sel]))
         out = np.empty((len(sel), *self.sample_shape), np.float32)
         srt = np.argsort(sel, kind="stable")
         s = sel[srt]
@@ -127,8 +146,29 @@ class ShardBatches:
             out[srt[run_pos]] = _read_rows(self._joints(int(self._shard[idx[0]])), self._rows[idx])
         return torch.from_numpy(out)
 
-    def _preload(self) -> np.ndarray:
-        x = np.empty((len(self._rows), *self.sample_shape), np.float32)
+    def _open_stream_copy(self, path: Path) -> np.ndarray:
+        """The split's joints memory-mapped from ``path``, written from the shards if absent."""
+        shape = (len(self._rows), *self.sample_shape)
+        try:
+            x = np.load(path, mmap_mode="r")
+            if x.shape == shape and x.dtype == np.float32:
+                return x
+        except (OSError, ValueError):  # absent, or not a whole .npy
+            pass
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        try:
+            out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32, shape=shape)
+            self._fill(out)
+            out.flush()
+            del out
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+        return np.load(path, mmap_mode="r")
+
+    def _fill(self, x: np.ndarray) -> np.ndarray:
+        """Decode the split's joints from the shards into ``x`` (then close the shards)."""
         for k in range(len(self.files)):
             idx = np.nonzero(self._shard == k)[0]
             d = self._joints(k)
@@ -171,3 +211,15 @@ def _read_rows(joints: Any, rows: np.ndarray) -> np.ndarray:
     if hi - lo <= 2 * len(rows):
         return joints[lo:hi][rows - lo]
     return np.stack([joints[r] for r in rows.tolist()])
+
+
+def prune_stream_copies(keep: str | os.PathLike[str]) -> list[Path]:
+    """Delete the stream copies of other dataset versions (the folders beside ``keep``); a
+    training still reading one keeps its memory map (POSIX unlink semantics). Returns them."""
+    import shutil
+
+    keep = Path(keep)
+    gone = [p for p in keep.parent.glob("*") if p.is_dir() and p.name != keep.name] if keep.parent.is_dir() else []
+    for p in gone:
+        shutil.rmtree(p, ignore_errors=True)
+    return gone

@@ -103,10 +103,10 @@ def _code_digest() -> str:
 
 def _fingerprint(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig, dataset_version: str) -> str:
     """What a resumed run must share with the checkpoint (configuration, dataset, code);
-    epochs (may grow), threads, device, preload and progress do not change the computation's
+    epochs (may grow), threads, device, preload, stream_copy and progress do not change the computation's
     definition (threads: float sums may differ in the last bits; resume with the same count for
     bit-equality)."""
-    free = ("epochs", "threads", "device", "preload", "progress")
+    free = ("epochs", "threads", "device", "preload", "stream_copy", "progress")
     loop = {k: v for k, v in asdict(train_cfg).items() if k not in free}
     blob = json.dumps({"model": asdict(model_cfg), "loss": asdict(loss_cfg), "loop": loop, "data": dataset_version,
                        "code": _code_digest()}, sort_keys=True)
@@ -122,18 +122,22 @@ def run_key(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig
 
 def train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig, manifest_path: str | os.PathLike[str],
           out_dir: str | os.PathLike[str], callbacks: Iterable[Callback] = (), resume: bool = True,
-          tasks: Sequence[str] | None = None) -> TrainResult:
-    """Train a CVAE on a shard manifest; ``tasks`` (optional) must equal the dataset's list."""
+          tasks: Sequence[str] | None = None, stream_copy_dir: str | os.PathLike[str] | None = None
+          ) -> TrainResult:
+    """Train a CVAE on a shard manifest; ``tasks`` (optional) must equal the dataset's list.
+    ``stream_copy_dir``: where a streamed split's uncompressed copy lives (``train_cfg.stream_copy``;
+    without a folder, streaming decodes the shards)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(train_cfg.threads)
     device = resolve_device(train_cfg.device)
     cb = [getattr(c, "on_epoch_end", c) for c in callbacks]
     bs, rows = train_cfg.batch_size, train_cfg.block_rows
+    copy_dir = stream_copy_dir if train_cfg.stream_copy else None
     train_data = ShardBatches(manifest_path, train_cfg.train_split, bs, block_rows=rows, preload=train_cfg.preload,
-                              tasks=tasks)
+                              tasks=tasks, stream_copy=copy_dir)
     val_data = ShardBatches(manifest_path, train_cfg.val_split, bs, block_rows=rows, preload=train_cfg.preload,
-                            tasks=train_data.tasks)
+                            tasks=train_data.tasks, stream_copy=copy_dir)
     if not train_data.n_samples or not val_data.n_samples:
         raise ValueError(f"{manifest_path}: {train_cfg.train_split} has {train_data.n_samples} and "
                          f"{train_cfg.val_split} {val_data.n_samples} trajectories; both need some")
