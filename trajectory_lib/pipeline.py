@@ -39,7 +39,8 @@ class _Worker:
         self.builder = TrajectoryBuilder(self.robot, self.scene, cfg.pen, traj)
         validation = ValidationConfig(max_tip_error=cfg.validation.max_tip_error,
                                       max_joint_step=cfg.validation.max_joint_step,
-                                      pen_up_clearance=cfg.scene.pen_up_clearance)
+                                      pen_up_clearance=cfg.scene.pen_up_clearance,
+                                      collision_check=cfg.validation.collision_check)  # type: ignore[arg-type]
         # lives as long as the worker process (pybullet disconnects at exit)
         self.world = PybulletWorld(self.robot, self.scene, validation.penetration_tolerance).__enter__()
         self.sim = Validator(self.world, validation)
@@ -63,12 +64,14 @@ def plan_and_validate(waypoints_path: str | Path, start: int, stop: int, cfg: Ru
     planned, rejections = w.builder.build(ws, indices)
     t2 = time.perf_counter()
     keep, errors, tips = [], [], []
+    queries = 0
     rejected = [(int(r.index), r.reason, r.detail, "planning") for r in rejections]
     for i in indices:
         if i not in planned:
             continue
         p = planned[i]
         res = w.sim.validate(p.joints, p.pen, p.stroke, p.polylines)
+        queries += res.queries
         if res.valid:
             keep.append(i)
             errors.append(res.max_tip_error)
@@ -78,7 +81,7 @@ def plan_and_validate(waypoints_path: str | Path, start: int, stop: int, cfg: Ru
     t3 = time.perf_counter()
     n_max = w.builder.config.n_max
     joints = np.array([planned[i].joints for i in keep]).reshape(-1, n_max, 7)
-    tip = np.array(tips, float).reshape(-1, n_max, 3)  # pybullet's, from the validation replay
+    tip = np.array(tips, float).reshape(-1, n_max, 3)  # the validator's (see shards.py)
     methods = [planned[i].transit_methods for i in keep]
     rejected.sort()
     batch = TrajectoryBatch(
@@ -107,5 +110,5 @@ def plan_and_validate(waypoints_path: str | Path, start: int, stop: int, cfg: Ru
             "max_tip_error": float(max(errors, default=0.0)),
             "vertices_dropped": int(batch.vertices_dropped.sum()),
             "drawings_with_dropped_vertices": int((batch.vertices_dropped > 0).sum()),
-            "timing": timing, "worker_pid": os.getpid()}
+            "collision_queries": queries, "timing": timing, "worker_pid": os.getpid()}
 

@@ -103,9 +103,14 @@ def test_obstacle_across_the_canvas_makes_ompl_find_a_valid_path(panda):
     assert rejections == []
     p = planned[0]
     assert p.transit_methods[1] == TransitMethod.OMPL  # the transit over the wall
-    with validation_session(panda, scene, ValidationConfig()) as sim:
+    with validation_session(panda, scene, ValidationConfig()) as certified:
+        # the planner checks states (and OMPL's 0.02 rad resolution) with its sphere model, which
+        # leaves out wrist-hand pairs: the certified check may find contact between states
+        res = certified.validate(p.joints, p.pen, p.stroke, p.polylines)
+        assert res.valid or res.detail.startswith("between steps"), (res.reason, res.detail)
+    with validation_session(panda, scene, ValidationConfig(collision_check="exhaustive")) as sim:
         res = sim.validate(p.joints, p.pen, p.stroke, p.polylines)
-        assert res.valid, (res.reason, res.detail)
+        assert res.valid, (res.reason, res.detail)  # every state is free
         # the straight joint segment for that transit really collides (pybullet agrees)
         lift_end = np.nonzero(p.stroke == 0)[0][-1] + 1
         hover_next = np.nonzero(p.stroke == 1)[0][0] - 1
@@ -179,14 +184,19 @@ def test_pairs_skipped_by_pybullet_never_come_close_and_real_self_collisions_are
     assert not self_hits & (set(NEVER_COLLIDING_PAIRS) | {p[::-1] for p in NEVER_COLLIDING_PAIRS})
 
 
-def test_validator_rejects_each_kind_of_bad_state_with_its_reason(panda, drawings):
+@pytest.mark.parametrize("check", ["certified", "exhaustive"])
+def test_validator_rejects_each_kind_of_bad_state_with_its_reason(panda, drawings, check):
+    # the certified check also sees the motion into a bad state: it may report it between steps
+    def at(step: int) -> tuple[str, ...]:
+        return (f"step {step}:",) if check == "exhaustive" else (f"step {step}:", f"between steps {step - 1} and {step}:")
+
     _, _, planned, _ = _plan(panda, drawings[:2])
     p = next(iter(planned.values()))
     down = np.nonzero(p.pen)[0]
     k = int(down[len(down) // 2])
     into_canvas = p.joints.copy()
     into_canvas[k, 1] += 0.005  # shoulder forward: the pen tip goes a few mm into the canvas board
-    with validation_session(panda, SceneConfig(), ValidationConfig()) as sim:
+    with validation_session(panda, SceneConfig(), ValidationConfig(collision_check=check)) as sim:
         assert sim.validate(p.joints, p.pen, p.stroke, p.polylines).valid
         # pen-down: touching the canvas is allowed, leaving the stroke is not
         res = sim.validate(into_canvas, p.pen, p.stroke, p.polylines)
@@ -194,7 +204,8 @@ def test_validator_rejects_each_kind_of_bad_state_with_its_reason(panda, drawing
         pen_up = p.pen.copy()
         pen_up[k] = False
         res = sim.validate(into_canvas, pen_up, p.stroke, p.polylines)
-        assert res.reason == "collision" and f"step {k}: pen with canvas" in res.detail, res.detail
+        assert res.reason == "collision" and res.detail.startswith(at(k)) and "pen with canvas" in res.detail, \
+            res.detail
         # the validator keeps no state from one trajectory to the next
         assert sim.validate(p.joints, p.pen, p.stroke, p.polylines).valid
         jump = p.joints.copy()
@@ -212,7 +223,7 @@ def test_validator_rejects_each_kind_of_bad_state_with_its_reason(panda, drawing
         assert sim.validate(p.joints, p.pen, p.stroke, p.polylines).valid
     from trajectory_lib.robot.panda import FEASIBLE_LOWER, FEASIBLE_UPPER
 
-    with validation_session(panda, SceneConfig(), ValidationConfig(max_joint_step=10.0)) as sim:
+    with validation_session(panda, SceneConfig(), ValidationConfig(max_joint_step=10.0, collision_check=check)) as sim:
         rng = np.random.default_rng(11)
         for q in rng.uniform(FEASIBLE_LOWER, FEASIBLE_UPPER, (2000, 7)):
             sim.world.set_joints(q)
@@ -222,7 +233,7 @@ def test_validator_rejects_each_kind_of_bad_state_with_its_reason(panda, drawing
         folded = p.joints.copy()
         folded[1] = q
         res = sim.validate(folded, p.pen, p.stroke, p.polylines)
-        assert res.reason == "self_collision" and res.detail.startswith("step 1:"), res.detail
+        assert res.reason == "self_collision" and res.detail.startswith(at(1)), res.detail
 
 
 def test_a_stroke_with_more_vertices_than_samples_reports_the_vertices_it_drops(panda):

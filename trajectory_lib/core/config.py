@@ -68,6 +68,9 @@ class PlanningSection:
 class ValidationSection:
     max_tip_error: float = 0.001  # m, pen-down tip to the commanded stroke (SPEC 4)
     max_joint_step: float = 0.25  # rad per joint between consecutive of the 512 steps
+    # certified: conservative advancement, every state and the motion between states certified
+    # with ~1/5 of the pybullet queries; exhaustive: a query at each of the 512 states (reference)
+    collision_check: str = "certified"
 
 
 @dataclass(frozen=True)
@@ -211,6 +214,8 @@ def _check(obj: Any, section: str) -> None:
             raise ConfigError("run.ingest.categories = []: must name at least one category")
         if len(set(obj.categories)) != len(obj.categories):
             raise ConfigError(f"run.ingest.categories = {list(obj.categories)}: must not repeat a category")
+    if isinstance(obj, ValidationSection) and obj.collision_check not in ("certified", "exhaustive"):
+        raise ConfigError(f"run.validation.collision_check = {obj.collision_check!r}: must be 'certified' or 'exhaustive'")
     if isinstance(obj, SplitConfig):
         total = obj.train + obj.val + obj.test
         if abs(total - 1) > 1e-9:

@@ -7,7 +7,8 @@ This module owns the on-disk format (SPEC 5). One shard, N trajectories, read wi
     │                                     x = (q - joint_lower) / (joint_upper - joint_lower)
     ├── pen          (N, 512)    uint8    1 = pen down
     ├── stroke       (N, 512)    int16    stroke index on pen-down steps, -1 on pen-up steps
-    ├── tip_xyz      (N, 512, 3) float32  pen-tip position (pybullet FK), world frame, metres
+    ├── tip_xyz      (N, 512, 3) float32  pen-tip position, world frame, metres (the validator's: numpy FK
+    │                                     checked against pybullet to 1 um, or pybullet FK if exhaustive)
     ├── label        (N,)        int16    index into attrs["tasks"]
     ├── split        (N,)        uint8    0 train, 1 val, 2 test (see split_of)
     ├── key_id       (N,)        str      (variable-length UTF-8)

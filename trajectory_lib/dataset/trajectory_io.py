@@ -5,7 +5,7 @@ Schema (N valid trajectories, R rejected drawings, T transits in all)::
     joints          (N, 512, 7) float64  joint angles, rad (normalised only in the HDF5 shards)
     pen             (N, 512)    uint8    1 = pen down
     stroke          (N, 512)    int16    stroke index on pen-down steps, -1 on pen-up steps
-    tip_xyz         (N, 512, 3) float64  pen-tip position (pybullet FK of the validation replay), world frame, m
+    tip_xyz         (N, 512, 3) float64  pen-tip position from the validation (see shards.py), world frame, m
     label           (N,)        int16    task index (run.ingest.categories)
     key_id, word, countrycode  (N,) str
     max_tip_error   (N,)        float64  pybullet: max pen-down tip distance to the stroke, m
