@@ -103,7 +103,7 @@ def test_obstacle_across_the_canvas_makes_ompl_find_a_valid_path(panda):
     assert rejections == []
     p = planned[0]
     assert p.transit_methods[1] == TransitMethod.OMPL  # the transit over the wall
-    with validation_session(panda, scene, ValidationConfig()) as certified:
+    with validation_session(panda, scene, ValidationConfig(collision_check="certified")) as certified:
         # the planner checks states (and OMPL's 0.02 rad resolution) with its sphere model, which
         # leaves out wrist-hand pairs: the certified check may find contact between states
         res = certified.validate(p.joints, p.pen, p.stroke, p.polylines)

@@ -7,11 +7,13 @@ states* collision-free in the same mesh geometry, and queries far fewer configur
 
 1. The path is cut into pieces whose motion bound (``RobotGeometry.path_bound``) is at most
    ``max_piece_motion``; forward kinematics of every piece end is one vectorised numpy call.
-2. A query at a point (``performCollisionDetection`` + ``getContactPoints``, pybullet's own
-   filters) gives the clearance of every collision pair: pybullet reports a pair when it is
-   closer than ``contact_threshold`` times the smaller angular-motion disc of the two shapes
-   (Bullet's relative contact-breaking threshold; tested: an unreported pair is never closer),
-   capped at ``clearance_cap``. Each pair is charged to its pair of link groups.
+2. A query at a point gives a lower bound on the clearance of every collision pair (the pairs
+   pybullet checks: its filters, the allowed and never-colliding lists): numpy bounds each pair by
+   the gap between spheres that cover the two convex hulls (``sphere_cover.py``), and pybullet's
+   ``getClosestPoints`` measures, exactly, the pairs whose bound is under ``exact_below``. The
+   contact query of the exhaustive check cannot serve: pybullet reports positive distances
+   only for some pairs, some of the time (measured: a pair 11 mm apart unreported). Clearances
+   are capped at ``clearance_cap`` and each pair is charged to its pair of link groups.
 3. Every following point and piece is certified while, for each group pair, the exact
    displacement since the query point (``rigid_displacement``) plus the piece's path bound stays
    within that pair's clearance plus the penetration tolerance: no pair can then have come
@@ -44,17 +46,20 @@ from trajectory_lib.robot.kinematics import BatchKinematics
 from trajectory_lib.robot.panda import TIP_FRAME
 from trajectory_lib.simulation.checks import Violation
 from trajectory_lib.simulation.motion_bound import RobotGeometry, relative_poses, rigid_displacement
+from trajectory_lib.simulation.sphere_cover import sphere_cover
 from trajectory_lib.simulation.world import ALLOWED_SELF_PAIRS, NEVER_COLLIDING_PAIRS, PybulletWorld, Replay
 
-CANVAS_OFF, TABLE_OFF = 1, 2  # filter bits: the pen-canvas / pen-table pair is off in a query
+CANVAS_OFF, TABLE_OFF = 1, 2  # filter bits: the pen-canvas / pen-table pair is left out of a query
+ALWAYS_CLEAR = 4  # a pair in one rigid group, clear once, clear always
 TIP_AGREEMENT = 1e-6  # m, numpy FK vs pybullet at queried states
 
 
 @dataclass(frozen=True)
 class CertifiedConfig:
-    contact_threshold: float = 1.0  # pybullet contactBreakingThreshold while querying (x the shape's disc)
     clearance_cap: float = 0.10  # m, the most clearance one query is trusted with
-    max_piece_motion: float = 0.01  # m, path bound of one piece
+    exact_below: float = 0.03  # m, pairs whose sphere bound is under this are measured by pybullet
+    spheres_per_link: int = 4  # slabs of each hull's sphere cover (the pen: 2x)
+    max_piece_motion: float = 0.02  # m, path bound of one piece
     support_margin: float = 0.002  # m, pybullet's distance >= the meshes' minus this (measured 1.0 mm)
     max_bisections: int = 12  # levels of bisection of one piece before "uncertified"
     window: int = 16  # points examined first per advancement step (then 2x, 4x, ...)
@@ -73,48 +78,87 @@ class CertifiedChecker:
         pb, cid, body = world.pb, world.client, world.body
         self.world, self.config, self.tol = world, config, world.penetration_tolerance
         self.kin = BatchKinematics(world.robot)
-        pb.setPhysicsEngineParameter(contactBreakingThreshold=config.contact_threshold, physicsClientId=cid)
         geo = self.geometry = RobotGeometry.from_world(world)
         n_links = pb.getNumJoints(body, physicsClientId=cid)
         parent = {j: pb.getJointInfo(body, j, physicsClientId=cid)[16] for j in range(n_links)}
         off = {frozenset((world.link_index[a], world.link_index[b])) for a, b in ALLOWED_SELF_PAIRS + NEVER_COLLIDING_PAIRS}
-        shaped = sorted(geo.disc)
-        # (key of a contact point, group pair, threshold, filter bit that switches it off)
-        pairs: list[tuple[tuple[int, int, int], tuple[int, int], float, int]] = []
+        shaped = sorted(geo.vertices_local)
+        # the pairs pybullet checks: (link a, other body, link b or -1), group pair, filter bit
+        pairs: list[tuple[tuple[int, int, int], tuple[int, int], int]] = []
         for a, b in itertools.combinations(shaped, 2):
-            if frozenset((a, b)) in off or parent.get(b) == a or parent.get(a) == b:
-                continue
-            g = tuple(sorted((geo.group[a], geo.group[b])))
-            thr = config.contact_threshold * min(geo.disc[a], geo.disc[b])
-            pairs += [((a, body, b), g, thr, 0), ((b, body, a), g, thr, 0)]
-        self.static_disc = _box_discs(world)
+            if frozenset((a, b)) not in off and parent.get(b) != a and parent.get(a) != b:
+                pairs.append(((a, body, b), tuple(sorted((geo.group[a], geo.group[b]))), 0))
         for link in shaped:
-            for other, name in world.bodies.items():
+            for other in world.bodies:
                 if other == world.table and link == -1:
                     continue  # the base stands on the table (filtered in the world)
                 bit = (CANVAS_OFF if other == world.canvas else TABLE_OFF if other == world.table else 0) \
                     if link == world.pen_link else 0
-                thr = config.contact_threshold * min(geo.disc[link], self.static_disc[other])
-                pairs.append(((link, other, -1), (-1, geo.group[link]), thr, bit))
-        self.group_pairs = np.array(sorted({g for _, g, _, _ in pairs}), dtype=int).reshape(-1, 2)
+                pairs.append(((link, other, -1), (-1, geo.group[link]), bit))
+        self.pairs = [key for key, _, _ in pairs]
+        self.group_pairs = np.array(sorted({g for _, g, _ in pairs}), dtype=int).reshape(-1, 2)
         index = {tuple(g): i for i, g in enumerate(self.group_pairs.tolist())}
-        self.pair_group = {key: index[g] for key, g, _, _ in pairs}
-        self.rho_pairs = geo.rho[np.maximum(self.group_pairs[:, 1], 0)] * (self.group_pairs[:, 1] >= 0)
-        # clearance of the pairs a query does not report, per filter state
-        self.base_budget = np.full((4, len(self.group_pairs)), config.clearance_cap)
-        for filt in range(4):
-            for key, g, thr, bit in pairs:
-                if not bit & filt:
-                    i = index[g]
-                    self.base_budget[filt, i] = min(self.base_budget[filt, i], thr)
-        self.base_budget += self.tol
+        self.pair_group = np.array([index[g] for _, g, _ in pairs])
+        self.pair_bit = np.array([bit for _, _, bit in pairs])
+        # per pair, the reach of the moving side's own mesh from its group origin (+ Bullet margin)
+        def moving(a: int, b: int) -> int:
+            return a if b < 0 or geo.group[a] >= geo.group[b] else b
+
+        self.rho_pair = np.array([0.0 if geo.group[moving(a, b)] < 0 else
+                                  float(np.linalg.norm(geo.vertices_local[moving(a, b)], axis=1).max()) + geo.margin
+                                  for a, _, b in self.pairs])
+        self._spheres(shaped, pairs)
+        # pairs within one rigid group keep their distance: measured once, left out if clear
+        world.set_joints(np.zeros(7))
+        self.pair_bit = np.where([g[0] == g[1] and self._distance(*key, 1.0) >= 0 for key, g, _ in pairs],
+                                 ALWAYS_CLEAR, self.pair_bit)
         pen_group = geo.group[world.pen_link]
         self.pen_vertices = geo.vertices_local[world.pen_link]
         self.pen_group = pen_group
         self.pen_pair = index[(-1, pen_group)]
         self.canvas_top = float(world.scene.canvas.center_xyz[2])
-        self._filter = 0
-        self._queries = 0
+        self._queries, self._discrepancy = 0, 0.0
+        self.exact_queries = 0  # getClosestPoints calls of the last check
+
+    def _spheres(self, shaped: list[int], pairs: list) -> None:
+        """Sphere covers of every hull and, per pair, the sphere pairs / sphere-box pairs to bound it."""
+        geo, world, n = self.geometry, self.world, self.config.spheres_per_link
+        centres, radii, owner = [], [], []
+        for link in shaped:
+            c, r = sphere_cover(geo.vertices_local[link], 2 * n if link == world.pen_link else n)
+            centres.append(c)
+            radii.append(r)
+            owner += [link] * len(c)
+        self.sph_centre, self.sph_radius = np.vstack(centres), np.concatenate(radii)
+        self.sph_group = np.array([geo.group[link] for link in owner])
+        of = {link: np.nonzero(np.array(owner) == link)[0] for link in shaped}
+        tx, ty = world.scene.table_size
+        boxes: dict[int, tuple[np.ndarray, np.ndarray, float]] = {world.table: (np.array([0.0, 0.0, -0.025]), np.array([tx / 2, ty / 2, 0.025]), 0.0)}
+        by_name = {name: (np.asarray(c, float), np.asarray(h, float), float(yaw)) for c, h, yaw, name in world.scene.boxes()}
+        boxes |= {body: by_name[name] for body, name in world.bodies.items() if name in by_name}
+        sa_all, sb_all, box_all, pid = [], [], [], []
+        box_ids = {body: i for i, body in enumerate(boxes)}
+        for p, ((a, other, b), _, _) in enumerate(pairs):
+            if b >= 0:
+                sa, sb = (v.ravel() for v in np.meshgrid(of[a], of[b], indexing="ij"))
+                sa_all.append(sa), sb_all.append(sb), box_all.append(np.full(sa.size, -1))
+            else:
+                sa_all.append(of[a]), sb_all.append(of[a]), box_all.append(np.full(len(of[a]), box_ids[other]))
+            pid.append(np.full(len(sa_all[-1]), p))
+        # one flat list of (sphere, sphere) and (sphere, box) terms, sorted by pair for reduceat
+        self.term_a, self.term_b = np.concatenate(sa_all), np.concatenate(sb_all)
+        term_box = np.concatenate(box_all)
+        self.term_start = np.searchsorted(np.concatenate(pid), np.arange(len(pairs)))
+        self.is_box = term_box >= 0
+        box = [boxes_list[k] for k in term_box[self.is_box]] if (boxes_list := list(boxes.values())) else []
+        self.box_centre = np.array([b[0] for b in box]).reshape(-1, 3)
+        self.box_half = np.array([b[1] for b in box]).reshape(-1, 3)
+        self.box_cos = np.cos([b[2] for b in box])
+        self.box_sin = np.sin([b[2] for b in box])
+        self.term_r = self.sph_radius[self.term_a] + np.where(self.is_box, 0.0, self.sph_radius[self.term_b])
+        self.ss_pos, self.sb_pos = np.nonzero(~self.is_box)[0], np.nonzero(self.is_box)[0]
+        self.ss_a, self.ss_b, self.sb_a = self.term_a[self.ss_pos], self.term_b[self.ss_pos], self.term_a[self.sb_pos]
+        self.sph_gi, self.sph_fixed = np.maximum(self.sph_group, 0), np.nonzero(self.sph_group < 0)[0]
 
     # ------------------------------------------------------------------ the path
     def check(self, joints: np.ndarray, pen_down: np.ndarray) -> CertifiedReplay:
@@ -142,36 +186,35 @@ class CertifiedChecker:
         pt_bits, piece_bits = self._filters(R, o, pen_down, seg, frac, pen_bow)
         tips = o[is_state, -1] + np.einsum("nij,j->ni", R[is_state, -1], self.kin.tip_t)
 
-        self._queries, discrepancy = 0, 0.0
-        i, contacts = 0, None
+        self._queries, self._discrepancy, self.exact_queries = 0, 0.0, 0
+
+        def measure(k: int) -> np.ndarray | Violation:
+            s = int(seg_pts[k])
+            where = f"step {s}" if is_state[k] else f"between steps {s} and {s + 1}"
+            return self._measure(q_pts[k], R[k], o[k], int(pt_bits[k]), tips[s] if is_state[k] else None, where, s)
+
+        i, budget = 0, measure(0)
         while True:
-            if contacts is None:
-                contacts = self._query(q_pts[i], int(pt_bits[i]))
-            hit = self._penetration(contacts, i, seg_pts, is_state)
-            if hit:
-                return CertifiedReplay(tips, hit, self._queries, discrepancy)
-            if is_state[i]:
-                discrepancy = max(discrepancy, self._tip_check(tips[seg_pts[i]]))
+            if isinstance(budget, Violation):
+                return CertifiedReplay(tips, budget, self._queries, self._discrepancy)
             if i == m - 1:
-                return CertifiedReplay(tips, None, self._queries, discrepancy)
-            budget = self._budget(contacts, int(pt_bits[i]))
+                return CertifiedReplay(tips, None, self._queries, self._discrepancy)
             t = self._advance(i, budget, int(pt_bits[i]), R_rel, p_rel, piece_bound, pt_bits, piece_bits)
-            contacts = None
-            if t == i:  # not even the next piece: query its far end, then bisect it two-sided
-                contacts = self._query(q_pts[i + 1], int(pt_bits[i + 1]))
-                hit = self._penetration(contacts, i + 1, seg_pts, is_state)
-                if hit:
-                    return CertifiedReplay(tips, hit, self._queries, discrepancy)
-                bits = int(piece_bits[i])
-                # an end's clearances serve if its query switched off no pair the piece needs on
-                far = self._budget(contacts, int(pt_bits[i + 1]))
-                hit = self._bisect(q_pts[i], q_pts[i + 1], bits, int(seg[i]),
-                                   budget if (bits & pt_bits[i]) == pt_bits[i] else None,
-                                   far if (bits & pt_bits[i + 1]) == pt_bits[i + 1] else None)
-                if hit:
-                    return CertifiedReplay(tips, hit, self._queries, discrepancy)
-                t = i + 1  # the query at i + 1 is already made (``contacts``)
-            i = t
+            if t > i:
+                i, budget = t, measure(t)
+                continue
+            # not even the next piece: measure its far end, then bisect it two-sided
+            far = measure(i + 1)
+            if isinstance(far, Violation):
+                return CertifiedReplay(tips, far, self._queries, self._discrepancy)
+            bits = int(piece_bits[i])
+            # an end's clearances serve if its query left out no pair the piece needs
+            hit = self._bisect(q_pts[i], q_pts[i + 1], bits, int(seg[i]),
+                               budget if (bits & pt_bits[i]) == pt_bits[i] else None,
+                               far if (bits & pt_bits[i + 1]) == pt_bits[i + 1] else None)
+            if hit:
+                return CertifiedReplay(tips, hit, self._queries, self._discrepancy)
+            i, budget = i + 1, far
 
     def tips_only(self, joints: np.ndarray) -> Replay:
         """Tip positions of every state, no collision check."""
@@ -203,8 +246,13 @@ class CertifiedChecker:
         start = i
         while True:  # windows of growing size until one is not wholly certified
             end = min(start + window, last)
-            moved = rigid_displacement(R_rel[start:end], p_rel[start:end], R_rel[i], p_rel[i], self.rho_pairs)
-            ok = ((moved + piece_bound[start:end] <= budget).all(axis=1)
+            # exact rigid motion of each pair's moving mesh since point i, plus the piece's path bound
+            dR = np.sqrt(np.maximum(3.0 - np.einsum("npk,pk->np", R_rel[start:end], R_rel[i]), 0.0))
+            dp = p_rel[start:end] - p_rel[i]
+            dp = np.sqrt(np.einsum("npk,npk->np", dp, dp))
+            g = self.pair_group
+            moved = dp[:, g] + dR[:, g] * self.rho_pair + piece_bound[start:end][:, g]
+            ok = ((moved <= budget).all(axis=1)
                   & ((piece_bits[start:end] & bits) == bits) & ((pt_bits[start + 1:end + 1] & bits) == bits))
             if not ok.all():
                 return start + int(np.argmin(ok))
@@ -220,9 +268,8 @@ class CertifiedChecker:
         where = f"between steps {step} and {step + 1}"
 
         def clearance(q: np.ndarray) -> np.ndarray | Violation:
-            contacts = self._query(q, bits)
-            hit = self._first_penetration(contacts)
-            return self._violation(hit, where, step) if hit is not None else self._budget(contacts, bits)
+            R, o = self.kin.joint_frames(q[None])
+            return self._measure(q, R[0], o[0], bits, None, where, step)
 
         ends = [budget_a if budget_a is not None else clearance(qa), budget_b if budget_b is not None else clearance(qb)]
         for e in ends:
@@ -231,7 +278,7 @@ class CertifiedChecker:
         stack = [(qa, qb, ends[0], ends[1], 0)]
         while stack:
             a, b, ca, cb, depth = stack.pop()
-            if (self.geometry.path_bound((b - a)[None], self.group_pairs)[0] <= ca + cb).all():
+            if (self.geometry.path_bound((b - a)[None], self.group_pairs)[0][self.pair_group] <= ca + cb).all():
                 continue
             if depth >= self.config.max_bisections:
                 return Violation("uncertified", step, f"{where}: the motion could not be certified collision-free "
@@ -243,42 +290,53 @@ class CertifiedChecker:
             stack += [(mid, b, cm, cb, depth + 1), (a, mid, ca, cm, depth + 1)]
         return None
 
-    # ------------------------------------------------------------------ pybullet
-    def _query(self, q: np.ndarray, bits: int) -> tuple:
-        w, pb, cid = self.world, self.world.pb, self.world.client
-        if bits != self._filter:
-            pb.setCollisionFilterPair(w.body, w.canvas, w.pen_link, -1, 0 if bits & CANVAS_OFF else 1, physicsClientId=cid)
-            pb.setCollisionFilterPair(w.body, w.table, w.pen_link, -1, 0 if bits & TABLE_OFF else 1, physicsClientId=cid)
-            self._filter = bits
+    # ------------------------------------------------------------------ clearances
+    def _measure(self, q: np.ndarray, R: np.ndarray, o: np.ndarray, bits: int, tip: np.ndarray | None, where: str,
+                 step: int) -> np.ndarray | Violation:
+        """Clearance budget (+ tolerance) per pair at q (group frames R (7, 3, 3), o (7, 3)),
+        leaving out the pen pairs in ``bits``; or the violation if a pair penetrates. Checks
+        pybullet's tip against ``tip`` (the numpy kinematics') when given."""
+        w, pb, cid, cfg = self.world, self.world.pb, self.world.client, self.config
         self._queries += 1
         pb.resetJointStatesMultiDof(w.body, w.arm, [[float(v)] for v in q], physicsClientId=cid)
-        pb.performCollisionDetection(physicsClientId=cid)
-        return pb.getContactPoints(bodyA=w.body, physicsClientId=cid)
+        if tip is not None:
+            self._discrepancy = max(self._discrepancy, self._tip_check(tip))
+        clearance = self._sphere_bounds(R, o) - cfg.support_margin  # pybullet sees the hulls + margin
+        enabled = (self.pair_bit & (bits | ALWAYS_CLEAR)) == 0
+        for p in np.nonzero(enabled & (clearance < cfg.exact_below))[0].tolist():
+            self.exact_queries += 1
+            a, other, b = self.pairs[p]
+            found = pb.getClosestPoints(w.body, other, cfg.exact_below, a, b, physicsClientId=cid)
+            if not found:  # nothing closer than exact_below
+                clearance[p] = cfg.exact_below
+                continue
+            c = min(found, key=lambda c: c[8])
+            if c[8] < -self.tol:
+                return self._violation(c, where, step)
+            clearance[p] = c[8]
+        return np.where(enabled, np.minimum(clearance, cfg.clearance_cap) + self.tol, np.inf)
 
-    def reset_filters(self) -> None:
-        """Leave the world with every pair on (as the exhaustive replay expects it)."""
-        if self._filter:
-            self._query(np.zeros(7), 0)
+    def _distance(self, a: int, other: int, b: int, within: float) -> float:
+        found = self.world.pb.getClosestPoints(self.world.body, other, within, a, b, physicsClientId=self.world.client)
+        return min((c[8] for c in found), default=within)
 
-    def _budget(self, contacts: tuple, bits: int) -> np.ndarray:
-        budget = self.base_budget[bits].copy()
-        pair_group, tol = self.pair_group, self.tol
-        for c in contacts:
-            g = pair_group.get((c[3], c[2], c[4]))
-            if g is not None and c[8] + tol < budget[g]:
-                budget[g] = c[8] + tol
-        return budget
-
-    def _first_penetration(self, contacts: tuple) -> tuple | None:
-        bad = [c for c in contacts if c[8] < -self.tol]
-        return min(bad, key=lambda c: c[8]) if bad else None
-
-    def _penetration(self, contacts: tuple, i: int, seg_pts: np.ndarray, is_state: np.ndarray) -> Violation | None:
-        c = self._first_penetration(contacts)
-        if c is None:
-            return None
-        s = int(seg_pts[i])
-        return self._violation(c, f"step {s}" if is_state[i] else f"between steps {s} and {s + 1}", s)
+    def _sphere_bounds(self, R: np.ndarray, o: np.ndarray) -> np.ndarray:
+        """Per pair, the smallest gap between the spheres covering its two hulls (or a hull's
+        spheres and a box): a lower bound on the distance of the hulls."""
+        world_c = np.einsum("sij,sj->si", R[self.sph_gi], self.sph_centre) + o[self.sph_gi]
+        world_c[self.sph_fixed] = self.sph_centre[self.sph_fixed]
+        d = np.empty(len(self.term_a))
+        diff = world_c[self.ss_a] - world_c[self.ss_b]
+        d[self.ss_pos] = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+        rel = world_c[self.sb_a] - self.box_centre  # box frame: yaw about z
+        local = np.empty_like(rel)
+        local[:, 0] = self.box_cos * rel[:, 0] + self.box_sin * rel[:, 1]
+        local[:, 1] = self.box_cos * rel[:, 1] - self.box_sin * rel[:, 0]
+        local[:, 2] = rel[:, 2]
+        out = np.maximum(np.abs(local) - self.box_half, 0.0)
+        d[self.sb_pos] = np.sqrt(np.einsum("ij,ij->i", out, out))
+        d -= self.term_r
+        return np.minimum.reduceat(d, self.term_start)
 
     def _violation(self, c: tuple, where: str, step: int) -> Violation:
         link, other = self.world.contact_names(c)
@@ -292,11 +350,3 @@ class CertifiedChecker:
         if err > TIP_AGREEMENT:
             raise RuntimeError(f"numpy kinematics and pybullet disagree on the {TIP_FRAME} position by {err:.2e} m")
         return err
-
-
-def _box_discs(world: PybulletWorld) -> dict[int, float]:
-    """Bullet's angular-motion disc of each static box (half its diagonal: boxes are centred on
-    their body frame), from the scene's dimensions."""
-    tx, ty = world.scene.table_size
-    half = {"table": np.array([tx / 2, ty / 2, 0.025])} | {name: h for _, h, _, name in world.scene.boxes()}
-    return {body: float(np.linalg.norm(half[name])) for body, name in world.bodies.items()}

@@ -48,8 +48,8 @@ class RobotGeometry:
     group: dict[int, int]  # pybullet link index (-1 = base) -> arm group (-1 = fixed)
     rho: np.ndarray  # (7,) m: farthest point of each group from its origin (+ margin)
     reach: np.ndarray  # (7, 7) m: reach[j, k] bounds |x - o_j| for x on group k (j <= k)
-    disc: dict[int, float]  # link -> Bullet's angular-motion disc of its shape (AABB centre + half diagonal)
-    vertices_local: dict[int, np.ndarray]  # link -> (v, 3) collision vertices in its group's frame
+    vertices_local: dict[int, np.ndarray]  # link -> (v, 3) collision vertices in its group's frame (world: -1)
+    margin: float  # m, added to every reach for Bullet's collision margin
 
     @classmethod
     def from_world(cls, world: PybulletWorld, margin: float = 0.005) -> "RobotGeometry":
@@ -67,19 +67,17 @@ class RobotGeometry:
         frames = {k: pb.getLinkState(body, link, physicsClientId=cid)[4:6] for k, link in enumerate(world.arm)}
         origin = np.array([frames[k][0] for k in range(N_ARM)])
         rho = np.zeros(N_ARM)
-        disc: dict[int, float] = {}
         local: dict[int, np.ndarray] = {}
         for link in range(-1, n_links):
             count, raw = pb.getMeshData(body, link, physicsClientId=cid)
             if not count:
                 continue
             inertial = np.asarray(raw, float)  # pybullet gives them in the link's inertial frame
-            lo, hi = inertial.min(axis=0), inertial.max(axis=0)
-            disc[link] = float(np.linalg.norm((lo + hi) / 2) + np.linalg.norm(hi - lo) / 2)
             k = group[link]
-            if k < 0:
-                continue
             world_v = _to_world(pb, cid, body, link, inertial)
+            if k < 0:
+                local[link] = world_v
+                continue
             pos, orn = frames[k]
             world_R_group = np.array(pb.getMatrixFromQuaternion(orn)).reshape(3, 3)
             local[link] = (world_v - np.asarray(pos)) @ world_R_group
@@ -89,7 +87,7 @@ class RobotGeometry:
         for k in range(N_ARM):
             for j in range(k + 1):
                 reach[j, k] = hop[j:k].sum() + rho[k]
-        return cls(group, rho, reach, disc, local)
+        return cls(group, rho, reach, local, margin)
 
     def path_bound(self, dq: np.ndarray, pairs: np.ndarray) -> np.ndarray:
         """(n, P): bound on the relative motion of group ``pairs[p, 1]`` w.r.t. ``pairs[p, 0]``

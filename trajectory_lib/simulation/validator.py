@@ -16,13 +16,16 @@ Rejection reasons, checked in this order (the first one found is reported):
 
 Collision checking, ``collision_check``:
 
-* ``certified`` (default, ``certified.py``): conservative advancement; every state *and the
-  straight motion between states* is certified collision-free in pybullet's mesh geometry with
-  ~1/5 of the queries (tests: the same verdicts as the exhaustive check on real builds, and
-  every state it rejects is rejected). Tip positions from the numpy kinematics, checked against
-  pybullet's at every queried state.
-* ``exhaustive``: pybullet queried at each of the 512 states, nothing in between (the
+* ``exhaustive`` (default): pybullet queried at each of the 512 states, nothing in between (the
   reference); tip positions from pybullet at every state.
+* ``certified`` (``certified.py``): conservative advancement; every state *and the straight
+  motion between states* is certified collision-free in pybullet's mesh geometry with ~1/6 of
+  the pybullet configurations (tests: the same verdicts as the exhaustive check on 2,080 real
+  trajectories; every state it rejects is rejected; a block passed through between two states
+  is found). Its numpy bookkeeping costs more than the queries it saves (benchmarks/
+  validator_benchmark.py: ~1.6x the exhaustive time per drawing), so it is the choice where the
+  motion between states matters (obstacles, OMPL transits), not for speed. Tip positions from
+  the numpy kinematics, checked against pybullet's at every queried state.
 
 :class:`Validator` composes the pure checks (``checks.py``) with the world's queries
 (``world.py``, ``certified.py``); :func:`validation_session` opens both.
@@ -50,7 +53,7 @@ class ValidationConfig:
     max_joint_step: float = 0.25  # rad, between consecutive steps
     pen_up_clearance: float = 0.005  # m
     penetration_tolerance: float = 1e-4  # m, contact distances above -tol are touching, not colliding
-    collision_check: Literal["certified", "exhaustive"] = "certified"
+    collision_check: Literal["certified", "exhaustive"] = "exhaustive"
     certified: CertifiedConfig = field(default_factory=CertifiedConfig)
 
 
@@ -63,6 +66,7 @@ class ValidationResult:
     min_pen_up_clearance: float  # m
     tip_xyz: np.ndarray  # (n, 3) tip positions, world frame (NaN for non-finite joints)
     queries: int = 0  # pybullet collision queries made
+    step: int = -1  # first failing step (-1 when valid)
 
 
 class Validator:
@@ -99,7 +103,8 @@ class Validator:
         first = (first or replay.collision or checks.tip_error(errors, stroke, cfg.max_tip_error)
                  or checks.pen_up_clearance(tips, pen_down, self.world.scene.canvas, cfg.pen_up_clearance))
         return ValidationResult(first is None, first.reason if first else "", first.detail if first else "",
-                                float(errors.max(initial=0.0)), float(heights.min(initial=np.inf)), tips, queries)
+                                float(errors.max(initial=0.0)), float(heights.min(initial=np.inf)), tips, queries,
+                                first.step if first else -1)
 
 
 @contextmanager
