@@ -20,7 +20,7 @@ from trajectory_lib.simulation.world import PybulletWorld
 from trajectory_lib.sketches.canvas import build_waypoint_set
 from trajectory_lib.sketches.quickdraw import ingest_file, read_drawings
 
-PER_CATEGORY = 250  # x 8 categories of the embedded sample: >= 2,000 real trajectories
+PER_CATEGORY = 256  # x 8 categories of the embedded sample: >= 2,000 real trajectories
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +40,7 @@ def real(panda, sample_dir, tmp_path_factory) -> list:
     ws = build_waypoint_set(drawings, 0, scene.canvas, pen)
     planned, _ = TrajectoryBuilder(panda, scene, pen, TrajectoryConfig()).build(ws, list(range(len(ws))))
     out = [planned[i] for i in sorted(planned)]
-    assert len(out) >= 1990  # a few drawings may fail planning
+    assert len(out) >= 2000
     return out
 
 
