@@ -25,6 +25,7 @@ from prefect import flow, get_run_logger
 from prefect.futures import as_completed, wait
 from prefect.task_runners import TaskRunner, ThreadPoolTaskRunner
 
+from flows.progress import BuildProgress
 from tasks.caching import outputs_changed
 from tasks.compute_pool import compute_pool
 from tasks.ingest import download_raw, ingest_category, scale_waypoints
@@ -117,6 +118,7 @@ def make_trajectories(source: str, fmt: str, categories: list[str], ingest: dict
             submit("download", c, dict(source=source, fmt=fmt, category=c, data_root=data_root))
             in_prep += 1
 
+    progress = BuildProgress(get_run_logger())
     top_up()
     while pending:
         future = next(iter(as_completed(list(pending))))
@@ -144,7 +146,9 @@ def make_trajectories(source: str, fmt: str, categories: list[str], ingest: dict
         elif stage == "waypoints":
             path = future.result()["path"]
             out["waypoints"][category] = path
-            for b in range(-(-_count_drawings(path) // batch_size)):
+            n_drawings = _count_drawings(path)
+            progress.add_drawings(n_drawings)
+            for b in range(-(-n_drawings // batch_size)):
                 plans.append((f"{category}#{b}", dict(
                     waypoints_path=path, fmt=fmt, category=category, batch=b, start=b * batch_size,
                     stop=(b + 1) * batch_size, trajectory_config=trajectory_config, data_root=data_root,
@@ -152,7 +156,9 @@ def make_trajectories(source: str, fmt: str, categories: list[str], ingest: dict
                 n_batches += 1
         else:
             out["batches"].append(future.result())
+            progress.batch_done(future.result()["drawings"], future.result()["valid"])
         top_up()
+    progress.close()
     get_run_logger().info("%d categories, %d planning batches of up to %d drawings", len(categories), n_batches,
                           batch_size)
     return out

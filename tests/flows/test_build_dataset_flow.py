@@ -47,6 +47,16 @@ def test_rerun_hits_the_cache_for_every_task(prefect_api, source, tmp_path):
 
     assert cli(["dataset", "verify", "--data-root", str(root)]) == 0
     assert cli(["dataset", "info", "--data-root", str(root)]) == 0
+    # the progress artifact of the run: every drawing planned, the valid ones counted
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey
+
+    with get_client(sync_client=True) as client:
+        latest = client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=["build-progress"])))
+    accepted = sum(c["accepted"] for c in report["categories"].values())
+    valid = sum(c["valid"] for c in report["categories"].values())
+    assert latest and max(a.data for a in latest) == 100.0
+    assert any(a.description.startswith(f"{accepted}/{accepted} drawings planned, {valid} valid") for a in latest)
 
     second = _run(source, root)
     assert set(second["task_states"].values()) == {"Cached"}, second["task_states"]
