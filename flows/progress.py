@@ -30,12 +30,12 @@ class BuildProgress:
                                 TimeRemainingColumn(), console=Console(stderr=True), transient=False)
             self.task = self.bar.add_task("planning", total=None, valid=0, rate=0.0)
             self.bar.start()
-        try:
+        from prefect.context import FlowRunContext
+
+        if FlowRunContext.get() is not None:  # inside a flow run: its API holds the artifact
             from prefect.artifacts import create_progress_artifact
 
             self.artifact = create_progress_artifact(0.0, key="build-progress", description=self._line())
-        except Exception as exc:  # no API (e.g. a unit test): the bar and the logs remain
-            self.logger.debug("no progress artifact: %s", exc)
 
     @property
     def rate(self) -> float:
