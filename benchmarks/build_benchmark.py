@@ -41,7 +41,7 @@ from trajectory_lib.sketches.quickdraw import ingest_file, quickdraw_categories,
 STAGES = ("parse", "waypoints", "ik_plan_resample", "validate", "fk_write")
 
 
-def run_chunk(raw_file: str, category: str, fmt: str, cfg_dict: dict, workdir: str) -> dict:
+def run_chunk(raw_file: str, category: str, fmt: str, cfg_dict: dict, workdir: str, label: int = 0) -> dict:
     """One batch end to end in this process; returns per-stage seconds and peak RSS."""
     from trajectory_lib.pipeline import plan_and_validate
 
@@ -52,7 +52,7 @@ def run_chunk(raw_file: str, category: str, fmt: str, cfg_dict: dict, workdir: s
     ingest_file(raw_file, fmt, category, drawings_out=work / f"{stem}.d", quarantine_out=work / f"{stem}.q",
                 per_class=None, rdp_epsilon=cfg.ingest.rdp_epsilon)
     t1 = time.perf_counter()
-    ws = build_waypoint_set(read_drawings(work / f"{stem}.d"), 0, cfg.canvas, cfg.pen)
+    ws = build_waypoint_set(read_drawings(work / f"{stem}.d"), label, cfg.canvas, cfg.pen)
     wp = save_waypoint_set(ws, work / f"{stem}.npz")
     t2 = time.perf_counter()
     stats = plan_and_validate(wp, 0, len(ws), cfg, work / f"{stem}.traj.npz")
@@ -90,7 +90,9 @@ def bench_library(chunks, fmt: str, cfg: RunConfig, processes: int, workdir: Pat
     t0 = time.perf_counter()
     # the same kind of pool as the flow's (tasks/compute_pool.py): forkserver, library preloaded
     with ProcessPoolExecutor(max_workers=processes, mp_context=multiprocessing.get_context("forkserver")) as pool:
-        results = list(pool.map(run_chunk, *zip(*[(f, c, fmt, cfg.to_dict(), str(work)) for f, c in chunks])))
+        tasks = sorted({c for _, c in chunks})  # label = index in the task list, as the shards expect
+        results = list(pool.map(run_chunk, *zip(*[(f, c, fmt, cfg.to_dict(), str(work), tasks.index(c))
+                                                  for f, c in chunks])))
     wall = time.perf_counter() - t0
     finish_s = 0.0
     if finish:
@@ -99,7 +101,7 @@ def bench_library(chunks, fmt: str, cfg: RunConfig, processes: int, workdir: Pat
 
         t1 = time.perf_counter()
         batches = sorted(str(p) for p in work.glob("*.traj.npz"))
-        write_shards(batches, work / "shards", work / "manifest.json", tasks=sorted({c for _, c in chunks}),
+        write_shards(batches, work / "shards", work / "manifest.json", tasks=tasks,
                      config={}, split_fractions={"train": 0.8, "val": 0.1, "test": 0.1})
         plot_trajectory_examples({Path(b).stem: b for b in batches[:8]}, work / "fig.png")
         finish_s = time.perf_counter() - t1

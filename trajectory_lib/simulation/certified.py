@@ -1,9 +1,13 @@
-"""Certified collision checking with fewer pybullet queries: conservative advancement
-(Schwarzer, Saha & Latombe 2005, IEEE T-RO 21(3)) over the joint path.
+"""Certified collision checking: conservative advancement (Schwarzer, Saha & Latombe 2005,
+IEEE T-RO 21(3)) over the joint path.
 
 The exhaustive replay (``world.py``) queries pybullet at each of the 512 states and nothing in
 between. This checker certifies every state *and the straight joint-space motion between
-states* collision-free in the same mesh geometry, and queries far fewer configurations:
+states* collision-free in the same mesh geometry, and measures far fewer configurations (114
+per drawing on quickdraw-large, benchmarks/validator_benchmark.py). It is not faster: the
+numpy bookkeeping of a measured point (~100 us) costs more than the pybullet contact queries it
+saves (~20 us a state), so it took 1.74x the exhaustive check's time. Its value is the guarantee
+between states. How it works:
 
 1. The path is cut into pieces whose motion bound (``RobotGeometry.path_bound``) is at most
    ``max_piece_motion``; forward kinematics of every piece end is one vectorised numpy call.
@@ -14,13 +18,15 @@ states* collision-free in the same mesh geometry, and queries far fewer configur
    contact query of the exhaustive check cannot serve: pybullet reports positive distances
    only for some pairs, some of the time (measured: a pair 11 mm apart unreported). Clearances
    are capped at ``clearance_cap`` and each pair is charged to its pair of link groups.
-3. Every following point and piece is certified while, for each group pair, the exact
-   displacement since the query point (``rigid_displacement``) plus the piece's path bound stays
-   within that pair's clearance plus the penetration tolerance: no pair can then have come
-   closer than the tolerance. The next query is at the first point that is not certified.
-4. A piece that the last query cannot certify is bisected, with a query at each midpoint
-   (classic adaptive CA), down to ``max_bisections`` levels; beyond that the motion is
-   reported ``uncertified`` (a rejection, never a silent pass).
+3. Every following point and piece is certified while, for each pair, the exact rigid
+   displacement of its moving mesh since the measured point (relative pose of its two link
+   groups, the mesh's own reach) plus the piece's path bound stays within the pair's clearance
+   plus the penetration tolerance: no pair can then have come closer than the tolerance. The
+   next measurement is at the first point that is not certified.
+4. A piece that the last measurement cannot certify is measured at its far end and bisected
+   two-sided (a piece is free when its path bound is at most the sum of its ends' clearances),
+   down to ``max_bisections`` levels; beyond that the motion is reported ``uncertified`` (a
+   rejection, never a silent pass).
 
 Pen rules are the exhaustive validator's: the pen may touch the canvas on pen-down states, and on
 the motion next to them (lowering onto and lifting off the canvas). The pen against the table
@@ -28,8 +34,9 @@ and the canvas is also certified without pybullet where that is exact: the table
 canvas top are horizontal faces of boxes, so the height of the pen's lowest mesh vertex above
 a top face is a lower bound on its distance to that box (separating axis z), and pybullet's
 distance is at most ``support_margin`` below the meshes' (measured 1.0 mm: the collision
-margin). Where that bound holds (pen-down on the canvas, pen-up above it), the pair is switched
-off in the queries, so the pen's millimetres above the canvas do not force a query per state.
+margin). Along a piece the bound drops by at most the pen's bow off the chord (motion_bound.py).
+Where it holds (pen-down on the canvas, pen-up above it), the pair is left out of the
+measurements, so the pen's millimetres above the canvas do not force a measurement per state.
 
 Pen-tip positions come from the numpy kinematics for every state and are cross-checked against
 pybullet's at every queried state (``max_tip_discrepancy``; a mismatch above 1 um raises).
@@ -45,7 +52,7 @@ import numpy as np
 from trajectory_lib.robot.kinematics import BatchKinematics
 from trajectory_lib.robot.panda import TIP_FRAME
 from trajectory_lib.simulation.checks import Violation
-from trajectory_lib.simulation.motion_bound import RobotGeometry, relative_poses, rigid_displacement
+from trajectory_lib.simulation.motion_bound import RobotGeometry, relative_poses
 from trajectory_lib.simulation.sphere_cover import sphere_cover
 from trajectory_lib.simulation.world import ALLOWED_SELF_PAIRS, NEVER_COLLIDING_PAIRS, PybulletWorld, Replay
 
@@ -162,7 +169,7 @@ class CertifiedChecker:
 
     # ------------------------------------------------------------------ the path
     def check(self, joints: np.ndarray, pen_down: np.ndarray) -> CertifiedReplay:
-        cfg, tol = self.config, self.tol
+        cfg = self.config
         joints = np.asarray(joints, float)
         pen_down = np.asarray(pen_down, bool)
         n = len(joints)
