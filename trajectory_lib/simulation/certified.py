@@ -53,7 +53,7 @@ from trajectory_lib.robot.kinematics import BatchKinematics
 from trajectory_lib.robot.panda import TIP_FRAME
 from trajectory_lib.simulation.checks import Violation
 from trajectory_lib.simulation.motion_bound import RobotGeometry, relative_poses
-from trajectory_lib.simulation.sphere_cover import sphere_cover
+from trajectory_lib.simulation.sphere_cover import PairSphereBounds
 from trajectory_lib.simulation.world import ALLOWED_SELF_PAIRS, NEVER_COLLIDING_PAIRS, PybulletWorld, Replay
 
 CANVAS_OFF, TABLE_OFF = 1, 2  # filter bits: the pen-canvas / pen-table pair is left out of a query
@@ -114,7 +114,7 @@ class CertifiedChecker:
         self.rho_pair = np.array([0.0 if geo.group[moving(a, b)] < 0 else
                                   float(np.linalg.norm(geo.vertices_local[moving(a, b)], axis=1).max()) + geo.margin
                                   for a, _, b in self.pairs])
-        self._spheres(shaped, pairs)
+        self.spheres = PairSphereBounds(world, geo, self.pairs, config.spheres_per_link)
         # pairs within one rigid group keep their distance: measured once, left out if clear
         world.set_joints(np.zeros(7))
         self.pair_bit = np.where([g[0] == g[1] and self._distance(*key, 1.0) >= 0 for key, g, _ in pairs],
@@ -126,46 +126,6 @@ class CertifiedChecker:
         self.canvas_top = float(world.scene.canvas.center_xyz[2])
         self._queries, self._discrepancy = 0, 0.0
         self.exact_queries = 0  # getClosestPoints calls of the last check
-
-    def _spheres(self, shaped: list[int], pairs: list) -> None:
-        """Sphere covers of every hull and, per pair, the sphere pairs / sphere-box pairs to bound it."""
-        geo, world, n = self.geometry, self.world, self.config.spheres_per_link
-        centres, radii, owner = [], [], []
-        for link in shaped:
-            c, r = sphere_cover(geo.vertices_local[link], 2 * n if link == world.pen_link else n)
-            centres.append(c)
-            radii.append(r)
-            owner += [link] * len(c)
-        self.sph_centre, self.sph_radius = np.vstack(centres), np.concatenate(radii)
-        self.sph_group = np.array([geo.group[link] for link in owner])
-        of = {link: np.nonzero(np.array(owner) == link)[0] for link in shaped}
-        tx, ty = world.scene.table_size
-        boxes: dict[int, tuple[np.ndarray, np.ndarray, float]] = {world.table: (np.array([0.0, 0.0, -0.025]), np.array([tx / 2, ty / 2, 0.025]), 0.0)}
-        by_name = {name: (np.asarray(c, float), np.asarray(h, float), float(yaw)) for c, h, yaw, name in world.scene.boxes()}
-        boxes |= {body: by_name[name] for body, name in world.bodies.items() if name in by_name}
-        sa_all, sb_all, box_all, pid = [], [], [], []
-        box_ids = {body: i for i, body in enumerate(boxes)}
-        for p, ((a, other, b), _, _) in enumerate(pairs):
-            if b >= 0:
-                sa, sb = (v.ravel() for v in np.meshgrid(of[a], of[b], indexing="ij"))
-                sa_all.append(sa), sb_all.append(sb), box_all.append(np.full(sa.size, -1))
-            else:
-                sa_all.append(of[a]), sb_all.append(of[a]), box_all.append(np.full(len(of[a]), box_ids[other]))
-            pid.append(np.full(len(sa_all[-1]), p))
-        # one flat list of (sphere, sphere) and (sphere, box) terms, sorted by pair for reduceat
-        self.term_a, self.term_b = np.concatenate(sa_all), np.concatenate(sb_all)
-        term_box = np.concatenate(box_all)
-        self.term_start = np.searchsorted(np.concatenate(pid), np.arange(len(pairs)))
-        self.is_box = term_box >= 0
-        box = [boxes_list[k] for k in term_box[self.is_box]] if (boxes_list := list(boxes.values())) else []
-        self.box_centre = np.array([b[0] for b in box]).reshape(-1, 3)
-        self.box_half = np.array([b[1] for b in box]).reshape(-1, 3)
-        self.box_cos = np.cos([b[2] for b in box])
-        self.box_sin = np.sin([b[2] for b in box])
-        self.term_r = self.sph_radius[self.term_a] + np.where(self.is_box, 0.0, self.sph_radius[self.term_b])
-        self.ss_pos, self.sb_pos = np.nonzero(~self.is_box)[0], np.nonzero(self.is_box)[0]
-        self.ss_a, self.ss_b, self.sb_a = self.term_a[self.ss_pos], self.term_b[self.ss_pos], self.term_a[self.sb_pos]
-        self.sph_gi, self.sph_fixed = np.maximum(self.sph_group, 0), np.nonzero(self.sph_group < 0)[0]
 
     # ------------------------------------------------------------------ the path
     def check(self, joints: np.ndarray, pen_down: np.ndarray) -> CertifiedReplay:
@@ -328,22 +288,7 @@ class CertifiedChecker:
         return min((c[8] for c in found), default=within)
 
     def _sphere_bounds(self, R: np.ndarray, o: np.ndarray) -> np.ndarray:
-        """Per pair, the smallest gap between the spheres covering its two hulls (or a hull's
-        spheres and a box): a lower bound on the distance of the hulls."""
-        world_c = np.einsum("sij,sj->si", R[self.sph_gi], self.sph_centre) + o[self.sph_gi]
-        world_c[self.sph_fixed] = self.sph_centre[self.sph_fixed]
-        d = np.empty(len(self.term_a))
-        diff = world_c[self.ss_a] - world_c[self.ss_b]
-        d[self.ss_pos] = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-        rel = world_c[self.sb_a] - self.box_centre  # box frame: yaw about z
-        local = np.empty_like(rel)
-        local[:, 0] = self.box_cos * rel[:, 0] + self.box_sin * rel[:, 1]
-        local[:, 1] = self.box_cos * rel[:, 1] - self.box_sin * rel[:, 0]
-        local[:, 2] = rel[:, 2]
-        out = np.maximum(np.abs(local) - self.box_half, 0.0)
-        d[self.sb_pos] = np.sqrt(np.einsum("ij,ij->i", out, out))
-        d -= self.term_r
-        return np.minimum.reduceat(d, self.term_start)
+        return self.spheres.bounds(R, o)
 
     def _violation(self, c: tuple, where: str, step: int) -> Violation:
         link, other = self.world.contact_names(c)
