@@ -28,6 +28,8 @@ Exit status: 0 ok, 1 a stage failed (the report says which) or verify found a pr
 from __future__ import annotations
 
 import argparse
+import atexit
+import gc
 import os
 import shutil
 import sys
@@ -37,6 +39,10 @@ from typing import Any
 # Quiet, offline-friendly Prefect defaults; the user's environment wins.
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("PREFECT_SERVER_LOGGING_LEVEL", "CRITICAL")
+# Registered first, so run after the other exit handlers: the interpreter's final collections then
+# skip the objects alive at exit (Prefect's ~1,400 modules: ~0.25 s of a CLI run's exit).
+# Finalizers and exit handlers still run.
+atexit.register(gc.freeze)
 
 
 def _csv(value: str) -> list[str]:
@@ -97,6 +103,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.command not in ("run", "export"):
+        return _dispatch(args)
+    # Without a configured Prefect API, the temporary server starts now: it gets ready while
+    # the arguments and inputs are checked and the flow's modules are imported. An argument
+    # error stops it unused (it is still importing then: nothing was written).
+    from flows.local_api import discard_local_api, start_local_api
+
+    start_local_api()
+    try:
+        return _dispatch(args)
+    finally:
+        discard_local_api()
+
+
+def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "run" and args.flow_name == "build-dataset":
         return _run_build_dataset(args)
     if args.command == "run" and args.flow_name in ("train", "retrain"):
@@ -128,8 +149,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _check_build_args(args: argparse.Namespace) -> str | None:
-    """Every argument and the configuration they make, checked before a server or process
-    starts: None, or one line naming what is wrong."""
+    """Every argument and the configuration they make, checked before anything is built or
+    run (only the temporary Prefect server starts alongside, see ``main``): None, or one line
+    naming what is wrong."""
     from trajectory_lib.core.catalog import Catalog, CatalogError
     from trajectory_lib.core.config import ConfigError, RunConfig
     from trajectory_lib.sketches.quickdraw import InvalidCategoryError, check_category, is_remote, local_source_root

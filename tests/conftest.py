@@ -7,6 +7,12 @@ import pytest
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("PREFECT_SERVER_LOGGING_LEVEL", "CRITICAL")
+# The CLI's temporary Prefect server keeps its database in the cache folder (flows/local_api.py):
+# a test session gets its own, so tests never write into the user's, and its CLI runs share it.
+if "TRAJECTORY_CACHE_DIR" not in os.environ:
+    import tempfile
+
+    os.environ["TRAJECTORY_CACHE_DIR"] = tempfile.mkdtemp(prefix="trajectory-lib-tests-")
 
 TESTS = Path(__file__).parent
 FIXTURES = TESTS / "data" / "quickdraw"

@@ -99,3 +99,42 @@ def test_empty_lists_and_bad_training_options_are_argument_errors(capsys, tmp_pa
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and words in err[0], (argv, err)
     assert not (tmp_path / "data").exists()
+
+
+def test_cli_runs_share_one_migrated_server_database_and_record_their_runs(fixtures_dir, tmp_path):
+    """The temporary server's database lives in the cache folder, not in PREFECT_HOME: two runs
+    started together on a new one both work (one migrates, the other waits), a later run reuses
+    the same file (a successful start leaves the marker that lets later ones skip its checks),
+    and every flow and task run
+    reaches it in a final state before the server stops."""
+    import sqlite3
+    from importlib.metadata import version
+
+    env = {**_env(tmp_path), "TRAJECTORY_CACHE_DIR": str(tmp_path / "cache")}
+    db = tmp_path / "cache" / "prefect" / f"server-{version('prefect')}.db"
+
+    def cmd(name: str) -> list[str]:
+        return [*FLOW, "run", "build-dataset", "--source", str(fixtures_dir), "--format", "raw",
+                "--categories", "zigzag", "--per-class", "20", "--data-root", str(tmp_path / name)]
+
+    pair = [subprocess.Popen(cmd(n), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+            for n in ("a", "b")]
+    for p in pair:
+        out, err = p.communicate(timeout=300)
+        assert p.returncode == 0, out[-2000:] + err[-3000:]
+    inode = db.stat().st_ino
+    third = subprocess.run(cmd("c"), capture_output=True, text=True, env=env, timeout=300)
+    assert third.returncode == 0, third.stderr[-3000:]
+    assert db.stat().st_ino == inode  # the same file: reused, not made again
+    assert not (tmp_path / "prefect_home" / "prefect.db").exists()
+
+    with sqlite3.connect(db) as con:
+        runs = con.execute("SELECT r.state_type FROM flow_run r JOIN flow f ON r.flow_id = f.id "
+                           "WHERE f.name = 'build-dataset'").fetchall()
+        tasks = con.execute("SELECT state_type, count(*) FROM task_run GROUP BY state_type").fetchall()
+        revision = con.execute("SELECT version_num FROM alembic_version").fetchone()[0]
+    # what lets a later start skip the migration check: the schema a successful start left
+    assert json.loads(db.with_name(db.name + ".ready.json").read_text())["revision"] == revision
+    assert runs == [("COMPLETED",)] * 3
+    states = dict(tasks)
+    assert set(states) == {"COMPLETED"} and states["COMPLETED"] >= 3 * 6 and states["COMPLETED"] % 3 == 0, states
