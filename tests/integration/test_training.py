@@ -73,6 +73,12 @@ def test_stream_copy_gives_the_shards_batches_and_is_rewritten_when_damaged(data
     again = ShardBatches(manifest, "train", 8, block_rows=3, stream_copy=tmp_path / "v1")
     assert all(torch.equal(a[0], b[0]) for a, b in zip(shards.epoch(2, 2), again.epoch(2, 2)))
     assert sorted(p.name for p in path.parent.iterdir()) == ["train.npy"]  # no temporary left
+    blocked = tmp_path / "file"  # a copy that cannot be written: the shards serve, with a warning
+    blocked.write_text("")
+    with pytest.warns(UserWarning, match="streaming from the shards"):
+        fallback = ShardBatches(manifest, "train", 8, block_rows=3, stream_copy=blocked / "v1")
+    assert fallback.source == "shards"
+    assert all(torch.equal(a[0], b[0]) for a, b in zip(shards.epoch(3, 3), fallback.epoch(3, 3)))
     (tmp_path / "v0").mkdir()
     assert prune_stream_copies(tmp_path / "v1") == [tmp_path / "v0"] and not (tmp_path / "v0").exists()
     assert path.exists()

@@ -37,6 +37,7 @@ Stream copy format (``training_cache`` in the catalog, one folder per dataset ve
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from collections.abc import Iterator, Sequence
@@ -146,8 +147,10 @@ class ShardBatches:
             out[srt[run_pos]] = _read_rows(self._joints(int(self._shard[idx[0]])), self._rows[idx])
         return torch.from_numpy(out)
 
-    def _open_stream_copy(self, path: Path) -> np.ndarray:
-        """The split's joints memory-mapped from ``path``, written from the shards if absent."""
+    def _open_stream_copy(self, path: Path) -> np.ndarray | None:
+        """The split's joints memory-mapped from ``path``, written from the shards if absent;
+        None (stream from the shards, with a warning) when it cannot be written, e.g. a full disk
+        or a concurrent prune of the folder."""
         shape = (len(self._rows), *self.sample_shape)
         try:
             x = np.load(path, mmap_mode="r")
@@ -155,17 +158,23 @@ class ShardBatches:
                 return x
         except (OSError, ValueError):  # absent, or not a whole .npy
             pass
-        path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         try:
+            path.parent.mkdir(parents=True, exist_ok=True)
             out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32, shape=shape)
             self._fill(out)
             out.flush()
             del out
             os.replace(tmp, path)
+            return np.load(path, mmap_mode="r")
+        except OSError as exc:
+            import warnings
+
+            warnings.warn(f"stream copy {path} not written ({exc}): streaming from the shards", stacklevel=3)
+            return None
         finally:
-            tmp.unlink(missing_ok=True)
-        return np.load(path, mmap_mode="r")
+            with contextlib.suppress(OSError):
+                tmp.unlink(missing_ok=True)
 
     def _fill(self, x: np.ndarray) -> np.ndarray:
         """Decode the split's joints from the shards into ``x`` (then close the shards)."""
