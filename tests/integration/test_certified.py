@@ -225,3 +225,15 @@ def test_pair_enumeration_matches_pybullets_filters(panda):
             seen |= {(c[3], c[2], c[4]) for c in pb.getContactPoints(bodyA=world.body, physicsClientId=world.client)}
         assert seen and seen <= keys, seen - keys
         assert len({k[0] for k in seen}) > 5
+
+
+def test_a_link_without_a_convex_mesh_is_refused_not_left_out(panda):
+    """A primitive shape has no vertex list to bound: the certified check must refuse the robot
+    (here the pen as pybullet's implicit cylinder) instead of certifying its contacts unseen."""
+    from trajectory_lib.simulation.motion_bound import RobotGeometry
+
+    with PybulletWorld(panda, SceneConfig()) as world:
+        world.body = pb.loadURDF(str(panda.urdf_path), useFixedBase=True, flags=pb.URDF_USE_IMPLICIT_CYLINDER,
+                                 physicsClientId=world.client)
+        with pytest.raises(ValueError, match="convex mesh"):
+            RobotGeometry.from_world(world)

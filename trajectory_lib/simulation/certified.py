@@ -29,12 +29,14 @@ between states. How it works:
    rejection, never a silent pass).
 
 Pen rules are the exhaustive validator's: the pen may touch the canvas on pen-down states, and on
-the motion next to them (lowering onto and lifting off the canvas). The pen against the table
+the motion next to them (lowering onto and lifting off the canvas). As on pen-down states in the
+exhaustive check, how deep is not bounded there by this check (the pen-down tip error is). The pen against the table
 and the canvas is also certified without pybullet where that is exact: the table top and the
 canvas top are horizontal faces of boxes, so the height of the pen's lowest mesh vertex above
 a top face is a lower bound on its distance to that box (separating axis z), and pybullet's
-distance is at most ``support_margin`` below the meshes' (measured 1.0 mm: the collision
-margin). Along a piece the bound drops by at most the pen's bow off the chord (motion_bound.py).
+distance is at most ``support_margin`` below the meshes' (measured: 1.0 mm for a hull against a
+box, 2.0 mm for two hulls, Bullet's 1 mm margin around each convex hull; 2.5 mm leaves room).
+Along a piece the bound drops by at most the pen's bow off the chord (motion_bound.py).
 Where it holds (pen-down on the canvas, pen-up above it), the pair is left out of the
 measurements, so the pen's millimetres above the canvas do not force a measurement per state.
 
@@ -67,7 +69,8 @@ class CertifiedConfig:
     exact_below: float = 0.03  # m, pairs whose sphere bound is under this are measured by pybullet
     spheres_per_link: int = 4  # slabs of each hull's sphere cover (the pen: 2x)
     max_piece_motion: float = 0.02  # m, path bound of one piece
-    support_margin: float = 0.002  # m, pybullet's distance >= the meshes' minus this (measured 1.0 mm)
+    support_margin: float = 0.0025  # m, pybullet's distance >= the meshes' minus this (measured <= 2.0 mm)
+    numeric_slack: float = 1e-6  # m, numpy vs pybullet kinematics (3e-7 measured) and rounding
     max_bisections: int = 12  # levels of bisection of one piece before "uncertified"
     window: int = 16  # points examined first per advancement step (then 2x, 4x, ...)
 
@@ -133,6 +136,8 @@ class CertifiedChecker:
         joints = np.asarray(joints, float)
         pen_down = np.asarray(pen_down, bool)
         n = len(joints)
+        if n == 0:
+            return CertifiedReplay(np.zeros((0, 3)), None, 0, 0.0)
         dq = np.diff(joints, axis=0)
         seg_bound = self.geometry.path_bound(dq, self.group_pairs).max(axis=1, initial=0.0) if n > 1 else np.zeros(0)
         pieces = np.maximum(1, np.ceil(seg_bound / cfg.max_piece_motion)).astype(int)
@@ -281,7 +286,7 @@ class CertifiedChecker:
             if c[8] < -self.tol:
                 return self._violation(c, where, step)
             clearance[p] = c[8]
-        return np.where(enabled, np.minimum(clearance, cfg.clearance_cap) + self.tol, np.inf)
+        return np.where(enabled, np.minimum(clearance, cfg.clearance_cap) + self.tol - cfg.numeric_slack, np.inf)
 
     def _distance(self, a: int, other: int, b: int, within: float) -> float:
         found = self.world.pb.getClosestPoints(self.world.body, other, within, a, b, physicsClientId=self.world.client)

@@ -70,6 +70,12 @@ class RobotGeometry:
         local: dict[int, np.ndarray] = {}
         for link in range(-1, n_links):
             count, raw = pb.getMeshData(body, link, physicsClientId=cid)
+            shapes = pb.getCollisionShapeData(body, link, physicsClientId=cid)
+            if len(shapes) > 1 or (shapes and not count):
+                # a primitive (box, sphere, implicit cylinder) or several shapes: no vertex list
+                # to bound, and leaving the link out would certify its contacts unseen
+                raise ValueError(f"link {link}: {len(shapes)} collision shape(s) without one convex mesh; "
+                                 "the certified check bounds single-mesh links only")
             if not count:
                 continue
             inertial = np.asarray(raw, float)  # pybullet gives them in the link's inertial frame

@@ -45,14 +45,6 @@ def sphere_cover(vertices: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.array(centres), np.array(radii)
 
 
-def point_box_distance(points: np.ndarray, centre: np.ndarray, half: np.ndarray, yaw: float) -> np.ndarray:
-    """Distance of points (..., 3) to a box yawed about world z (0 inside)."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    d = points - centre
-    local = np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], d[..., 2]], axis=-1)
-    return np.linalg.norm(np.maximum(np.abs(local) - half, 0.0), axis=-1)
-
-
 class PairSphereBounds:
     """Lower bounds on the distance of every collision pair at a configuration, from the sphere
     covers of the hulls: pairs are (link a, other body, link b) with b = -1 for a static box."""
