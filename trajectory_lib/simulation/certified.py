@@ -3,10 +3,10 @@ IEEE T-RO 21(3)) over the joint path.
 
 The exhaustive replay (``world.py``) queries pybullet at each of the 512 states and nothing in
 between. This checker certifies every state *and the straight joint-space motion between
-states* collision-free in the same mesh geometry, and measures far fewer configurations (114
+states* collision-free in the same mesh geometry, and measures far fewer configurations (115
 per drawing on quickdraw-large, benchmarks/validator_benchmark.py). It is not faster: the
 numpy bookkeeping of a measured point (~100 us) costs more than the pybullet contact queries it
-saves (~20 us a state), so it took 1.74x the exhaustive check's time. Its value is the guarantee
+saves (~20 us a state), so it took 1.69x the exhaustive check's time. Its value is the guarantee
 between states. How it works:
 
 1. The path is cut into pieces whose motion bound (``RobotGeometry.path_bound``) is at most

@@ -23,7 +23,7 @@ Collision checking, ``collision_check``:
   the pybullet configurations (tests: the same verdicts as the exhaustive check on 2,080 real
   trajectories; every state it rejects is rejected; a block passed through between two states
   is found). Its numpy bookkeeping costs more than the queries it saves (benchmarks/
-  validator_benchmark.py: ~1.6x the exhaustive time per drawing), so it is the choice where the
+  validator_benchmark.py: 1.7x the exhaustive time per drawing), so it is the choice where the
   motion between states matters (obstacles, OMPL transits), not for speed. Tip positions from
   the numpy kinematics, checked against pybullet's at every queried state.
 
