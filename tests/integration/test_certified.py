@@ -14,7 +14,7 @@ from trajectory_lib.planning.builder import TrajectoryBuilder, TrajectoryConfig
 from trajectory_lib.planning.scene import BoxObstacle, SceneConfig
 from trajectory_lib.robot.panda import PandaModel
 from trajectory_lib.simulation.certified import CertifiedChecker
-from trajectory_lib.simulation.motion_bound import relative_poses, rigid_displacement
+from trajectory_lib.simulation.motion_bound import relative_poses, rigid_motion
 from trajectory_lib.simulation.validator import ValidationConfig, validation_session
 from trajectory_lib.simulation.world import PybulletWorld
 from trajectory_lib.sketches.canvas import build_waypoint_set
@@ -138,9 +138,7 @@ def test_motion_bounds_cover_the_measured_displacement_of_every_vertex(panda, re
             path = q0 + np.linspace(0, 1, 41)[:, None] * (q1 - q0)
             R, o = checker.kin.joint_frames(path)
             R_rel, p_rel = relative_poses(R, o, pairs)
-            no_rho = np.zeros(len(pairs))
-            dp = rigid_displacement(R_rel, p_rel, R_rel[0], p_rel[0], no_rho)  # (41, P): origin motion
-            dR = rigid_displacement(R_rel, p_rel, R_rel[0], p_rel[0], np.ones(len(pairs))) - dp
+            dp, dR = rigid_motion(R_rel, p_rel, R_rel[0], p_rel[0])  # (41, P): origin motion, turn
             along = geo.path_bound((q1 - q0)[None], pairs)[0]
             omega = np.abs(q1 - q0).sum()
             world_v = []

@@ -54,7 +54,7 @@ import numpy as np
 from trajectory_lib.robot.kinematics import BatchKinematics
 from trajectory_lib.robot.panda import TIP_FRAME
 from trajectory_lib.simulation.checks import Violation
-from trajectory_lib.simulation.motion_bound import RobotGeometry, relative_poses
+from trajectory_lib.simulation.motion_bound import RobotGeometry, relative_poses, rigid_motion
 from trajectory_lib.simulation.sphere_cover import PairSphereBounds
 from trajectory_lib.simulation.world import ALLOWED_SELF_PAIRS, NEVER_COLLIDING_PAIRS, PybulletWorld, Replay
 
@@ -219,9 +219,7 @@ class CertifiedChecker:
         while True:  # windows of growing size until one is not wholly certified
             end = min(start + window, last)
             # exact rigid motion of each pair's moving mesh since point i, plus the piece's path bound
-            dR = np.sqrt(np.maximum(3.0 - np.einsum("npk,pk->np", R_rel[start:end], R_rel[i]), 0.0))
-            dp = p_rel[start:end] - p_rel[i]
-            dp = np.sqrt(np.einsum("npk,npk->np", dp, dp))
+            dp, dR = rigid_motion(R_rel[start:end], p_rel[start:end], R_rel[i], p_rel[i])
             g = self.pair_group
             moved = dp[:, g] + dR[:, g] * self.rho_pair + piece_bound[start:end][:, g]
             ok = ((moved <= budget).all(axis=1)

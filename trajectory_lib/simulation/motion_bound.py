@@ -7,7 +7,7 @@ joints 1..7: hand, fingers and pen ride on link 7; -1 for the base and the stati
 bounds on how far the points of group ``b`` move relative to group ``a`` (``a < b``; ``a = -1``
 is the world):
 
-* exact between two configurations (:func:`rigid_displacement`): with the relative pose
+* exact between two configurations (:func:`rigid_motion`): with the relative pose
   ``a_T_b = (R, p)`` at both, every point ``x`` within ``rho`` of ``b``'s origin moves by
   ``|dR x + dp| <= |dp| + ||dR||_2 rho``, and ``||dR||_2 = 2 sin(theta / 2) = ||dR||_F / sqrt 2``;
 * along a straight joint-space segment (:meth:`RobotGeometry.path_bound`): a point of group ``b``
@@ -105,7 +105,7 @@ class RobotGeometry:
 
 
 def relative_poses(R: np.ndarray, o: np.ndarray, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``a_T_b`` for each group pair at each configuration, flattened for :func:`rigid_displacement`:
+    """``a_T_b`` for each group pair at each configuration, flattened for :func:`rigid_motion`:
     rotations (n, P, 9) and positions (n, P, 3), from the group frames R (n, 7, 3, 3), o (n, 7, 3);
     group -1 is the world."""
     n, P = len(R), len(pairs)
@@ -121,16 +121,15 @@ def relative_poses(R: np.ndarray, o: np.ndarray, pairs: np.ndarray) -> tuple[np.
     return R_rel.reshape(n, P, 9), p_rel
 
 
-def rigid_displacement(R_rel: np.ndarray, p_rel: np.ndarray, R_ref: np.ndarray, p_ref: np.ndarray,
-                       rho: np.ndarray) -> np.ndarray:
-    """(n, P): the most any point within ``rho`` (P,) of group b's origin moves relative to group a
-    between the reference configuration (R_ref (P, 9), p_ref (P, 3)) and each configuration
-    (exact rigid-body bound; flattened poses of :func:`relative_poses`).
-    ``||dR||_F^2 = 2 (3 - trace(R_ref^T R))``."""
-    cos_sum = np.einsum("npk,pk->np", R_rel, R_ref)
-    dR = np.sqrt(np.maximum(3.0 - cos_sum, 0.0))  # ||dR||_F / sqrt 2
+def rigid_motion(R_rel: np.ndarray, p_rel: np.ndarray, R_ref: np.ndarray, p_ref: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(|dp|, ||dR||_2), each (n, P): how far each group pair's relative origin moved and how much
+    it turned between the reference pose (R_ref (P, 9), p_ref (P, 3)) and each configuration
+    (flattened poses of :func:`relative_poses`). A point within ``rho`` of the moving group's
+    origin moves by at most ``|dp| + ||dR||_2 rho``; ``||dR||_F^2 = 2 (3 - trace(R_ref^T R))``."""
+    dR = np.sqrt(np.maximum(3.0 - np.einsum("npk,pk->np", R_rel, R_ref), 0.0))  # ||dR||_F / sqrt 2
     dp = p_rel - p_ref
-    return np.sqrt(np.einsum("npk,npk->np", dp, dp)) + dR * rho
+    return np.sqrt(np.einsum("npk,npk->np", dp, dp)), dR
 
 
 def _to_world(pb, cid: int, body: int, link: int, inertial: np.ndarray) -> np.ndarray:
