@@ -2,9 +2,11 @@
 
     python benchmarks/build_benchmark.py [--format simplified|raw] [--source DIR] [--categories 8]
                                          [--per-category 64] [--batch-size 128] [--repeats 3] [--skip-flow]
+                                         [--overhead-only] [--collision-check exhaustive|certified]
 
 Prints a table: drawings/s (total and per core), the time split per stage, peak RSS per
-worker process, the same with OMPL forced on every transit, and the Prefect flow's wall time
+worker process, the same with OMPL forced on every transit, the scaling ceiling (two independent
+1-process runs started together), and the Prefect flow's wall time
 on the same input (orchestration overhead = 1 - library wall / flow wall). --repeats rounds,
 each running every mode once (so a slow spell of the shared machine hits all modes alike);
 walls are medians over rounds, ratios are taken within a round and their median is printed.
@@ -26,6 +28,7 @@ import shutil
 import statistics
 import sys
 import tempfile
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
@@ -85,7 +88,7 @@ def make_input(source: Path, fmt: str, n_categories: int, per_category: int, bat
 def bench_library(chunks, fmt: str, cfg: RunConfig, processes: int, workdir: Path, finish: bool = False) -> dict:
     """The pipeline without an orchestrator; with ``finish`` also the shards and the figure
     (as the flow does), so the flow's wall time can be compared with it."""
-    work = workdir / f"lib-{processes}-{time.monotonic_ns()}"
+    work = workdir / f"lib-{processes}-{time.monotonic_ns()}-{os.getpid()}-{threading.get_ident()}"
     work.mkdir()
     t0 = time.perf_counter()
     # the same kind of pool as the flow's (tasks/compute_pool.py): forkserver, library preloaded
@@ -116,6 +119,18 @@ def bench_library(chunks, fmt: str, cfg: RunConfig, processes: int, workdir: Pat
             "stage": stage, "rss_mb": max(peak.values())}
 
 
+def two_copies(chunks, fmt: str, cfg: RunConfig, workdir: Path, single_wall: float) -> float:
+    """Throughput of two independent 1-process runs of all ``chunks`` started together, as a
+    speed-up over one run alone (``single_wall``): what two processes could at best give on
+    this machine, interference between them included."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(2) as both:
+        list(both.map(lambda _: bench_library(chunks, fmt, cfg, 1, workdir), range(2)))
+    return 2 * single_wall / (time.perf_counter() - t0)
+
+
 def bench_flow(flow_source: Path, fmt: str, categories: list[str], cfg_overrides: dict, workdir: Path) -> float:
     from flows.build_dataset import build_dataset
     from tasks.compute_pool import shutdown
@@ -140,11 +155,15 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--skip-flow", action="store_true")
     ap.add_argument("--overhead-only", action="store_true", help="only the flow vs the same work without Prefect")
+    ap.add_argument("--collision-check", choices=("exhaustive", "certified"), default="exhaustive",
+                    help="run.validation.collision_check of every mode")
     args = ap.parse_args()
     shared = ROOT.parent / "shared" / "data" / ("quickdraw-large" if args.format == "simplified" else "quickdraw")
     source = args.source or (shared if shared.is_dir() else sample_source())
 
     cfg = RunConfig()
+    cfg = replace(cfg, validation=replace(cfg.validation, collision_check=args.collision_check))
+    overrides = {"validation": {"collision_check": args.collision_check}}
     tmp = Path(tempfile.mkdtemp(prefix="trajbench-"))
     try:
         chunks = make_input(source, args.format, args.categories, args.per_category, args.batch_size, tmp)
@@ -156,7 +175,7 @@ def main() -> None:
             ("1 process", 1, cfg, chunks), ("2 processes", 2, cfg, chunks),
             ("1 process, OMPL forced", 1, forced, quarter), ("2 processes, OMPL forced", 2, forced, quarter)]
         runs: dict[str, list[dict]] = {label: [] for label, *_ in modes}
-        baselines, flows = [], []
+        baselines, flows, ceilings = [], [], []
         if args.skip_flow:
             api = contextlib.nullcontext()
         else:
@@ -169,17 +188,19 @@ def main() -> None:
             bench_library(chunks[:1], args.format, cfg, 1, tmp)
             if not args.skip_flow:
                 bench_flow(tmp / "flow_source", args.format, cats[:1],
-                           {"execution": {"workers": 1, "batch_size": args.batch_size}}, tmp)
+                           {**overrides, "execution": {"workers": 1, "batch_size": args.batch_size}}, tmp)
             # Rounds: every mode once per round, so a slow spell of the shared machine hits all
             # modes alike; ratios (speed-up, overhead) are taken within a round.
             for _ in range(args.repeats):
                 for label, procs, c, sub in modes:
                     runs[label].append(bench_library(sub, args.format, c, procs, tmp))
+                    if label == "1 process":  # the ceiling: two independent 1-process runs started together
+                        ceilings.append(two_copies(chunks, args.format, c, tmp, runs[label][-1]["wall"]))
                 base = bench_library(chunks, args.format, cfg, 2, tmp, finish=True)
                 baselines.append(base["wall"] + base["finish"])
                 if not args.skip_flow:
                     flows.append(bench_flow(tmp / "flow_source", args.format, cats,
-                                            {"execution": {"workers": 2, "batch_size": args.batch_size}}, tmp))
+                                            {**overrides, "execution": {"workers": 2, "batch_size": args.batch_size}}, tmp))
         for label, procs, _, _ in modes:
             rs = runs[label]
             wall = statistics.median(r["wall"] for r in rs)
@@ -219,6 +240,8 @@ def main() -> None:
               f"{split} {r['rss_mb']:11.0f} {r['ompl']:>14}")
     one = rows["1 process"]
     print(f"\nspeed-up 1 -> 2 processes: {spread(speedups, '{:.2f}x')}")
+    print(f"ceiling, two independent 1-process copies started together: {spread(ceilings, '{:.2f}x')}; "
+          f"2 processes / ceiling {spread([a / b for a, b in zip(speedups, ceilings)], '{:.3f}')}")
     print(f"peak RSS, 1 process: {half['drawings']} drawings {half['rss_mb']:.0f} MB, "
           f"{one['drawings']} drawings {one['rss_mb']:.0f} MB")
     if flow_wall is not None:

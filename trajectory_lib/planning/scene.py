@@ -148,9 +148,11 @@ class SphereCollisionModel:
         Rs, ps = self.kin.joint_frames(q)
         out = np.empty((len(q), len(self.centres), 3))
         out[:, self._by_joint[0]] = self.centres[self._by_joint[0]]
-        for j in range(1, 8):
+        B = len(q)
+        for j in range(1, 8):  # (B * 3, 3) @ (3, k): one matrix product per joint, not B small ones
             idx = self._by_joint[j]
-            out[:, idx] = (Rs[:, j - 1] @ self.centres[idx].T).transpose(0, 2, 1) + ps[:, j - 1, None, :]
+            local = (Rs[:, j - 1].reshape(B * 3, 3) @ self.centres[idx].T).reshape(B, 3, -1)
+            out[:, idx] = local.transpose(0, 2, 1) + ps[:, j - 1, None, :]
         return out
 
     CHUNK = 1024  # states per pass: larger batches fall out of cache (measured ~1.5x slower at 24k)

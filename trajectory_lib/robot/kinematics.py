@@ -45,13 +45,20 @@ class BatchKinematics:
         B = q.shape[0]
         Rs = np.empty((B, N_JOINTS, 3, 3))
         ps = np.empty((B, N_JOINTS, 3))
-        Rz = _rot_z(q)
-        R = np.broadcast_to(np.eye(3), (B, 3, 3))
-        p = np.zeros((B, 3))
+        c, s = np.cos(q)[:, :, None], np.sin(q)[:, :, None]
+        p = np.broadcast_to(self.joint_t[0], (B, 3))
+        base = np.broadcast_to(self.joint_R[0], (B, 3, 3))
         for i in range(N_JOINTS):
-            p = p + R @ self.joint_t[i]
-            R = (R @ self.joint_R[i]) @ Rz[:, i]
-            Rs[:, i], ps[:, i] = R, p
+            if i:  # (B * 3, 3) @ constant: one matrix product each, not B small ones
+                prev = Rs[:, i - 1].reshape(B * 3, 3)
+                p = p + (prev @ self.joint_t[i]).reshape(B, 3)
+                base = (prev @ self.joint_R[i]).reshape(B, 3, 3)
+            # base @ Rz(q_i) column by column: (c b0 + s b1, c b1 - s b0, b2), no 3x3 product
+            b0, b1 = base[:, :, 0], base[:, :, 1]
+            Rs[:, i, :, 0] = c[:, i] * b0 + s[:, i] * b1
+            Rs[:, i, :, 1] = c[:, i] * b1 - s[:, i] * b0
+            Rs[:, i, :, 2] = base[:, :, 2]
+            ps[:, i] = p
         return Rs, ps
 
     def tip(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,52 +1,54 @@
 """Certified collision checking: conservative advancement (Schwarzer, Saha & Latombe 2005,
-IEEE T-RO 21(3)) over the joint path.
+IEEE T-RO 21(3)) over the joint path, pair by pair.
 
 The exhaustive replay (``world.py``) queries pybullet at each of the 512 states and nothing in
 between. This checker certifies every state *and the straight joint-space motion between
-states* collision-free in the same mesh geometry, and measures far fewer configurations (115
-per drawing on quickdraw-large, benchmarks/validator_benchmark.py). It is not faster: the
-numpy bookkeeping of a measured point (~100 us) costs more than the pybullet contact queries it
-saves (~20 us a state), so it took 1.69x the exhaustive check's time. Its value is the guarantee
-between states. How it works:
+states* collision-free in the same mesh geometry, and sets pybullet to a handful of
+configurations per drawing (benchmarks/validator_benchmark.py). The argument, for one collision
+pair (the pairs pybullet checks: its filters, the allowed and never-colliding lists) on one
+straight piece of joint motion: if the pair's clearance budgets (clearance + tolerance) at the
+two ends sum to at least the piece's path bound (``RobotGeometry.path_bound``: how far any point
+of the moving mesh can move relative to the other), no point of the piece is closer than the
+tolerance (the distance can fall by at most the motion from either end). Clearances come from
+sphere covers of the convex hulls (``sphere_cover.py``: lower bounds, minus ``support_margin``
+for Bullet's margin) and, where those cannot decide, from pybullet's exact ``getClosestPoints``.
 
-1. The path is cut into pieces whose motion bound (``RobotGeometry.path_bound``) is at most
-   ``max_piece_motion``; forward kinematics of every piece end is one vectorised numpy call.
-2. A query at a point gives a lower bound on the clearance of every collision pair (the pairs
-   pybullet checks: its filters, the allowed and never-colliding lists): numpy bounds each pair by
-   the gap between spheres that cover the two convex hulls (``sphere_cover.py``), and pybullet's
-   ``getClosestPoints`` measures, exactly, the pairs whose bound is under ``exact_below``. The
-   contact query of the exhaustive check cannot serve: pybullet reports positive distances
-   only for some pairs, some of the time (measured: a pair 11 mm apart unreported). Clearances
-   are capped at ``clearance_cap`` and each pair is charged to its pair of link groups.
-3. Every following point and piece is certified while, for each pair, the exact rigid
-   displacement of its moving mesh since the measured point (relative pose of its two link
-   groups, the mesh's own reach) plus the piece's path bound stays within the pair's clearance
-   plus the penetration tolerance: no pair can then have come closer than the tolerance. The
-   next measurement is at the first point that is not certified.
-4. A piece that the last measurement cannot certify is measured at its far end and bisected
-   two-sided (a piece is free when its path bound is at most the sum of its ends' clearances),
-   down to ``max_bisections`` levels; beyond that the motion is reported ``uncertified`` (a
-   rejection, never a silent pass).
+1. The path is cut into pieces whose path bound is at most ``max_piece_motion``; forward
+   kinematics and the sphere centres of every piece end are vectorised numpy calls.
+2. Windows: sphere bounds at anchors every ``window`` points certify a pair on a whole window when
+   they sum to at least its path bound. Far-apart pairs end here.
+3. The pieces of the windows left, per pair: the pair's sphere bounds at each piece's ends.
+4. The pieces left: pybullet's exact distance at the first one; every following point whose
+   path bound from there stays within it is certified (advancement); the next measurement is at
+   the first one that is not. A piece that its start cannot certify is measured at its far end
+   and bisected two-sided, down to ``max_bisections`` levels; beyond that the motion is reported
+   ``uncertified`` (a rejection, never a silent pass). A measured penetration deeper than the
+   tolerance is a collision at that step (or "between steps").
+
+The contact query of the exhaustive check cannot serve for clearances: pybullet reports positive
+distances only for some pairs, some of the time (measured: a pair 11 mm apart unreported).
 
 Pen rules are the exhaustive validator's: the pen may touch the canvas on pen-down states, and on
 the motion next to them (lowering onto and lifting off the canvas). As on pen-down states in the
-exhaustive check, how deep is not bounded there by this check (the pen-down tip error is). The pen against the table
-and the canvas is also certified without pybullet where that is exact: the table top and the
-canvas top are horizontal faces of boxes, so the height of the pen's lowest mesh vertex above
-a top face is a lower bound on its distance to that box (separating axis z), and pybullet's
-distance is at most ``support_margin`` below the meshes' (measured: 1.0 mm for a hull against a
-box, 2.0 mm for two hulls, Bullet's 1 mm margin around each convex hull; 2.5 mm leaves room).
-Along a piece the bound drops by at most the pen's bow off the chord (motion_bound.py).
-Where it holds (pen-down on the canvas, pen-up above it), the pair is left out of the
-measurements, so the pen's millimetres above the canvas do not force a measurement per state.
+exhaustive check, how deep is not bounded there by this check (the pen-down tip error is). The
+pen against the table and the canvas is also certified without pybullet where that is exact:
+the table top and the canvas top are horizontal faces of boxes, so the height of the pen's
+lowest mesh vertex above a top face is a lower bound on its distance to that box (separating
+axis z), and pybullet's distance is at most ``support_margin`` below the meshes' (measured:
+1.0 mm for a hull against a box, 2.0 mm for two hulls, Bullet's 1 mm margin around each convex
+hull; 2.5 mm leaves room). Along a piece the bound drops by at most the pen's bow off the chord
+(motion_bound.py). Where it holds (pen-down on the canvas, pen-up above it), those two pairs need
+nothing more.
 
 Pen-tip positions come from the numpy kinematics for every state and are cross-checked against
-pybullet's at every queried state (``max_tip_discrepancy``; a mismatch above 1 um raises).
+pybullet's at the first and last state and at every state pybullet is set to
+(``max_tip_discrepancy``; a mismatch above 1 um raises).
 """
 
 from __future__ import annotations
 
 import itertools
+from bisect import bisect_left
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,7 +56,7 @@ import numpy as np
 from trajectory_lib.robot.kinematics import BatchKinematics
 from trajectory_lib.robot.panda import TIP_FRAME
 from trajectory_lib.simulation.checks import Violation
-from trajectory_lib.simulation.motion_bound import RobotGeometry, relative_poses, rigid_motion
+from trajectory_lib.simulation.motion_bound import RobotGeometry
 from trajectory_lib.simulation.sphere_cover import PairSphereBounds
 from trajectory_lib.simulation.world import ALLOWED_SELF_PAIRS, NEVER_COLLIDING_PAIRS, PybulletWorld, Replay
 
@@ -65,20 +67,38 @@ TIP_AGREEMENT = 1e-6  # m, numpy FK vs pybullet at queried states
 
 @dataclass(frozen=True)
 class CertifiedConfig:
-    clearance_cap: float = 0.10  # m, the most clearance one query is trusted with
-    exact_below: float = 0.03  # m, pairs whose sphere bound is under this are measured by pybullet
+    exact_within: float = 0.05  # m, how far pybullet's closest-point query looks (farther: this much)
     spheres_per_link: int = 4  # slabs of each hull's sphere cover (the pen: 2x)
     max_piece_motion: float = 0.02  # m, path bound of one piece
     support_margin: float = 0.0025  # m, pybullet's distance >= the meshes' minus this (measured <= 2.0 mm)
     numeric_slack: float = 1e-6  # m, numpy vs pybullet kinematics (3e-7 measured) and rounding
     max_bisections: int = 12  # levels of bisection of one piece before "uncertified"
-    window: int = 16  # points examined first per advancement step (then 2x, 4x, ...)
+    window: int = 16  # points between the anchors of the sphere pass over all pairs
 
 
 @dataclass(frozen=True)
 class CertifiedReplay(Replay):
     queries: int = 0  # pybullet collision queries made
     max_tip_discrepancy: float = 0.0  # m, numpy FK vs pybullet tip at the queried states
+
+
+@dataclass(frozen=True)
+class _Path:
+    """A joint path cut into pieces: m points (the states and the cuts between them)."""
+
+    q_pts: np.ndarray  # (m, 7) joints of each point
+    seg_pts: np.ndarray  # (m,) the segment (state) each point lies on
+    is_state: np.ndarray  # (m,) whether the point is a state
+    centres: np.ndarray  # (m, S, 3) world centres of the sphere covers
+    piece_bound: np.ndarray  # (m - 1, G) path bound of each piece per group pair
+    cum: np.ndarray  # (m, G) path bound from point 0
+    pt_bits: np.ndarray  # (m,) pen filter bits
+    piece_bits: np.ndarray  # (m - 1,)
+    tips: np.ndarray  # (n, 3) tips of the states, numpy kinematics
+
+    @property
+    def m(self) -> int:
+        return len(self.q_pts)
 
 
 class CertifiedChecker:
@@ -110,25 +130,20 @@ class CertifiedChecker:
         index = {tuple(g): i for i, g in enumerate(self.group_pairs.tolist())}
         self.pair_group = np.array([index[g] for _, g, _ in pairs])
         self.pair_bit = np.array([bit for _, _, bit in pairs])
-        # per pair, the reach of the moving side's own mesh from its group origin (+ Bullet margin)
-        def moving(a: int, b: int) -> int:
-            return a if b < 0 or geo.group[a] >= geo.group[b] else b
-
-        self.rho_pair = np.array([0.0 if geo.group[moving(a, b)] < 0 else
-                                  float(np.linalg.norm(geo.vertices_local[moving(a, b)], axis=1).max()) + geo.margin
-                                  for a, _, b in self.pairs])
         self.spheres = PairSphereBounds(world, geo, self.pairs, config.spheres_per_link)
         # pairs within one rigid group keep their distance: measured once, left out if clear
         world.set_joints(np.zeros(7))
         self.pair_bit = np.where([g[0] == g[1] and self._distance(*key, 1.0) >= 0 for key, g, _ in pairs],
                                  ALWAYS_CLEAR, self.pair_bit)
+        self.checked_pairs = np.flatnonzero(self.pair_bit != ALWAYS_CLEAR).tolist()
         pen_group = geo.group[world.pen_link]
         self.pen_vertices = geo.vertices_local[world.pen_link]
         self.pen_group = pen_group
         self.pen_pair = index[(-1, pen_group)]
         self.canvas_top = float(world.scene.canvas.center_xyz[2])
-        self._queries, self._discrepancy = 0, 0.0
+        self._queries, self._discrepancy, self._current = 0, 0.0, -1
         self.exact_queries = 0  # getClosestPoints calls of the last check
+        self._path_now: _Path | None = None
 
     # ------------------------------------------------------------------ the path
     def check(self, joints: np.ndarray, pen_down: np.ndarray) -> CertifiedReplay:
@@ -138,60 +153,66 @@ class CertifiedChecker:
         n = len(joints)
         if n == 0:
             return CertifiedReplay(np.zeros((0, 3)), None, 0, 0.0)
-        dq = np.diff(joints, axis=0)
-        seg_bound = self.geometry.path_bound(dq, self.group_pairs).max(axis=1, initial=0.0) if n > 1 else np.zeros(0)
-        pieces = np.maximum(1, np.ceil(seg_bound / cfg.max_piece_motion)).astype(int)
-        seg = np.repeat(np.arange(n - 1), pieces)  # segment of each piece
-        frac = np.concatenate([np.arange(k) / k for k in pieces]) if n > 1 else np.zeros(0)
-        q_pts = np.vstack([joints[seg] + frac[:, None] * dq[seg], joints[-1:]])
-        seg_pts = np.append(seg, n - 1)  # segment of each point (its state for frac == 0)
-        is_state = np.append(frac == 0, True)
-        m = len(q_pts)
-        R, o = self.kin.joint_frames(q_pts)
-        R_rel, p_rel = relative_poses(R, o, self.group_pairs)
-        piece_bound = self.geometry.path_bound(dq[seg] / pieces[seg][:, None], self.group_pairs)  # (m-1, G)
-        # how far the pen's points can leave the chord between a piece's ends: a point of group k
-        # accelerates by at most 2 * Omega * M_k along a straight joint segment (Omega = sum |dq|,
-        # M_k its path bound; derivation in motion_bound.py), so it deviates by at most Omega M_k / 4
-        omega = np.abs(dq[seg] / pieces[seg][:, None]).sum(axis=1)
-        pen_bow = omega * piece_bound[:, self.pen_pair] / 4
-        pt_bits, piece_bits = self._filters(R, o, pen_down, seg, frac, pen_bow)
-        tips = o[is_state, -1] + np.einsum("nij,j->ni", R[is_state, -1], self.kin.tip_t)
-
-        self._queries, self._discrepancy, self.exact_queries = 0, 0.0, 0
-
-        def measure(k: int) -> np.ndarray | Violation:
-            s = int(seg_pts[k])
-            where = f"step {s}" if is_state[k] else f"between steps {s} and {s + 1}"
-            return self._measure(q_pts[k], R[k], o[k], int(pt_bits[k]), tips[s] if is_state[k] else None, where, s)
-
-        i, budget = 0, measure(0)
-        while True:
-            if isinstance(budget, Violation):
-                return CertifiedReplay(tips, budget, self._queries, self._discrepancy)
-            if i == m - 1:
-                return CertifiedReplay(tips, None, self._queries, self._discrepancy)
-            t = self._advance(i, budget, int(pt_bits[i]), R_rel, p_rel, piece_bound, pt_bits, piece_bits)
-            if t > i:
-                i, budget = t, measure(t)
-                continue
-            # not even the next piece: measure its far end, then bisect it two-sided
-            far = measure(i + 1)
-            if isinstance(far, Violation):
-                return CertifiedReplay(tips, far, self._queries, self._discrepancy)
-            bits = int(piece_bits[i])
-            # an end's clearances serve if its query left out no pair the piece needs
-            hit = self._bisect(q_pts[i], q_pts[i + 1], bits, int(seg[i]),
-                               budget if (bits & pt_bits[i]) == pt_bits[i] else None,
-                               far if (bits & pt_bits[i + 1]) == pt_bits[i + 1] else None)
-            if hit:
-                return CertifiedReplay(tips, hit, self._queries, self._discrepancy)
-            i, budget = i + 1, far
+        path = self._path(joints, pen_down)
+        self._path_now, self._current, self._queries, self._discrepancy, self.exact_queries = path, -1, 0, 0.0, 0
+        self._tip_at(0)  # pybullet's tips are compared at the first and last state, and at every measured one
+        self._tip_at(path.m - 1)
+        # 1. windows: sphere bounds at anchors every `window` points certify a pair on the whole
+        #    window when they sum to at least its path bound (two-sided, as a piece in step 3)
+        W = cfg.window
+        anchors = np.unique(np.append(np.arange(0, path.m, W), path.m - 1))
+        budget_anchor = self._budget(self.spheres.bounds_at(path.centres[anchors]))  # (A, P)
+        window_bound = (path.cum[anchors[1:]] - path.cum[anchors[:-1]])[:, self.pair_group]  # (A-1, P)
+        window_free = budget_anchor[:-1] + budget_anchor[1:] >= window_bound
+        first: Violation | None = None
+        for p in self.checked_pairs:
+            bit = int(self.pair_bit[p])
+            if bit:  # a pen pair: only the pieces and points its filter bit does not exempt
+                need_piece = (path.piece_bits & bit) == 0
+                need_point = (path.pt_bits & bit) == 0
+            else:
+                need_piece = np.repeat(~window_free[:, p], np.diff(anchors))
+                need_point = np.zeros(path.m, bool) if path.m > 1 else np.ones(1, bool)
+            if need_piece.any() or need_point.any():
+                # where even the anchors' spheres overlap (pairs in touch by design, such as the
+                # wrist and the flange), spheres between them will not certify: measure directly
+                spheres = bool(bit) or bool((budget_anchor[:, p] > 0).any())
+                hit = self._certify_pair(p, need_piece, need_point, first.step if first else n, spheres)
+                if hit is not None and (first is None or hit.step < first.step):
+                    first = hit
+        return CertifiedReplay(path.tips, first, self._queries, self._discrepancy)
 
     def tips_only(self, joints: np.ndarray) -> Replay:
         """Tip positions of every state, no collision check."""
         tips, _ = self.kin.tip(np.asarray(joints, float))
         return Replay(tips, None)
+
+    def _path(self, joints: np.ndarray, pen_down: np.ndarray) -> "_Path":
+        """The joint path cut into pieces of path bound <= max_piece_motion, with the forward
+        kinematics, bounds and pen filters of every point and piece."""
+        n = len(joints)
+        dq = np.diff(joints, axis=0)
+        seg_bound = self.geometry.path_bound(dq, self.group_pairs).max(axis=1, initial=0.0) if n > 1 else np.zeros(0)
+        pieces = np.maximum(1, np.ceil(seg_bound / self.config.max_piece_motion)).astype(int)
+        seg = np.repeat(np.arange(n - 1), pieces)  # segment of each piece
+        first_piece = np.cumsum(pieces) - pieces
+        frac = (np.arange(len(seg)) - first_piece[seg]) / pieces[seg] if n > 1 else np.zeros(0)
+        q_pts = np.vstack([joints[seg] + frac[:, None] * dq[seg], joints[-1:]])
+        seg_pts = np.append(seg, n - 1)  # segment of each point (its state for frac == 0)
+        is_state = np.append(frac == 0, True)
+        R, o = self.kin.joint_frames(q_pts)
+        piece_dq = dq[seg] / pieces[seg][:, None]
+        piece_bound = self.geometry.path_bound(piece_dq, self.group_pairs)  # (m-1, G)
+        # how far the pen's points can leave the chord between a piece's ends: a point of group k
+        # accelerates by at most 2 * Omega * M_k along a straight joint segment (Omega = sum |dq|,
+        # M_k its path bound; derivation in motion_bound.py), so it deviates by at most Omega M_k / 4
+        omega = np.abs(piece_dq).sum(axis=1)
+        pen_bow = omega * piece_bound[:, self.pen_pair] / 4
+        pt_bits, piece_bits = self._filters(R, o, pen_down, seg, frac, pen_bow)
+        tips = o[is_state, -1] + np.einsum("nij,j->ni", R[is_state, -1], self.kin.tip_t)
+        cum = np.vstack([np.zeros((1, len(self.group_pairs))), np.cumsum(piece_bound, axis=0)])
+        return _Path(q_pts, seg_pts, is_state, self.spheres.centres(R, o), piece_bound, cum, pt_bits, piece_bits,
+                     tips)
 
     def _filters(self, R: np.ndarray, o: np.ndarray, pen_down: np.ndarray, seg: np.ndarray, frac: np.ndarray,
                  pen_bow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -211,80 +232,125 @@ class CertifiedChecker:
                                                                                           TABLE_OFF, 0)
         return pt.astype(np.int8), piece.astype(np.int8)
 
-    def _advance(self, i: int, budget: np.ndarray, bits: int, R_rel: np.ndarray, p_rel: np.ndarray,
-                 piece_bound: np.ndarray, pt_bits: np.ndarray, piece_bits: np.ndarray) -> int:
-        """The last point certified by the query at point i (i itself if not even the next)."""
-        last, window = len(R_rel) - 1, self.config.window
-        start = i
-        while True:  # windows of growing size until one is not wholly certified
-            end = min(start + window, last)
-            # exact rigid motion of each pair's moving mesh since point i, plus the piece's path bound
-            dp, dR = rigid_motion(R_rel[start:end], p_rel[start:end], R_rel[i], p_rel[i])
-            g = self.pair_group
-            moved = dp[:, g] + dR[:, g] * self.rho_pair + piece_bound[start:end][:, g]
-            ok = ((moved <= budget).all(axis=1)
-                  & ((piece_bits[start:end] & bits) == bits) & ((pt_bits[start + 1:end + 1] & bits) == bits))
-            if not ok.all():
-                return start + int(np.argmin(ok))
-            if end == last:
-                return last
-            start, window = end, 2 * window
+    def _certify_pair(self, p: int, need_piece: np.ndarray, need_point: np.ndarray, before: int,
+                      spheres: bool = True) -> Violation | None:
+        """Certify pair ``p`` on the needed pieces and points (steps before ``before``): first by
+        its sphere bounds at the pieces' ends, then by exact distances and advancement."""
+        path, g = self._path_now, int(self.pair_group[p])
+        left, left_points = need_piece, need_point
+        if spheres:
+            ends = np.zeros(path.m, bool)
+            ends[:-1] |= need_piece
+            ends[1:] |= need_piece
+            ends |= need_point
+            idx = np.flatnonzero(ends)
+            budget = np.full(path.m, np.nan)
+            budget[idx] = self._budget(self.spheres.pair_bounds(p, path.centres[idx]))
+            left = need_piece & ~(budget[:-1] + budget[1:] >= path.piece_bound[:, g])  # NaN: not needed
+            left_points = need_point & ~(budget >= 0)
+            if not left.any() and not left_points.any():
+                return None
+        # 2. exact: measure at the first piece left, certify every following point whose path
+        #    bound from there stays within the measured budget, measure again at the first one not
+        exact: dict[int, float] = {}
+        cum = path.cum[:, g]
 
-    def _bisect(self, qa: np.ndarray, qb: np.ndarray, bits: int, step: int, budget_a: np.ndarray | None,
-                budget_b: np.ndarray | None) -> Violation | None:
-        """Certify the straight motion qa -> qb by two-sided bisection: a piece is free when, for
-        every group pair, its path bound is at most the sum of the clearances (plus tolerance) at
-        its two ends (no point of it can then be closer than the tolerance from both)."""
+        def measured(k: int) -> float | Violation:
+            if k not in exact:
+                got = self._exact(p, path.q_pts[k], k, self._where(k), int(path.seg_pts[k]))
+                if isinstance(got, Violation):
+                    return got
+                exact[k] = got
+            return exact[k]
+
+        for k in np.flatnonzero(left_points).tolist():
+            if path.seg_pts[k] >= before:
+                break
+            got = measured(k)
+            if isinstance(got, Violation):
+                return got
+        todo = np.flatnonzero(left).tolist()
+        j = 0
+        while j < len(todo):
+            i = todo[j]
+            if path.seg_pts[i] >= before:
+                return None
+            d = measured(i)
+            if isinstance(d, Violation):
+                return d
+            reach = int(np.searchsorted(cum, cum[i] + d, side="right")) - 1  # last point certified from i
+            if reach > i:
+                j = bisect_left(todo, reach, j + 1)  # pieces i .. reach-1 are certified
+                continue
+            far = measured(i + 1)  # not even the next piece: its far end, then two-sided bisection
+            if isinstance(far, Violation):
+                return far
+            hit = self._bisect(p, path.q_pts[i], path.q_pts[i + 1], int(path.seg_pts[i]), d, far)
+            if hit:
+                return hit
+            j += 1
+        return None
+
+    def _where(self, k: int) -> str:
+        s = int(self._path_now.seg_pts[k])
+        return f"step {s}" if self._path_now.is_state[k] else f"between steps {s} and {s + 1}"
+
+    def _budget(self, sphere_bound: np.ndarray) -> np.ndarray:
+        """Clearance budget (+ tolerance) from sphere bounds: pybullet sees the hulls + its margin."""
+        return sphere_bound - self.config.support_margin + self.tol - self.config.numeric_slack
+
+    def _bisect(self, p: int, qa: np.ndarray, qb: np.ndarray, step: int, budget_a: float,
+                budget_b: float) -> Violation | None:
+        """Certify pair ``p`` on the straight motion qa -> qb by two-sided bisection: a piece is
+        free when its path bound is at most the sum of the budgets at its two ends (no point of it
+        can then be closer than the tolerance from both)."""
         where = f"between steps {step} and {step + 1}"
-
-        def clearance(q: np.ndarray) -> np.ndarray | Violation:
-            R, o = self.kin.joint_frames(q[None])
-            return self._measure(q, R[0], o[0], bits, None, where, step)
-
-        ends = [budget_a if budget_a is not None else clearance(qa), budget_b if budget_b is not None else clearance(qb)]
-        for e in ends:
-            if isinstance(e, Violation):
-                return e
-        stack = [(qa, qb, ends[0], ends[1], 0)]
+        g = int(self.pair_group[p])
+        stack = [(qa, qb, budget_a, budget_b, 0)]
         while stack:
             a, b, ca, cb, depth = stack.pop()
-            if (self.geometry.path_bound((b - a)[None], self.group_pairs)[0][self.pair_group] <= ca + cb).all():
+            if self.geometry.path_bound((b - a)[None], self.group_pairs[g:g + 1])[0, 0] <= ca + cb:
                 continue
             if depth >= self.config.max_bisections:
                 return Violation("uncertified", step, f"{where}: the motion could not be certified collision-free "
                                  f"in {self.config.max_bisections} bisections (a contact within the tolerance)")
             mid = (a + b) / 2
-            cm = clearance(mid)
+            cm = self._exact(p, mid, -1, where, step)
             if isinstance(cm, Violation):
                 return cm
             stack += [(mid, b, cm, cb, depth + 1), (a, mid, ca, cm, depth + 1)]
         return None
 
-    # ------------------------------------------------------------------ clearances
-    def _measure(self, q: np.ndarray, R: np.ndarray, o: np.ndarray, bits: int, tip: np.ndarray | None, where: str,
-                 step: int) -> np.ndarray | Violation:
-        """Clearance budget (+ tolerance) per pair at q (group frames R (7, 3, 3), o (7, 3)),
-        leaving out the pen pairs in ``bits``; or the violation if a pair penetrates. Checks
-        pybullet's tip against ``tip`` (the numpy kinematics') when given."""
-        w, pb, cid, cfg = self.world, self.world.pb, self.world.client, self.config
-        self._queries += 1
-        pb.resetJointStatesMultiDof(w.body, w.arm, [[float(v)] for v in q], physicsClientId=cid)
-        if tip is not None:
-            self._discrepancy = max(self._discrepancy, self._tip_check(tip))
-        clearance = self._sphere_bounds(R, o) - cfg.support_margin  # pybullet sees the hulls + margin
-        enabled = (self.pair_bit & (bits | ALWAYS_CLEAR)) == 0
-        for p in np.nonzero(enabled & (clearance < cfg.exact_below))[0].tolist():
-            self.exact_queries += 1
-            a, other, b = self.pairs[p]
-            found = pb.getClosestPoints(w.body, other, cfg.exact_below, a, b, physicsClientId=cid)
-            if not found:  # nothing closer than exact_below
-                clearance[p] = cfg.exact_below
-                continue
+    # ------------------------------------------------------------------ pybullet
+    def _exact(self, p: int, q: np.ndarray, k: int, where: str, step: int) -> float | Violation:
+        """Pybullet's distance of pair ``p`` at configuration q (point k of the path, -1 for one
+        in between) as a budget (+ tolerance), or the violation if the pair penetrates."""
+        w, cid, cfg = self.world, self.world.client, self.config
+        if k < 0 or k != self._current:
+            self._queries += 1
+            w.pb.resetJointStatesMultiDof(w.body, w.arm, [[float(v)] for v in q], physicsClientId=cid)
+            self._current = k
+            if k >= 0 and self._path_now.is_state[k]:
+                self._tip_check(self._state_tip(k))
+        self.exact_queries += 1
+        a, other, b = self.pairs[p]
+        found = w.pb.getClosestPoints(w.body, other, cfg.exact_within, a, b, physicsClientId=cid)
+        d = min((c[8] for c in found), default=cfg.exact_within)
+        if d < -self.tol:
             c = min(found, key=lambda c: c[8])
-            if c[8] < -self.tol:
-                return self._violation(c, where, step)
-            clearance[p] = c[8]
-        return np.where(enabled, np.minimum(clearance, cfg.clearance_cap) + self.tol - cfg.numeric_slack, np.inf)
+            return self._violation(c, where, step)
+        return d + self.tol - cfg.numeric_slack
+
+    def _tip_at(self, k: int) -> None:
+        w = self.world
+        w.pb.resetJointStatesMultiDof(w.body, w.arm, [[float(v)] for v in self._path_now.q_pts[k]],
+                                      physicsClientId=w.client)
+        self._current = k
+        self._queries += 1
+        self._tip_check(self._state_tip(k))
+
+    def _state_tip(self, k: int) -> np.ndarray:
+        return self._path_now.tips[int(self._path_now.seg_pts[k])]
 
     def _distance(self, a: int, other: int, b: int, within: float) -> float:
         found = self.world.pb.getClosestPoints(self.world.body, other, within, a, b, physicsClientId=self.world.client)
@@ -298,10 +364,10 @@ class CertifiedChecker:
         reason = "self_collision" if c[2] == self.world.body else "collision"
         return Violation(reason, step, f"{where}: {link} with {other} ({c[8] * 1e3:.2f} mm)")
 
-    def _tip_check(self, tip: np.ndarray) -> float:
+    def _tip_check(self, tip: np.ndarray) -> None:
         w = self.world
         got = np.asarray(w.pb.getLinkState(w.body, w.tip_link, physicsClientId=w.client)[4])
         err = float(np.abs(got - tip).max())
         if err > TIP_AGREEMENT:
             raise RuntimeError(f"numpy kinematics and pybullet disagree on the {TIP_FRAME} position by {err:.2e} m")
-        return err
+        self._discrepancy = max(self._discrepancy, err)

@@ -95,8 +95,11 @@ def points_polyline_distance(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
     if len(poly) == 1:
         return np.linalg.norm(p - poly[0], axis=1)
     a, ab = poly[:-1], np.diff(poly, axis=0)
-    L2 = np.einsum("ij,ij->i", ab, ab)
-    ap = p[:, None, :] - a[None]  # (n, m-1, 3)
-    t = (np.einsum("nmi,mi->nm", ap, ab) / np.where(L2 > 0, L2, 1.0)).clip(0, 1)
-    d = ap - t[..., None] * ab[None]
-    return np.sqrt(np.einsum("nmi,nmi->nm", d, d).min(axis=1))
+    L2 = (ab * ab).sum(axis=1)
+    inv = np.divide(1.0, L2, out=np.zeros_like(L2), where=L2 > 0)  # a zero-length segment: its start
+    # per coordinate on (n, m - 1) arrays: cheaper than (n, m - 1, 3) temporaries and einsum
+    d = [p[:, i, None] - a[:, i] for i in range(3)]
+    t = ((d[0] * ab[:, 0] + d[1] * ab[:, 1] + d[2] * ab[:, 2]) * inv).clip(0, 1)
+    for i in range(3):
+        d[i] -= t * ab[:, i]
+    return np.sqrt((d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).min(axis=1))

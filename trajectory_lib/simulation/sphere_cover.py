@@ -60,7 +60,8 @@ class PairSphereBounds:
             owner += [link] * len(c)
         self.centre, self.radius = np.vstack(centres), np.concatenate(radii)
         group = np.array([geometry.group[link] for link in owner])
-        self.gi, self.fixed = np.maximum(group, 0), np.nonzero(group < 0)[0]  # fixed: world frame
+        self.group_fixed = group < 0  # fixed: in the world frame
+        self.by_group = {int(g): (np.flatnonzero(group == g), self.centre[group == g].T) for g in np.unique(group[group >= 0])}
         of = {link: np.nonzero(np.array(owner) == link)[0] for link in shaped}
         tx, ty = world.scene.table_size
         boxes: dict[int, tuple[np.ndarray, np.ndarray, float]] = {
@@ -87,21 +88,54 @@ class PairSphereBounds:
         self.box_half = np.array([b[1] for b in box]).reshape(-1, 3)
         self.box_cos, self.box_sin = np.cos([b[2] for b in box]), np.sin([b[2] for b in box])
         self.term_r = self.radius[term_a] + np.where(is_box, 0.0, self.radius[term_b])
+        # per pair, its own spheres (and box), for bounds of one pair at many configurations
+        self.pair_spheres = [(of[a], of[b] if b >= 0 else None, None if b >= 0 else box_ids[other])
+                             for a, other, b in pairs]
+        self.boxes = box_list
 
     def bounds(self, R: np.ndarray, o: np.ndarray) -> np.ndarray:
         """(P,): per pair, the smallest gap between its spheres (or spheres and box) with the link
         group frames R (7, 3, 3), o (7, 3)."""
-        world_c = np.einsum("sij,sj->si", R[self.gi], self.centre) + o[self.gi]
-        world_c[self.fixed] = self.centre[self.fixed]
-        d = np.empty(self.n_terms)
-        diff = world_c[self.ss_a] - world_c[self.ss_b]
-        d[self.ss_pos] = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-        rel = world_c[self.sb_a] - self.box_centre  # box frame: yaw about z
-        local = np.empty_like(rel)
-        local[:, 0] = self.box_cos * rel[:, 0] + self.box_sin * rel[:, 1]
-        local[:, 1] = self.box_cos * rel[:, 1] - self.box_sin * rel[:, 0]
-        local[:, 2] = rel[:, 2]
-        out = np.maximum(np.abs(local) - self.box_half, 0.0)
-        d[self.sb_pos] = np.sqrt(np.einsum("ij,ij->i", out, out))
+        return self.bounds_at(self.centres(R[None], o[None]))[0]
+
+    def centres(self, R: np.ndarray, o: np.ndarray) -> np.ndarray:
+        """World centres (n, S, 3) of every sphere at n configurations (group frames R (n, 7, 3, 3),
+        o (n, 7, 3)); one matrix product per group, no gathered rotations."""
+        n = len(R)
+        world_c = np.empty((n, len(self.centre), 3))
+        for g, (idx, local_T) in self.by_group.items():  # (n * 3, 3) @ (3, k): one matrix product
+            world_c[:, idx] = np.swapaxes((R[:, g].reshape(n * 3, 3) @ local_T).reshape(n, 3, -1), 1, 2) + o[:, g, None]
+        world_c[:, self.group_fixed] = self.centre[self.group_fixed]
+        return world_c
+
+    def bounds_at(self, world_c: np.ndarray) -> np.ndarray:
+        """(n, P): :meth:`bounds` from sphere centres (n, S, 3) (:meth:`centres`)."""
+        d = np.empty((len(world_c), self.n_terms))
+        diff = world_c[:, self.ss_a] - world_c[:, self.ss_b]
+        d[:, self.ss_pos] = np.sqrt(np.einsum("nij,nij->ni", diff, diff))
+        d[:, self.sb_pos] = _box_distance(world_c[:, self.sb_a], self.box_centre, self.box_half, self.box_cos,
+                                          self.box_sin)
         d -= self.term_r
-        return np.minimum.reduceat(d, self.start)
+        return np.minimum.reduceat(d, self.start, axis=1)
+
+    def pair_bounds(self, p: int, world_c: np.ndarray) -> np.ndarray:
+        """(n,): the bound of pair ``p`` alone, from sphere centres (n, S, 3)."""
+        sa, sb, box = self.pair_spheres[p]
+        ca = world_c[:, sa]
+        if sb is None:
+            c, h, yaw = self.boxes[box]
+            return (_box_distance(ca, c, h, np.cos(yaw), np.sin(yaw)) - self.radius[sa]).min(axis=1)
+        diff = ca[:, :, None] - world_c[:, None, sb]
+        d = np.sqrt(np.einsum("nabi,nabi->nab", diff, diff)) - self.radius[sa][:, None] - self.radius[sb]
+        return d.min(axis=(1, 2))
+
+
+def _box_distance(p: np.ndarray, centre, half, cos, sin) -> np.ndarray:
+    """Distance of points p (..., 3) to boxes yawed about z (outside: Euclidean; inside: 0)."""
+    rel = p - centre
+    lx = cos * rel[..., 0] + sin * rel[..., 1]
+    ly = cos * rel[..., 1] - sin * rel[..., 0]
+    ox = np.maximum(np.abs(lx) - half[..., 0], 0.0)
+    oy = np.maximum(np.abs(ly) - half[..., 1], 0.0)
+    oz = np.maximum(np.abs(rel[..., 2]) - half[..., 2], 0.0)
+    return np.sqrt(ox * ox + oy * oy + oz * oz)
