@@ -137,7 +137,7 @@ run:
   validation:
     max_tip_error: 0.001            # m, pen-down tip to the commanded stroke
     max_joint_step: 0.25            # rad per joint between consecutive steps
-    collision_check: exhaustive     # exhaustive (each of the 512 states) | certified (states + the motion between, slower)
+    collision_check: certified      # certified (every state + the motion between, faster) | exhaustive (each of the 512 states)
   execution:
     batch_size: 128                 # drawings per planning task
     workers: 2                      # processes for planning tasks

@@ -68,9 +68,9 @@ class PlanningSection:
 class ValidationSection:
     max_tip_error: float = 0.001  # m, pen-down tip to the commanded stroke (SPEC 4)
     max_joint_step: float = 0.25  # rad per joint between consecutive of the 512 steps
-    # exhaustive: a pybullet query at each of the 512 states (the reference, faster); certified:
-    # conservative advancement, every state and the motion between states certified (validator.py)
-    collision_check: str = "exhaustive"
+    # certified: every state and the motion between states certified collision-free (validator.py);
+    # exhaustive: a pybullet query at each of the 512 states, nothing between (the reference)
+    collision_check: str = "certified"
 
 
 @dataclass(frozen=True)

@@ -26,13 +26,6 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
-def _rot_z(q: np.ndarray) -> np.ndarray:
-    c, s = np.cos(q), np.sin(q)
-    R = np.zeros(q.shape + (3, 3))
-    R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1], R[..., 2, 2] = c, -s, s, c, 1.0
-    return R
-
-
 class BatchKinematics:
     """Vectorised FK / tip Jacobian over a batch of configurations (B, 7)."""
 
@@ -42,24 +35,9 @@ class BatchKinematics:
 
     def joint_frames(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World rotations (B, 7, 3, 3) and origins (B, 7, 3) of joint frames 1..7 (after q)."""
-        B = q.shape[0]
-        Rs = np.empty((B, N_JOINTS, 3, 3))
-        ps = np.empty((B, N_JOINTS, 3))
-        c, s = np.cos(q)[:, :, None], np.sin(q)[:, :, None]
-        p = np.broadcast_to(self.joint_t[0], (B, 3))
-        base = np.broadcast_to(self.joint_R[0], (B, 3, 3))
-        for i in range(N_JOINTS):
-            if i:  # (B * 3, 3) @ constant: one matrix product each, not B small ones
-                prev = Rs[:, i - 1].reshape(B * 3, 3)
-                p = p + (prev @ self.joint_t[i]).reshape(B, 3)
-                base = (prev @ self.joint_R[i]).reshape(B, 3, 3)
-            # base @ Rz(q_i) column by column: (c b0 + s b1, c b1 - s b0, b2), no 3x3 product
-            b0, b1 = base[:, :, 0], base[:, :, 1]
-            Rs[:, i, :, 0] = c[:, i] * b0 + s[:, i] * b1
-            Rs[:, i, :, 1] = c[:, i] * b1 - s[:, i] * b0
-            Rs[:, i, :, 2] = base[:, :, 2]
-            ps[:, i] = p
-        return Rs, ps
+        from trajectory_lib.robot import fk_kernel
+
+        return fk_kernel.joint_frames(np.ascontiguousarray(q, float), self.joint_R, self.joint_t)
 
     def tip(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Tip positions (B, 3) and rotations (B, 3, 3)."""

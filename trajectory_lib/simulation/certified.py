@@ -161,18 +161,22 @@ class CertifiedChecker:
         #    window when they sum to at least its path bound (two-sided, as a piece in step 3)
         W = cfg.window
         anchors = np.unique(np.append(np.arange(0, path.m, W), path.m - 1))
-        budget_anchor = self._budget(self.spheres.bounds_at(path.centres[anchors]))  # (A, P)
+        budget_anchor = self._budget(self.spheres.bounds_at(path.centres, anchors))  # (A, P)
         window_bound = (path.cum[anchors[1:]] - path.cum[anchors[:-1]])[:, self.pair_group]  # (A-1, P)
         window_free = budget_anchor[:-1] + budget_anchor[1:] >= window_bound
         first: Violation | None = None
+        undecided = ~window_free.all(axis=0) | (path.m == 1)
+        sizes = np.diff(anchors)
         for p in self.checked_pairs:
             bit = int(self.pair_bit[p])
             if bit:  # a pen pair: only the pieces and points its filter bit does not exempt
                 need_piece = (path.piece_bits & bit) == 0
                 need_point = (path.pt_bits & bit) == 0
-            else:
-                need_piece = np.repeat(~window_free[:, p], np.diff(anchors))
+            elif undecided[p]:
+                need_piece = np.repeat(~window_free[:, p], sizes)
                 need_point = np.zeros(path.m, bool) if path.m > 1 else np.ones(1, bool)
+            else:
+                continue
             if need_piece.any() or need_point.any():
                 # where even the anchors' spheres overlap (pairs in touch by design, such as the
                 # wrist and the flange), spheres between them will not certify: measure directly
@@ -220,8 +224,9 @@ class CertifiedChecker:
         on the motion next to them (the rule), and off / the pen-table pair off wherever the
         separating-axis bound certifies it."""
         tol, margin = self.tol, self.config.support_margin
-        z = o[:, self.pen_group, 2, None] + np.einsum("nj,vj->nv", R[:, self.pen_group, 2, :], self.pen_vertices)
-        zmin = z.min(axis=1)
+        from trajectory_lib.simulation import kernels
+
+        zmin = kernels.lowest_height(R, o, self.pen_group, self.pen_vertices)
         lb = np.stack([zmin - self.canvas_top - margin, zmin - margin], axis=1)  # (m, 2): canvas, table
         # on a piece each vertex's height stays above the lower end's minus its bow off the chord
         lb_piece = np.minimum(lb[:-1], lb[1:]) - pen_bow[:, None]
@@ -245,7 +250,7 @@ class CertifiedChecker:
             ends |= need_point
             idx = np.flatnonzero(ends)
             budget = np.full(path.m, np.nan)
-            budget[idx] = self._budget(self.spheres.pair_bounds(p, path.centres[idx]))
+            budget[idx] = self._budget(self.spheres.bounds_at(path.centres, idx, np.array([p]))[:, 0])
             left = need_piece & ~(budget[:-1] + budget[1:] >= path.piece_bound[:, g])  # NaN: not needed
             left_points = need_point & ~(budget >= 0)
             if not left.any() and not left_points.any():

@@ -91,15 +91,7 @@ def over_canvas(p: np.ndarray, canvas: CanvasConfig) -> np.ndarray:
 
 
 def points_polyline_distance(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
-    """Distance of each point (n, 3) to the polyline (m, 3)."""
-    if len(poly) == 1:
-        return np.linalg.norm(p - poly[0], axis=1)
-    a, ab = poly[:-1], np.diff(poly, axis=0)
-    L2 = (ab * ab).sum(axis=1)
-    inv = np.divide(1.0, L2, out=np.zeros_like(L2), where=L2 > 0)  # a zero-length segment: its start
-    # per coordinate on (n, m - 1) arrays: cheaper than (n, m - 1, 3) temporaries and einsum
-    d = [p[:, i, None] - a[:, i] for i in range(3)]
-    t = ((d[0] * ab[:, 0] + d[1] * ab[:, 1] + d[2] * ab[:, 2]) * inv).clip(0, 1)
-    for i in range(3):
-        d[i] -= t * ab[:, i]
-    return np.sqrt((d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).min(axis=1))
+    """Distance of each point (n, 3) to the polyline (m, 3) (compiled: ``kernels.py``)."""
+    from trajectory_lib.simulation import kernels
+
+    return kernels.points_polyline_distance(np.ascontiguousarray(p, float), np.ascontiguousarray(poly, float))

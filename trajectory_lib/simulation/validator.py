@@ -16,16 +16,16 @@ Rejection reasons, checked in this order (the first one found is reported):
 
 Collision checking, ``collision_check``:
 
-* ``exhaustive`` (default): pybullet queried at each of the 512 states, nothing in between (the
-  reference); tip positions from pybullet at every state.
-* ``certified`` (``certified.py``): conservative advancement; every state *and the straight
-  motion between states* is certified collision-free in pybullet's mesh geometry with ~1/6 of
-  the pybullet configurations (tests: the same verdicts as the exhaustive check on 2,080 real
-  trajectories; every state it rejects is rejected; a block passed through between two states
-  is found). Its numpy bookkeeping costs more than the queries it saves (benchmarks/
-  validator_benchmark.py: 1.7x the exhaustive time per drawing), so it is the choice where the
-  motion between states matters (obstacles, OMPL transits), not for speed. Tip positions from
-  the numpy kinematics, checked against pybullet's at every queried state.
+* ``certified`` (default, ``certified.py``): every state *and the straight motion between
+  states* certified collision-free in pybullet's mesh geometry, pair by pair, from sphere-cover
+  bounds and, where those cannot decide, pybullet's exact distances: ~12 pybullet
+  configurations per drawing. The fastest check as well (benchmarks/validator_benchmark.py:
+  ~0.25x the exhaustive time per drawing; its inner loops are compiled, ``kernels.py``). Tests:
+  the same verdicts as the exhaustive check on 2,048 real trajectories; every state it rejects
+  is rejected; a block passed through between two states is found. Tip positions from the
+  numpy kinematics, checked against pybullet's wherever pybullet is set.
+* ``exhaustive``: pybullet queried at each of the 512 states, nothing in between (the
+  reference in tests); tip positions from pybullet at every state.
 
 :class:`Validator` composes the pure checks (``checks.py``) with the world's queries
 (``world.py``, ``certified.py``); :func:`validation_session` opens both.
@@ -53,7 +53,7 @@ class ValidationConfig:
     max_joint_step: float = 0.25  # rad, between consecutive steps
     pen_up_clearance: float = 0.005  # m
     penetration_tolerance: float = 1e-4  # m, contact distances above -tol are touching, not colliding
-    collision_check: Literal["certified", "exhaustive"] = "exhaustive"
+    collision_check: Literal["certified", "exhaustive"] = "certified"
     certified: CertifiedConfig = field(default_factory=CertifiedConfig)
 
 
