@@ -2,7 +2,7 @@
 
     python benchmarks/build_benchmark.py [--format simplified|raw] [--source DIR] [--categories 8]
                                          [--per-category 64] [--batch-size 128] [--repeats 3] [--skip-flow]
-                                         [--overhead-only] [--collision-check exhaustive|certified]
+                                         [--overhead-only] [--skip-ompl] [--collision-check exhaustive|certified]
 
 Prints a table: drawings/s (total and per core), the time split per stage, peak RSS per
 worker process, the same with OMPL forced on every transit, the scaling ceiling (two independent
@@ -154,16 +154,18 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=128)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--skip-flow", action="store_true")
+    ap.add_argument("--skip-ompl", action="store_true", help="leave out the OMPL-forced modes")
     ap.add_argument("--overhead-only", action="store_true", help="only the flow vs the same work without Prefect")
-    ap.add_argument("--collision-check", choices=("exhaustive", "certified"), default="exhaustive",
-                    help="run.validation.collision_check of every mode")
+    ap.add_argument("--collision-check", choices=("exhaustive", "certified"),
+                    help="run.validation.collision_check of every mode (default: the run config's)")
     args = ap.parse_args()
     shared = ROOT.parent / "shared" / "data" / ("quickdraw-large" if args.format == "simplified" else "quickdraw")
     source = args.source or (shared if shared.is_dir() else sample_source())
 
     cfg = RunConfig()
-    cfg = replace(cfg, validation=replace(cfg.validation, collision_check=args.collision_check))
-    overrides = {"validation": {"collision_check": args.collision_check}}
+    cfg = replace(cfg, validation=replace(cfg.validation, collision_check=args.collision_check or
+                                          cfg.validation.collision_check))
+    overrides = {"validation": {"collision_check": cfg.validation.collision_check}}
     tmp = Path(tempfile.mkdtemp(prefix="trajbench-"))
     try:
         chunks = make_input(source, args.format, args.categories, args.per_category, args.batch_size, tmp)
@@ -174,6 +176,8 @@ def main() -> None:
         modes = [] if args.overhead_only else [
             ("1 process", 1, cfg, chunks), ("2 processes", 2, cfg, chunks),
             ("1 process, OMPL forced", 1, forced, quarter), ("2 processes, OMPL forced", 2, forced, quarter)]
+        if args.skip_ompl:
+            modes = modes[:2]
         runs: dict[str, list[dict]] = {label: [] for label, *_ in modes}
         baselines, flows, ceilings = [], [], []
         if args.skip_flow:
@@ -182,7 +186,7 @@ def main() -> None:
             from flows.local_api import prefect_api
 
             api = prefect_api()
-        multiprocessing.set_forkserver_preload(["trajectory_lib.pipeline"])
+        multiprocessing.set_forkserver_preload(["trajectory_lib.pipeline", "trajectory_lib.compiled"])
         with api:
             # Warm-up, untimed: one-off imports and Prefect's first-flow-run costs are not the work.
             bench_library(chunks[:1], args.format, cfg, 1, tmp)
@@ -220,7 +224,8 @@ def main() -> None:
         shutil.rmtree(tmp, ignore_errors=True)
 
     print(f"\nbuild benchmark: {args.per_category} real {args.format} drawings x {len(cats)} categories, "
-          f"batches of {args.batch_size}, median of {args.repeats}\n")
+          f"batches of {args.batch_size}, {cfg.validation.collision_check} collision check, "
+          f"median of {args.repeats}\n")
     def spread(xs: list[float], fmt: str) -> str:
         return f"median {fmt.format(statistics.median(xs))} (per round: {', '.join(fmt.format(x) for x in xs)})"
 

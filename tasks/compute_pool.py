@@ -18,7 +18,7 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable
 
-_PRELOAD = ["trajectory_lib.pipeline"]
+_PRELOAD = ["trajectory_lib.pipeline", "trajectory_lib.compiled"]  # the library, its kernels ready
 _lock = threading.Lock()
 _pool: ProcessPoolExecutor | None = None
 _pool_workers = 0
