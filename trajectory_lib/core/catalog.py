@@ -8,6 +8,9 @@ the copy packaged in the wheel (a non-editable install; its default data root is
 
 from __future__ import annotations
 
+import copy
+from functools import lru_cache
+
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,6 +47,20 @@ class DatasetEntry:
     description: str = ""
 
 
+def read_catalog_file(path: Path) -> dict[str, Any]:
+    """The parsed catalog file (a fresh copy: callers may change it). Every task loads the
+    catalog; parsing it with pure-Python YAML took ~30 % of a build's orchestration CPU, so the
+    parse is kept per (file, modification time, size) and done by libyaml when installed."""
+    st = path.stat()
+    return copy.deepcopy(_parse_catalog(str(path), st.st_mtime_ns, st.st_size))
+
+
+@lru_cache(maxsize=8)
+def _parse_catalog(path: str, mtime_ns: int, size: int) -> dict[str, Any]:
+    with open(path, encoding="utf-8") as fh:
+        return yaml.load(fh, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+
+
 @dataclass(frozen=True)
 class Catalog:
     data_root: Path
@@ -58,8 +75,7 @@ class Catalog:
     def load(cls, data_root: str | os.PathLike[str] | None = None,
              catalog_path: str | os.PathLike[str] | None = None) -> "Catalog":
         path = Path(catalog_path or os.environ.get(CATALOG_ENV) or default_catalog_path())
-        with open(path, encoding="utf-8") as fh:
-            raw = yaml.safe_load(fh)
+        raw = read_catalog_file(path)
         entries = {
             name: DatasetEntry(name=name, layer=spec["layer"], path=spec["path"],
                                format=spec["format"], description=spec.get("description", ""))
