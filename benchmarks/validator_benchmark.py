@@ -8,8 +8,8 @@ pybullet contact query at each of the 512 states) and ``certified`` (conservativ
 every state and the motion between states, ``simulation/certified.py``), interleaved per
 repeat. Prints per check: CPU ms per drawing (median over repeats), validated drawings/s per
 core from it, the mean pybullet configurations per drawing (exhaustive: the states it checks;
-certified: the points it measures, each a joint reset plus ``getClosestPoints`` for the pairs
-its sphere bound leaves undecided, mean count also shown), and whether the verdicts agree.
+certified: the joint settings it makes, for its exact distance queries and its tip cross-checks),
+the certified check's mean ``getClosestPoints`` calls, and whether the verdicts agree.
 The machine is shared: compare within one run.
 """
 
