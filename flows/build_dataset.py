@@ -4,7 +4,7 @@ Steps, per category, pipelined in the nested flow ``make-trajectories`` (a categ
 start planning while later categories still download and parse):
 1. download the category file (network retries live only here);
 2. parse, validate and quarantine; de-duplicate; apply the per-class cap;
-3. scale the strokes to canvas waypoints in the world frame;
+3. scale the strokes to canvas waypoints in the world frame (2 and 3 are one task, ``ingest``);
 4. plan and validate trajectories in batches: the tasks run in threads and compute in a local
    pool of ``run.execution.workers`` processes (tasks/compute_pool.py), or all tasks run on the
    Dask cluster at ``run.execution.dask_address``;
@@ -28,7 +28,7 @@ from prefect.task_runners import TaskRunner, ThreadPoolTaskRunner
 from flows.progress import BuildProgress
 from tasks.caching import outputs_changed
 from tasks.compute_pool import compute_pool
-from tasks.ingest import download_raw, ingest_category, scale_waypoints
+from tasks.ingest import download_raw, ingest_category
 from tasks.report import plot_trajectories, write_build_report
 from tasks.shards import write_hdf5_shards
 from tasks.trajectories import TRAJECTORY_SECTIONS, plan_validate_batch
@@ -79,14 +79,14 @@ def submit_all(task: Any, calls: dict[Any, dict[str, Any]]) -> dict[Any, Any]:
 def make_trajectories(source: str, fmt: str, categories: list[str], ingest: dict[str, Any],
                       canvas: dict[str, Any], pen: dict[str, Any], trajectory_config: dict[str, Any],
                       batch_size: int, processes: int, data_root: str, result_storage: str) -> dict[str, Any]:
-    """Download -> ingest -> waypoints -> batches, pipelined per category: a category's batches
+    """Download -> ingest (with waypoints) -> batches, pipelined per category: a category's batches
     start planning as soon as its waypoints exist, while later categories are still parsing.
 
     Returns per category the ingest stats and waypoint paths, the batch results, each task's
     final state name and the failures (category -> message)."""
     storage = dict(result_storage=Path(result_storage))
     tasks = {"download": download_raw.with_options(**storage), "ingest": ingest_category.with_options(**storage),
-             "waypoints": scale_waypoints.with_options(**storage), "plan": plan_validate_batch.with_options(**storage)}
+             "plan": plan_validate_batch.with_options(**storage)}
     out: dict[str, Any] = {"ingest": {}, "waypoints": {}, "batches": [], "states": {}, "failures": {}}
     pending: dict[Any, tuple[str, str, Any, dict[str, Any]]] = {}
     # Flow control (local pool only). At most 2 batches per process in flight, so threads stay free
@@ -130,21 +130,18 @@ def make_trajectories(source: str, fmt: str, categories: list[str], ingest: dict
         ok = future.state.is_completed()
         if stage == "plan":
             in_plan -= 1
-        elif stage == "waypoints" or not ok:
+        elif stage == "ingest" or not ok:
             in_prep -= 1
         if not ok:
             out["failures"].setdefault(category, (f"batch {kwargs['batch']}: " if stage == "plan" else "")
                                        + _error_message(future))
         elif stage == "download":
             submit("ingest", category, dict(raw_path=future.result()["path"], fmt=fmt, category=category,
-                                            ingest=ingest, data_root=data_root))
+                                            ingest=ingest, label=categories.index(category), canvas=canvas, pen=pen,
+                                            data_root=data_root))
         elif stage == "ingest":
             out["ingest"][category] = future.result()
-            submit("waypoints", category, dict(drawings_path=future.result()["drawings"], fmt=fmt,
-                                               category=category, label=categories.index(category), canvas=canvas,
-                                               pen=pen, data_root=data_root))
-        elif stage == "waypoints":
-            path = future.result()["path"]
+            path = future.result()["waypoints"]
             out["waypoints"][category] = path
             n_drawings = _count_drawings(path)
             progress.add_drawings(n_drawings)

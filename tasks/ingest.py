@@ -1,4 +1,4 @@
-"""Tasks for the ingestion stages: download, parse + quarantine, scale to canvas waypoints."""
+"""Tasks for the ingestion stages: download; parse + quarantine + scale to canvas waypoints."""
 
 from __future__ import annotations
 
@@ -50,11 +50,16 @@ def download_raw(source: str, fmt: str, category: str, data_root: str) -> dict[s
 
 
 @task(task_run_name="ingest[{fmt}/{category}]",
-      cache_policy=stage_cache_policy([quickdraw, hashing_mod], file_params=("raw_path",)), persist_result=True)
-def ingest_category(raw_path: str, fmt: str, category: str, ingest: dict[str, Any], data_root: str) -> dict[str, Any]:
+      cache_policy=stage_cache_policy([quickdraw, hashing_mod, canvas_mod, config_mod], file_params=("raw_path",)),
+      persist_result=True)
+def ingest_category(raw_path: str, fmt: str, category: str, ingest: dict[str, Any], label: int,
+                    canvas: dict[str, Any], pen: dict[str, Any], data_root: str) -> dict[str, Any]:
+    """Parse, validate, quarantine, de-duplicate and cap one category file, then scale its
+    drawings to canvas waypoints. One task, not two: each step takes a fraction of a second, and
+    every task run costs ~70 ms of CPU (client and server) on the cores that plan."""
     catalog = Catalog.load(data_root)
     paths = {name: catalog.path(name, format=fmt, category=category)
-             for name in ("drawings", "quarantine", "ingest_stats")}
+             for name in ("drawings", "quarantine", "ingest_stats", "waypoints")}
     logger = get_run_logger()
     stats = quickdraw.ingest_file(
         raw_path, fmt, category, drawings_out=paths["drawings"], quarantine_out=paths["quarantine"],
@@ -62,21 +67,10 @@ def ingest_category(raw_path: str, fmt: str, category: str, ingest: dict[str, An
         rdp_epsilon=ingest.get("rdp_epsilon", 2.0),
         progress=lambda n: logger.info("%s: %d lines read", category, n))
     write_json_atomic(stats.to_dict(), paths["ingest_stats"])
-    logger.info("%s: %d accepted, %d quarantined, %d duplicates, %d capped", category,
-                stats.accepted, stats.quarantined, stats.duplicates, stats.capped)
-    return with_outputs({k: str(v) for k, v in paths.items()}, *paths.values())
-
-
-@task(task_run_name="waypoints[{fmt}/{category}]",
-      cache_policy=stage_cache_policy([canvas_mod, quickdraw, config_mod], file_params=("drawings_path",)),
-      persist_result=True)
-def scale_waypoints(drawings_path: str, fmt: str, category: str, label: int, canvas: dict[str, Any],
-                    pen: dict[str, Any], data_root: str) -> dict[str, Any]:
-    catalog = Catalog.load(data_root)
-    ws = canvas_mod.build_waypoint_set(quickdraw.read_drawings(drawings_path), label,
+    ws = canvas_mod.build_waypoint_set(quickdraw.read_drawings(paths["drawings"]), label,
                                        CanvasConfig(**{**canvas, "center_xyz": tuple(canvas["center_xyz"])}),
                                        PenConfig(**pen))
-    out = canvas_mod.save_waypoint_set(ws, catalog.path("waypoints", format=fmt, category=category))
-    get_run_logger().info("%s: %d drawings -> %d waypoints", category, len(ws), len(ws.points))
-    return with_outputs({"path": str(out)}, out)
-
+    paths["waypoints"] = canvas_mod.save_waypoint_set(ws, paths["waypoints"])
+    logger.info("%s: %d accepted, %d quarantined, %d duplicates, %d capped; %d waypoints", category,
+                stats.accepted, stats.quarantined, stats.duplicates, stats.capped, len(ws.points))
+    return with_outputs({k: str(v) for k, v in paths.items()}, *paths.values())

@@ -32,8 +32,8 @@ def test_rerun_hits_the_cache_for_every_task(prefect_api, source, tmp_path):
     root = tmp_path / "data"
     first = _run(source, root)
     assert set(first["task_states"].values()) == {"Completed"}
-    # download, ingest, waypoints, 1 plan batch per category; shards; report; figure
-    assert len(first["task_states"]) == 4 * len(CATS) + 3
+    # download, ingest (with the waypoints), 1 plan batch per category; shards; report; figure
+    assert len(first["task_states"]) == 3 * len(CATS) + 3
     assert Path(first["figure"]).stat().st_size > 10_000
     report = json.loads(Path(first["report"]).read_text())
     assert report["reconciles"] and all(c["status"] == "ok" for c in report["categories"].values())
@@ -80,8 +80,8 @@ def test_a_failed_category_fails_alone_and_the_rerun_resumes(prefect_api, source
     bad.write_bytes(good_bytes)
     states = _run(source, root)["task_states"]
     for c in ("The Eiffel Tower", "alarm clock"):
-        assert {states[f"{s}[{c}]"] for s in ("download", "ingest", "waypoints")} == {"Cached"}
-    assert {states[f"{s}[teddy-bear]"] for s in ("download", "ingest", "waypoints")} == {"Completed"}
+        assert {states[f"{s}[{c}]"] for s in ("download", "ingest")} == {"Cached"}
+    assert {states[f"{s}[teddy-bear]"] for s in ("download", "ingest")} == {"Completed"}
 
 
 def test_a_changed_input_file_reruns_only_what_depends_on_it(prefect_api, source, tmp_path):
@@ -92,7 +92,7 @@ def test_a_changed_input_file_reruns_only_what_depends_on_it(prefect_api, source
     f.write_bytes(b"".join(lines[:-3]))
     result = _run(source, root)
     states = result["task_states"]
-    assert {states[f"{s}[alarm clock]"] for s in ("download", "ingest", "waypoints")} == {"Completed"}
+    assert {states[f"{s}[alarm clock]"] for s in ("download", "ingest")} == {"Completed"}
     assert states["plan[alarm clock#0]"] == "Completed"
     assert states["build-report"] == "Completed"
     others = {v for k, v in states.items() if "alarm clock" not in k and k not in ("build-report", "figure-trajectories", "shards")}
