@@ -1,7 +1,7 @@
 """Flow ``build-dataset``: Quick, Draw! files -> validated records -> canvas waypoints -> report.
 
-Steps, per category, pipelined in the nested flow ``make-trajectories`` (a category's batches
-start planning while later categories still download and parse):
+Steps, per category, pipelined (a category's batches start planning while later categories still
+download and parse; on a Dask cluster in the nested flow ``make-trajectories``):
 1. download the category file (network retries live only here);
 2. parse, validate and quarantine; de-duplicate; apply the per-class cap;
 3. scale the strokes to canvas waypoints in the world frame (2 and 3 are one task, ``ingest``);
@@ -19,11 +19,11 @@ from __future__ import annotations
 import json
 from collections import deque
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from prefect import flow, get_run_logger
 from prefect.futures import as_completed, wait
-from prefect.task_runners import TaskRunner, ThreadPoolTaskRunner
+from prefect.task_runners import ThreadPoolTaskRunner
 
 from flows.progress import BuildProgress
 from tasks.caching import outputs_changed
@@ -46,16 +46,21 @@ def resolve_config(catalog: Catalog, fmt: str | None = None, categories: list[st
     return RunConfig.resolve(catalog.run_defaults, fmt, categories, per_class, overrides)
 
 
-def trajectory_runner(execution: ExecutionSection) -> TaskRunner:
-    """Where the per-category and batch tasks run: an existing Dask cluster, else threads of
-    this process, with the batches computing in the local process pool (tasks/compute_pool.py).
-    Threads: one per batch in flight (2 per process) plus the categories in preparation (<= 1 more
-    than processes)."""
+def make_trajectories(execution: ExecutionSection, **kwargs: Any) -> dict[str, Any]:
+    """Run the per-category pipeline (:func:`pipeline_categories`) where the execution section says.
+
+    On an existing Dask cluster: a nested flow ``make-trajectories`` with prefect-dask's task
+    runner, so every task runs on the cluster. Locally: the tasks run in threads of this flow
+    run (one per batch in flight, 2 per process, plus the categories in preparation, <= 1 more
+    than processes), with the batches computing in the local process pool
+    (tasks/compute_pool.py); no nested flow, whose run costs ~0.3 s before the first task."""
     if execution.dask_address:
         from prefect_dask import DaskTaskRunner
 
-        return DaskTaskRunner(address=execution.dask_address)
-    return ThreadPoolTaskRunner(max_workers=3 * execution.workers + 2)  # see make_trajectories' flow control
+        nested = make_trajectories_on_dask.with_options(task_runner=DaskTaskRunner(address=execution.dask_address))
+        return nested(**kwargs)
+    with ThreadPoolTaskRunner(max_workers=3 * execution.workers + 2) as runner:
+        return pipeline_categories(lambda task, kw: runner.submit(task, kw), **kwargs)
 
 
 def settle(task: Any, kwargs: dict[str, Any], future: Any) -> Any:
@@ -76,11 +81,21 @@ def submit_all(task: Any, calls: dict[Any, dict[str, Any]]) -> dict[Any, Any]:
 
 
 @flow(name="make-trajectories")
-def make_trajectories(source: str, fmt: str, categories: list[str], ingest: dict[str, Any],
-                      canvas: dict[str, Any], pen: dict[str, Any], trajectory_config: dict[str, Any],
-                      batch_size: int, processes: int, data_root: str, result_storage: str) -> dict[str, Any]:
+def make_trajectories_on_dask(source: str, fmt: str, categories: list[str], ingest: dict[str, Any],
+                              canvas: dict[str, Any], pen: dict[str, Any], trajectory_config: dict[str, Any],
+                              batch_size: int, processes: int, data_root: str, result_storage: str) -> dict[str, Any]:
+    """:func:`pipeline_categories` with this flow's task runner (a Dask cluster's)."""
+    return pipeline_categories(lambda task, kw: task.submit(**kw), source, fmt, categories, ingest, canvas, pen,
+                               trajectory_config, batch_size, processes, data_root, result_storage)
+
+
+def pipeline_categories(submit_task: Callable[[Any, dict[str, Any]], Any], source: str, fmt: str,
+                        categories: list[str], ingest: dict[str, Any], canvas: dict[str, Any], pen: dict[str, Any],
+                        trajectory_config: dict[str, Any], batch_size: int, processes: int, data_root: str,
+                        result_storage: str) -> dict[str, Any]:
     """Download -> ingest (with waypoints) -> batches, pipelined per category: a category's batches
     start planning as soon as its waypoints exist, while later categories are still parsing.
+    ``submit_task(task, kwargs)`` submits a task run and returns its future.
 
     Returns per category the ingest stats and waypoint paths, the batch results, each task's
     final state name and the failures (category -> message)."""
@@ -106,7 +121,7 @@ def make_trajectories(source: str, fmt: str, categories: list[str], ingest: dict
         return processes if len(plans) + in_plan >= plan_limit else processes + 1
 
     def submit(stage: str, name: str, kwargs: dict[str, Any]) -> None:
-        pending[tasks[stage].submit(**kwargs)] = (stage, name, tasks[stage], kwargs)
+        pending[submit_task(tasks[stage], kwargs)] = (stage, name, tasks[stage], kwargs)
 
     def top_up() -> None:
         nonlocal in_prep, in_plan
@@ -187,7 +202,7 @@ def build_dataset(source: str | None = None, format: str | None = None, categori
     states: dict[str, str] = {}
 
     # 1. download; 2. parse, validate, quarantine, de-duplicate, cap; 3. canvas waypoints;
-    # 4. trajectories in batches of seconds of work: pipelined per category in a nested flow.
+    # 4. trajectories in batches of seconds of work: pipelined per category.
     traj_cfg = {k: v for k, v in cfg.to_dict().items() if k in TRAJECTORY_SECTIONS}
     execution = cfg.execution
     processes = 0 if execution.dask_address else execution.workers
@@ -195,9 +210,9 @@ def build_dataset(source: str | None = None, format: str | None = None, categori
         compute_pool(processes, json.dumps(traj_cfg, sort_keys=True))
     logger.info("planning in batches of up to %d drawings on %s", execution.batch_size,
                 execution.dask_address or f"{execution.workers} local process(es)")
-    made = make_trajectories.with_options(task_runner=trajectory_runner(execution))(
-        source=src, fmt=fmt, categories=cats, ingest=ingest_cfg, canvas=canvas, pen=pen, trajectory_config=traj_cfg,
-        batch_size=execution.batch_size, processes=processes, data_root=root,
+    made = make_trajectories(
+        execution, source=src, fmt=fmt, categories=cats, ingest=ingest_cfg, canvas=canvas, pen=pen,
+        trajectory_config=traj_cfg, batch_size=execution.batch_size, processes=processes, data_root=root,
         result_storage=str(storage["result_storage"]))
     states.update(made["states"])
     failures.update(made["failures"])
