@@ -126,6 +126,34 @@ def test_every_state_the_exhaustive_check_rejects_the_certified_one_rejects(pand
             assert b.detail.startswith("between steps"), b.detail
 
 
+# Three pen-up states (found by a review): the motion 0 -> 1 dips 0.4 mm into the canvas, state 2
+# is 2 mm in it. Pieces as long as whole steps, so the dip lies inside one piece.
+DIP = np.array([[0.01695285530066397, 0.20392952015811372, -0.18589917829038344, -2.445421390510126,
+                 -0.006899191556250071, 2.340103413496476, 0.7853981633974483],
+                [0.01695285530066397, 0.20392952015811372, 0.21410082170961658, -2.445421390510126,
+                 -0.006899191556250071, 2.340103413496476, 0.7853981633974483],
+                [0.017043083389195, 0.20837595822139202, 0.014175870435451318, -2.4450696829719862,
+                 -0.0069359110855263875, 2.3441978923730664, 0.7853981633974483]])
+
+
+def test_the_first_contact_along_the_path_is_the_one_reported(panda):
+    """The earliest failing place is reported: a dip inside a long piece before a state in the
+    canvas, and a state in the canvas after a clear one (the contact begins between them)."""
+    from trajectory_lib.simulation.certified import CertifiedConfig
+
+    up = np.zeros(3, bool)
+    with PybulletWorld(panda, SceneConfig()) as world:
+        exhaustive = world.replay(DIP, up).collision
+        assert exhaustive.step == 2  # the states alone: only state 2 is in the canvas
+        for motion in (0.02, 1.0):
+            hit = CertifiedChecker(world, CertifiedConfig(max_piece_motion=motion)).check(DIP, up).collision
+            assert hit.reason == "collision" and hit.step == 0, (motion, hit)
+            assert hit.detail.startswith("between steps 0 and 1: pen with canvas"), hit.detail
+        two = CertifiedChecker(world, CertifiedConfig(max_piece_motion=1.0)).check(DIP[[0, 2]], up[:2]).collision
+        assert world.replay(DIP[[0, 2]], up[:2]).collision.step == 1
+        assert two.step == 0 and two.detail.startswith("between steps 0 and 1"), two.detail
+
+
 def test_motion_bounds_cover_the_measured_displacement_of_every_vertex(panda, real):
     rng = np.random.default_rng(3)
     with PybulletWorld(panda, SceneConfig()) as world:

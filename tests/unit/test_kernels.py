@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from trajectory_lib.simulation import kernels
 
@@ -26,6 +27,8 @@ def test_polyline_distance_identities():
     # one vertex, and a zero-length segment, measure to the vertex
     np.testing.assert_allclose(kernels.points_polyline_distance(p[:1], line[:1]), [np.hypot(0.3, 0.2)])
     np.testing.assert_allclose(kernels.points_polyline_distance(p[:1], line[[0, 0]]), [np.hypot(0.3, 0.2)])
+    with pytest.raises(ValueError, match="empty polyline"):  # not a silent 0 from memory past the end
+        kernels.points_polyline_distance(p, np.zeros((0, 3)))
     # never above the distance to a dense sampling of the polyline, and within its spacing
     dense = np.vstack([a + np.linspace(0, 1, 200)[:, None] * (b - a) for a, b in zip(poly[:-1], poly[1:])])
     q = poly.mean(axis=0) + rng.normal(0, 0.02, (50, 3))

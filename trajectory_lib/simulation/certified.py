@@ -12,6 +12,9 @@ of the moving mesh can move relative to the other), no point of the piece is clo
 tolerance (the distance can fall by at most the motion from either end). Clearances come from
 sphere covers of the convex hulls (``sphere_cover.py``: lower bounds, minus ``support_margin``
 for Bullet's margin) and, where those cannot decide, from pybullet's exact ``getClosestPoints``.
+A negative sphere bound need not bound pybullet's distance (deep overlap, measured), and nothing
+relies on one: a piece with one end below zero passes only if the other end's budget exceeds
+the path bound, and that end alone then certifies it.
 
 1. The path is cut into pieces whose path bound is at most ``max_piece_motion``; forward
    kinematics and the sphere centres of every piece end are vectorised numpy calls.
@@ -255,8 +258,9 @@ class CertifiedChecker:
             left_points = need_point & ~(budget >= 0)
             if not left.any() and not left_points.any():
                 return None
-        # 2. exact: measure at the first piece left, certify every following point whose path
-        #    bound from there stays within the measured budget, measure again at the first one not
+        # 2. exact, in path order: measure at the first piece (or point) left, certify every
+        #    following point whose path bound from there stays within the measured budget, and
+        #    measure again at the first one not
         exact: dict[int, float] = {}
         cum = path.cum[:, g]
 
@@ -268,33 +272,42 @@ class CertifiedChecker:
                 exact[k] = got
             return exact[k]
 
-        for k in np.flatnonzero(left_points).tolist():
-            if path.seg_pts[k] >= before:
-                break
-            got = measured(k)
-            if isinstance(got, Violation):
-                return got
-        todo = np.flatnonzero(left).tolist()
+        # a point left alone is a zero-length piece at its index; a piece i starts at point i
+        todo = sorted([(k, 0) for k in np.flatnonzero(left_points).tolist()]
+                      + [(i, 1) for i in np.flatnonzero(left).tolist()])
         j = 0
         while j < len(todo):
-            i = todo[j]
+            i, is_piece = todo[j]
             if path.seg_pts[i] >= before:
                 return None
             d = measured(i)
             if isinstance(d, Violation):
                 return d
+            if not is_piece:
+                j += 1
+                continue
             reach = int(np.searchsorted(cum, cum[i] + d, side="right")) - 1  # last point certified from i
             if reach > i:
-                j = bisect_left(todo, reach, j + 1)  # pieces i .. reach-1 are certified
+                j = bisect_left(todo, (reach, 0), j + 1)  # pieces i .. reach-1 are certified
                 continue
             far = measured(i + 1)  # not even the next piece: its far end, then two-sided bisection
             if isinstance(far, Violation):
-                return far
+                # the distance is continuous and the start is clear: the contact begins inside
+                # the piece, which belongs to the step before the far end
+                return self._inside(far, int(path.seg_pts[i]))
             hit = self._bisect(p, path.q_pts[i], path.q_pts[i + 1], int(path.seg_pts[i]), d, far)
             if hit:
                 return hit
             j += 1
         return None
+
+    @staticmethod
+    def _inside(v: Violation, step: int) -> Violation:
+        """``v``, measured at the end of a piece of step ``step``, as a contact between steps."""
+        if v.step == step:
+            return v
+        detail = v.detail.split(": ", 1)[1]
+        return Violation(v.reason, step, f"between steps {step} and {step + 1}: {detail} at step {step + 1}")
 
     def _where(self, k: int) -> str:
         s = int(self._path_now.seg_pts[k])

@@ -94,6 +94,8 @@ def lowest_height(R: np.ndarray, o: np.ndarray, group: int, vertices: np.ndarray
 @njit(cache=True)
 def points_polyline_distance(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
     """Distance of each point (n, 3) to the polyline (m, 3) (a single vertex: to that point)."""
+    if poly.shape[0] == 0:
+        raise ValueError("points_polyline_distance: an empty polyline")
     out = np.empty(p.shape[0])
     for i in range(p.shape[0]):
         best = np.inf
