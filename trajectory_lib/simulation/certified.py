@@ -272,12 +272,11 @@ class CertifiedChecker:
                 exact[k] = got
             return exact[k]
 
-        # a point left alone is a zero-length piece at its index; a piece i starts at point i
-        todo = sorted([(k, 0) for k in np.flatnonzero(left_points).tolist()]
-                      + [(i, 1) for i in np.flatnonzero(left).tolist()])
+        # in path order, as 2 i for point i left alone and 2 i + 1 for piece i (from point i)
+        todo = np.sort(np.concatenate([2 * np.flatnonzero(left_points), 2 * np.flatnonzero(left) + 1])).tolist()
         j = 0
         while j < len(todo):
-            i, is_piece = todo[j]
+            i, is_piece = divmod(todo[j], 2)
             if path.seg_pts[i] >= before:
                 return None
             d = measured(i)
@@ -288,7 +287,7 @@ class CertifiedChecker:
                 continue
             reach = int(np.searchsorted(cum, cum[i] + d, side="right")) - 1  # last point certified from i
             if reach > i:
-                j = bisect_left(todo, (reach, 0), j + 1)  # pieces i .. reach-1 are certified
+                j = bisect_left(todo, 2 * reach, j + 1)  # pieces i .. reach-1 are certified
                 continue
             far = measured(i + 1)  # not even the next piece: its far end, then two-sided bisection
             if isinstance(far, Violation):
