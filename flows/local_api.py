@@ -85,6 +85,19 @@ from typing import Any
 
 # what Prefect's SubprocessASGIServer gives its server process
 SERVER_ENV = {"PREFECT_UI_ENABLED": "0", "PREFECT__SERVER_EPHEMERAL": "1", "PREFECT__SERVER_FINAL": "1"}
+# Task runs reach the server as events, and its task-run recorder writes them by default one
+# event per read and per transaction: ~56 ms of server CPU per task run on a 2-core worker, on
+# the cores that plan. Read and written 100 at a time (or every second), ~22 ms
+# (benchmarks/prefect_task_cost.py). Given to every server this project starts (the temporary
+# one here and `flow stack up`'s); a value in the environment wins.
+SERVER_TUNING = {"PREFECT_SERVER_SERVICES_TASK_RUN_RECORDER_READ_BATCH_SIZE": "100",
+                 "PREFECT_SERVER_SERVICES_TASK_RUN_RECORDER_BATCH_SIZE": "100",
+                 "PREFECT_SERVER_SERVICES_TASK_RUN_RECORDER_FLUSH_INTERVAL": "1"}
+
+
+def server_environment(env: dict[str, str]) -> dict[str, str]:
+    """``env`` with :data:`SERVER_TUNING` where it sets nothing of its own."""
+    return {**SERVER_TUNING, **env}
 # settings that name a database: when one is set, the temporary server uses the user's database
 _DB_FIELDS = ("connection_url", "driver", "host", "port", "user", "name", "password")
 _DB_ENV_PREFIXES = ("PREFECT_API_DATABASE_", "PREFECT_SERVER_DATABASE_")
@@ -110,7 +123,7 @@ class LocalServer:
     def __init__(self, own_database: bool = True) -> None:
         home = server_home()
         home.mkdir(parents=True, exist_ok=True)
-        env = {**os.environ, **SERVER_ENV}
+        env = server_environment({**os.environ, **SERVER_ENV})
         env.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")  # offline: no telemetry errors
         self.own_database = own_database
         if own_database:

@@ -19,6 +19,7 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
+from flows.local_api import server_environment
 from trajectory_lib.core.catalog import DATA_ROOT_ENV, PROJECT_ROOT, Catalog
 
 POOL_NAME = "trajectory-process"
@@ -84,7 +85,7 @@ def up(port: int = 4200, data_root: str | None = None, timeout: float = 90.0) ->
            DATA_ROOT_ENV: str(root)}
     server_log = logs / "server.log"
     server = subprocess.Popen(_prefect_cmd("server", "start", "--host", "127.0.0.1", "--port", str(port), "--no-ui"),
-                              env=env, stdout=open(server_log, "wb"), stderr=subprocess.STDOUT,
+                              env=server_environment(env), stdout=open(server_log, "wb"), stderr=subprocess.STDOUT,
                               start_new_session=True, cwd=PROJECT_ROOT)
     state: dict[str, Any] = {"api_url": api_url, "port": port, "server_pid": server.pid, "worker_pid": -1,
                              "data_root": str(root), "logs": str(logs)}
