@@ -73,6 +73,47 @@ def test_densify_identities():
     np.testing.assert_array_equal(cv.densify(pts[:1], 0.003), np.repeat(pts[:1], 2, axis=0))
 
 
+def _densify_one_segment_at_a_time(points, max_spacing):
+    """The plain reading of densify: each segment cut into equal parts, then the last vertex."""
+    if len(points) < 2:
+        return np.repeat(points, 2, axis=0), np.ones(2, bool)
+    parts, vertex = [], []
+    for a, b in zip(points[:-1], points[1:]):
+        n = max(1, int(np.ceil(np.linalg.norm(b - a) / max_spacing)))
+        parts += [a + (k / n) * (b - a) for k in range(n)]
+        vertex += [True] + [False] * (n - 1)
+    return np.array(parts + [points[-1]]), np.array(vertex + [True])
+
+
+def test_densifying_all_strokes_at_once_equals_one_segment_at_a_time():
+    rng = np.random.default_rng(3)
+    strokes = [rng.uniform(-0.1, 0.1, (n, 2)) for n in (1, 2, 7, 1, 30, 3)]
+    strokes.append(np.array([[0.02, 0.02], [0.02, 0.02], [0.05, 0.02]]))  # a repeated vertex: a zero-length segment
+    dense, vertex, per_stroke = cv.densify_strokes(strokes, 0.003)
+    at = 0
+    for s, n in zip(strokes, per_stroke):
+        ref, ref_vertex = _densify_one_segment_at_a_time(s, 0.003)
+        np.testing.assert_array_equal(dense[at:at + n], ref)  # the same numbers, bit for bit
+        np.testing.assert_array_equal(vertex[at:at + n], ref_vertex)
+        at += n
+    assert at == len(dense) == len(vertex)
+
+
+def test_drawing_waypoints_hover_stroke_lift_per_stroke(drawings):
+    pen = PenConfig()
+    w = cv.drawing_waypoints(drawings[0].strokes, CanvasConfig(), pen)
+    down = np.flatnonzero(w.pen_down)
+    for k in range(len(drawings[0].strokes)):
+        rows = np.flatnonzero(w.stroke == k)
+        assert (np.diff(rows) == 1).all() and set(rows) <= set(down)
+        hover, lift = w.points[rows[0] - 1], w.points[rows[-1] + 1]
+        np.testing.assert_allclose(hover - w.points[rows[0]], [0, 0, pen.lift_height], atol=1e-15)
+        np.testing.assert_allclose(lift - w.points[rows[-1]], [0, 0, pen.lift_height], atol=1e-15)
+        assert not w.pen_down[rows[0] - 1] and not w.pen_down[rows[-1] + 1]
+        assert w.vertex[rows[0]] and w.vertex[rows[-1]]
+    assert len(w.points) == len(down) + 2 * len(drawings[0].strokes)
+
+
 def test_waypoint_set_round_trip(drawings, tmp_path):
     ws = cv.build_waypoint_set(drawings, 3, CanvasConfig(), PenConfig())
     cv.save_waypoint_set(ws, tmp_path / "w.npz")

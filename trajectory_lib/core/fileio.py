@@ -39,6 +39,39 @@ def save_npz_atomic(path: str | os.PathLike[str], arrays: dict[str, Any]) -> Pat
 _ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)  # the earliest zip timestamp
 
 
+def load_npz_mapped(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
+    """The arrays of an uncompressed .npz (as :func:`save_npz_atomic` writes) memory-mapped
+    read-only: a slice reads only its pages. A category's waypoint file at paper scale is
+    ~700 MB, and a planning batch needs ~0.3 % of it (np.load would read it all: ~1.5 s)."""
+    arrays: dict[str, np.ndarray] = {}
+    with open(path, "rb") as fh, zipfile.ZipFile(fh) as zf:
+        for info in zf.infolist():
+            if info.compress_type != zipfile.ZIP_STORED:
+                raise ValueError(f"{path}: member {info.filename} is compressed; it cannot be mapped")
+            fh.seek(info.header_offset)
+            local = fh.read(30)  # the local file header: 30 bytes, then the name and the extra field
+            if local[:4] != b"PK\x03\x04":
+                raise ValueError(f"{path}: member {info.filename} has no local header")
+            fh.seek(info.header_offset + 30 + int.from_bytes(local[26:28], "little")
+                    + int.from_bytes(local[28:30], "little"))
+            version = np.lib.format.read_magic(fh)
+            if version == (1, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
+            elif version == (2, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
+            else:
+                raise ValueError(f"{path}: member {info.filename} has .npy format {version}")
+            if dtype.hasobject:
+                raise ValueError(f"{path}: member {info.filename} holds Python objects")
+            name = info.filename.removesuffix(".npy")
+            if int(np.prod(shape)) == 0 or dtype.itemsize == 0:
+                arrays[name] = np.zeros(shape, dtype)  # mmap cannot map zero bytes
+            else:
+                arrays[name] = np.memmap(fh.name, dtype=dtype, mode="r", offset=fh.tell(), shape=shape,
+                                         order="F" if fortran else "C")
+    return arrays
+
+
 def write_json_atomic(obj: Any, path: str | os.PathLike[str]) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from trajectory_lib.core.config import CanvasConfig, PenConfig
-from trajectory_lib.core.fileio import save_npz_atomic
+from trajectory_lib.core.fileio import load_npz_mapped, save_npz_atomic
 from trajectory_lib.sketches.quickdraw import Drawing
 
 
@@ -75,15 +75,29 @@ def densify(points: np.ndarray, max_spacing: float) -> np.ndarray:
 
 def densify_with_vertices(points: np.ndarray, max_spacing: float) -> tuple[np.ndarray, np.ndarray]:
     """Like :func:`densify`, plus a mask of which output points are original vertices."""
-    if len(points) < 2:
-        return np.repeat(points, 2, axis=0), np.ones(2, bool)  # a dot: down and up at one place
-    seg = np.diff(points, axis=0)
-    n_sub = np.maximum(1, np.ceil(np.linalg.norm(seg, axis=1) / max_spacing).astype(int))
-    parts = [points[i] + np.outer(np.arange(n) / n, seg[i]) for i, n in enumerate(n_sub)]
-    dense = np.vstack(parts + [points[-1:]])
-    vertex = np.zeros(len(dense), bool)
-    vertex[np.concatenate([[0], np.cumsum(n_sub)])] = True
+    dense, vertex, _ = densify_strokes([points], max_spacing)
     return dense, vertex
+
+
+def densify_strokes(strokes: Sequence[np.ndarray], max_spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`densify` of each stroke, all at once: the dense points one stroke after another,
+    the vertex mask, and each stroke's number of dense points. A one-point stroke (a dot) gives
+    that point twice: down and up at one place."""
+    pts = np.concatenate([s if len(s) >= 2 else np.repeat(s, 2, axis=0) for s in strokes])
+    n_pts = np.array([max(len(s), 2) for s in strokes])
+    last = np.cumsum(n_pts) - 1  # each stroke's last point: it ends the stroke, no segment
+    seg = np.diff(pts, axis=0, append=pts[-1:])
+    n_sub = np.maximum(1, np.ceil(np.linalg.norm(seg, axis=1) / max_spacing).astype(int))
+    n_sub[last] = 1
+    # point j gives pts[j] + (k / n_j) * seg[j] for k < n_j; a stroke's last point itself
+    ends = np.cumsum(n_sub)
+    owner = np.repeat(np.arange(len(pts)), n_sub)
+    k = np.arange(ends[-1]) - (ends - n_sub)[owner]
+    dense = pts[owner] + (k / n_sub[owner])[:, None] * seg[owner]
+    dense[ends[last] - 1] = pts[last]
+    vertex = k == 0
+    per_stroke = np.diff(np.concatenate([[0], ends[last]]))
+    return dense, vertex, per_stroke
 
 
 @dataclass(frozen=True)
@@ -95,19 +109,28 @@ class DrawingWaypoints:
 
 
 def drawing_waypoints(strokes: Sequence[np.ndarray], canvas: CanvasConfig, pen: PenConfig) -> DrawingWaypoints:
+    """Per stroke: a hover point, the densified stroke (pen down), a lift point (module docstring)."""
     T = world_T_canvas(canvas)
-    pts, down, idx, vert = [], [], [], []
-    for k, xy in enumerate(strokes_to_canvas_xy(strokes, canvas)):
-        dense, is_vertex = densify_with_vertices(xy, pen.max_spacing)
-        local = np.column_stack([dense, np.zeros(len(dense))])
-        world = local @ T[:3, :3].T + T[:3, 3]
-        up = np.array([0.0, 0.0, pen.lift_height])
-        pts += [world[:1] + up, world, world[-1:] + up]
-        down += [[False], [True] * len(world), [False]]
-        idx += [[-1], [k] * len(world), [-1]]
-        vert += [[False], is_vertex, [False]]
-    return DrawingWaypoints(points=np.vstack(pts), pen_down=np.concatenate(down).astype(bool),
-                            stroke=np.concatenate(idx).astype(np.int16), vertex=np.concatenate(vert).astype(bool))
+    dense, is_vertex, per_stroke = densify_strokes(strokes_to_canvas_xy(strokes, canvas), pen.max_spacing)
+    world = np.column_stack([dense, np.zeros(len(dense))]) @ T[:3, :3].T + T[:3, 3]
+    # stroke k's rows: its hover, its dense points, its lift
+    n = len(per_stroke)
+    first = np.concatenate([[0], np.cumsum(per_stroke)[:-1]])
+    out_first = first + 2 * np.arange(n) + 1  # where stroke k's dense points start in the output
+    rows = np.repeat(out_first - first, per_stroke) + np.arange(len(dense))
+    total = len(dense) + 2 * n
+    points = np.empty((total, 3))
+    points[rows] = world
+    up = np.array([0.0, 0.0, pen.lift_height])
+    points[out_first - 1] = world[first] + up
+    points[out_first + per_stroke] = world[first + per_stroke - 1] + up
+    pen_down = np.zeros(total, bool)
+    pen_down[rows] = True
+    stroke = np.full(total, -1, np.int16)
+    stroke[rows] = np.repeat(np.arange(n), per_stroke)
+    vertex = np.zeros(total, bool)
+    vertex[rows] = is_vertex
+    return DrawingWaypoints(points=points, pen_down=pen_down, stroke=stroke, vertex=vertex)
 
 
 @dataclass(frozen=True)
@@ -165,5 +188,9 @@ def save_waypoint_set(ws: WaypointSet, path: str | os.PathLike[str]) -> Path:
 
 
 def load_waypoint_set(path: str | os.PathLike[str]) -> WaypointSet:
-    with np.load(path, allow_pickle=False) as z:
-        return WaypointSet(**{k: (str(z[k]) if k == "config_json" else z[k]) for k in WaypointSet.__dataclass_fields__})
+    """The per-point arrays memory-mapped (a batch reads only its drawings' rows), the per-drawing
+    ones read."""
+    z = load_npz_mapped(path)
+    per_point = ("points", "pen_down", "stroke", "vertex")
+    return WaypointSet(**{k: (str(z[k]) if k == "config_json" else z[k] if k in per_point else np.array(z[k]))
+                          for k in WaypointSet.__dataclass_fields__})
