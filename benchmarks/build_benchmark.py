@@ -1,7 +1,7 @@
 """Build benchmark: ndjson in -> validated 512-step trajectory out, on 1 and 2 processes.
 
     python benchmarks/build_benchmark.py [--format simplified|raw] [--source DIR] [--categories 8]
-                                         [--per-category 64] [--batch-size 128] [--repeats 3] [--skip-flow]
+                                         [--per-category 64] [--batch-size 128] [--piece-size N] [--repeats 3] [--skip-flow]
                                          [--overhead-only] [--skip-ompl] [--collision-check exhaustive|certified]
 
 Prints a table: drawings/s (total and per core), the time split per stage, peak RSS per
@@ -14,6 +14,9 @@ Default input: ../shared/data/quickdraw-large (simplified, 800 per category) for
 simplified, ../shared/data/quickdraw (about 28 per category) for --format raw; else the
 embedded sample. Every stage runs from the ndjson file: parse + validate (+ raw normalisation),
 waypoints, IK + planning + resampling, pybullet validation of all 512 states, FK + write.
+The library modes run the batches as the flow's local pool does: each batch's parse + waypoints
+in a pool process, then its pieces (run.execution.piece_size drawings) spread over the pool,
+then its artifact written by the main process.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ import sys
 import tempfile
 import threading
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import replace
 from pathlib import Path
 
@@ -44,10 +47,9 @@ from trajectory_lib.sketches.quickdraw import ingest_file, quickdraw_categories,
 STAGES = ("parse", "waypoints", "ik_plan_resample", "validate", "fk_write")
 
 
-def run_chunk(raw_file: str, category: str, fmt: str, cfg_dict: dict, workdir: str, label: int = 0) -> dict:
-    """One batch end to end in this process; returns per-stage seconds and peak RSS."""
-    from trajectory_lib.pipeline import plan_and_validate
-
+def prepare_chunk(raw_file: str, category: str, fmt: str, cfg_dict: dict, workdir: str, label: int = 0) -> dict:
+    """Parse + validate one batch file and make its waypoints, in this process (the ingest task's
+    work); returns the waypoint file, per-stage seconds and peak RSS."""
     cfg = RunConfig.from_dict(cfg_dict)
     work = Path(workdir)
     t0 = time.perf_counter()
@@ -57,13 +59,43 @@ def run_chunk(raw_file: str, category: str, fmt: str, cfg_dict: dict, workdir: s
     t1 = time.perf_counter()
     ws = build_waypoint_set(read_drawings(work / f"{stem}.d"), label, cfg.canvas, cfg.pen)
     wp = save_waypoint_set(ws, work / f"{stem}.npz")
-    t2 = time.perf_counter()
-    stats = plan_and_validate(wp, 0, len(ws), cfg, work / f"{stem}.traj.npz")
-    timing = {"parse": t1 - t0, "waypoints": t2 - t1, **stats["timing"]}
-    timing["ik_plan_resample"] += timing.pop("setup_load")
-    return {"drawings": stats["drawings"], "valid": stats["valid"], "rejected": stats["rejection_reasons"],
-            "ompl": stats["transits_ompl"], "transits": stats["transits"], "timing": timing,
-            "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "pid": os.getpid()}
+    return {"waypoints": str(wp), "drawings": len(ws), "timing": {"parse": t1 - t0, "waypoints": time.perf_counter() - t1},
+            "rss_mb": _rss_mb(), "pid": os.getpid()}
+
+
+def plan_piece_job(waypoints: str, start: int, stop: int, cfg_dict: dict):
+    """One piece of a batch in this process, as the flow's pool runs it."""
+    from trajectory_lib.pipeline import plan_piece
+
+    return plan_piece(waypoints, start, stop, RunConfig.from_dict(cfg_dict)), _rss_mb()
+
+
+def _rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def run_chunks(pool, chunks, fmt: str, cfg: RunConfig, work: Path, labels: list[str]) -> list[dict]:
+    """Every batch as the flow runs it: its parse + waypoints in a pool process, then its pieces
+    (``run.execution.piece_size``) spread over the pool, then its artifact written here."""
+    from trajectory_lib.pipeline import piece_bounds, save_pieces
+
+    cfg_dict = cfg.to_dict()
+    preps = [pool.submit(prepare_chunk, f, c, fmt, cfg_dict, str(work), labels.index(c)) for f, c in chunks]
+    planned = []
+    for prep in as_completed(preps):
+        r = prep.result()
+        planned.append((r, [pool.submit(plan_piece_job, r["waypoints"], a, b, cfg_dict)
+                            for a, b in piece_bounds(0, r["drawings"], cfg.execution.piece_size)]))
+    results = []
+    for r, futures in planned:
+        pieces = [f.result() for f in futures]
+        stats = save_pieces([p for p, _ in pieces], r["waypoints"], cfg, r["waypoints"].replace(".npz", ".traj.npz"))
+        timing = {**r["timing"], **stats["timing"]}
+        timing["ik_plan_resample"] += timing.pop("setup_load")
+        results.append({"drawings": stats["drawings"], "valid": stats["valid"], "rejected": stats["rejection_reasons"],
+                        "ompl": stats["transits_ompl"], "transits": stats["transits"], "timing": timing,
+                        "rss": {r["pid"]: r["rss_mb"], **{p.worker_pid: rss for p, rss in pieces}}})
+    return results
 
 
 def make_input(source: Path, fmt: str, n_categories: int, per_category: int, batch_size: int,
@@ -94,8 +126,7 @@ def bench_library(chunks, fmt: str, cfg: RunConfig, processes: int, workdir: Pat
     # the same kind of pool as the flow's (tasks/compute_pool.py): forkserver, library preloaded
     with ProcessPoolExecutor(max_workers=processes, mp_context=multiprocessing.get_context("forkserver")) as pool:
         tasks = sorted({c for _, c in chunks})  # label = index in the task list, as the shards expect
-        results = list(pool.map(run_chunk, *zip(*[(f, c, fmt, cfg.to_dict(), str(work), tasks.index(c))
-                                                  for f, c in chunks])))
+        results = run_chunks(pool, chunks, fmt, cfg, work, tasks)
     wall = time.perf_counter() - t0
     finish_s = 0.0
     if finish:
@@ -111,9 +142,10 @@ def bench_library(chunks, fmt: str, cfg: RunConfig, processes: int, workdir: Pat
     shutil.rmtree(work)
     n = sum(r["drawings"] for r in results)
     stage = {s: sum(r["timing"][s] for r in results) for s in STAGES}
-    peak = {}
+    peak: dict[int, float] = {}
     for r in results:
-        peak[r["pid"]] = max(peak.get(r["pid"], 0), r["rss_mb"])
+        for pid, rss in r["rss"].items():
+            peak[pid] = max(peak.get(pid, 0), rss)
     return {"wall": wall, "finish": finish_s, "drawings": n, "valid": sum(r["valid"] for r in results),
             "ompl": sum(r["ompl"] for r in results), "transits": sum(r["transits"] for r in results),
             "stage": stage, "rss_mb": max(peak.values())}
@@ -152,6 +184,7 @@ def main() -> None:
     ap.add_argument("--categories", type=int, default=8)
     ap.add_argument("--per-category", type=int, default=64)
     ap.add_argument("--batch-size", type=int, default=128)
+    ap.add_argument("--piece-size", type=int, help="run.execution.piece_size (default: the run config's)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--skip-flow", action="store_true")
     ap.add_argument("--skip-ompl", action="store_true", help="leave out the OMPL-forced modes")
@@ -165,6 +198,7 @@ def main() -> None:
     cfg = RunConfig()
     cfg = replace(cfg, validation=replace(cfg.validation, collision_check=args.collision_check or
                                           cfg.validation.collision_check))
+    cfg = replace(cfg, execution=replace(cfg.execution, piece_size=args.piece_size or cfg.execution.piece_size))
     overrides = {"validation": {"collision_check": cfg.validation.collision_check}}
     tmp = Path(tempfile.mkdtemp(prefix="trajbench-"))
     try:
@@ -192,7 +226,8 @@ def main() -> None:
             bench_library(chunks[:1], args.format, cfg, 1, tmp)
             if not args.skip_flow:
                 bench_flow(tmp / "flow_source", args.format, cats[:1],
-                           {**overrides, "execution": {"workers": 1, "batch_size": args.batch_size}}, tmp)
+                           {**overrides, "execution": {"workers": 1, "batch_size": args.batch_size,
+                                                       "piece_size": cfg.execution.piece_size}}, tmp)
             # Rounds: every mode once per round, so a slow spell of the shared machine hits all
             # modes alike; ratios (speed-up, overhead) are taken within a round.
             for _ in range(args.repeats):
@@ -204,7 +239,8 @@ def main() -> None:
                 baselines.append(base["wall"] + base["finish"])
                 if not args.skip_flow:
                     flows.append(bench_flow(tmp / "flow_source", args.format, cats,
-                                            {**overrides, "execution": {"workers": 2, "batch_size": args.batch_size}}, tmp))
+                                            {**overrides, "execution": {"workers": 2, "batch_size": args.batch_size,
+                                                          "piece_size": cfg.execution.piece_size}}, tmp))
         for label, procs, _, _ in modes:
             rs = runs[label]
             wall = statistics.median(r["wall"] for r in rs)
@@ -224,7 +260,8 @@ def main() -> None:
         shutil.rmtree(tmp, ignore_errors=True)
 
     print(f"\nbuild benchmark: {args.per_category} real {args.format} drawings x {len(cats)} categories, "
-          f"batches of {args.batch_size}, {cfg.validation.collision_check} collision check, "
+          f"batches of {args.batch_size} in pieces of {cfg.execution.piece_size}, "
+          f"{cfg.validation.collision_check} collision check, "
           f"median of {args.repeats}\n")
     def spread(xs: list[float], fmt: str) -> str:
         return f"median {fmt.format(statistics.median(xs))} (per round: {', '.join(fmt.format(x) for x in xs)})"

@@ -26,7 +26,7 @@ from prefect.futures import as_completed, wait
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from flows.progress import BuildProgress
-from tasks.caching import outputs_changed
+from tasks.caching import OUTPUTS_KEY, outputs_changed
 from tasks.compute_pool import compute_pool
 from tasks.ingest import download_raw, ingest_category
 from tasks.report import plot_trajectories, write_build_report
@@ -83,16 +83,17 @@ def submit_all(task: Any, calls: dict[Any, dict[str, Any]]) -> dict[Any, Any]:
 @flow(name="make-trajectories")
 def make_trajectories_on_dask(source: str, fmt: str, categories: list[str], ingest: dict[str, Any],
                               canvas: dict[str, Any], pen: dict[str, Any], trajectory_config: dict[str, Any],
-                              batch_size: int, processes: int, data_root: str, result_storage: str) -> dict[str, Any]:
+                              batch_size: int, processes: int, data_root: str, result_storage: str,
+                              piece_size: int = 32) -> dict[str, Any]:
     """:func:`pipeline_categories` with this flow's task runner (a Dask cluster's)."""
     return pipeline_categories(lambda task, kw: task.submit(**kw), source, fmt, categories, ingest, canvas, pen,
-                               trajectory_config, batch_size, processes, data_root, result_storage)
+                               trajectory_config, batch_size, processes, data_root, result_storage, piece_size)
 
 
 def pipeline_categories(submit_task: Callable[[Any, dict[str, Any]], Any], source: str, fmt: str,
                         categories: list[str], ingest: dict[str, Any], canvas: dict[str, Any], pen: dict[str, Any],
                         trajectory_config: dict[str, Any], batch_size: int, processes: int, data_root: str,
-                        result_storage: str) -> dict[str, Any]:
+                        result_storage: str, piece_size: int = 32) -> dict[str, Any]:
     """Download -> ingest (with waypoints) -> batches, pipelined per category: a category's batches
     start planning as soon as its waypoints exist, while later categories are still parsing.
     ``submit_task(task, kwargs)`` submits a task run and returns its future.
@@ -162,9 +163,9 @@ def pipeline_categories(submit_task: Callable[[Any, dict[str, Any]], Any], sourc
             progress.add_drawings(n_drawings)
             for b in range(-(-n_drawings // batch_size)):
                 plans.append((f"{category}#{b}", dict(
-                    waypoints_path=path, fmt=fmt, category=category, batch=b, start=b * batch_size,
+                    waypoints_path=path, waypoints_sha256=future.result()[OUTPUTS_KEY][path], fmt=fmt, category=category, batch=b, start=b * batch_size,
                     stop=(b + 1) * batch_size, trajectory_config=trajectory_config, data_root=data_root,
-                    processes=processes)))
+                    processes=processes, piece_size=piece_size)))
                 n_batches += 1
         else:
             out["batches"].append(future.result())
@@ -213,7 +214,7 @@ def build_dataset(source: str | None = None, format: str | None = None, categori
     made = make_trajectories(
         execution, source=src, fmt=fmt, categories=cats, ingest=ingest_cfg, canvas=canvas, pen=pen,
         trajectory_config=traj_cfg, batch_size=execution.batch_size, processes=processes, data_root=root,
-        result_storage=str(storage["result_storage"]))
+        result_storage=str(storage["result_storage"]), piece_size=execution.piece_size)
     states.update(made["states"])
     failures.update(made["failures"])
     stats_paths = {c: r["ingest_stats"] for c, r in made["ingest"].items() if c in made["waypoints"]}

@@ -54,16 +54,22 @@ def _noop() -> None:
     return None
 
 
-def run_in_pool(workers: int, fn: Callable[..., Any], *args: Any, warm_config_json: str = "{}") -> Any:
-    """fn(*args) in the pool; a crashed worker process raises BrokenProcessPool and the pool is
-    remade for the next call (the task's retry then runs on fresh processes)."""
-    fut: Future = compute_pool(workers, warm_config_json).submit(fn, *args)
+def map_in_pool(workers: int, fn: Callable[..., Any], calls: list[tuple[Any, ...]],
+                warm_config_json: str = "{}") -> list[Any]:
+    """[fn(*args) for args in calls], the calls spread over the pool's processes. A crashed worker
+    process raises BrokenProcessPool and the pool is remade for the next call (the task's retry
+    then runs on fresh processes)."""
+    pool = compute_pool(workers, warm_config_json)
+    futures: list[Future] = [pool.submit(fn, *args) for args in calls]
     try:
-        return fut.result()
+        return [f.result() for f in futures]
     except BrokenProcessPool:
         with _lock:
             _discard(wait=False)
         raise
+    finally:
+        for f in futures:
+            f.cancel()  # an error in one call: the others of this task do not run for nothing
 
 
 @atexit.register

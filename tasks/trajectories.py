@@ -22,7 +22,7 @@ import trajectory_lib.simulation.validator as validator_mod
 import trajectory_lib.simulation.world as world_mod
 import trajectory_lib.sketches.canvas as canvas_mod
 from tasks.caching import stage_cache_policy, with_outputs
-from tasks.compute_pool import run_in_pool
+from tasks.compute_pool import map_in_pool
 from trajectory_lib.core.catalog import Catalog
 from trajectory_lib.core.config import RunConfig
 
@@ -51,19 +51,25 @@ def _retry_broken_pool(task: Any, task_run: Any, state: Any) -> bool:
 
 
 @task(task_run_name="plan[{fmt}/{category}#{batch}]", retries=1, retry_condition_fn=_retry_broken_pool,
-      cache_policy=stage_cache_policy(_MODULES, file_params=("waypoints_path",), exclude=("processes",)),
-      persist_result=True)
-def plan_validate_batch(waypoints_path: str, fmt: str, category: str, batch: int, start: int, stop: int,
-                        trajectory_config: dict[str, Any], data_root: str, processes: int = 0) -> dict[str, Any]:
-    """``processes`` > 0: compute in the shared local pool of that many processes (the task itself
-    runs in a thread of the flow); 0: compute here (a Dask worker). Not part of the cache key."""
+      cache_policy=stage_cache_policy(_MODULES, exclude=("processes", "piece_size")), persist_result=True)
+def plan_validate_batch(waypoints_path: str, waypoints_sha256: str, fmt: str, category: str, batch: int, start: int,
+                        stop: int, trajectory_config: dict[str, Any], data_root: str, processes: int = 0,
+                        piece_size: int = 32) -> dict[str, Any]:
+    """``waypoints_sha256``: the waypoint file's digest, from the ingest task's result (checked
+    there on a cache hit), so the key names the content without hashing the whole category file
+    again for every batch. ``processes`` > 0: compute in the shared local pool of that many
+    processes (the task itself runs in a thread of the flow), in pieces of ``piece_size``
+    drawings; 0: compute here (a Dask worker). Neither is part of the cache key: a drawing's
+    trajectory does not depend on which others it is planned with."""
     cfg = trajectory_run_config(trajectory_config)
     out = Catalog.load(data_root).path("trajectories", format=fmt, category=category, batch=batch)
-    if processes > 0:
-        result = run_in_pool(processes, pipeline_mod.plan_and_validate, waypoints_path, start, stop, cfg, str(out),
+    if processes > 0:  # the batch's pieces spread over the pool, so a batch never idles a process
+        pieces = map_in_pool(processes, pipeline_mod.plan_piece,
+                             [(waypoints_path, a, b, cfg) for a, b in pipeline_mod.piece_bounds(start, stop, piece_size)],
                              warm_config_json=json.dumps(trajectory_config, sort_keys=True))
+        result = pipeline_mod.save_pieces(pieces, waypoints_path, cfg, out, waypoints_sha256)
     else:
-        result = pipeline_mod.plan_and_validate(waypoints_path, start, stop, cfg, out)
+        result = pipeline_mod.plan_and_validate(waypoints_path, start, stop, cfg, out, waypoints_sha256)
     get_run_logger().info("%s #%d: %d/%d valid, rejections %s, %d/%d transits by OMPL, %.1f s", category, batch,
                           result["valid"], result["drawings"], result["rejection_reasons"] or "none",
                           result["transits_ompl"], result["transits"], sum(result["timing"].values()))

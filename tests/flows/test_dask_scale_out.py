@@ -26,5 +26,5 @@ def test_build_dataset_runs_its_batch_tasks_on_a_local_dask_cluster(prefect_api,
         row = report["categories"][cat]
         assert row["valid"] + row["rejected"] == row["accepted"] and row["valid"] > 0
         assert all(Path(p).exists() for p in row["trajectory_batches"])
-    ran_in = {b["worker_pid"] for b in result["batches"]}
+    ran_in = {pid for b in result["batches"] for pid in b["worker_pids"]}
     assert ran_in <= dask_pids  # the batch tasks ran in the Dask workers' processes

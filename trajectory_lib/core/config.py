@@ -76,6 +76,9 @@ class ValidationSection:
 @dataclass(frozen=True)
 class ExecutionSection:
     batch_size: int = 128  # drawings per planning task (seconds of work each; fewer tasks, less orchestration)
+    # drawings per unit of work in the local pool: a batch's pieces spread over its processes,
+    # so the last batches of a build do not leave one idle (not used on Dask)
+    piece_size: int = 32
     workers: int = 2  # processes for the planning tasks (the workers have 2 cores)
     dask_address: str | None = None  # e.g. tcp://scheduler:8786: run batch tasks on that Dask cluster
 
@@ -157,6 +160,7 @@ _RANGES: dict[str, tuple[type, float | None, float | None, bool]] = {
     "planning.time_budget": (float, 0, None, True), "planning.resolution": (float, 0, None, True),
     "validation.max_tip_error": (float, 0, None, True), "validation.max_joint_step": (float, 0, None, True),
     "execution.batch_size": (int, 1, None, False), "execution.workers": (int, 1, None, False),
+    "execution.piece_size": (int, 1, None, False),
     "shards.shard_size": (int, 1, None, False),
 }
 
