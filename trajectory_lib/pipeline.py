@@ -1,7 +1,8 @@
-"""Plan and validate one batch of drawings: waypoints in, trajectory artifact out.
-
-The function tasks call. Per-process scratch (robot model, planner, pybullet client) is made
-once per configuration and reused by later batches in the same worker process.
+"""The functions the build's tasks compute with: a category file -> records and waypoints
+(:func:`ingest_to_waypoints`); waypoints -> a batch of validated trajectories
+(:func:`plan_piece`, :func:`save_pieces`, :func:`plan_and_validate`). They run in the local
+pool's processes or inline (a Dask worker). Per-process scratch (robot model, planner, pybullet
+client) is made once per configuration and reused by later batches in the same process.
 """
 
 from __future__ import annotations
@@ -11,14 +12,15 @@ import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
-from trajectory_lib.sketches.canvas import load_waypoint_set
-from trajectory_lib.core.config import CanvasConfig, RunConfig
+from trajectory_lib.sketches.canvas import build_waypoint_set, load_waypoint_set, save_waypoint_set
+from trajectory_lib.sketches.quickdraw import ingest_file, read_drawings
+from trajectory_lib.core.config import CanvasConfig, PenConfig, RunConfig
 from trajectory_lib.planning.transits import PlanningConfig
-from trajectory_lib.core.fileio import sha256_file
+from trajectory_lib.core.fileio import sha256_file, write_json_atomic
 from trajectory_lib.robot.panda import PandaModel
 from trajectory_lib.planning.scene import SceneConfig
 from trajectory_lib.simulation.validator import ValidationConfig, Validator
@@ -44,6 +46,23 @@ class _Worker:
         # lives as long as the worker process (pybullet disconnects at exit)
         self.world = PybulletWorld(self.robot, self.scene, validation.penetration_tolerance).__enter__()
         self.sim = Validator(self.world, validation)
+
+
+def ingest_to_waypoints(raw_path: str | Path, fmt: str, category: str, paths: dict[str, str | Path], label: int,
+                        canvas: CanvasConfig, pen: PenConfig, per_class: int | None = None,
+                        max_line_bytes: int = 1_000_000, rdp_epsilon: float = 2.0,
+                        progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+    """Parse, validate, quarantine, de-duplicate and cap one category file, then scale its
+    drawings to canvas waypoints. ``paths``: where the drawings, quarantine, ingest stats and
+    waypoints go (the catalog's). Returns the ingest stats and the waypoint count."""
+    paths = {k: Path(v) for k, v in paths.items()}
+    stats = ingest_file(raw_path, fmt, category, drawings_out=paths["drawings"], quarantine_out=paths["quarantine"],
+                        per_class=per_class, max_line_bytes=max_line_bytes, rdp_epsilon=rdp_epsilon,
+                        progress=progress)
+    write_json_atomic(stats.to_dict(), paths["ingest_stats"])
+    ws = build_waypoint_set(read_drawings(paths["drawings"]), label, canvas, pen)
+    save_waypoint_set(ws, paths["waypoints"])
+    return {**stats.to_dict(), "waypoints": len(ws.points)}
 
 
 def worker_for(cfg: RunConfig) -> _Worker:
