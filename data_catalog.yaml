@@ -140,8 +140,7 @@ run:
     collision_check: certified      # certified (every state + the motion between, faster) | exhaustive (each of the 512 states)
   execution:
     batch_size: 128                 # drawings per planning task
-    piece_size: 32                  # drawings per unit of work in the local pool (a batch spreads over its processes)
-    piece_size: 32                  # drawings per unit of work in the local pool (a batch spreads over its processes)
+    piece_size: 32                  # the build's last batches are cut into pieces of this size over the pool
     workers: 2                      # processes for planning tasks
     dask_address: null              # tcp://host:8786 to run planning on an existing Dask cluster
   shards:

@@ -15,8 +15,9 @@ simplified, ../shared/data/quickdraw (about 28 per category) for --format raw; e
 embedded sample. Every stage runs from the ndjson file: parse + validate (+ raw normalisation),
 waypoints, IK + planning + resampling, pybullet validation of all 512 states, FK + write.
 The library modes run the batches as the flow's local pool does: each batch's parse + waypoints
-in a pool process, then its pieces (run.execution.piece_size drawings) spread over the pool,
-then its artifact written by the main process.
+in a pool process, then the batch planned in a pool process (the last batches cut into pieces of
+run.execution.piece_size drawings spread over the pool), then its artifact written by the main
+process.
 """
 
 from __future__ import annotations
@@ -74,18 +75,20 @@ def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def run_chunks(pool, chunks, fmt: str, cfg: RunConfig, work: Path, labels: list[str]) -> list[dict]:
-    """Every batch as the flow runs it: its parse + waypoints in a pool process, then its pieces
-    (``run.execution.piece_size``) spread over the pool, then its artifact written here."""
+def run_chunks(pool, processes: int, chunks, fmt: str, cfg: RunConfig, work: Path, labels: list[str]) -> list[dict]:
+    """Every batch as the flow runs it: its parse + waypoints in a pool process, then the batch
+    planned in a pool process (the last ``processes`` batches cut into pieces of
+    ``run.execution.piece_size`` spread over the pool), then its artifact written here."""
     from trajectory_lib.pipeline import piece_bounds, save_pieces
 
     cfg_dict = cfg.to_dict()
     preps = [pool.submit(prepare_chunk, f, c, fmt, cfg_dict, str(work), labels.index(c)) for f, c in chunks]
     planned = []
-    for prep in as_completed(preps):
+    for k, prep in enumerate(as_completed(preps)):
         r = prep.result()
+        size = cfg.execution.piece_size if k >= len(chunks) - processes else r["drawings"]
         planned.append((r, [pool.submit(plan_piece_job, r["waypoints"], a, b, cfg_dict)
-                            for a, b in piece_bounds(0, r["drawings"], cfg.execution.piece_size)]))
+                            for a, b in piece_bounds(0, r["drawings"], max(1, size))]))
     results = []
     for r, futures in planned:
         pieces = [f.result() for f in futures]
@@ -126,7 +129,7 @@ def bench_library(chunks, fmt: str, cfg: RunConfig, processes: int, workdir: Pat
     # the same kind of pool as the flow's (tasks/compute_pool.py): forkserver, library preloaded
     with ProcessPoolExecutor(max_workers=processes, mp_context=multiprocessing.get_context("forkserver")) as pool:
         tasks = sorted({c for _, c in chunks})  # label = index in the task list, as the shards expect
-        results = run_chunks(pool, chunks, fmt, cfg, work, tasks)
+        results = run_chunks(pool, processes, chunks, fmt, cfg, work, tasks)
     wall = time.perf_counter() - t0
     finish_s = 0.0
     if finish:
@@ -260,7 +263,7 @@ def main() -> None:
         shutil.rmtree(tmp, ignore_errors=True)
 
     print(f"\nbuild benchmark: {args.per_category} real {args.format} drawings x {len(cats)} categories, "
-          f"batches of {args.batch_size} in pieces of {cfg.execution.piece_size}, "
+          f"batches of {args.batch_size} (the last ones in pieces of {cfg.execution.piece_size}), "
           f"{cfg.validation.collision_check} collision check, "
           f"median of {args.repeats}\n")
     def spread(xs: list[float], fmt: str) -> str:

@@ -127,7 +127,12 @@ def pipeline_categories(submit_task: Callable[[Any, dict[str, Any]], Any], sourc
     def top_up() -> None:
         nonlocal in_prep, in_plan
         while plans and in_plan < plan_limit:
-            submit("plan", *plans.popleft())
+            name, kwargs = plans.popleft()
+            # The last batches of the build are cut into pieces, so no process idles at the end;
+            # the others stay whole (a piece's IK and planning calls have a fixed cost: pieces of
+            # 32 made the IK stage ~35 % slower per drawing, measured).
+            last = processes > 0 and not todo and in_prep == 0 and len(plans) < processes
+            submit("plan", name, {**kwargs, "piece_size": piece_size if last else batch_size})
             in_plan += 1
         while todo and in_prep < prep_limit():
             c = todo.popleft()
@@ -165,7 +170,7 @@ def pipeline_categories(submit_task: Callable[[Any, dict[str, Any]], Any], sourc
                 plans.append((f"{category}#{b}", dict(
                     waypoints_path=path, waypoints_sha256=future.result()[OUTPUTS_KEY][path], fmt=fmt, category=category, batch=b, start=b * batch_size,
                     stop=(b + 1) * batch_size, trajectory_config=trajectory_config, data_root=data_root,
-                    processes=processes, piece_size=piece_size)))
+                    processes=processes)))
                 n_batches += 1
         else:
             out["batches"].append(future.result())

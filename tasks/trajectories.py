@@ -63,7 +63,7 @@ def plan_validate_batch(waypoints_path: str, waypoints_sha256: str, fmt: str, ca
     trajectory does not depend on which others it is planned with."""
     cfg = trajectory_run_config(trajectory_config)
     out = Catalog.load(data_root).path("trajectories", format=fmt, category=category, batch=batch)
-    if processes > 0:  # the batch's pieces spread over the pool, so a batch never idles a process
+    if processes > 0:  # in pieces (the build's last batches) the batch spreads over the pool
         pieces = map_in_pool(processes, pipeline_mod.plan_piece,
                              [(waypoints_path, a, b, cfg) for a, b in pipeline_mod.piece_bounds(start, stop, piece_size)],
                              warm_config_json=json.dumps(trajectory_config, sort_keys=True))

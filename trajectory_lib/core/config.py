@@ -76,8 +76,8 @@ class ValidationSection:
 @dataclass(frozen=True)
 class ExecutionSection:
     batch_size: int = 128  # drawings per planning task (seconds of work each; fewer tasks, less orchestration)
-    # drawings per unit of work in the local pool: a batch's pieces spread over its processes,
-    # so the last batches of a build do not leave one idle (not used on Dask)
+    # the last batches of a build are cut into pieces of this many drawings, spread over the local
+    # pool's processes, so none idles at the end (not used on Dask)
     piece_size: int = 32
     workers: int = 2  # processes for the planning tasks (the workers have 2 cores)
     dask_address: str | None = None  # e.g. tcp://scheduler:8786: run batch tasks on that Dask cluster
