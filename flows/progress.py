@@ -1,10 +1,11 @@
 """Progress of a dataset build: drawings planned / valid, rate and ETA.
 
 On a terminal (``flow run build-dataset``) a rich bar on stderr; always a Prefect progress
-artifact (``build-progress``, updated once per finished batch, so a deployment run shows it in
-the UI) and a log line at most every ``log_every`` seconds plus one at the end. The total grows
-as categories finish their waypoints (their drawing counts are known only then). Costs one API
-call per batch of ~128 drawings (seconds of work): inside the orchestration budget.
+artifact (``build-progress``, so a deployment run shows it in the UI), updated at most every
+``artifact_every`` seconds and at the end, and a log line at most every ``log_every`` seconds
+plus one at the end. The total grows as categories finish their waypoints (their drawing counts
+are known only then). An artifact update is a synchronous API call in the flow's loop that hands
+out the batches, hence the throttle.
 """
 
 from __future__ import annotations
@@ -15,10 +16,12 @@ from typing import Any
 
 
 class BuildProgress:
-    def __init__(self, logger: Any, log_every: float = 10.0, terminal: bool | None = None):
-        self.logger, self.log_every = logger, log_every
+    def __init__(self, logger: Any, log_every: float = 10.0, terminal: bool | None = None,
+                 artifact_every: float = 2.0):
+        self.logger, self.log_every, self.artifact_every = logger, log_every, artifact_every
         self.total = self.planned = self.valid = 0
-        self.t0 = self._last_log = time.perf_counter()
+        self.t0 = self._last_log = self._last_artifact = time.perf_counter()
+        self._artifact_stale = False
         self.bar: Any = None
         self.artifact: Any = None
         if sys.stderr.isatty() if terminal is None else terminal:
@@ -56,16 +59,24 @@ class BuildProgress:
         self.valid += valid
         if self.bar:
             self.bar.update(self.task, completed=self.planned, valid=self.valid, rate=self.rate)
-        if self.artifact is not None:
-            from prefect.artifacts import update_progress_artifact
-
-            update_progress_artifact(self.artifact, 100.0 * self.planned / max(self.total, 1), description=self._line())
         now = time.perf_counter()
+        self._artifact_stale = True
+        if now - self._last_artifact >= self.artifact_every:
+            self._update_artifact()
         if now - self._last_log >= self.log_every:
             self._last_log = now
             self.logger.info("progress: %s", self._line())
 
+    def _update_artifact(self) -> None:
+        self._last_artifact, self._artifact_stale = time.perf_counter(), False
+        if self.artifact is not None:
+            from prefect.artifacts import update_progress_artifact
+
+            update_progress_artifact(self.artifact, 100.0 * self.planned / max(self.total, 1), description=self._line())
+
     def close(self) -> None:
+        if self._artifact_stale:
+            self._update_artifact()
         if self.bar:
             self.bar.stop()
         self.logger.info("progress: %s in %.1f s", self._line(), time.perf_counter() - self.t0)
