@@ -163,12 +163,13 @@ def pipeline_categories(submit_task: Callable[[Any, dict[str, Any]], Any], sourc
         elif stage == "ingest":
             out["ingest"][category] = future.result()
             path = future.result()["waypoints"]
+            digest = future.result()[OUTPUTS_KEY][path]  # checked by settle() on a cache hit
             out["waypoints"][category] = path
             n_drawings = _count_drawings(path)
             progress.add_drawings(n_drawings)
             for b in range(-(-n_drawings // batch_size)):
                 plans.append((f"{category}#{b}", dict(
-                    waypoints_path=path, waypoints_sha256=future.result()[OUTPUTS_KEY][path], fmt=fmt, category=category, batch=b, start=b * batch_size,
+                    waypoints_path=path, waypoints_sha256=digest, fmt=fmt, category=category, batch=b, start=b * batch_size,
                     stop=(b + 1) * batch_size, trajectory_config=trajectory_config, data_root=data_root,
                     processes=processes)))
                 n_batches += 1
