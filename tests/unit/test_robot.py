@@ -73,6 +73,68 @@ def test_ik_reports_unreachable_targets_instead_of_raising(panda):
     assert not ok[0] and err[0] > 0.3
 
 
+def _canvas_targets(n, seed):
+    rng = np.random.default_rng(seed)
+    return np.column_stack([rng.uniform(0.3, 0.7, n), rng.uniform(-0.2, 0.2, n), rng.uniform(0.0, 0.1, n)])
+
+
+def test_compiled_ik_is_the_numpy_ik(panda):
+    """The compiled solver (Cholesky) against the vectorised numpy one (LU). From the ready pose,
+    as the builder starts: the same verdicts and the same joints to rounding, also where it
+    fails (out of reach; 3 iterations). From random starts the iterations are chaotic (joint
+    limits clip the steps), so rounding may lead them elsewhere: the verdicts agree, and what
+    either calls converged is on its target with the pen down."""
+    kin = kn.BatchKinematics(panda)
+    settings = kn.IKSettings()
+    targets = np.vstack([_canvas_targets(500, 5), [[1.5, 0.0, 0.0], [0.0, 0.0, -0.5]]])
+    ready = np.repeat(rb.Q_READY[None], len(targets), 0)
+    for iters in (500, 3):
+        q1, ok1, err1 = kn.solve_ik(kin, targets, ready, settings, max_iterations=iters)
+        q2, ok2, err2 = kn.solve_ik_numpy(kin, targets, ready, settings, max_iterations=iters)
+        np.testing.assert_array_equal(ok1, ok2)
+        np.testing.assert_allclose(q1, q2, atol=1e-12)
+        np.testing.assert_allclose(err1, err2, atol=1e-12)
+        assert not ok1[-2:].any()
+    assert not ok1.any()  # 3 iterations from the ready pose are too few for any
+    q0 = _random_q(len(targets), seed=6)
+    q1, ok1, err1 = kn.solve_ik(kin, targets, q0, settings, max_iterations=500)
+    q2, ok2, err2 = kn.solve_ik_numpy(kin, targets, q0, settings, max_iterations=500)
+    assert 0.2 * len(targets) < ok1.sum() and abs(int(ok1.sum()) - int(ok2.sum())) <= 0.01 * len(targets)
+    for q, ok in ((q1, ok1), (q2, ok2)):
+        tip, R = kin.tip(q[ok])
+        assert np.linalg.norm(tip - targets[ok], axis=1).max() <= settings.tolerance
+        assert (R[:, 2, 2] < -np.cos(settings.axis_tolerance)).all()
+        assert ((q >= rb.FEASIBLE_LOWER) & (q <= rb.FEASIBLE_UPPER)).all()
+
+
+def test_compiled_ik_chains_are_lock_step_numpy_chains(panda):
+    """solve_ik_chains = the lock-step loop the builder used to run: sample j of each chain from
+    the last solution extrapolated by the step before, chains of unequal length."""
+    kin = kn.BatchKinematics(panda)
+    settings = kn.IKSettings()
+    rng = np.random.default_rng(7)
+    lengths = np.array([1, 2, 17, 40, 5])
+    starts = _canvas_targets(len(lengths), 8)
+    T = np.zeros((len(lengths), lengths.max(), 3))
+    for c, n in enumerate(lengths):
+        T[c, :n] = starts[c] + np.cumsum(rng.normal(0, 0.004, (n, 3)) * [1, 1, 0], axis=0)
+    T[4, 3] += [0.0, 0.0, 0.6]  # a sample out of reach: that chain does not converge
+    q0, _, _ = kn.solve_ik(kin, T[:, 0], np.repeat(rb.Q_READY[None], len(lengths), 0), settings, max_iterations=500)
+    Q, ok = kn.solve_ik_chains(kin, T, lengths, q0, settings, max_iterations=30)
+    for c, n in enumerate(lengths):
+        q, prev, conv = q0[c:c + 1].copy(), q0[c:c + 1].copy(), True
+        np.testing.assert_array_equal(Q[c, 0], q0[c])
+        for j in range(1, n):
+            guess = q + (q - prev) if j > 1 else q
+            prev = q
+            q, ok_j, _ = kn.solve_ik_numpy(kin, T[c, j:j + 1], guess, settings, max_iterations=30)
+            conv &= bool(ok_j[0])
+            np.testing.assert_allclose(Q[c, j], q[0], atol=1e-9)
+        assert ok[c] == conv
+        assert not Q[c, n:].any()
+    assert ok[:4].all() and not ok[4]
+
+
 def test_limits_and_normalisation():
     assert (rb.FEASIBLE_LOWER >= rb.PAPER_LOWER).all() and (rb.FEASIBLE_UPPER <= rb.PAPER_UPPER).all()
     assert rb.FEASIBLE_UPPER[3] == pytest.approx(-0.0998) and rb.FEASIBLE_LOWER[3] == pytest.approx(-3.0718)

@@ -1,8 +1,8 @@
 """Canvas waypoints -> 512-step joint trajectories, for a batch of drawings at once (SPEC 3).
 
-For a batch, every IK problem of one kind is solved for all drawings together in numpy
+For a batch, every IK problem of one kind is solved for all drawings in one compiled call
 (robot.solve_ik): stroke starts from a seed pose over the canvas, hover points from the
-starts, then every stroke as a warm-started chain, all strokes of the batch in lock-step.
+starts, then every stroke as a warm-started chain (robot.solve_ik_chains).
 Transits are straight joint segments where the planner's collision model allows, else OMPL
 (planning.py). The result is resampled segment-aware (resample.py).
 
@@ -21,7 +21,7 @@ from trajectory_lib.core.config import PenConfig
 from trajectory_lib.planning.transits import PlanningConfig, PlanningError, TransitPlanner
 from trajectory_lib.planning.resample import N_MAX, ResampleError, allocate, largest_remainder, sample_path, sample_stroke
 from trajectory_lib.robot.panda import Q_READY, PandaModel
-from trajectory_lib.robot.kinematics import BatchKinematics, IKSettings, solve_ik
+from trajectory_lib.robot.kinematics import BatchKinematics, IKSettings, solve_ik, solve_ik_chains
 from trajectory_lib.planning.scene import SceneConfig, SphereCollisionModel
 
 
@@ -209,27 +209,11 @@ class TrajectoryBuilder:
                 q0.append(d.q_start[k])
         n = np.array([len(s) for s in samples], int)
         C, L = len(samples), int(n.max(initial=0))
-        # padded (chain, sample) arrays, so each lock-step step is one slice, not a Python loop
-        T = np.zeros((C, L, 3))
-        Qp = np.zeros((C, L, 7))
+        T = np.zeros((C, L, 3))  # padded (chain, sample): one compiled call for every chain
         for c, smp in enumerate(samples):
             T[c, :len(smp)] = smp
-        ok = np.ones(C, bool)
-        if C:
-            q = np.array(q0)
-            prev = q.copy()
-            Qp[:, 0] = q
-            order = np.argsort(-n, kind="stable")  # longest first: the active set is a prefix
-            n_sorted = n[order]
-            for j in range(1, L):
-                active = order[:int(np.searchsorted(-n_sorted, -j, side="left"))]
-                # warm start extrapolated from the last two solutions: often converged at once
-                guess = q[active] + (q[active] - prev[active]) if j > 1 else q[active]
-                qa, conv, _ = self._ik(T[active, j], guess, self.config.chain_iterations)
-                prev[active] = q[active]
-                q[active] = qa
-                ok[active] &= conv
-                Qp[active, j] = qa
+        Qp, ok = solve_ik_chains(self.kin, T, n, np.array(q0).reshape(-1, 7), self.config.ik,
+                                 self.config.chain_iterations)
         Q = [Qp[c, :n[c]] for c in range(C)]
         out: dict[int, list] = {}
         c = 0

@@ -11,30 +11,36 @@ from numba import njit
 
 
 @njit(cache=True)
-def joint_frames(q: np.ndarray, joint_R: np.ndarray, joint_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World rotations (B, J, 3, 3) and origins (B, J, 3) of the joint frames after q (B, J):
+def frames_one(q: np.ndarray, joint_R: np.ndarray, joint_t: np.ndarray, Rs: np.ndarray, ps: np.ndarray) -> None:
+    """World rotations Rs (J, 3, 3) and origins ps (J, 3) of the joint frames after q (J,):
     frame i = frame i-1 * (joint_t[i], joint_R[i]) * Rz(q_i)."""
+    base = np.empty((3, 3))
+    for i in range(q.shape[0]):
+        A, t = joint_R[i], joint_t[i]
+        if i == 0:
+            for r in range(3):
+                ps[0, r] = t[r]
+                for c in range(3):
+                    base[r, c] = A[r, c]
+        else:
+            P = Rs[i - 1]
+            for r in range(3):
+                ps[i, r] = ps[i - 1, r] + P[r, 0] * t[0] + P[r, 1] * t[1] + P[r, 2] * t[2]
+                for c in range(3):
+                    base[r, c] = P[r, 0] * A[0, c] + P[r, 1] * A[1, c] + P[r, 2] * A[2, c]
+        cq, sq = np.cos(q[i]), np.sin(q[i])
+        for r in range(3):  # base @ Rz(q): (c b0 + s b1, c b1 - s b0, b2)
+            Rs[i, r, 0] = cq * base[r, 0] + sq * base[r, 1]
+            Rs[i, r, 1] = cq * base[r, 1] - sq * base[r, 0]
+            Rs[i, r, 2] = base[r, 2]
+
+
+@njit(cache=True)
+def joint_frames(q: np.ndarray, joint_R: np.ndarray, joint_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World rotations (B, J, 3, 3) and origins (B, J, 3) of the joint frames after q (B, J)."""
     B, J = q.shape
     Rs = np.empty((B, J, 3, 3))
     ps = np.empty((B, J, 3))
-    base = np.empty((3, 3))
     for b in range(B):
-        for i in range(J):
-            A, t = joint_R[i], joint_t[i]
-            if i == 0:
-                for r in range(3):
-                    ps[b, 0, r] = t[r]
-                    for c in range(3):
-                        base[r, c] = A[r, c]
-            else:
-                P = Rs[b, i - 1]
-                for r in range(3):
-                    ps[b, i, r] = ps[b, i - 1, r] + P[r, 0] * t[0] + P[r, 1] * t[1] + P[r, 2] * t[2]
-                    for c in range(3):
-                        base[r, c] = P[r, 0] * A[0, c] + P[r, 1] * A[1, c] + P[r, 2] * A[2, c]
-            cq, sq = np.cos(q[b, i]), np.sin(q[b, i])
-            for r in range(3):  # base @ Rz(q): (c b0 + s b1, c b1 - s b0, b2)
-                Rs[b, i, r, 0] = cq * base[r, 0] + sq * base[r, 1]
-                Rs[b, i, r, 1] = cq * base[r, 1] - sq * base[r, 0]
-                Rs[b, i, r, 2] = base[r, 2]
+        frames_one(q[b], joint_R, joint_t, Rs[b], ps[b])
     return Rs, ps

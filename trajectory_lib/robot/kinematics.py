@@ -71,11 +71,48 @@ class IKSettings:
 DOWN = np.array([0.0, 0.0, -1.0])
 
 
+def _kernel_args(kin: BatchKinematics, settings: IKSettings, posture: np.ndarray, lower: np.ndarray,
+                 upper: np.ndarray) -> tuple[np.ndarray, ...]:
+    params = np.array([settings.tolerance, settings.axis_tolerance, settings.damping ** 2, settings.max_step,
+                       settings.posture_gain])
+    return (kin.joint_R, kin.joint_t, kin.tip_R, kin.tip_t, params, np.asarray(posture, float),
+            np.asarray(lower, float), np.asarray(upper, float))
+
+
 def solve_ik(kin: BatchKinematics, targets: np.ndarray, q0: np.ndarray, settings: IKSettings,
              posture: np.ndarray = Q_READY, max_iterations: int | None = None,
              lower: np.ndarray = FEASIBLE_LOWER, upper: np.ndarray = FEASIBLE_UPPER
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Batched 5-D DLS IK. Returns (q (B,7), converged (B,), tip position error (B,))."""
+    """Batched 5-D DLS IK, compiled (robot/ik_kernel.py). Returns (q (B,7), converged (B,), tip
+    position error (B,))."""
+    from trajectory_lib.robot import ik_kernel
+
+    iters = settings.max_iterations if max_iterations is None else max_iterations
+    targets = np.ascontiguousarray(targets, float).reshape(-1, 3)
+    q0 = np.ascontiguousarray(np.broadcast_to(q0, (len(targets), N_JOINTS)), float)
+    return ik_kernel.solve_batch(targets, q0, iters, *_kernel_args(kin, settings, posture, lower, upper))
+
+
+def solve_ik_chains(kin: BatchKinematics, samples: np.ndarray, lengths: np.ndarray, q0: np.ndarray,
+                    settings: IKSettings, max_iterations: int, posture: np.ndarray = Q_READY,
+                    lower: np.ndarray = FEASIBLE_LOWER, upper: np.ndarray = FEASIBLE_UPPER
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """IK along C chains of tip samples (C, L, 3), chain c over its first lengths[c], warm-started
+    from q0 (C, 7) and then from the last two solutions (robot/ik_kernel.solve_chains).
+    Returns joints (C, L, 7) and whether every sample of a chain converged (C,)."""
+    from trajectory_lib.robot import ik_kernel
+
+    return ik_kernel.solve_chains(np.ascontiguousarray(samples, float), np.ascontiguousarray(lengths, np.int64),
+                                  np.ascontiguousarray(q0, float).reshape(-1, N_JOINTS), max_iterations,
+                                  *_kernel_args(kin, settings, posture, lower, upper))
+
+
+def solve_ik_numpy(kin: BatchKinematics, targets: np.ndarray, q0: np.ndarray, settings: IKSettings,
+                   posture: np.ndarray = Q_READY, max_iterations: int | None = None,
+                   lower: np.ndarray = FEASIBLE_LOWER, upper: np.ndarray = FEASIBLE_UPPER
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The same IK vectorised in numpy over the batch: the compiled solver's reference in tests.
+    Returns (q (B,7), converged (B,), tip position error (B,))."""
     q = np.clip(np.array(q0, float), lower, upper)
     B = len(q)
     done = np.zeros(B, bool)
