@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from trajectory_lib.planning import scene_kernel
 from trajectory_lib.robot import fk_kernel, ik_kernel
 from trajectory_lib.simulation import kernels
 
@@ -24,3 +25,7 @@ ik_kernel.solve_chains(np.zeros((1, 2, 3)), np.array([2]), np.zeros((1, 7)), 1, 
 kernels.pair_bounds(np.zeros((1, 1, 3)), _i1, _i1, np.array([0, 1]), _i1, _i1, _i1, np.zeros(1), np.zeros((1, 8)))
 kernels.lowest_height(_R, _o, 0, _f3)
 kernels.points_polyline_distance(_f3, np.zeros((2, 3)))
+_b1 = np.zeros(1, np.bool_)
+scene_kernel.violations(np.zeros((1, 7)), np.zeros((7, 3, 3)), np.zeros((7, 3)), _f3, _i1, np.zeros(1), _b1, _b1,
+                        -np.ones(7), np.ones(7), 0.0, 0.0, 0.0, _f3, _f3, np.zeros(1), _b1, _i1, np.array([0, 1]), _i1,
+                        np.array([0, 1]), np.zeros(1))

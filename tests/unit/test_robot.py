@@ -161,3 +161,19 @@ def test_sphere_model_self_collision_equals_brute_force_over_all_sphere_pairs(pa
     fast = (model.violations(q) & 16) > 0  # chunked, with per-group-pair bounds
     assert brute.sum() > 50
     np.testing.assert_array_equal(fast, brute)
+
+
+def test_compiled_sphere_checks_are_the_numpy_checks(panda):
+    """Every rule's bit, state by state, compiled vs numpy, with a yawed obstacle box: random
+    states (beyond the limits too) and states near the ready pose, over the canvas."""
+    from trajectory_lib.planning.scene import BoxObstacle, SceneConfig, SphereCollisionModel
+
+    model = SphereCollisionModel(panda, SceneConfig(obstacles=(BoxObstacle((0.3, 0.3, 0.3), (0.2, 0.1, 0.4), 0.5),)))
+    rng = np.random.default_rng(9)
+    q = np.vstack([rng.uniform(rb.FEASIBLE_LOWER - 0.1, rb.FEASIBLE_UPPER + 0.1, (6000, 7)),
+                   rb.Q_READY + rng.normal(0, 0.3, (6000, 7))])
+    compiled, reference = model.violations(q), model.violations_numpy(q)
+    np.testing.assert_array_equal(compiled, reference)
+    for bit in (1, 2, 4, 8, 16):  # every rule fires somewhere, and not everywhere
+        assert 10 < ((compiled & bit) > 0).sum() < len(q) - 10, bit
+    assert (compiled == 0).sum() > 1000

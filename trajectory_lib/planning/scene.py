@@ -1,7 +1,7 @@
 """The scene (table, canvas, static obstacles) and the planner's collision model.
 
-The planner checks states with a *sphere model* of the robot in numpy, batched over many
-configurations: spheres fitted to the collision meshes of pybullet_data's Panda (k-means on
+The planner checks states with a *sphere model* of the robot, compiled (scene_kernel.py) and
+batched over many configurations: spheres fitted to the collision meshes of pybullet_data's Panda (k-means on
 the mesh vertices, radius = farthest member) plus spheres along the pen. It is deliberately
 a different model from the validator's (pybullet with the meshes themselves), so validation
 is a second opinion and not the same code run twice.
@@ -94,7 +94,7 @@ def fit_spheres(mesh: str, k: int = 6) -> tuple[np.ndarray, np.ndarray]:
 
 
 class SphereCollisionModel:
-    """Batched, numpy-only validity checks for the planner (see the module docstring)."""
+    """Batched validity checks for the planner (see the module docstring)."""
 
     def __init__(self, robot: PandaModel, scene: SceneConfig):
         import pinocchio as pin
@@ -141,6 +141,17 @@ class SphereCollisionModel:
                 r2 = (self.radii[ia][:, None] + self.radii[ib][None]) ** 2
                 self._self_blocks.append((ia, ib, reach, r2))
         self.boxes = scene.boxes()
+        # the same model as flat arrays, for the compiled checks (planning/scene_kernel.py)
+        blocks_a, blocks_b = [ia for ia, *_ in self._self_blocks], [ib for _, ib, *_ in self._self_blocks]
+        self._kernel_args = (
+            robot.joint_R, robot.joint_t, self.centres, self.joint.astype(np.int64), self.radii, self.env_mask,
+            self.pen_mask, FEASIBLE_LOWER, FEASIBLE_UPPER, float(scene.planner_padding),
+            float(scene.pen_up_clearance), float(PEN_RADIUS),
+            np.array([b[0] for b in self.boxes]).reshape(-1, 3), np.array([b[1] for b in self.boxes]).reshape(-1, 3),
+            np.array([b[2] for b in self.boxes], float), np.array([b[3] == "canvas" for b in self.boxes]),
+            np.concatenate(blocks_a).astype(np.int64), _offsets(blocks_a),
+            np.concatenate(blocks_b).astype(np.int64), _offsets(blocks_b),
+            np.array([reach for _, _, reach, _ in self._self_blocks]))
         del pin
 
     def sphere_centres(self, q: np.ndarray) -> np.ndarray:
@@ -158,7 +169,14 @@ class SphereCollisionModel:
     CHUNK = 1024  # states per pass: larger batches fall out of cache (measured ~1.5x slower at 24k)
 
     def violations(self, q: np.ndarray) -> np.ndarray:
-        """Per state, 0 when valid, else a bit mask: 1 limits, 2 table, 4 box, 8 clearance, 16 self."""
+        """Per state, 0 when valid, else a bit mask: 1 limits, 2 table, 4 box, 8 clearance, 16 self
+        (compiled: planning/scene_kernel.py)."""
+        from trajectory_lib.planning import scene_kernel
+
+        return scene_kernel.violations(np.ascontiguousarray(np.atleast_2d(q), float), *self._kernel_args)
+
+    def violations_numpy(self, q: np.ndarray) -> np.ndarray:
+        """:meth:`violations` vectorised in numpy over the states: the compiled check's reference in tests."""
         q = np.atleast_2d(q)
         if len(q) > self.CHUNK:
             return np.concatenate([self._violations(q[s:s + self.CHUNK]) for s in range(0, len(q), self.CHUNK)])
@@ -199,6 +217,11 @@ class SphereCollisionModel:
 
     def valid(self, q: np.ndarray) -> np.ndarray:
         return self.violations(q) == 0
+
+
+def _offsets(parts: list[np.ndarray]) -> np.ndarray:
+    """Where each part starts in their concatenation, and the total: (len(parts) + 1,)."""
+    return np.cumsum([0] + [len(x) for x in parts]).astype(np.int64)
 
 
 def _to_box(P: np.ndarray, centre: np.ndarray, yaw: float) -> np.ndarray:

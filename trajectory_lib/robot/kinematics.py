@@ -75,8 +75,11 @@ def _kernel_args(kin: BatchKinematics, settings: IKSettings, posture: np.ndarray
                  upper: np.ndarray) -> tuple[np.ndarray, ...]:
     params = np.array([settings.tolerance, settings.axis_tolerance, settings.damping ** 2, settings.max_step,
                        settings.posture_gain])
-    return (kin.joint_R, kin.joint_t, kin.tip_R, kin.tip_t, params, np.asarray(posture, float),
-            np.asarray(lower, float), np.asarray(upper, float))
+    # C-ordered and writable, as compiled.py readies the kernels (pinocchio's rotations are
+    # Fortran-ordered; another layout would compile another specialisation in every worker)
+    c = np.ascontiguousarray
+    return (c(kin.joint_R), c(kin.joint_t), c(kin.tip_R), c(kin.tip_t), params, c(posture, float), c(lower, float),
+            c(upper, float))
 
 
 def solve_ik(kin: BatchKinematics, targets: np.ndarray, q0: np.ndarray, settings: IKSettings,
@@ -89,7 +92,7 @@ def solve_ik(kin: BatchKinematics, targets: np.ndarray, q0: np.ndarray, settings
 
     iters = settings.max_iterations if max_iterations is None else max_iterations
     targets = np.ascontiguousarray(targets, float).reshape(-1, 3)
-    q0 = np.ascontiguousarray(np.broadcast_to(q0, (len(targets), N_JOINTS)), float)
+    q0 = np.array(np.broadcast_to(q0, (len(targets), N_JOINTS)), float)
     return ik_kernel.solve_batch(targets, q0, iters, *_kernel_args(kin, settings, posture, lower, upper))
 
 
