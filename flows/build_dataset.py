@@ -2,7 +2,7 @@
 
 Steps, per category, pipelined (a category's batches start planning while later categories still
 download and parse; on a Dask cluster in the nested flow ``make-trajectories``):
-1. download the category file (network retries live only here);
+1. download the category file (network retries live only here; a local file is copied by step 2);
 2. parse, validate and quarantine; de-duplicate; apply the per-class cap;
 3. scale the strokes to canvas waypoints in the world frame (2 and 3 are one task, ``ingest``);
 4. plan and validate trajectories in batches: the tasks run in threads and compute in a local
@@ -34,7 +34,7 @@ from tasks.shards import write_hdf5_shards
 from tasks.trajectories import TRAJECTORY_SECTIONS, plan_validate_batch
 from trajectory_lib.core.catalog import Catalog
 from trajectory_lib.core.config import ExecutionSection, RunConfig
-from trajectory_lib.sketches.quickdraw import check_category, sample_source
+from trajectory_lib.sketches.quickdraw import check_category, is_remote, sample_source
 
 
 class BuildFailed(RuntimeError):
@@ -94,7 +94,7 @@ def pipeline_categories(submit_task: Callable[[Any, dict[str, Any]], Any], sourc
                         categories: list[str], ingest: dict[str, Any], canvas: dict[str, Any], pen: dict[str, Any],
                         trajectory_config: dict[str, Any], batch_size: int, processes: int, data_root: str,
                         result_storage: str, piece_size: int = 32) -> dict[str, Any]:
-    """Download -> ingest (with waypoints) -> batches, pipelined per category: a category's batches
+    """Download (an HTTP source) -> ingest (with waypoints) -> batches, pipelined per category: a category's batches
     start planning as soon as its waypoints exist, while later categories are still parsing.
     ``submit_task(task, kwargs)`` submits a task run and returns its future.
 
@@ -111,6 +111,7 @@ def pipeline_categories(submit_task: Callable[[Any, dict[str, Any]], Any], sourc
     # one category until the first batches exist, then one per process (one more when the
     # batches are about to run dry).
     plan_limit = 2 * processes if processes else 10**9
+    remote = is_remote(source)
     todo, plans = deque(categories), deque()
     in_prep = in_plan = n_batches = 0
 
@@ -136,8 +137,15 @@ def pipeline_categories(submit_task: Callable[[Any, dict[str, Any]], Any], sourc
             in_plan += 1
         while todo and in_prep < prep_limit():
             c = todo.popleft()
-            submit("download", c, dict(source=source, fmt=fmt, category=c, data_root=data_root))
+            if remote:
+                submit("download", c, dict(source=source, fmt=fmt, category=c, data_root=data_root))
+            else:  # a local file: the ingest copies it (no download task run on the critical path)
+                submit("ingest", c, ingest_kwargs(c, raw_path=None, source=source))
             in_prep += 1
+
+    def ingest_kwargs(category: str, raw_path: str | None, source: str | None = None) -> dict[str, Any]:
+        return dict(raw_path=raw_path, fmt=fmt, category=category, ingest=ingest, label=categories.index(category),
+                    canvas=canvas, pen=pen, data_root=data_root, source=source)
 
     progress = BuildProgress(get_run_logger())
     top_up()
@@ -157,9 +165,7 @@ def pipeline_categories(submit_task: Callable[[Any, dict[str, Any]], Any], sourc
             out["failures"].setdefault(category, (f"batch {kwargs['batch']}: " if stage == "plan" else "")
                                        + _error_message(future))
         elif stage == "download":
-            submit("ingest", category, dict(raw_path=future.result()["path"], fmt=fmt, category=category,
-                                            ingest=ingest, label=categories.index(category), canvas=canvas, pen=pen,
-                                            data_root=data_root))
+            submit("ingest", category, ingest_kwargs(category, raw_path=future.result()["path"]))
         elif stage == "ingest":
             out["ingest"][category] = future.result()
             path = future.result()["waypoints"]

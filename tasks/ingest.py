@@ -49,21 +49,39 @@ def download_raw(source: str, fmt: str, category: str, data_root: str) -> dict[s
     return with_outputs({"path": str(result.path)}, result.path)
 
 
+def _local_source_fingerprint(params: dict[str, Any]) -> str:
+    """A local source's file content (the ingest copies it itself); nothing for a downloaded file,
+    whose content the key already holds through ``raw_path``."""
+    return "" if params.get("source") is None else _source_fingerprint(params)
+
+
 @task(task_run_name="ingest[{fmt}/{category}]",
       cache_policy=stage_cache_policy([quickdraw, hashing_mod, canvas_mod, config_mod, pipeline_mod],
-                                      file_params=("raw_path",)),
+                                      file_params=("raw_path",), extra=_local_source_fingerprint),
       persist_result=True)
-def ingest_category(raw_path: str, fmt: str, category: str, ingest: dict[str, Any], label: int,
-                    canvas: dict[str, Any], pen: dict[str, Any], data_root: str) -> dict[str, Any]:
+def ingest_category(raw_path: str | None, fmt: str, category: str, ingest: dict[str, Any], label: int,
+                    canvas: dict[str, Any], pen: dict[str, Any], data_root: str,
+                    source: str | None = None) -> dict[str, Any]:
     """Parse, validate, quarantine, de-duplicate and cap one category file, then scale its
     drawings to canvas waypoints (trajectory_lib.pipeline.ingest_to_waypoints). One task, not
     two: each step takes a fraction of a second, and every task run costs CPU (client and
     server) on the cores that plan. It computes here, in a thread of the flow, while the pool's
-    processes get ready (in the pool it would wait for them: ~1 s later at the start)."""
+    processes get ready (in the pool it would wait for them: ~1 s later at the start).
+
+    ``raw_path``: the file :func:`download_raw` fetched; or None with a local ``source``, whose
+    file this task copies into the raw folder itself (a download task per category costs a task
+    run, and it was first on the build's critical path)."""
     logger = get_run_logger()
     catalog = Catalog.load(data_root)
     paths = {name: str(catalog.path(name, format=fmt, category=category))
              for name in ("drawings", "quarantine", "ingest_stats", "waypoints")}
+    if raw_path is None:
+        if source is None:
+            raise ValueError("ingest needs a downloaded raw_path or a local source")
+        copied = quickdraw.download_category(source, fmt, category, catalog.path("raw_ndjson", format=fmt, category=category))
+        raw_path = str(copied.path)
+        logger.info("copied %s (%d bytes)", copied.url, copied.bytes)
+        paths["raw"] = raw_path
     stats = pipeline_mod.ingest_to_waypoints(
         raw_path, fmt, category, paths, label, CanvasConfig(**{**canvas, "center_xyz": tuple(canvas["center_xyz"])}),
         PenConfig(**pen), ingest.get("per_class"), ingest.get("max_line_bytes", 1_000_000),

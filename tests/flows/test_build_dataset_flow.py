@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import functools
 import gzip
+import http.server
 import json
 import shutil
+import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from flows.build_dataset import BuildFailed, build_dataset
+from trajectory_lib.core.catalog import Catalog
 
 CATS = ["The Eiffel Tower", "teddy-bear", "alarm clock"]
 
@@ -32,8 +36,12 @@ def test_rerun_hits_the_cache_for_every_task(prefect_api, source, tmp_path):
     root = tmp_path / "data"
     first = _run(source, root)
     assert set(first["task_states"].values()) == {"Completed"}
-    # download, ingest (with the waypoints), 1 plan batch per category; shards; report; figure
-    assert len(first["task_states"]) == 3 * len(CATS) + 3
+    # a local source: ingest (the copy, the waypoints), 1 plan batch per category; shards; report; figure
+    assert len(first["task_states"]) == 2 * len(CATS) + 3
+    assert not any(k.startswith("download") for k in first["task_states"])
+    for c in CATS:  # the raw copy in the data root is the source file
+        raw = Catalog.load(str(root)).path("raw_ndjson", format="simplified", category=c)
+        assert raw.read_bytes() == (source / "simplified" / f"{c}.ndjson").read_bytes()
     assert Path(first["figure"]).stat().st_size > 10_000
     report = json.loads(Path(first["report"]).read_text())
     assert report["reconciles"] and all(c["status"] == "ok" for c in report["categories"].values())
@@ -80,8 +88,8 @@ def test_a_failed_category_fails_alone_and_the_rerun_resumes(prefect_api, source
     bad.write_bytes(good_bytes)
     states = _run(source, root)["task_states"]
     for c in ("The Eiffel Tower", "alarm clock"):
-        assert {states[f"{s}[{c}]"] for s in ("download", "ingest")} == {"Cached"}
-    assert {states[f"{s}[teddy-bear]"] for s in ("download", "ingest")} == {"Completed"}
+        assert states[f"ingest[{c}]"] == "Cached"
+    assert states["ingest[teddy-bear]"] == "Completed"
 
 
 def test_a_changed_input_file_reruns_only_what_depends_on_it(prefect_api, source, tmp_path):
@@ -92,7 +100,7 @@ def test_a_changed_input_file_reruns_only_what_depends_on_it(prefect_api, source
     f.write_bytes(b"".join(lines[:-3]))
     result = _run(source, root)
     states = result["task_states"]
-    assert {states[f"{s}[alarm clock]"] for s in ("download", "ingest")} == {"Completed"}
+    assert states["ingest[alarm clock]"] == "Completed"
     assert states["plan[alarm clock#0]"] == "Completed"
     assert states["build-report"] == "Completed"
     others = {v for k, v in states.items() if "alarm clock" not in k and k not in ("build-report", "figure-trajectories", "shards")}
@@ -111,8 +119,8 @@ def test_a_changed_setting_reruns_the_stages_that_read_it(prefect_api, source, t
     root = tmp_path / "data"
     _run(source, root, overrides=ALL_TRAIN)
     states = _run(source, root, per_class=5, overrides=ALL_TRAIN)["task_states"]
-    assert {v for k, v in states.items() if k.startswith("download")} == {"Cached"}
     assert {v for k, v in states.items() if k.startswith("ingest")} == {"Completed"}
+    assert {v for k, v in states.items() if k.startswith("plan")} == {"Completed"}
 
 
 def test_going_back_to_earlier_settings_never_returns_files_of_a_later_run(prefect_api, source, tmp_path):
@@ -128,4 +136,30 @@ def test_going_back_to_earlier_settings_never_returns_files_of_a_later_run(prefe
     assert third["dataset"]["n_trajectories"] == sum(c["valid"] for c in report["categories"].values())
     # the cache hits whose files had changed ran again
     assert third["task_states"]["ingest[teddy-bear]"] == "Completed"
-    assert third["task_states"]["download[teddy-bear]"] == "Cached"
+
+
+class _QuietHandler(http.server.SimpleHTTPRequestHandler):
+    def log_message(self, *args):
+        pass
+
+
+def test_an_http_source_is_downloaded_by_its_own_task_and_cached(prefect_api, source, tmp_path):
+    """A real HTTP server on 127.0.0.1: a download task per category (network retries live
+    there), its file what the server serves; a rerun is all cache hits."""
+    handler = functools.partial(_QuietHandler, directory=str(source))
+    httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    threading.Thread(target=httpd.serve_forever, daemon=True).start()
+    url = f"http://127.0.0.1:{httpd.server_address[1]}"
+    root = tmp_path / "data"
+    try:
+        first = build_dataset(source=url, categories=CATS[:2], data_root=str(root), overrides=ALL_TRAIN)
+        second = build_dataset(source=url, categories=CATS[:2], data_root=str(root), overrides=ALL_TRAIN)
+    finally:
+        httpd.shutdown()
+        httpd.server_close()
+    assert {first["task_states"][f"{s}[{c}]"] for s in ("download", "ingest") for c in CATS[:2]} == {"Completed"}
+    for c in CATS[:2]:
+        raw = Catalog.load(str(root)).path("raw_ndjson", format="simplified", category=c)
+        assert raw.read_bytes() == (source / "simplified" / f"{c}.ndjson").read_bytes()
+    assert set(second["task_states"].values()) == {"Cached"}, second["task_states"]
+    assert second["dataset"]["dataset_version"] == first["dataset"]["dataset_version"]
