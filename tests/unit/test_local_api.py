@@ -22,13 +22,22 @@ def _db(path: Path, revision: str | None) -> Path:
     return path
 
 
+def _unset(monkeypatch: pytest.MonkeyPatch, *names: str) -> None:
+    """Unset now; at teardown each gets back the value it had before the test, whatever the code
+    under test set since (a plain delenv of an unset name records nothing to restore, and one of
+    a name the code set restores the code's value: a later test's server would then skip its
+    migrations)."""
+    for k in names:
+        monkeypatch.setenv(k, "")
+        monkeypatch.delenv(k)
+
+
 def _skipped(db: Path, monkeypatch: pytest.MonkeyPatch) -> set[str]:
-    for k in SKIPS:
-        monkeypatch.delenv(k, raising=False)
+    _unset(monkeypatch, *SKIPS)
     api_server._skip_checks_done_before(db)
     out = {k for k in SKIPS if os.environ.get(k) == "false"}
     for k in SKIPS:
-        monkeypatch.delenv(k, raising=False)
+        os.environ.pop(k, None)
     return out
 
 
@@ -58,7 +67,7 @@ def test_the_users_setting_wins(tmp_path, monkeypatch):
     db = _db(tmp_path / "server.db", "27d8f4e1a6c9")
     api_server._write_ready(db)
     monkeypatch.setenv("PREFECT_API_DATABASE_MIGRATE_ON_START", "true")
-    monkeypatch.delenv("PREFECT_API_BLOCKS_REGISTER_ON_START", raising=False)
+    _unset(monkeypatch, "PREFECT_API_BLOCKS_REGISTER_ON_START")
     api_server._skip_checks_done_before(db)
     assert os.environ["PREFECT_API_DATABASE_MIGRATE_ON_START"] == "true"
     assert os.environ["PREFECT_API_BLOCKS_REGISTER_ON_START"] == "false"
