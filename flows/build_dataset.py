@@ -31,7 +31,7 @@ from tasks.compute_pool import compute_pool
 from tasks.ingest import download_raw, ingest_category
 from tasks.report import plot_trajectories, write_build_report
 from tasks.shards import write_hdf5_shards
-from tasks.trajectories import TRAJECTORY_SECTIONS, plan_validate_batch
+from tasks.trajectories import plan_validate_batch
 from trajectory_lib.core.catalog import Catalog
 from trajectory_lib.core.config import ExecutionSection, RunConfig
 from trajectory_lib.sketches.quickdraw import check_category, is_remote, sample_source
@@ -216,7 +216,7 @@ def build_dataset(source: str | None = None, format: str | None = None, categori
 
     # 1. download; 2. parse, validate, quarantine, de-duplicate, cap; 3. canvas waypoints;
     # 4. trajectories in batches of seconds of work: pipelined per category.
-    traj_cfg = {k: v for k, v in cfg.to_dict().items() if k in TRAJECTORY_SECTIONS}
+    traj_cfg = cfg.trajectory_dict()
     execution = cfg.execution
     processes = 0 if execution.dask_address else execution.workers
     if processes:  # start the pool's processes now; they get ready while the first files download

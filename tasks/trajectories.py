@@ -24,10 +24,7 @@ import trajectory_lib.sketches.canvas as canvas_mod
 from tasks.caching import stage_cache_policy, with_outputs
 from tasks.compute_pool import map_in_pool
 from trajectory_lib.core.catalog import Catalog
-from trajectory_lib.core.config import RunConfig
-
-# The run-configuration sections that change a trajectory; the others stay out of the key.
-TRAJECTORY_SECTIONS = ("canvas", "pen", "scene", "planning", "validation")
+from trajectory_lib.core.config import TRAJECTORY_SECTIONS, RunConfig  # the sections in the key
 # every library module a batch's result depends on: a change to any re-plans the batches
 _MODULES = [config_mod, fileio_mod, trajectory_io_mod, pipeline_mod, builder_mod, resample_mod, scene_mod,
             transits_mod, kinematics_mod, panda_mod, checks_mod, validator_mod, world_mod, canvas_mod]

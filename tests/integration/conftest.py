@@ -6,7 +6,6 @@ from pathlib import Path
 
 import pytest
 
-from tasks.trajectories import TRAJECTORY_SECTIONS
 from trajectory_lib.core.config import RunConfig
 from trajectory_lib.dataset import shards as sh
 from trajectory_lib.pipeline import plan_and_validate
@@ -31,7 +30,7 @@ def tiny_dataset(sample_dir, tmp_path_factory) -> tuple[Path, list[str]]:
         stats = plan_and_validate(save_waypoint_set(ws, tmp / f"{cat}.npz"), 0, PER_CLASS, cfg, tmp / f"{cat}.traj.npz")
         batches.append(stats["path"])
     manifest = tmp / "shards" / "manifest.json"
-    config = {k: v for k, v in cfg.to_dict().items() if k in TRAJECTORY_SECTIONS}  # as the build writes it
+    config = cfg.trajectory_dict()  # as the build writes it
     sh.write_shards(batches, tmp / "shards", manifest, tasks=tasks, config=config, split_fractions=FRACTIONS,
                     shard_size=8)
     return manifest, tasks

@@ -90,7 +90,8 @@ def test_stored_trajectory_replayed_in_pybullet_reproduces_its_tip_xyz(panda, dr
 
 def test_a_batch_planned_in_pieces_is_the_batch_planned_whole(drawings, tmp_path):
     """The pool spreads a batch's pieces over its processes: a drawing's trajectory must not
-    depend on which others it is planned with, nor the artifact on the cut."""
+    depend on which others it is planned with, nor the artifact on the cut or the execution
+    settings."""
     from trajectory_lib.pipeline import piece_bounds, plan_piece, save_pieces
     from trajectory_lib.sketches.canvas import save_waypoint_set
 
@@ -99,8 +100,10 @@ def test_a_batch_planned_in_pieces_is_the_batch_planned_whole(drawings, tmp_path
     wp = save_waypoint_set(build_waypoint_set(drawings[:n], 1, cfg.canvas, cfg.pen), tmp_path / "w.npz")
     whole = plan_and_validate(wp, 0, n, cfg, tmp_path / "whole.npz")
     assert piece_bounds(0, n, 3) == [(a, min(a + 3, n)) for a in range(0, n, 3)]
-    pieces = [plan_piece(wp, a, b, cfg) for a, b in piece_bounds(0, n, 3)]
-    cut = save_pieces(pieces, wp, cfg, tmp_path / "cut.npz")
+    # ... nor on where it runs: the artifact records only the sections that change a trajectory
+    elsewhere = cfg.with_overrides(execution={"workers": 1, "batch_size": 3, "piece_size": 3}, ingest={"per_class": 5})
+    pieces = [plan_piece(wp, a, b, elsewhere) for a, b in piece_bounds(0, n, 3)]
+    cut = save_pieces(pieces, wp, elsewhere, tmp_path / "cut.npz")
     assert cut["pieces"] == len(pieces) > 2 and cut["valid"] == whole["valid"] > 0
     assert whole["transits_ompl"] == 0  # OMPL is not seeded: with it, equal bytes could not be asked
     assert (tmp_path / "cut.npz").read_bytes() == (tmp_path / "whole.npz").read_bytes()

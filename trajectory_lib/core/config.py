@@ -88,6 +88,11 @@ class ShardSection:
     shard_size: int = 1024  # trajectories per HDF5 shard
 
 
+# The sections that change a trajectory; the others say which drawings, where to run and how
+# to shard. A batch artifact records only these, so an execution setting never changes its bytes.
+TRAJECTORY_SECTIONS = ("canvas", "pen", "scene", "planning", "validation")
+
+
 @dataclass(frozen=True)
 class RunConfig:
     ingest: IngestConfig = field(default_factory=IngestConfig)
@@ -113,6 +118,10 @@ class RunConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    def trajectory_dict(self) -> dict[str, Any]:
+        """The :data:`TRAJECTORY_SECTIONS` of :meth:`to_dict`."""
+        return {k: v for k, v in self.to_dict().items() if k in TRAJECTORY_SECTIONS}
 
     def with_overrides(self, **sections: dict[str, Any]) -> "RunConfig":
         """Return a copy with single fields replaced, e.g. ``ingest={"per_class": 10}``."""

@@ -15,7 +15,8 @@ Schema (N valid trajectories, R rejected drawings, T transits in all)::
     transit_offsets (N+1,)      int64    transits of trajectory i: transit_offsets[i]:[i+1]
     rejected_key_id, rejected_reason, rejected_detail, rejected_stage  (R,) str
     source_sha256   ()          str      of the waypoints file the batch came from
-    config_json     ()          str      the configuration that made it
+    config_json     ()          str      the configuration sections that made it (core.config
+                                         TRAJECTORY_SECTIONS: canvas, pen, scene, planning, validation)
 Written under a temporary name and renamed when complete, byte-for-byte reproducible (fixed zip
 timestamps, no timings): equal inputs give an equal file and an equal sha256.
 """
