@@ -9,7 +9,7 @@ from prefect import get_run_logger, task
 import trajectory_lib.sketches.canvas as canvas_mod
 import trajectory_lib.core.config as config_mod
 import trajectory_lib.core.hashing as hashing_mod
-import trajectory_lib.pipeline as pipeline_mod
+import trajectory_lib.sketches.ingest as ingest_mod
 import trajectory_lib.sketches.quickdraw as quickdraw
 from tasks.caching import stage_cache_policy, with_outputs
 from trajectory_lib.core.catalog import Catalog
@@ -56,14 +56,14 @@ def _local_source_fingerprint(params: dict[str, Any]) -> str:
 
 
 @task(task_run_name="ingest[{fmt}/{category}]",
-      cache_policy=stage_cache_policy([quickdraw, hashing_mod, canvas_mod, config_mod, pipeline_mod],
+      cache_policy=stage_cache_policy([quickdraw, hashing_mod, canvas_mod, config_mod, ingest_mod],
                                       file_params=("raw_path",), extra=_local_source_fingerprint),
       persist_result=True)
 def ingest_category(raw_path: str | None, fmt: str, category: str, ingest: dict[str, Any], label: int,
                     canvas: dict[str, Any], pen: dict[str, Any], data_root: str,
                     source: str | None = None) -> dict[str, Any]:
     """Parse, validate, quarantine, de-duplicate and cap one category file, then scale its
-    drawings to canvas waypoints (trajectory_lib.pipeline.ingest_to_waypoints). One task, not
+    drawings to canvas waypoints (trajectory_lib.sketches.ingest.ingest_to_waypoints). One task, not
     two: each step takes a fraction of a second, and every task run costs CPU (client and
     server) on the cores that plan. It computes here, in a thread of the flow, while the pool's
     processes get ready (in the pool it would wait for them: ~1 s later at the start).
@@ -82,7 +82,7 @@ def ingest_category(raw_path: str | None, fmt: str, category: str, ingest: dict[
         raw_path = str(copied.path)
         logger.info("copied %s (%d bytes)", copied.url, copied.bytes)
         paths["raw"] = raw_path
-    stats = pipeline_mod.ingest_to_waypoints(
+    stats = ingest_mod.ingest_to_waypoints(
         raw_path, fmt, category, paths, label, CanvasConfig(**{**canvas, "center_xyz": tuple(canvas["center_xyz"])}),
         PenConfig(**pen), ingest.get("per_class"), ingest.get("max_line_bytes", 1_000_000),
         ingest.get("rdp_epsilon", 2.0), progress=lambda n: logger.info("%s: %d lines read", category, n))

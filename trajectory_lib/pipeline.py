@@ -1,6 +1,6 @@
-"""The functions the build's tasks compute with: a category file -> records and waypoints
-(:func:`ingest_to_waypoints`); waypoints -> a batch of validated trajectories
-(:func:`plan_piece`, :func:`save_pieces`, :func:`plan_and_validate`). They run in the local
+"""The functions the build's planning tasks compute with: waypoints -> a batch of validated
+trajectories (:func:`plan_piece`, :func:`save_pieces`, :func:`plan_and_validate`); a category
+file's records and waypoints come from :func:`trajectory_lib.sketches.ingest.ingest_to_waypoints`. They run in the local
 pool's processes or inline (a Dask worker). Per-process scratch (robot model, planner, pybullet
 client) is made once per configuration and reused by later batches in the same process.
 """
@@ -12,15 +12,14 @@ import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
-from trajectory_lib.sketches.canvas import build_waypoint_set, load_waypoint_set, save_waypoint_set
-from trajectory_lib.sketches.quickdraw import ingest_file, read_drawings
-from trajectory_lib.core.config import CanvasConfig, PenConfig, RunConfig
+from trajectory_lib.sketches.canvas import load_waypoint_set
+from trajectory_lib.core.config import CanvasConfig, RunConfig
 from trajectory_lib.planning.transits import PlanningConfig
-from trajectory_lib.core.fileio import sha256_file, write_json_atomic
+from trajectory_lib.core.fileio import sha256_file
 from trajectory_lib.robot.panda import PandaModel
 from trajectory_lib.planning.scene import SceneConfig
 from trajectory_lib.simulation.validator import ValidationConfig, Validator
@@ -46,23 +45,6 @@ class _Worker:
         # lives as long as the worker process (pybullet disconnects at exit)
         self.world = PybulletWorld(self.robot, self.scene, validation.penetration_tolerance).__enter__()
         self.sim = Validator(self.world, validation)
-
-
-def ingest_to_waypoints(raw_path: str | Path, fmt: str, category: str, paths: dict[str, str | Path], label: int,
-                        canvas: CanvasConfig, pen: PenConfig, per_class: int | None = None,
-                        max_line_bytes: int = 1_000_000, rdp_epsilon: float = 2.0,
-                        progress: Callable[[int], None] | None = None) -> dict[str, Any]:
-    """Parse, validate, quarantine, de-duplicate and cap one category file, then scale its
-    drawings to canvas waypoints. ``paths``: where the drawings, quarantine, ingest stats and
-    waypoints go (the catalog's). Returns the ingest stats and the waypoint count."""
-    paths = {k: Path(v) for k, v in paths.items()}
-    stats = ingest_file(raw_path, fmt, category, drawings_out=paths["drawings"], quarantine_out=paths["quarantine"],
-                        per_class=per_class, max_line_bytes=max_line_bytes, rdp_epsilon=rdp_epsilon,
-                        progress=progress)
-    write_json_atomic(stats.to_dict(), paths["ingest_stats"])
-    ws = build_waypoint_set(read_drawings(paths["drawings"]), label, canvas, pen)
-    save_waypoint_set(ws, paths["waypoints"])
-    return {**stats.to_dict(), "waypoints": len(ws.points)}
 
 
 def worker_for(cfg: RunConfig) -> _Worker:
@@ -162,7 +144,7 @@ def save_pieces(pieces: list[PlannedPiece], waypoints_path: str | Path, cfg: Run
         rejected_detail=np.array([r[2] for r in rejected], dtype=str),
         rejected_stage=np.array([r[3] for r in rejected], dtype=str),
         source_sha256=source_sha256 or sha256_file(waypoints_path),
-        config_json=json.dumps(cfg.to_dict(), sort_keys=True, default=str))
+        config_json=json.dumps(cfg.trajectory_dict(), sort_keys=True, default=str))
     save_batch(batch, out_path)
     # timings go to the task result, never into the artifact: equal inputs give equal bytes
     timing = {k: sum(p.timing[k] for p in pieces) for k in pieces[0].timing}
