@@ -5,7 +5,8 @@
                                          [--overhead-only] [--skip-ompl] [--collision-check exhaustive|certified]
 
 Prints a table: drawings/s (total and per core), the time split per stage, peak RSS per
-worker process, the same with OMPL forced on every transit, the scaling ceiling (two independent
+worker process, the share of the pool's process-seconds not spent computing (start, tail and
+hand-over), the same with OMPL forced on every transit, the scaling ceiling (two independent
 1-process runs started together), and the Prefect flow's wall time
 on the same input (orchestration overhead = 1 - library wall / flow wall). --repeats rounds,
 each running every mode once (so a slow spell of the shared machine hits all modes alike);
@@ -95,9 +96,12 @@ def run_chunks(pool, processes: int, chunks, fmt: str, cfg: RunConfig, work: Pat
         stats = save_pieces([p for p, _ in pieces], r["waypoints"], cfg, r["waypoints"].replace(".npz", ".traj.npz"))
         timing = {**r["timing"], **stats["timing"]}
         timing["ik_plan_resample"] += timing.pop("setup_load")
+        busy = {r["pid"]: sum(r["timing"].values())}  # seconds each pool process computed
+        for p, _ in pieces:
+            busy[p.worker_pid] = busy.get(p.worker_pid, 0.0) + sum(p.timing.values())
         results.append({"drawings": stats["drawings"], "valid": stats["valid"], "rejected": stats["rejection_reasons"],
                         "ompl": stats["transits_ompl"], "transits": stats["transits"], "timing": timing,
-                        "rss": {r["pid"]: r["rss_mb"], **{p.worker_pid: rss for p, rss in pieces}}})
+                        "rss": {r["pid"]: r["rss_mb"], **{p.worker_pid: rss for p, rss in pieces}}, "busy": busy})
     return results
 
 
@@ -149,7 +153,14 @@ def bench_library(chunks, fmt: str, cfg: RunConfig, processes: int, workdir: Pat
     for r in results:
         for pid, rss in r["rss"].items():
             peak[pid] = max(peak.get(pid, 0), rss)
-    return {"wall": wall, "finish": finish_s, "drawings": n, "valid": sum(r["valid"] for r in results),
+    busy: dict[int, float] = {}
+    for r in results:
+        for pid, sec in r["busy"].items():
+            busy[pid] = busy.get(pid, 0.0) + sec
+    # the share of the pool's process-seconds not spent computing: waiting at the start and the
+    # end (the tail), and handing work and results across processes
+    idle = 1 - sum(busy.values()) / (processes * wall)
+    return {"wall": wall, "finish": finish_s, "idle": idle, "drawings": n, "valid": sum(r["valid"] for r in results),
             "ompl": sum(r["ompl"] for r in results), "transits": sum(r["transits"] for r in results),
             "stage": stage, "rss_mb": max(peak.values())}
 
@@ -285,6 +296,8 @@ def main() -> None:
               f"{split} {r['rss_mb']:11.0f} {r['ompl']:>14}")
     one = rows["1 process"]
     print(f"\nspeed-up 1 -> 2 processes: {spread(speedups, '{:.2f}x')}")
+    print("pool processes idle (not computing) over the wall: " + "; ".join(
+        f"{label} {spread([100 * r['idle'] for r in runs[label]], '{:.1f}%')}" for label, *_ in modes[:2]))
     print(f"ceiling, two independent 1-process copies started together: {spread(ceilings, '{:.2f}x')}; "
           f"2 processes / ceiling {spread([a / b for a, b in zip(speedups, ceilings)], '{:.3f}')}")
     print(f"peak RSS, 1 process: {half['drawings']} drawings {half['rss_mb']:.0f} MB, "
