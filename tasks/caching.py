@@ -27,8 +27,11 @@ def _module_digest(module_file: str) -> str:
     return hashlib.sha256(Path(module_file).read_bytes()).hexdigest()
 
 
-def code_fingerprint(modules: Iterable[ModuleType]) -> str:
-    return hashlib.sha256("".join(_module_digest(inspect.getfile(m)) for m in modules).encode()).hexdigest()
+def code_fingerprint(modules: Iterable[ModuleType | Path]) -> str:
+    """Of modules, or of source files by path (for modules the flow process should not import,
+    such as the numba kernels)."""
+    return hashlib.sha256("".join(_module_digest(str(m) if isinstance(m, Path) else inspect.getfile(m))
+                                  for m in modules).encode()).hexdigest()
 
 
 def _content_digest(value: Any) -> str:
@@ -42,7 +45,7 @@ def _content_digest(value: Any) -> str:
     return sha256_file(p) if p.is_file() else f"missing:{p}"
 
 
-def stage_cache_policy(modules: Iterable[ModuleType], file_params: tuple[str, ...] = (),
+def stage_cache_policy(modules: Iterable[ModuleType | Path], file_params: tuple[str, ...] = (),
                        extra: Callable[[dict[str, Any]], str] | None = None,
                        exclude: tuple[str, ...] = ()) -> CachePolicy:
     """INPUTS (less ``exclude``: parameters that say where to run, not what) + TASK_SOURCE +

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import Any
 
 from prefect import get_run_logger, task
@@ -11,23 +12,18 @@ import trajectory_lib.core.config as config_mod
 import trajectory_lib.core.fileio as fileio_mod
 import trajectory_lib.dataset.trajectory_io as trajectory_io_mod
 import trajectory_lib.pipeline as pipeline_mod
-import trajectory_lib.planning.builder as builder_mod
-import trajectory_lib.planning.resample as resample_mod
-import trajectory_lib.planning.scene as scene_mod
-import trajectory_lib.planning.transits as transits_mod
-import trajectory_lib.robot.kinematics as kinematics_mod
-import trajectory_lib.robot.panda as panda_mod
-import trajectory_lib.simulation.checks as checks_mod
-import trajectory_lib.simulation.validator as validator_mod
-import trajectory_lib.simulation.world as world_mod
 import trajectory_lib.sketches.canvas as canvas_mod
 from tasks.caching import stage_cache_policy, with_outputs
 from tasks.compute_pool import map_in_pool
 from trajectory_lib.core.catalog import Catalog
 from trajectory_lib.core.config import TRAJECTORY_SECTIONS, RunConfig  # the sections in the key
-# every library module a batch's result depends on: a change to any re-plans the batches
-_MODULES = [config_mod, fileio_mod, trajectory_io_mod, pipeline_mod, builder_mod, resample_mod, scene_mod,
-            transits_mod, kinematics_mod, panda_mod, checks_mod, validator_mod, world_mod, canvas_mod]
+
+# every library module a batch's result depends on: a change to any re-plans the batches. The
+# robot, planning and simulation packages by their files, every one (the compiled kernels among
+# them, which the flow process does not import).
+_PACKAGES = [Path(pipeline_mod.__file__).parent / name for name in ("robot", "planning", "simulation")]
+_MODULES = [config_mod, fileio_mod, trajectory_io_mod, pipeline_mod, canvas_mod,
+            *sorted(p for d in _PACKAGES for p in d.glob("*.py"))]
 
 
 def trajectory_run_config(trajectory_config: dict[str, Any]) -> RunConfig:

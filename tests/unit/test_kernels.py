@@ -71,3 +71,48 @@ def test_pair_bounds_are_sphere_gaps_and_box_gaps():
     inside = kernels.pair_bounds(world_c * 0, np.array([0]), np.array([1]), start, term_a, term_b, term_box,
                                  term_r, boxes)
     np.testing.assert_allclose(inside, [[-0.05]])
+
+
+def test_every_kernel_module_uses_the_digest_named_cache_and_is_in_the_planning_cache_key():
+    """numba re-compiles a cached function only when its own file changes, and the kernels call
+    each other across files: every module with a compiled function must be in the digest that
+    names the cache folder (and point numba there before its first kernel), and in the files
+    the planning task's cache key holds."""
+    import re
+    from pathlib import Path
+
+    import trajectory_lib
+    from tasks.trajectories import _MODULES
+    from trajectory_lib.core import kernel_cache
+
+    root = Path(trajectory_lib.__file__).parent
+    compiled = {str(p.relative_to(root)) for p in root.rglob("*.py") if re.search(r"^@njit", p.read_text(), re.M)}
+    assert compiled == set(kernel_cache.KERNEL_FILES)
+    for rel in compiled:
+        text = (root / rel).read_text()
+        assert re.search(r"^kernel_cache\.use\(\)", text, re.M), rel
+        assert text.index("\nkernel_cache.use()") < text.index("\n@njit"), rel
+    keyed = {Path(m).resolve() for m in _MODULES if isinstance(m, Path)}
+    assert {(root / rel).resolve() for rel in compiled} <= keyed
+
+
+def test_the_cache_folder_follows_the_kernels_source(monkeypatch, tmp_path):
+    from trajectory_lib.core import kernel_cache
+
+    monkeypatch.setenv("TRAJECTORY_CACHE_DIR", str(tmp_path))
+    kernel_cache.cache_folder.cache_clear()
+    try:
+        first = kernel_cache.cache_folder()
+        assert first.parent == tmp_path / "numba"
+        fake = tmp_path / "src"
+        for rel in kernel_cache.KERNEL_FILES:
+            (fake / rel).parent.mkdir(parents=True, exist_ok=True)
+            (fake / rel).write_bytes((kernel_cache._ROOT / rel).read_bytes())
+        monkeypatch.setattr(kernel_cache, "_ROOT", fake)
+        kernel_cache.cache_folder.cache_clear()
+        assert kernel_cache.cache_folder() == first  # same sources, same folder
+        (fake / "robot/fk_kernel.py").write_text((fake / "robot/fk_kernel.py").read_text() + "\n# edited\n")
+        kernel_cache.cache_folder.cache_clear()
+        assert kernel_cache.cache_folder() != first  # one file edited: every kernel compiles afresh
+    finally:
+        kernel_cache.cache_folder.cache_clear()

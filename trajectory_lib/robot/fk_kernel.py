@@ -9,6 +9,10 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from trajectory_lib.core import kernel_cache
+
+kernel_cache.use()  # before the first @njit(cache=True): see core/kernel_cache.py
+
 
 @njit(cache=True)
 def frames_one(q: np.ndarray, joint_R: np.ndarray, joint_t: np.ndarray, Rs: np.ndarray, ps: np.ndarray) -> None:

@@ -17,7 +17,10 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from trajectory_lib.core import kernel_cache
 from trajectory_lib.robot.fk_kernel import frames_one
+
+kernel_cache.use()  # before the first @njit(cache=True): see core/kernel_cache.py
 
 
 @njit(cache=True)

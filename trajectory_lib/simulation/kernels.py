@@ -16,6 +16,10 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from trajectory_lib.core import kernel_cache
+
+kernel_cache.use()  # before the first @njit(cache=True): see core/kernel_cache.py
+
 
 @njit(cache=True)
 def sphere_centres(R: np.ndarray, o: np.ndarray, group: np.ndarray, centre: np.ndarray) -> np.ndarray:
