@@ -177,18 +177,40 @@ def two_copies(chunks, fmt: str, cfg: RunConfig, workdir: Path, single_wall: flo
     return 2 * single_wall / (time.perf_counter() - t0)
 
 
-def bench_flow(flow_source: Path, fmt: str, categories: list[str], cfg_overrides: dict, workdir: Path) -> float:
+def _own_cpu() -> float:
+    """CPU seconds of this process so far, all threads (user + system)."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _server_cpu() -> float:
+    """CPU seconds so far of the temporary Prefect API server (a child process of this one)."""
+    import psutil
+
+    for child in psutil.Process().children(recursive=True):
+        with contextlib.suppress(psutil.Error):
+            if any("api_server" in part for part in child.cmdline()):
+                t = child.cpu_times()
+                return t.user + t.system
+    return 0.0
+
+
+def bench_flow(flow_source: Path, fmt: str, categories: list[str], cfg_overrides: dict, workdir: Path) -> dict:
+    """The flow's wall time, and the CPU seconds it cost this process (the flow process: the
+    task threads, Prefect's client, ingest, shards, figure) and the API server."""
     from flows.build_dataset import build_dataset
     from tasks.compute_pool import shutdown
 
     root = workdir / f"flow-{time.monotonic_ns()}"
+    cpu0, server0 = _own_cpu(), _server_cpu()
     t0 = time.perf_counter()
     build_dataset(source=str(flow_source), format=fmt, categories=categories, per_class=None,
                   data_root=str(root), overrides=cfg_overrides)
     wall = time.perf_counter() - t0
+    out = {"wall": wall, "cpu": _own_cpu() - cpu0, "server_cpu": _server_cpu() - server0}
     shutdown()  # the next round starts its pool afresh, as every new flow-run process does
     shutil.rmtree(root)
-    return wall
+    return out
 
 
 def main() -> None:
@@ -227,7 +249,7 @@ def main() -> None:
         if args.skip_ompl:
             modes = modes[:2]
         runs: dict[str, list[dict]] = {label: [] for label, *_ in modes}
-        baselines, flows, ceilings = [], [], []
+        baselines, flows, ceilings, base_cpus, flow_cpus = [], [], [], [], []
         if args.skip_flow:
             api = contextlib.nullcontext()
         else:
@@ -249,12 +271,18 @@ def main() -> None:
                     runs[label].append(bench_library(sub, args.format, c, procs, tmp))
                     if label == "1 process":  # the ceiling: two independent 1-process runs started together
                         ceilings.append(two_copies(chunks, args.format, c, tmp, runs[label][-1]["wall"]))
+                cpu0 = _own_cpu()
                 base = bench_library(chunks, args.format, cfg, 2, tmp, finish=True)
                 baselines.append(base["wall"] + base["finish"])
+                # + the parse and waypoints, which the library computes in its pool and the flow in
+                # its own process (the ingest task)
+                base_cpus.append(_own_cpu() - cpu0 + base["stage"]["parse"] + base["stage"]["waypoints"])
                 if not args.skip_flow:
-                    flows.append(bench_flow(tmp / "flow_source", args.format, cats,
-                                            {**overrides, "execution": {"workers": 2, "batch_size": args.batch_size,
-                                                          "piece_size": cfg.execution.piece_size}}, tmp))
+                    f = bench_flow(tmp / "flow_source", args.format, cats,
+                                   {**overrides, "execution": {"workers": 2, "batch_size": args.batch_size,
+                                                               "piece_size": cfg.execution.piece_size}}, tmp)
+                    flows.append(f["wall"])
+                    flow_cpus.append(f)
         for label, procs, _, _ in modes:
             rs = runs[label]
             wall = statistics.median(r["wall"] for r in rs)
@@ -284,6 +312,7 @@ def main() -> None:
         print(f"Prefect flow build-dataset: {flow_wall:.2f} s; the same work without Prefect {baseline:.2f} s "
               f"(medians); orchestration overhead {spread([100 * o for o in overheads], '{:.1f}%')} of the flow's "
               f"wall time")
+        _print_cpu(base_cpus, flow_cpus, baselines, spread)
         return
     head = f"{'mode':26} {'drawings':>8} {'valid':>6} {'wall s':>7} {'dr/s':>7} {'dr/s/core':>9} " + \
            " ".join(f"{s[:10]:>10}" for s in STAGES) + f" {'peak RSS MB':>11} {'OMPL transits':>14}"
@@ -306,7 +335,21 @@ def main() -> None:
         print(f"Prefect flow build-dataset (all stages, planning on 2 processes, shards, figure): {flow_wall:.2f} s; "
               f"the same work without Prefect {baseline:.2f} s (medians); "
               f"orchestration overhead {spread([100 * o for o in overheads], '{:.1f}%')} of the flow's wall time")
+        _print_cpu(base_cpus, flow_cpus, baselines, spread)
     print(json.dumps({k: {kk: vv for kk, vv in v.items()} for k, v in rows.items()}, default=float))
+
+
+def _print_cpu(base_cpus: list[float], flow_cpus: list[dict], baselines: list[float], spread) -> None:
+    """Prefect's CPU: the flow process's CPU beyond the library's main process (which does the
+    same reading, writing, shards and figure) and its parse + waypoints (in its pool; the flow's
+    ingest task does them in the flow process), plus the API server's. Less at the mercy of a
+    busy shared machine than wall-time ratios."""
+    extra = [f["cpu"] - b + f["server_cpu"] for f, b in zip(flow_cpus, base_cpus)]
+    share = [100 * e / (2 * w) for e, w in zip(extra, baselines)]
+    print(f"Prefect's CPU per build: flow process {statistics.median(f['cpu'] for f in flow_cpus):.2f} s against "
+          f"the library's main process + parse + waypoints {statistics.median(base_cpus):.2f} s, API server "
+          f"{statistics.median(f['server_cpu'] for f in flow_cpus):.2f} s: {spread(extra, '{:.2f} core-s')}, "
+          f"{spread(share, '{:.1f}%')} of the 2 cores over the library's wall time")
 
 
 if __name__ == "__main__":

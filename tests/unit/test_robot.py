@@ -133,6 +133,10 @@ def test_compiled_ik_chains_are_lock_step_numpy_chains(panda):
         assert ok[c] == conv
         assert not Q[c, n:].any()
     assert ok[:4].all() and not ok[4]
+    with pytest.raises(ValueError, match="chain lengths"):  # the kernel itself has no bounds checks
+        kn.solve_ik_chains(kin, T, lengths + 1, q0, settings, max_iterations=30)
+    with pytest.raises(ValueError, match="q0"):
+        kn.solve_ik_chains(kin, T, lengths, q0[:-1], settings, max_iterations=30)
 
 
 def test_limits_and_normalisation():
@@ -158,7 +162,7 @@ def test_sphere_model_self_collision_equals_brute_force_over_all_sphere_pairs(pa
     b = np.nonzero(np.isin(model.group, list(_DISTAL)))[0]
     d = np.linalg.norm(P[:, a, None] - P[:, None, b], axis=3)
     brute = (d < model.radii[a][:, None] + model.radii[b][None]).any(axis=(1, 2))
-    fast = (model.violations(q) & 16) > 0  # chunked, with per-group-pair bounds
+    fast = (model.violations(q) & 16) > 0  # compiled, with per-group-pair bounds
     assert brute.sum() > 50
     np.testing.assert_array_equal(fast, brute)
 

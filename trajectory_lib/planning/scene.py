@@ -143,9 +143,11 @@ class SphereCollisionModel:
         self.boxes = scene.boxes()
         # the same model as flat arrays, for the compiled checks (planning/scene_kernel.py)
         blocks_a, blocks_b = [ia for ia, *_ in self._self_blocks], [ib for _, ib, *_ in self._self_blocks]
+        # (C-ordered and writable, as trajectory_lib/compiled.py readies the kernel)
+        c = np.ascontiguousarray
         self._kernel_args = (
-            robot.joint_R, robot.joint_t, self.centres, self.joint.astype(np.int64), self.radii, self.env_mask,
-            self.pen_mask, FEASIBLE_LOWER, FEASIBLE_UPPER, float(scene.planner_padding),
+            c(robot.joint_R), c(robot.joint_t), self.centres, self.joint.astype(np.int64), self.radii, self.env_mask,
+            self.pen_mask, c(FEASIBLE_LOWER), c(FEASIBLE_UPPER), float(scene.planner_padding),
             float(scene.pen_up_clearance), float(PEN_RADIUS),
             np.array([b[0] for b in self.boxes]).reshape(-1, 3), np.array([b[1] for b in self.boxes]).reshape(-1, 3),
             np.array([b[2] for b in self.boxes], float), np.array([b[3] == "canvas" for b in self.boxes]),

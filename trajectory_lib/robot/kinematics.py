@@ -105,9 +105,14 @@ def solve_ik_chains(kin: BatchKinematics, samples: np.ndarray, lengths: np.ndarr
     Returns joints (C, L, 7) and whether every sample of a chain converged (C,)."""
     from trajectory_lib.robot import ik_kernel
 
-    return ik_kernel.solve_chains(np.ascontiguousarray(samples, float), np.ascontiguousarray(lengths, np.int64),
-                                  np.ascontiguousarray(q0, float).reshape(-1, N_JOINTS), max_iterations,
-                                  *_kernel_args(kin, settings, posture, lower, upper))
+    samples, lengths = np.ascontiguousarray(samples, float), np.ascontiguousarray(lengths, np.int64)
+    q0 = np.ascontiguousarray(q0, float).reshape(-1, N_JOINTS)
+    # the kernel does not check bounds: a wrong length would read and write past the arrays
+    if not (samples.ndim == 3 and samples.shape[2] == 3 and len(samples) == len(lengths) == len(q0)):
+        raise ValueError(f"samples (C, L, 3), lengths (C,), q0 (C, 7): got {samples.shape}, {lengths.shape}, {q0.shape}")
+    if len(lengths) and not (1 <= lengths.min() and lengths.max() <= samples.shape[1]):
+        raise ValueError(f"chain lengths must lie in 1..{samples.shape[1]}")
+    return ik_kernel.solve_chains(samples, lengths, q0, max_iterations, *_kernel_args(kin, settings, posture, lower, upper))
 
 
 def solve_ik_numpy(kin: BatchKinematics, targets: np.ndarray, q0: np.ndarray, settings: IKSettings,
