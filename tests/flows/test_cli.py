@@ -137,4 +137,5 @@ def test_cli_runs_share_one_migrated_server_database_and_record_their_runs(fixtu
     assert json.loads(db.with_name(db.name + ".ready.json").read_text())["revision"] == revision
     assert runs == [("COMPLETED",)] * 3
     states = dict(tasks)
-    assert set(states) == {"COMPLETED"} and states["COMPLETED"] >= 3 * 6 and states["COMPLETED"] % 3 == 0, states
+    # per run: ingest (a local source: no download task), 1 plan batch, shards, report, figure
+    assert states == {"COMPLETED": 3 * 5}, states
