@@ -17,6 +17,7 @@ A category whose file is bad fails alone; the report names it and the flow ends 
 from __future__ import annotations
 
 import json
+import threading
 from collections import deque
 from pathlib import Path
 from typing import Any, Callable
@@ -219,8 +220,13 @@ def build_dataset(source: str | None = None, format: str | None = None, categori
     traj_cfg = cfg.trajectory_dict()
     execution = cfg.execution
     processes = 0 if execution.dask_address else execution.workers
-    if processes:  # start the pool's processes now; they get ready while the first files download
-        compute_pool(processes, json.dumps(traj_cfg, sort_keys=True))
+    if processes:
+        # Start the pool now, in the background: its first process start waits until the forkserver
+        # has imported the library and loaded the compiled kernels (seconds; more on a first run,
+        # which compiles them), and the categories' ingest need not wait for that. The first
+        # batch does (compute_pool's lock).
+        threading.Thread(target=compute_pool, args=(processes, json.dumps(traj_cfg, sort_keys=True)),
+                         name="compute-pool-start", daemon=True).start()
     logger.info("planning in batches of up to %d drawings on %s", execution.batch_size,
                 execution.dask_address or f"{execution.workers} local process(es)")
     made = make_trajectories(
