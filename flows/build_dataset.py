@@ -131,8 +131,8 @@ def pipeline_categories(submit_task: Callable[[Any, dict[str, Any]], Any], sourc
         while plans and in_plan < plan_limit:
             name, kwargs = plans.popleft()
             # The last batches of the build are cut into pieces, so no process idles at the end;
-            # the others stay whole (a piece's IK and planning calls have a fixed cost: pieces of
-            # 32 made the IK stage ~35 % slower per drawing, measured).
+            # the others stay whole (cutting every batch was not faster: 4 interleaved rounds,
+            # README "Orchestration and scale-out").
             last = processes > 0 and not todo and in_prep == 0 and len(plans) < processes
             submit("plan", name, {**kwargs, "piece_size": piece_size if last else batch_size})
             in_plan += 1
