@@ -54,7 +54,7 @@ datasets:
     description: Uncompressed, memory-mapped copy of a split's joints for streaming training, one folder per dataset version (disposable, rebuilt from the shards); schema in trajectory_lib/model/data.py.
   model_dir:
     layer: 06_models
-    path: 06_models/{dataset_version}/cvae_{loss}_latent{latent}_{run_key}
+    path: 06_models/{dataset_version}/cvae_{recipe}_latent{latent}_{run_key}
     format: safetensors
     description: One training of the CVAE on one dataset version; model.safetensors (best epoch) + model.json, checkpoint.safetensors (resume point); schema in trajectory_lib/model/checkpoint.py.
   model_registry:
@@ -148,7 +148,18 @@ run:
 
 # CVAE training (SPEC 6; trajectory_lib/model/config.py documents every field and the choices
 # the paper leaves open). `flow train` / the train tasks read this section; CLI options override.
+# The sections below are the paper's recipe; a recipe overrides some of their keys and names a
+# model family (cvae-latent64 for paper, cvae-latent64-<recipe> otherwise). docs/experiments.md
+# gives the measurements behind the default.
 train:
+  recipe: fit                       # what `flow run train` / `pipeline` trains unless --recipe says
+  recipes:                          # paper and task-space are built in (paper: the sections as written)
+    fit:                            # learns the command: dataset-standardised joints, task-mean residual
+      model: {normalization: dataset, residual: task_mean, output: linear}
+      loss: {kl_warmup_steps: 1000, free_bits: 0.05}
+      loop: {optimizer: adamw, learning_rate: 0.002, weight_decay: 0.0001, lr_schedule: warmup_cosine,
+             warmup_steps: 100, max_steps: 2000, grad_clip: 100.0, monitor: val_tip_max,
+             patience: 1000000, patience_steps: 600}
   model:
     latent: 64                      # k, one of 16, 32, 64, 128 (the paper's Models 16..128)
     channels: [32, 64, 128, 256]    # encoder Conv1d widths (stride 2 each: 512 -> 32 steps); decoder mirrors

@@ -5,9 +5,9 @@ Usage::
     flow run pipeline [build-dataset and train options]   # the main job: build, train, evaluate
     flow run build-dataset [--source URL|DIR] [--format simplified|raw] [--categories a,b]
                            [--per-class N] [--data-root DIR] [--report PATH]
-    flow run train [--latent 16,32,64,128] [--loss paper|task-space] [--epochs N] [--data-root DIR]
+    flow run train [--latent 16,32,64,128] [--recipe fit,paper,task-space,pca] [--epochs N] [--data-root DIR]
     flow run retrain [same options]                     # only where the dataset changed
-    flow run evaluate [--models 16,32,64,128 | --model-uri URI] [--loss paper,task-space] [--split test]
+    flow run evaluate [--models 16,32,64,128 | --model-uri URI] [--recipe fit,pca] [--split test]
                       [--data-root DIR] [--dump-samples PATH]   # ISO 9283 tables (Parquet), Table 2
     flow run generate --task NAME [--n 16] [--latent 64 | --model-uri URI] [--from-test K | --prior]
                       [--seed S] [--out DIR]            # drawings checked, timed, as a ROS 2 bag
@@ -233,7 +233,7 @@ def _run_pipeline(args: argparse.Namespace) -> int:
         with prefect_api():
             result = pipeline(source=args.source, format=args.format, categories=args.categories,
                               per_class=args.per_class, data_root=str(catalog.data_root), latents=args.latent,
-                              losses=args.loss, epochs=args.epochs, overrides=_build_overrides(args))
+                              recipes=args.recipe, epochs=args.epochs, overrides=_build_overrides(args))
     except BuildFailed as exc:
         if report_path.exists():
             _print_summary(report_path, {})

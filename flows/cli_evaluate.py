@@ -2,11 +2,11 @@
 
 Usage::
 
-    flow run evaluate [--models 16,32,64,128 | --model-uri URI] [--loss paper,task-space]
+    flow run evaluate [--models 16,32,64,128 | --model-uri URI] [--recipe fit,paper,task-space,pca]
                       [--split test] [--data-root DIR] [--format simplified|raw] [--dump-samples PATH]
 
-Scores the champion of each requested family (default: every latent size and both losses; a
-family never trained is skipped and named) or the one ``--model-uri`` (``models:/name@alias``,
+Scores the champion of each requested family (default: every latent size and recipe, the pca
+baseline included; a family never trained is skipped and named) or the one ``--model-uri`` (``models:/name@alias``,
 ``models:/name/3``, ``runs:/<run id>``), writes the Parquet tables and figures, and prints Table 2
 in the paper's layout with the paper's values beside ours.
 """
@@ -26,12 +26,13 @@ def add_evaluate_options(p: argparse.ArgumentParser, with_data_root: bool = True
     p.add_argument("--split", choices=("train", "val", "test"), help="command paths from this split (default test)")
     p.add_argument("--dump-samples", help="write every commanded and generated trajectory to this HDF5 file")
     if with_data_root:
-        p.add_argument("--loss", type=_names, help="paper | task-space, or both (default both)")
+        p.add_argument("--recipe", "--loss", dest="recipe", type=_names,
+                       help="recipes whose champions to score, comma-separated (default: every recipe and pca)")
         p.add_argument("--data-root", help="data root (default: $TRAJECTORY_DATA_ROOT or ./data)")
         p.add_argument("--format", choices=("simplified", "raw"), help="dataset format (default: the catalog's)")
 
 
-def check_evaluate_cli(args: argparse.Namespace, losses: list[str] | None) -> str | None:
+def check_evaluate_cli(args: argparse.Namespace, recipes: list[str] | None) -> str | None:
     from flows.evaluate import check_evaluate_args
     from trajectory_lib.core.catalog import Catalog
     from trajectory_lib.core.config import ConfigError
@@ -43,14 +44,15 @@ def check_evaluate_cli(args: argparse.Namespace, losses: list[str] | None) -> st
     from trajectory_lib.core.catalog import CatalogError
 
     try:
-        check_evaluate_args(args.models, losses, args.split, Catalog.load(args.data_root).evaluate_defaults)
+        catalog = Catalog.load(args.data_root)
+        check_evaluate_args(args.models, recipes, args.split, catalog.evaluate_defaults, catalog.train_defaults)
     except (ConfigError, CatalogError) as exc:
         return str(exc.args[0]) if exc.args else str(exc)
     return None
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
-    problem = check_evaluate_cli(args, args.loss)
+    problem = check_evaluate_cli(args, args.recipe)
     if problem:
         print(f"flow: {problem}", file=sys.stderr)
         return 2
@@ -60,7 +62,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
     # ValueError: a malformed URI, another task list; the registry: no such model, version or alias
     result, status = run_cli_flow(
-        lambda: evaluate(latents=args.models, losses=args.loss, model_uri=args.model_uri, split=args.split,
+        lambda: evaluate(latents=args.models, recipes=args.recipe, model_uri=args.model_uri, split=args.split,
                          format=args.format, data_root=args.data_root, dump_samples=args.dump_samples),
         (NoDataset, NoModels, ValueError), missing_hint="")
     if status:
@@ -78,15 +80,16 @@ def print_evaluation(result: dict[str, Any]) -> None:
     console = Console(width=None if sys.stdout.isatty() else 200)
     t2 = pd.read_parquet(result["tables"]["table2"])
     split = result["settings"]["split"]
-    for loss in [x for x in ("paper", "task-space") if x in set(t2.loss)]:
-        console.print(table2.render(t2, loss=loss, split=split))
+    for recipe in sorted(set(t2.recipe), key=lambda r: (r == "pca", r != "paper", r)):
+        console.print(table2.render(t2, recipe=recipe, split=split))
         compare = result["settings"].get("compare_split")
         if compare and compare in set(t2.split):
-            c = t2[(t2.loss == loss) & (t2.condition == "clean")]
+            c = t2[(t2.recipe == recipe) & (t2.condition == "clean")]
             line = ", ".join(f"Model {k}: {c[(c.latent == k) & (c.split == compare)].path_accuracy_cm_mean.mean():.2f} "
                              f"({compare}) vs {c[(c.latent == k) & (c.split == split)].path_accuracy_cm_mean.mean():.2f} "
                              f"({split})" for k in sorted(set(c.latent)))
             console.print(f"path accuracy on {compare} vs {split} command paths, cm: {line}")
+    console.print(table2.recipe_summary(t2, split, result["settings"].get("compare_split")))
     budget = ", ".join(f"{m['model']} v{m['model_version']}: best epoch {m['best_epoch']} of {m['epochs_run']} run "
                        f"({m['epoch_budget']} allowed{', early stop' if m['stopped_early'] else ''})"
                        for m in result["models"])

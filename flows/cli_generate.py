@@ -2,7 +2,7 @@
 
 Usage::
 
-    flow run generate --task NAME [--n 16] [--latent 64 | --model-uri URI] [--loss paper|task-space]
+    flow run generate --task NAME [--n 16] [--latent 64 | --model-uri URI] [--recipe fit|paper|task-space]
                       [--from-test K | --prior] [--seed S] [--out DIR] [--data-root DIR]
     flow export ros [--split test] [--limit N] [--out DIR] [--data-root DIR]
 
@@ -26,7 +26,7 @@ def add_generate_parsers(run: argparse._SubParsersAction, sub: argparse._SubPars
     which = g.add_mutually_exclusive_group()
     which.add_argument("--latent", type=int, help="use cvae-latent<k>@champion (default 64)")
     which.add_argument("--model-uri", help="models:/name@alias, models:/name/N or runs:/ID")
-    g.add_argument("--loss", choices=("paper", "task-space"), help="model family's loss (default paper)")
+    g.add_argument("--recipe", "--loss", dest="recipe", help="model family's recipe (default: the catalog's train.recipe)")
     src = g.add_mutually_exclusive_group()
     src.add_argument("--from-test", type=int, metavar="K", help="from the posterior of the task's first K test drawings")
     src.add_argument("--prior", action="store_true", help="from the prior N(0, I) (the default)")
@@ -49,7 +49,7 @@ def run_generate(args: argparse.Namespace) -> int:
     from trajectory_lib.core.config import ConfigError
 
     try:
-        check_generate_args(args.task, args.n, args.latent, args.loss, args.from_test, args.seed,
+        check_generate_args(args.task, args.n, args.latent, args.recipe, args.from_test, args.seed,
                             Catalog.load(args.data_root))
     except ConfigError as exc:
         print(f"flow: {exc}", file=sys.stderr)
@@ -60,7 +60,7 @@ def run_generate(args: argparse.Namespace) -> int:
 
     # ValueError: an unknown task, another task list
     result, status = run_cli_flow(
-        lambda: generate(task=args.task, n=args.n, latent=args.latent, loss=args.loss, model_uri=args.model_uri,
+        lambda: generate(task=args.task, n=args.n, latent=args.latent, recipe=args.recipe, model_uri=args.model_uri,
                          from_test=args.from_test, seed=args.seed, out=args.out, format=args.format,
                          data_root=args.data_root),
         (NoDataset, ValueError), missing_hint="; train it first (`flow run train`)")

@@ -2,9 +2,9 @@
 
 Usage::
 
-    flow run train    [--latent 16,32,64,128] [--loss paper|task-space[,...]] [--epochs N] [--data-root DIR]
-    flow run retrain  [--latent ...] [--loss ...] [--epochs N] [--data-root DIR]
-    flow run pipeline [build-dataset options] [--latent ...] [--loss ...] [--epochs N]
+    flow run train    [--latent 16,32,64,128] [--recipe fit|paper|task-space|pca[,...]] [--epochs N] [--data-root DIR]
+    flow run retrain  [--latent ...] [--recipe ...] [--epochs N] [--data-root DIR]
+    flow run pipeline [build-dataset options] [--latent ...] [--recipe ...] [--epochs N]
 
 ``train`` trains on the published dataset and registers every model in MLflow (SQLite under the
 data root, or ``$MLFLOW_TRACKING_URI``); ``retrain`` trains only the families whose champion is
@@ -31,7 +31,9 @@ def _names(value: str) -> list[str]:
 
 def add_train_options(p: argparse.ArgumentParser, with_data_root: bool = True) -> None:
     p.add_argument("--latent", type=_ints, help="latent sizes (default 16,32,64,128)")
-    p.add_argument("--loss", type=_names, help="paper | task-space, or both comma-separated (default: the catalog's)")
+    p.add_argument("--recipe", "--loss", dest="recipe", type=_names,
+                   help="training recipes, comma-separated: fit | paper | task-space | pca (the linear baseline) | "
+                        "one of the catalog's train.recipes (default: the catalog's train.recipe, and pca)")
     p.add_argument("--epochs", type=int, help="at most this many epochs (early stopping may end sooner)")
     if with_data_root:
         p.add_argument("--data-root", help="data root (default: $TRAJECTORY_DATA_ROOT or ./data)")
@@ -43,11 +45,11 @@ def check_train_cli(args: argparse.Namespace) -> str | None:
     from trajectory_lib.core.config import ConfigError
     from flows.train import check_train_args
 
-    for flag, value in (("--latent", args.latent), ("--loss", args.loss)):
+    for flag, value in (("--latent", args.latent), ("--recipe", args.recipe)):
         if value is not None and not value:
             return f"{flag}: an empty list (leave the option out for the default)"
     try:
-        check_train_args(args.latent, args.loss, args.epochs, Catalog.load(args.data_root).train_defaults)
+        check_train_args(args.latent, args.recipe, args.epochs, Catalog.load(args.data_root).train_defaults)
     except ConfigError as exc:
         return str(exc)
     return None
@@ -62,7 +64,7 @@ def run_train(args: argparse.Namespace, which: str) -> int:
     from flows.train import NoDataset, retrain, train
 
     fn = train if which == "train" else retrain
-    result, status = run_cli_flow(lambda: fn(latents=args.latent, losses=args.loss, epochs=args.epochs,
+    result, status = run_cli_flow(lambda: fn(latents=args.latent, recipes=args.recipe, epochs=args.epochs,
                                              format=args.format, data_root=args.data_root), (NoDataset,))
     if status:
         return status
@@ -82,12 +84,13 @@ def print_training(result: dict[str, Any]) -> None:
         if "unchanged" in result:
             console.print(f"retrain: dataset {result['dataset_version']} unchanged; nothing trained")
         return
-    table = Table(title=f"CVAE on dataset {result['dataset_version']}")
+    table = Table(title=f"Models trained on dataset {result['dataset_version']}")
     for col in ("model", "version", "epochs", "best epoch", "val loss", "samples/s", "champion", "decision"):
         table.add_column(col, justify="left" if col in ("model", "decision") else "right", overflow="fold")
     for m in result["models"]:
         table.add_row(m["name"], str(m["version"]), f"{m['epochs_run']}{' (early stop)' if m['stopped_early'] else ''}",
-                      str(m["best_epoch"]), f"{m['best_val_loss']:.3f}", f"{m['samples_per_s']:.0f}",
+                      str(m["best_epoch"]), f"{m['best_val_loss']:.3f}" if m["best_val_loss"] == m["best_val_loss"] else "-",
+                      f"{m['samples_per_s']:.0f}" if m["samples_per_s"] else "-",
                       "yes" if m["promote"] or m.get("reason") == "already the champion" else "no", m["reason"])
     console.print(table)
     console.print(f"registry: {result['registry']}  (load with models:/<model>@champion)")

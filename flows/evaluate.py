@@ -24,41 +24,48 @@ from trajectory_lib.core.catalog import Catalog
 from trajectory_lib.core.config import ConfigError
 from trajectory_lib.evaluation.config import EvalConfig
 from trajectory_lib.evaluation.run import resolve_models
-from trajectory_lib.model.config import LATENT_SIZES, LOSS_KINDS
+from trajectory_lib.model.config import LATENT_SIZES
 
 
 class NoModels(RuntimeError):
     """Nothing in the registry to evaluate."""
 
 
-def check_evaluate_args(latents: list[int] | None, losses: list[str] | None, split: str | None,
-                        eval_section: dict[str, Any]) -> tuple[list[int], list[str], dict[str, Any]]:
+def check_evaluate_args(latents: list[int] | None, recipes: list[str] | None, split: str | None,
+                        eval_section: dict[str, Any], train_section: dict[str, Any] | None = None
+                        ) -> tuple[list[int], list[str], dict[str, Any]]:
+    """Latent sizes, recipes (default: every recipe of the catalog and the pca baseline; families
+    never trained are skipped) and evaluation settings; ConfigError (one line) on a bad value."""
+    from flows.train import recipe_names
+
     lat = list(latents or LATENT_SIZES)
     if any(k not in LATENT_SIZES for k in lat) or len(set(lat)) != len(lat):
         raise ConfigError(f"latent sizes {lat}: each must be one of {list(LATENT_SIZES)}, without repeats")
-    kinds = list(losses or LOSS_KINDS)
-    if any(k not in LOSS_KINDS for k in kinds) or len(set(kinds)) != len(kinds):
-        raise ConfigError(f"losses {kinds}: each must be one of {list(LOSS_KINDS)}, without repeats")
+    known = recipe_names(train_section or {})
+    names = list(recipes or known)
+    if any(r not in known for r in names) or len(set(names)) != len(names):
+        raise ConfigError(f"recipes {names}: each must be one of {known}, without repeats")
     settings = {**eval_section, **({"split": split} if split else {})}
-    return lat, kinds, EvalConfig.from_dict(settings).to_dict()
+    return lat, names, EvalConfig.from_dict(settings).to_dict()
 
 
 @flow(name="evaluate", task_runner=ThreadPoolTaskRunner(max_workers=1))
-def evaluate(latents: list[int] | None = None, losses: list[str] | None = None, model_uri: str | None = None,
+def evaluate(latents: list[int] | None = None, recipes: list[str] | None = None, model_uri: str | None = None,
              split: str | None = None, format: str | None = None, data_root: str | None = None,
              dump_samples: str | None = None) -> dict[str, Any]:
-    """Score the champions of the requested families (default: every latent size, both losses,
+    """Score the champions of the requested families (default: every latent size and recipe,
     skipping families never trained) or ``model_uri``; returns tables, figures and models."""
     catalog = Catalog.load(data_root)
-    latents, losses, settings = check_evaluate_args(latents, losses, split, catalog.evaluate_defaults)
+    latents, recipes, settings = check_evaluate_args(latents, recipes, split, catalog.evaluate_defaults,
+                                                     catalog.train_defaults)
     manifest = published_manifest(catalog, format)
     uri = registry_uri(catalog)
     logger = get_run_logger()
-    refs, missing = resolve_models(latents, losses, uri, model_uri)
+    refs, missing = resolve_models(latents, recipes, uri, model_uri)
     if missing:
         logger.info("no champion for %s: not evaluated (train them with `flow run train`)", ", ".join(missing))
     if not refs:
-        raise NoModels(f"no trained model in {uri} for latent {latents}, loss {losses}: run `flow run train` first")
+        raise NoModels(f"no trained model in {uri} for latent {latents}, recipes {recipes}: run `flow run train` first")
     from trajectory_lib.model.registry import _client, _resolve
 
     client = _client(uri)

@@ -21,19 +21,21 @@ from tasks.generate import export_ros, generate_drawings
 from trajectory_lib.core.catalog import Catalog
 from trajectory_lib.core.config import ConfigError
 from trajectory_lib.generation.config import GenerateConfig
-from trajectory_lib.model.config import LATENT_SIZES, LOSS_KINDS
+from trajectory_lib.model.config import LATENT_SIZES, default_recipe
 from trajectory_lib.model.registry import model_name
 
 
-def check_generate_args(task: str, n: int | None, latent: int | None, loss: str | None, from_test: int | None,
+def check_generate_args(task: str, n: int | None, latent: int | None, recipe: str | None, from_test: int | None,
                         seed: int | None, catalog: Catalog) -> tuple[dict[str, Any], str]:
     """(settings, source label); ConfigError (one line) on a bad value."""
     if not task:
         raise ConfigError("task: give the category to draw (one of the dataset's tasks)")
     if latent is not None and latent not in LATENT_SIZES:
         raise ConfigError(f"latent = {latent!r}: must be one of {list(LATENT_SIZES)}")
-    if loss is not None and loss not in LOSS_KINDS:
-        raise ConfigError(f"loss = {loss!r}: must be one of {list(LOSS_KINDS)}")
+    from flows.train import recipe_names
+
+    if recipe is not None and recipe not in recipe_names(catalog.train_defaults):
+        raise ConfigError(f"recipe = {recipe!r}: must be one of {recipe_names(catalog.train_defaults)}")
     if from_test is not None and (not isinstance(from_test, int) or from_test < 1):
         raise ConfigError(f"from_test = {from_test!r}: must be an integer >= 1")
     settings = {**catalog.generate_defaults, **({"n": n} if n is not None else {}),
@@ -43,16 +45,17 @@ def check_generate_args(task: str, n: int | None, latent: int | None, loss: str 
 
 
 @flow(name="generate")
-def generate(task: str = "apple", n: int | None = None, latent: int | None = None, loss: str | None = None,
+def generate(task: str = "apple", n: int | None = None, latent: int | None = None, recipe: str | None = None,
              model_uri: str | None = None, from_test: int | None = None, seed: int | None = None,
              out: str | None = None, format: str | None = None, data_root: str | None = None) -> dict[str, Any]:
-    """n drawings of ``task`` from ``cvae-latent{latent}@champion`` (default 64, paper loss) or
+    """n drawings of ``task`` from the champion of ``latent`` x ``recipe`` (default 64, the catalog's recipe) or
     ``model_uri``, checked, timed and exported; returns the paths and the feasibility summary."""
     catalog = Catalog.load(data_root)
-    settings, source = check_generate_args(task, n, latent, loss, from_test, seed, catalog)
+    settings, source = check_generate_args(task, n, latent, recipe, from_test, seed, catalog)
+    recipe = recipe or default_recipe(catalog.train_defaults)
     manifest = published_manifest(catalog, format)
-    uri = model_uri or f"models:/{model_name(latent or 64, loss or 'paper')}@champion"
-    family = model_name(latent or 64, loss or "paper") if not model_uri else model_uri.split("/")[1].split("@")[0]
+    uri = model_uri or f"models:/{model_name(latent or 64, recipe)}@champion"
+    family = model_name(latent or 64, recipe) if not model_uri else model_uri.split("/")[1].split("@")[0]
     out_dir = out or str(catalog.path("generation_run", model=family, task=task.replace(" ", "_"), source=source,
                                       seed=settings.get("seed", 0)))
     return generate_drawings(uri, str(manifest), task, settings, str(catalog.data_root), out_dir, from_test)

@@ -19,6 +19,7 @@ import trajectory_lib.model.config as model_config_mod
 import trajectory_lib.model.cvae as cvae_mod
 import trajectory_lib.model.data as data_mod
 import trajectory_lib.model.losses as losses_mod
+import trajectory_lib.model.pca as pca_mod
 import trajectory_lib.model.promotion as promotion_mod
 import trajectory_lib.model.registry as registry_mod
 import trajectory_lib.model.torch_fk as torch_fk_mod
@@ -37,15 +38,15 @@ def registry_uri(catalog: Catalog) -> str:
     return registry_mod.tracking_uri(catalog.path("model_registry"))
 
 
-def train_configs(train_section: dict[str, Any], latent: int, loss: str, epochs: int | None = None):
-    """(model, loss, loop) configs: the catalog's section with this run's latent, loss and epochs."""
-    section = TrainSection.from_dict(train_section)
+def train_configs(train_section: dict[str, Any], latent: int, recipe: str, epochs: int | None = None):
+    """(model, loss, loop) configs: the catalog's section with ``recipe``'s overrides and this
+    run's latent size and epochs."""
+    section = TrainSection.from_dict(train_section, recipe=recipe)
     loop = section.loop if epochs is None else replace(section.loop, epochs=epochs)
     loop = replace(loop, progress=loop.progress and sys.stderr.isatty())  # no bars in worker logs
     model_cfg = model_config_mod.model_from_dict({**section.to_dict()["model"], "latent": latent})
-    loss_cfg = model_config_mod.loss_from_dict({**section.to_dict()["loss"], "kind": loss})
     model_config_mod.train_from_dict({k: v for k, v in loop.__dict__.items()})  # range checks of the override
-    return model_cfg, loss_cfg, loop
+    return model_cfg, section.loss, loop
 
 
 def _registry_key(params: dict[str, Any]) -> str:
@@ -53,43 +54,44 @@ def _registry_key(params: dict[str, Any]) -> str:
     return registry_uri(Catalog.load(params["data_root"]))
 
 
-@task(task_run_name="train[{loss}/latent{latent}]",
+@task(task_run_name="train[{recipe}/latent{latent}]",
       cache_policy=stage_cache_policy(_MODULES, file_params=("manifest_path",), extra=_registry_key),
       persist_result=True)
-def train_cvae(manifest_path: str, latent: int, loss: str, train_section: dict[str, Any], data_root: str,
+def train_cvae(manifest_path: str, latent: int, recipe: str, train_section: dict[str, Any], data_root: str,
                epochs: int | None = None) -> dict[str, Any]:
     """Train one CVAE (resuming its checkpoint after an interruption), log it as an MLflow run
     and register it as a new version of its model (no alias: promotion is the flow's decision)."""
     logger = get_run_logger()
     catalog = Catalog.load(data_root)
     version = json.loads(Path(manifest_path).read_text())["dataset_version"]
-    model_cfg, loss_cfg, loop = train_configs(train_section, latent, loss, epochs)
-    out_dir = catalog.path("model_dir", dataset_version=version, loss=loss, latent=latent,
+    model_cfg, loss_cfg, loop = train_configs(train_section, latent, recipe, epochs)
+    out_dir = catalog.path("model_dir", dataset_version=version, recipe=recipe, latent=latent,
                            run_key=training_mod.run_key(model_cfg, loss_cfg, loop, version))
 
     def report(m: Any) -> None:
-        logger.info("latent %d %s, epoch %d: train %.3f, val %.3f (tip %.1f mm), %.0f samples/s%s", latent, loss,
-                    m.epoch, m.train["total"], m.val["total"], 1000 * m.val["task_space"], m.samples_per_s,
-                    "" if m.improved else f" (best {m.best_val_loss:.3f} at {m.best_epoch})")
+        logger.info("latent %d %s, epoch %d (step %d): train %.3f, val %.3f (tip max %.1f / mean %.1f mm), KL %.1f, "
+                    "%d active units, %.0f samples/s%s", latent, recipe, m.epoch, m.step, m.train["total"],
+                    m.val["total"], 1000 * m.val["tip_max"], 1000 * m.val["tip_mean"], m.val["kl"],
+                    m.val["active_units"], m.samples_per_s, "" if m.improved else f" (best at epoch {m.best_epoch})")
 
     copy_dir = catalog.path("training_cache", dataset_version=version)
     data_mod.prune_stream_copies(copy_dir)  # copies of older dataset versions (only large, streamed splits have one)
     result = training_mod.train(model_cfg, loss_cfg, loop, manifest_path, out_dir, callbacks=[report],
-                                stream_copy_dir=copy_dir)
+                                stream_copy_dir=copy_dir, recipe=recipe)
     uri = registry_uri(catalog)
     # artifacts under the data root only for the local default store; a server keeps its own
     local = uri == registry_mod.tracking_uri(catalog.path("model_registry")) and "MLFLOW_TRACKING_URI" not in os.environ
     run_id = registry_mod.log_training(result, uri, artifact_root=catalog.path("mlflow_artifacts") if local else None)
-    name = registry_mod.model_name(latent, loss)
+    name = registry_mod.model_name(latent, recipe)
     model_version = registry_mod.register(run_id, name, uri, alias=None)
-    figure = catalog.path("figures", name=f"loss_curve_{loss}_latent{latent}")
+    figure = catalog.path("figures", name=f"loss_curve_{recipe}_latent{latent}")
     from trajectory_lib.model.plots import loss_curve
 
     loss_curve(result.history, figure, title=f"{name} on dataset {version}")
     logger.info("%s v%d (run %s): best val loss %.3f at epoch %d of %d%s", name, model_version, run_id,
                 result.best_val_loss, result.best_epoch, result.epochs_run,
                 " (early stop)" if result.stopped_early else "")
-    return with_outputs({"name": name, "version": model_version, "run_id": run_id, "latent": latent, "loss": loss,
+    return with_outputs({"name": name, "version": model_version, "run_id": run_id, "latent": latent, "recipe": recipe,
                          "dataset_version": version, "best_val_loss": result.best_val_loss,
                          "best_epoch": result.best_epoch, "epochs_run": result.epochs_run,
                          "stopped_early": result.stopped_early, "weights": str(result.weights),
@@ -105,3 +107,29 @@ def promote(name: str, version: int, data_root: str, decision: dict[str, Any]) -
     promotion_mod.set_champion(name, version, uri)
     get_run_logger().info("%s@champion -> v%d (%s)", name, version, decision.get("rule", ""))
     return {"name": name, "version": version, **decision}
+
+
+@task(task_run_name="fit-pca[latent{latent}]",
+      cache_policy=stage_cache_policy([*_MODULES, pca_mod], file_params=("manifest_path",), extra=_registry_key),
+      persist_result=True)
+def fit_pca_baseline(manifest_path: str, latent: int, data_root: str) -> dict[str, Any]:
+    """Fit the linear baseline of ``latent`` components on the train split (seconds), log it as
+    an MLflow run and register it as a new version of ``pca-latent{k}`` (no alias)."""
+    catalog = Catalog.load(data_root)
+    version = json.loads(Path(manifest_path).read_text())["dataset_version"]
+    model = pca_mod.fit_pca(manifest_path, latent)
+    out_dir = catalog.path("model_dir", dataset_version=version, recipe=registry_mod.PCA, latent=latent,
+                           run_key=pca_mod.PCA_FORMAT.rsplit("/", 1)[-1])
+    weights, sidecar = pca_mod.save(model, out_dir)
+    uri = registry_uri(catalog)
+    local = uri == registry_mod.tracking_uri(catalog.path("model_registry")) and "MLFLOW_TRACKING_URI" not in os.environ
+    run_id = registry_mod.log_baseline(weights, sidecar, uri,
+                                       artifact_root=catalog.path("mlflow_artifacts") if local else None)
+    name = registry_mod.model_name(latent, registry_mod.PCA)
+    model_version = registry_mod.register(run_id, name, uri, alias=None)
+    get_run_logger().info("%s v%d (run %s): %.1f %% of the residual variance in %d components", name, model_version,
+                          run_id, 100 * model.meta["explained"], latent)
+    return with_outputs({"name": name, "version": model_version, "run_id": run_id, "latent": latent,
+                         "recipe": registry_mod.PCA, "dataset_version": version, "best_val_loss": float("nan"),
+                         "best_epoch": 0, "epochs_run": 0, "stopped_early": False, "weights": str(weights),
+                         "loss_curve": "", "samples_per_s": 0.0}, weights)

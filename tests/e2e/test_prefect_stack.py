@@ -83,7 +83,7 @@ def _retraining_on_the_server(prefect: str, env: dict[str, str], data_root: Path
     inspect = subprocess.run([prefect, "deployment", "inspect", "retrain/scheduled"], env=env, capture_output=True,
                              text=True, timeout=60)
     assert "0 3 * * *" in inspect.stdout and "'active': True" in inspect.stdout, inspect.stdout[-3000:]
-    small = {"latents": [16], "epochs": 2}
+    small = {"latents": [16], "recipes": ["paper"], "epochs": 2}
     _deployment_run(prefect, env, "retrain/scheduled", small)  # no champion yet: trains one
     client = MlflowClient(f"sqlite:///{data_root / '06_models' / 'mlflow.db'}")
     assert [int(v.version) for v in client.search_model_versions("name='cvae-latent16'")] == [1]
@@ -99,7 +99,7 @@ def _retraining_on_the_server(prefect: str, env: dict[str, str], data_root: Path
     champion = client.get_model_version_by_alias("cvae-latent16", "champion")
     assert int(champion.version) == (2 if tags["promotion.promote"] == "True" else 1)
     # the evaluation deployment scores the champion into the Parquet tables
-    _deployment_run(prefect, env, "evaluate/default", {"latents": [16], "losses": ["paper"]})
+    _deployment_run(prefect, env, "evaluate/default", {"latents": [16], "recipes": ["paper"]})
     import pyarrow.parquet as pq
 
     table2 = pq.read_table(data_root / "07_model_output" / "metrics" / "table2.parquet").to_pydict()

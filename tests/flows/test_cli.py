@@ -93,7 +93,7 @@ def test_empty_lists_and_bad_training_options_are_argument_errors(capsys, tmp_pa
     for argv, words in ((["run", "build-dataset", "--categories", ""], "--categories: an empty list"),
                         (["run", "train", "--latent", ""], "--latent: an empty list"),
                         (["run", "train", "--latent", "24"], "must be one of [16, 32, 64, 128]"),
-                        (["run", "train", "--loss", "mse"], "must be one of ['paper', 'task-space']"),
+                        (["run", "train", "--recipe", "mse"], "recipes ['mse']: each must be one of ['paper', 'task-space', 'fit', 'pca']"),
                         (["run", "pipeline", "--epochs", "0"], "epochs = 0: must be an integer >= 1")):
         assert main([*argv, "--data-root", str(tmp_path / "data")]) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()

@@ -37,34 +37,37 @@ def test_train_registers_a_champion_and_retrain_acts_only_on_a_changed_dataset(b
     from trajectory_lib.model.registry import get_champion, load_model
 
     root = built
-    first = train(latents=[16], epochs=2, data_root=str(root))
-    (m,) = first["models"]
-    assert m["name"] == "cvae-latent16" and m["version"] == 1 and m["promote"] and m["reason"] == "no champion yet"
+    first = train(latents=[16], epochs=2, data_root=str(root))  # the catalog's recipe (fit) and the pca baseline
+    m, base = first["models"]
+    assert m["name"] == "cvae-latent16-fit" and m["version"] == 1 and m["promote"] and m["reason"] == "no champion yet"
+    assert base["name"] == "pca-latent16" and base["version"] == 1 and base["promote"]
     assert Path(m["loss_curve"]).stat().st_size > 5_000 and m["epochs_run"] == 2
-    champion = get_champion("cvae-latent16", _uri(root))
+    champion = get_champion("cvae-latent16-fit", _uri(root))
     assert champion["version"] == 1 and champion["tags"]["dataset_version"] == first["dataset_version"]
     manifest = Catalog.load(root).path("shard_manifest", format="simplified")
-    model, meta = load_model("models:/cvae-latent16@champion", _uri(root), manifest_path=manifest)
-    assert meta["tasks"] == CATS and meta["model_config"]["latent"] == 16
+    model, meta = load_model("models:/cvae-latent16-fit@champion", _uri(root), manifest_path=manifest)
+    assert meta["tasks"] == CATS and meta["model_config"]["latent"] == 16 and meta["recipe"] == "fit"
+    pca, pca_meta = load_model("models:/pca-latent16@champion", _uri(root), manifest_path=manifest)
+    assert pca_meta["format"] == "trajectory_lib.pca/1" and pca.cfg.latent == 16
 
     again = train(latents=[16], epochs=2, data_root=str(root))  # cached: nothing new
     assert again["models"][0]["version"] == 1 and again["models"][0]["reason"] == "already the champion"
     same = retrain(latents=[16], epochs=2, data_root=str(root))
-    assert same["trained"] == 0 and same["unchanged"][0]["action"] == "none"
+    assert same["trained"] == 0 and [u["action"] for u in same["unchanged"]] == ["none", "none"]
     client = MlflowClient(_uri(root))
-    assert len(client.search_model_versions("name='cvae-latent16'")) == 1
+    assert len(client.search_model_versions("name='cvae-latent16-fit'")) == 1
 
     # a new dataset version: the retrain trains a challenger and records the decision
     build_dataset(source=str(fixtures_dir), categories=CATS, per_class=20, data_root=str(root),
                   overrides={"split": {"train": 0.6, "val": 0.2, "test": 0.2}})
     changed = retrain(latents=[16], epochs=2, data_root=str(root))
-    assert changed["trained"] == 1 and changed["dataset_version"] != first["dataset_version"]
-    (c,) = changed["models"]
+    assert changed["trained"] == 2 and changed["dataset_version"] != first["dataset_version"]
+    c, _ = changed["models"]
     assert c["version"] == 2 and c["champion_version"] == 1 and c["champion_score"] is not None
     assert c["promote"] == (c["challenger_score"] < c["champion_score"])
     tags = client.get_run(c["run_id"]).data.tags
     assert tags["promotion.promote"] == str(c["promote"]) and "path accuracy" in tags["promotion.rule"]
-    assert get_champion("cvae-latent16", _uri(root))["version"] == (2 if c["promote"] else 1)
+    assert get_champion("cvae-latent16-fit", _uri(root))["version"] == (2 if c["promote"] else 1)
 
 
 def test_cli_evaluate_writes_every_table_and_figure_and_prints_table_2(built, tmp_path, capsys):
@@ -81,22 +84,25 @@ def test_cli_evaluate_writes_every_table_and_figure_and_prints_table_2(built, tm
     dump = tmp_path / "samples.h5"
     assert main(["run", "evaluate", "--data-root", str(root), "--dump-samples", str(dump)]) == 0
     out = capsys.readouterr().out
-    assert "Table 2 (paper loss, test command paths)" in out and "Model 16" in out and "Model 32" in out
+    assert "Table 2 (fit recipe, test command paths)" in out and "Model 16" in out and "Model 32" in out
+    assert "Table 2 (pca recipe, test command paths)" in out and "Families side by side" in out
     assert "(4.84 ± 3.22)" in out  # the paper's Task 1, Model 16 beside ours
-    assert "50,000 drawings" in out and "not evaluated (no champion): cvae-latent64" in out
+    assert "50,000 drawings" in out and "not evaluated (no champion): cvae-latent16, " in out
+    assert "cvae-latent64-fit" in out.split("not evaluated (no champion):")[1]
     catalog = Catalog.load(root)
     for name in SCHEMAS:
         path = catalog.path("metric_tables", table=name)
         table = pq.read_table(path)  # pyarrow alone
         assert table.schema.names == SCHEMAS[name].names
-        assert {m["model"] for m in read_metadata(path)["models"]} == {"cvae-latent16", "cvae-latent32"}
+        assert {m["model"] for m in read_metadata(path)["models"]} == {"cvae-latent16-fit", "cvae-latent32-fit",
+                                                                      "pca-latent16", "pca-latent32"}
     t2 = pd.read_parquet(catalog.path("metric_tables", table="table2"))  # pandas alone
-    assert set(t2.latent) == {16, 32} and set(t2.task) == set(CATS)
-    for fig in ("eval_bars", "eval_paths_cvae-latent16", "eval_joints_cvae-latent32",
-                "eval_interpolation_cvae-latent16"):
+    assert set(t2.latent) == {16, 32} and set(t2.task) == set(CATS) and set(t2.recipe) == {"fit", "pca"}
+    for fig in ("eval_bars", "eval_paths_cvae-latent16-fit", "eval_joints_cvae-latent32-fit",
+                "eval_interpolation_cvae-latent16-fit", "eval_paths_pca-latent16"):
         assert catalog.path("figures", name=fig).stat().st_size > 5_000
     assert dump.stat().st_size > 10_000
-    champion_run = MlflowClient(_uri(root)).get_model_version_by_alias("cvae-latent16", "champion").run_id
+    champion_run = MlflowClient(_uri(root)).get_model_version_by_alias("cvae-latent16-fit", "champion").run_id
     metrics = MlflowClient(_uri(root)).get_run(champion_run).data.metrics
     assert metrics["eval_test_clean_path_accuracy_cm"] > 0
 
@@ -125,9 +131,9 @@ def test_cli_generate_writes_bag_table_figure_and_prints_the_rate(built, capsys)
     capsys.readouterr()
     assert main(["run", "generate", "--task", CATS[0], "--n", "3", "--latent", "16", "--data-root", str(root)]) == 0
     out = capsys.readouterr().out
-    assert f"cvae-latent16 v1: {CATS[0]} (prior, seed 0): " in out and " of 3 feasible (" in out
+    assert f"cvae-latent16-fit v1: {CATS[0]} (prior, seed 0): " in out and " of 3 feasible (" in out
     catalog = Catalog.load(root)
-    run_dir = catalog.path("generation_run", model="cvae-latent16", task=CATS[0].replace(" ", "_"), source="prior", seed=0)
+    run_dir = catalog.path("generation_run", model="cvae-latent16-fit", task=CATS[0].replace(" ", "_"), source="prior", seed=0)
     side = json.loads((run_dir / "generation.json").read_text())
     assert len(side["drawings"]) == 3 and (run_dir / "generated.png").exists() and (run_dir / "panda_pen.urdf").exists()
     assert len(list(read_bag(run_dir / "bag"))) == side["summary"]["feasible"]

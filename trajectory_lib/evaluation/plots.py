@@ -103,13 +103,13 @@ def interpolation_strip(interp: dict[str, np.ndarray], tasks: list[str], world_T
 
 
 def accuracy_bars(table2: pd.DataFrame, out: str | os.PathLike[str], split: str = "test") -> Path:
-    """Path accuracy and repeatability (mean ± std, cm) per task and latent size, one row per loss."""
+    """Path accuracy and repeatability (mean ± std, cm) per task and latent size, one row per recipe."""
     plt = _plt()
     t = table2[(table2.split == split) & (table2.condition == "clean")]
-    losses = sorted(set(t.loss), key=lambda s: s != "paper")
-    fig, axes = plt.subplots(len(losses), 2, figsize=(12, 3.2 * len(losses)), squeeze=False)
-    for r, loss in enumerate(losses):
-        tl = t[t.loss == loss]
+    recipes = sorted(set(t.recipe), key=lambda s: (s != "paper", s))
+    fig, axes = plt.subplots(len(recipes), 2, figsize=(12, 3.2 * len(recipes)), squeeze=False)
+    for r, recipe in enumerate(recipes):
+        tl = t[t.recipe == recipe]
         tasks = tl.sort_values("label").task.unique()
         latents = sorted(tl.latent.unique())
         width = 0.8 / max(len(latents), 1)
@@ -121,7 +121,7 @@ def accuracy_bars(table2: pd.DataFrame, out: str | os.PathLike[str], split: str 
                        yerr=rows[f"{metric}_std"], capsize=2, label=f"Model {k}")
             ax.set_xticks(np.arange(len(tasks)) + width * (len(latents) - 1) / 2, tasks, rotation=30, fontsize=8)
             ax.set_ylabel(f"{metric.replace('_cm', '').replace('_', ' ')} (cm)")
-            ax.set_title(f"{loss} loss, {split} command paths", fontsize=9)
+            ax.set_title(f"{recipe} recipe, {split} command paths", fontsize=9)
             ax.legend(fontsize=7)
     return _save(fig, out)
 

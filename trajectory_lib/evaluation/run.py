@@ -40,10 +40,10 @@ class ModelRef:
     model_uri: str  # models:/cvae-latent64@champion, models:/name/3 or runs:/<id>
     family: str | None = None
     latent: int | None = None
-    loss: str | None = None
+    recipe: str | None = None
 
 
-def resolve_models(latents: list[int], losses: list[str], uri: str, model_uri: str | None = None
+def resolve_models(latents: list[int], recipes: list[str], uri: str, model_uri: str | None = None
                    ) -> tuple[list[ModelRef], list[str]]:
     """The champions of the requested families (or the one ``model_uri``); and the families
     that have no champion."""
@@ -53,32 +53,35 @@ def resolve_models(latents: list[int], losses: list[str], uri: str, model_uri: s
     if model_uri:
         return [ModelRef(model_uri)], []
     found, missing = [], []
-    for loss in losses:
+    for recipe in recipes:
         for k in latents:
-            name = model_name(k, loss)
-            if champion_or_none(k, loss, uri) is None:
+            name = model_name(k, recipe)
+            if champion_or_none(k, recipe, uri) is None:
                 missing.append(name)
             else:
-                found.append(ModelRef(f"models:/{name}@champion", name, k, loss))
+                found.append(ModelRef(f"models:/{name}@champion", name, k, recipe))
     return found, missing
 
 
 def model_info(model_uri: str, uri: str, meta: dict[str, Any], manifest: dict[str, Any]) -> dict[str, Any]:
     """Identity and training budget of a loaded model (registry version, run tags, sidecar)."""
+    from trajectory_lib.model.checkpoint import PCA_FORMAT
     from trajectory_lib.model.registry import _client, model_name
 
     client = _client(uri)
     run = client.get_run(meta["run_id"])
-    latent, loss = int(meta["model_config"]["latent"]), meta["loss_config"]["kind"]
-    family = run.data.tags.get("model_family") or model_name(latent, loss)
+    latent = int(meta["model_config"]["latent"])
+    # sidecars before recipes: the loss kind, which was the family's name (paper | task-space)
+    recipe = meta.get("recipe") or ("pca" if meta["format"] == PCA_FORMAT else meta["loss_config"]["kind"])
+    family = run.data.tags.get("model_family") or model_name(latent, recipe)
     versions = [int(v.version) for v in client.search_model_versions(f"run_id='{meta['run_id']}'")]
     trained_on = meta["dataset_version"]
     counts = manifest["counts"]["train"] if trained_on == manifest["dataset_version"] else None
     return {"model": family, "model_version": max(versions) if versions else None, "run_id": meta["run_id"],
-            "model_uri": model_uri, "latent": latent, "loss": loss, "trained_on": trained_on,
+            "model_uri": model_uri, "latent": latent, "recipe": recipe, "trained_on": trained_on,
             "best_epoch": int(meta.get("epoch", 0)), "best_val_loss": float(meta.get("val_loss", float("nan"))),
             "epochs_run": int(run.data.metrics.get("epochs_run", 0)) or _epochs_run(client, meta["run_id"]),
-            "epoch_budget": int(meta["train_config"]["epochs"]),
+            "epoch_budget": int(meta.get("train_config", {}).get("epochs", 0)),
             "stopped_early": run.data.tags.get("stopped_early") == "True",
             "train_trajectories": sum(counts.values()) if counts else None}
 
@@ -122,7 +125,7 @@ def evaluate_part(model_uri: str, uri: str, manifest_path: str | os.PathLike[str
     ev = evaluate_model(model, info, sets, cfg, keep_samples=dump)
     part = Path(part_dir)
     part.mkdir(parents=True, exist_ok=True)
-    keys = {k: info[k] for k in ("model", "model_version", "run_id", "latent", "loss")}
+    keys = {k: info[k] for k in ("model", "model_version", "run_id", "latent", "recipe")}
     meta_tables = {"models": [info], "dataset_version": manifest["dataset_version"], "settings": cfg.to_dict()}
     for name in PART_TABLES:
         cols = getattr(ev, name)

@@ -45,13 +45,13 @@ def paper_means() -> dict[str, dict[int, float]]:
     return out
 
 
-def render(table2: pd.DataFrame, loss: str = "paper", split: str = "test", title: str = "") -> Any:
+def render(table2: pd.DataFrame, recipe: str = "paper", split: str = "test", title: str = "") -> Any:
     """A rich Table: task rows, Model 16..128 columns, ``ours mean ± std (paper mean ± std)``."""
     from rich.table import Table
 
-    t = table2[(table2.loss == loss) & (table2.split == split) & (table2.condition == "clean")]
+    t = table2[(table2.recipe == recipe) & (table2.split == split) & (table2.condition == "clean")]
     latents = [k for k in LATENTS if k in set(t.latent)]
-    table = Table(title=title or f"Table 2 ({loss} loss, {split} command paths): path accuracy and repeatability, cm "
+    table = Table(title=title or f"Table 2 ({recipe} recipe, {split} command paths): path accuracy and repeatability, cm "
                                  "- ours (paper)", show_lines=False)
     table.add_column("task")
     for k in latents:
@@ -82,3 +82,27 @@ def data_note(tasks: list[str], train_per_task: dict[str, int], dataset_version:
     return (f"our data: {len(tasks)} tasks ({', '.join(tasks)}), {span} training drawings per task "
             f"(dataset {dataset_version}); the paper: 8 unnamed tasks of {PAPER_DRAWINGS_PER_TASK:,} drawings "
             "each, so rows are paired by index only")
+
+
+def recipe_summary(table2: pd.DataFrame, split: str = "test", compare: str | None = "train") -> Any:
+    """A rich Table, one row per family: mean over tasks of path accuracy and repeatability on
+    the main split (and accuracy on the compare split), with the paper's mean of the same latent
+    size: whether a recipe learns, and whether it beats the pca baseline of its size."""
+    from rich.table import Table
+
+    t = table2[table2.condition == "clean"]
+    paper = paper_means()
+    table = Table(title=f"Families side by side: mean over tasks, cm ({split} command paths unless named)")
+    for col in ("model", "recipe", "AP", "RP", f"AP {compare}" if compare else None, "paper AP / RP"):
+        if col:
+            table.add_column(col, justify="left" if col in ("model", "recipe") else "right")
+    for (model, recipe, latent), g in sorted(t.groupby(["model", "recipe", "latent"]), key=lambda kv: (kv[0][2], kv[0][0])):
+        main = g[g.split == split]
+        cells = [f"{main.path_accuracy_cm_mean.mean():.2f}", f"{main.path_repeatability_cm_mean.mean():.2f}"]
+        if compare:
+            other = g[g.split == compare]
+            cells.append(f"{other.path_accuracy_cm_mean.mean():.2f}" if len(other) else "-")
+        ref = (f"{paper['accuracy'][latent]:.2f} / {paper['repeatability'][latent]:.2f}"
+               if latent in paper["accuracy"] else "-")
+        table.add_row(model, recipe, *cells, ref)
+    return table

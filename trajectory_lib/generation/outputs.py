@@ -3,7 +3,7 @@
     <out>/                       catalog ``generation_run`` (or --out)
     ├── bag/                     ROS 2 bag (MCAP): one JointTrajectory per feasible drawing (export/ros2.py)
     ├── panda_pen.urdf           the robot the trajectories were checked and timed for
-    ├── generation.json          sidecar: model (family, version, run id, latent, loss), task, source,
+    ├── generation.json          sidecar: model (family, version, run id, latent, recipe), task, source,
     │                            seed, dataset version, settings, and per drawing: valid, reason,
     │                            step, detail, duration, its message index in the bag (or null)
     ├── feasibility.parquet      the same per drawing, schema PER_DRAWING
@@ -32,7 +32,7 @@ from trajectory_lib.generation.generate import RobotReady
 
 FORMAT = "trajectory_lib.generation/1"
 _KEYS = [pa.field("model", pa.string()), pa.field("model_version", pa.int32()), pa.field("run_id", pa.string()),
-         pa.field("latent", pa.int16()), pa.field("loss", pa.string()), pa.field("task", pa.string()),
+         pa.field("latent", pa.int16()), pa.field("recipe", pa.string()), pa.field("task", pa.string()),
          pa.field("source", pa.string()), pa.field("seed", pa.int64())]
 PER_DRAWING = pa.schema(_KEYS + [
     pa.field("index", pa.int32()), pa.field("key_id", pa.string()), pa.field("valid", pa.bool_()),
@@ -61,7 +61,7 @@ def write_outputs(ready: RobotReady, model: dict[str, Any], out_dir: str | os.Pa
     bag_index = {i: k for k, i in enumerate(exported)}
     shutil.copyfile(urdf, out / "panda_pen.urdf")
     keys = {"model": model["model"], "model_version": model.get("model_version"), "run_id": model["run_id"],
-            "latent": model["latent"], "loss": model["loss"], "task": g.task, "source": g.source, "seed": g.seed}
+            "latent": model["latent"], "recipe": model["recipe"], "task": g.task, "source": g.source, "seed": g.seed}
     rows = []
     for i, f in enumerate(ready.feasibility):
         t = ready.timed[i]

@@ -17,12 +17,12 @@ Tables::
                       task x model x split x condition, with the model's training budget
     reconstruction    one row per model x split x command: decoded from z = mu and from sampled z
     robustness        table2's rows for the noisy inputs beside the clean ones (deltas)
-    loss_comparison   per task x latent: paper loss vs task-space loss (where both exist)
+    loss_comparison   per task x latent: the paper recipe vs task-space (where both exist)
     train_vs_test     per task x model: the summary on the compare split's (train) vs the main
                       split's (test) command paths
 
 Key columns (every table): model (registered family, e.g. cvae-latent64), model_version
-(registry version), run_id, latent, loss.
+(registry version), run_id, latent, recipe (model/config.py; pca: the linear baseline).
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ def _f(name: str, type_: pa.DataType, unit: str = "", description: str = "") -> 
 
 MODEL_KEYS = [_f("model", pa.string(), "", "registered model family"),
               _f("model_version", pa.int32(), "", "registry version"), _f("run_id", pa.string(), "", "MLflow run"),
-              _f("latent", pa.int16(), "", "latent size k"), _f("loss", pa.string(), "", "paper | task-space")]
+              _f("latent", pa.int16(), "", "latent size k"), _f("recipe", pa.string(), "", "training recipe: paper | task-space | fit | pca (the linear baseline) | ...")]
 COMMAND_KEYS = [_f("split", pa.string(), "", "where the command paths come from"),
                 _f("condition", pa.string(), "", "clean | gaussian | uniform input noise"),
                 _f("task", pa.string(), "", "category"), _f("label", pa.int16(), "", "index in the task list"),
@@ -112,7 +112,7 @@ def _summary_fields(prefix: str = "") -> list[pa.Field]:
 TABLE2 = pa.schema(MODEL_KEYS + [f for f in COMMAND_KEYS if f.name in ("split", "condition", "task", "label")]
                    + [_f("n_commands", pa.int32(), "", "command paths")] + _summary_fields() + BUDGET)
 ROBUSTNESS = pa.schema(
-    [f for f in TABLE2 if f.name in ("model", "model_version", "run_id", "latent", "loss", "split", "condition", "task", "label")]
+    [f for f in TABLE2 if f.name in ("model", "model_version", "run_id", "latent", "recipe", "split", "condition", "task", "label")]
     + [_f("clean_path_accuracy_cm_mean", pa.float64(), _CM, "the same model and task on the clean input"),
        _f("path_accuracy_cm_mean", pa.float64(), _CM, "with the condition's input noise"),
        _f("delta_path_accuracy_cm", pa.float64(), _CM, "noisy - clean"),
@@ -125,7 +125,7 @@ LOSS_COMPARISON = pa.schema(
        for loss in ("paper", "task_space") for m in ("path_accuracy_cm", "path_repeatability_cm")]
     + [_f("paper_model_version", pa.int32()), _f("task_space_model_version", pa.int32())])
 TRAIN_VS_TEST = pa.schema(
-    [f for f in TABLE2 if f.name in ("model", "model_version", "run_id", "latent", "loss", "task", "label")]
+    [f for f in TABLE2 if f.name in ("model", "model_version", "run_id", "latent", "recipe", "task", "label")]
     + [_f("main_split", pa.string(), "", "the evaluation's split (default test)"),
        _f("compare_split", pa.string(), "", "the split it is compared with (default train)")]
     + [_f(f"{s}_{m}_mean", pa.float64(), _CM, f"{m} mean on the {s} split's command paths")
@@ -138,7 +138,7 @@ SCHEMAS: dict[str, pa.Schema] = {"pose_steps": POSE_STEPS, "paths": PATHS, "tabl
 
 def summarise(paths: pd.DataFrame, budgets: pd.DataFrame) -> pd.DataFrame:
     """table2: mean and std over the command paths per model x split x condition x task."""
-    keys = ["model", "model_version", "run_id", "latent", "loss", "split", "condition", "task", "label"]
+    keys = ["model", "model_version", "run_id", "latent", "recipe", "split", "condition", "task", "label"]
     g = paths.groupby(keys, sort=False, dropna=False)[list(SUMMARY_METRICS)]  # an unregistered run: no version
     mean, std = g.mean().add_suffix("_mean"), g.std(ddof=1).add_suffix("_std")
     out = pd.concat([g.size().rename("n_commands"), mean, std], axis=1).reset_index()
@@ -146,7 +146,7 @@ def summarise(paths: pd.DataFrame, budgets: pd.DataFrame) -> pd.DataFrame:
 
 
 def robustness(table2: pd.DataFrame) -> pd.DataFrame:
-    keys = ["model", "model_version", "run_id", "latent", "loss", "split", "task", "label"]
+    keys = ["model", "model_version", "run_id", "latent", "recipe", "split", "task", "label"]
     clean = table2[table2.condition == "clean"][keys + ["path_accuracy_cm_mean", "path_repeatability_cm_mean"]]
     clean = clean.rename(columns={"path_accuracy_cm_mean": "clean_path_accuracy_cm_mean",
                                   "path_repeatability_cm_mean": "clean_path_repeatability_cm_mean"})
@@ -161,8 +161,8 @@ def loss_comparison(table2: pd.DataFrame) -> pd.DataFrame:
     t = table2[table2.condition == "clean"]
     keys = ["latent", "split", "task", "label"]
     cols = ["path_accuracy_cm_mean", "path_repeatability_cm_mean", "model_version"]
-    paper = t[t.loss == "paper"][keys + cols]
-    ts = t[t.loss == "task-space"][keys + cols]
+    paper = t[t.recipe == "paper"][keys + cols]
+    ts = t[t.recipe == "task-space"][keys + cols]
     out = paper.merge(ts, on=keys, suffixes=("_paper", "_ts"))
     return pd.DataFrame({**{k: out[k] for k in keys},
                          "paper_path_accuracy_cm_mean": out.path_accuracy_cm_mean_paper,
@@ -176,7 +176,7 @@ def loss_comparison(table2: pd.DataFrame) -> pd.DataFrame:
 def train_vs_test(table2: pd.DataFrame, main: str = "test", compare: str | None = "train") -> pd.DataFrame:
     """The summary on the main split's command paths beside the compare split's (fitting vs
     generalisation); empty when there is no compare split."""
-    keys = ["model", "model_version", "run_id", "latent", "loss", "task", "label"]
+    keys = ["model", "model_version", "run_id", "latent", "recipe", "task", "label"]
     t = table2[table2.condition == "clean"]
     parts = []
     for role, s in (("compare", compare), ("main", main)):

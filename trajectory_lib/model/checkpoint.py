@@ -135,24 +135,32 @@ def save_weights(out_dir: str | os.PathLike[str], state_dict: dict[str, torch.Te
     return weights, write_json_atomic(side, out / SIDECAR)
 
 
+PCA_FORMAT = "trajectory_lib.pca/1"  # the linear baseline's weights (model/pca.py)
+
+
 def read_sidecar(weights_path: str | os.PathLike[str]) -> dict[str, Any]:
     side = Path(weights_path).with_name(SIDECAR)
     meta = json.loads(side.read_text())
-    if meta.get("format") != WEIGHTS_FORMAT:
-        raise ValueError(f"{side}: format {meta.get('format')!r}, expected {WEIGHTS_FORMAT!r}")
+    if meta.get("format") not in (WEIGHTS_FORMAT, PCA_FORMAT):
+        raise ValueError(f"{side}: format {meta.get('format')!r}, expected {WEIGHTS_FORMAT!r} or {PCA_FORMAT!r}")
     return meta
 
 
 def load_weights(weights_path: str | os.PathLike[str], device: str | torch.device = "cpu"
                  ) -> tuple[torch.nn.Module, dict[str, Any]]:
-    """A CVAE from ``model.safetensors`` and its sidecar (safetensors only, no pickle);
-    checks the weights' sha256 against the sidecar. Returns (model in eval mode, sidecar)."""
+    """A CVAE (or the pca baseline, by the sidecar's format) from ``model.safetensors`` and its
+    sidecar (safetensors only, no pickle); checks the weights' sha256 against the sidecar.
+    Returns (model in eval mode, sidecar)."""
     from trajectory_lib.model.config import model_from_dict
     from trajectory_lib.model.cvae import CVAE
 
     meta = read_sidecar(weights_path)
     if sha256_file(weights_path) != meta["weights_sha256"]:
         raise ValueError(f"{weights_path}: sha256 differs from its sidecar (corrupt or replaced)")
+    if meta["format"] == PCA_FORMAT:
+        from trajectory_lib.model.pca import load
+
+        return load(weights_path, meta, device), meta
     model = CVAE(model_from_dict(meta["model_config"]))
     model.load_state_dict(load_file(str(weights_path), device=str(device)))
     return model.to(device).eval(), meta

@@ -33,6 +33,12 @@ LATENT_SIZES = (16, 32, 64, 128)  # the paper's Models 16, 32, 64, 128
 LossKind = Literal["paper", "task-space"]
 LOSS_KINDS = ("paper", "task-space")
 DEVICES = ("auto", "cpu", "cuda")
+NORMALIZATIONS = ("limits", "dataset")
+RESIDUALS = ("none", "task_mean")
+OUTPUTS = ("sigmoid", "linear")
+OPTIMIZERS = ("rmsprop", "adamw")
+LR_SCHEDULES = ("constant", "warmup_cosine")
+MONITORS = ("val_loss", "val_tip_max")
 SPLIT_NAMES = ("train", "val", "test")
 
 
@@ -43,9 +49,20 @@ class ModelConfig:
     kernel: int = 4  # conv / transposed-conv kernel size (steps); a multiple of stride (no checkerboard)
     stride: int = 2  # every conv layer halves (encoder) or doubles (decoder) the length
     hidden: int = 0  # width of an extra dense + ReLU layer before the heads / after [z, y]; 0 = none
+    # residual blocks (two kernel-3 convs) after every strided / transposed conv; > 0 also keeps
+    # channels[0] up to 512 steps and maps them to the joints with a 1-step conv (cvae.py)
+    blocks: int = 0
     n_joints: int = 7  # channels of x (Panda joints)
     n_steps: int = 512  # N_max; must be divisible by stride ** len(channels)
     n_tasks: int | None = None  # one-hot size; None = the dataset's task count (filled in by train())
+    # what the network sees and fits (cvae.py, "Fit space"). limits: the shards' [0, 1] by the
+    # paper's joint limits (SPEC 3.5); dataset: each joint standardised by the train split's
+    # mean / std, stored in the weights and undone at decode
+    normalization: Literal["limits", "dataset"] = "limits"
+    # task_mean: the network codes the residual from the train split's mean trajectory of the
+    # task (stored in the weights); none: the whole trajectory (paper)
+    residual: Literal["none", "task_mean"] = "none"
+    output: Literal["sigmoid", "linear"] = "sigmoid"  # the decoder's last activation (sigmoid: paper)
 
     @property
     def bottleneck_steps(self) -> int:
@@ -61,6 +78,15 @@ class LossConfig:
     # weight per metre of mean pen-tip distance (task-space kind only): 1000 makes a 1 cm mean
     # tip error cost 10, comparable with the summed MAE of a trained model (~0.003 x 3584)
     task_space_weight: float = 1000.0
+    # KL weight ramps linearly from 0 to kl_weight over this many optimiser steps (0 = from step 0)
+    kl_warmup_steps: int = 0
+    # free bits (Kingma et al. 2016, eq. 15): each latent unit's batch-mean KL below this many nats
+    # costs nothing, so the optimiser cannot win by switching units off (0 = the plain KL)
+    free_bits: float = 0.0
+    # weight per metre of the smooth max over the path of the pen-tip error (losses.py), aimed at
+    # Table 2's max-over-path accuracy; 0 = off. Temperature in metres (smaller: closer to the max)
+    tip_weight: float = 0.0
+    tip_temperature: float = 0.005
     # reduction (losses.py): MAE summed over the 512 x 7 elements of a trajectory and KL summed over
     # the latent, both averaged over the batch (eq. 1's 1/N over data pairs); tip distance: mean, m
 
@@ -69,10 +95,23 @@ class LossConfig:
 class TrainConfig:
     epochs: int = 200  # at most; early stopping usually ends sooner
     batch_size: int = 64  # trajectories per mini-batch
-    learning_rate: float = 1e-3  # RMSprop
+    optimizer: Literal["rmsprop", "adamw"] = "rmsprop"
+    learning_rate: float = 1e-3  # peak learning rate
     rmsprop_alpha: float = 0.9  # smoothing of the squared-gradient average (Keras rho)
     rmsprop_eps: float = 1e-7  # Keras' default
-    patience: int = 8  # epochs without a better validation loss before stopping
+    weight_decay: float = 0.0  # AdamW's decoupled weight decay
+    # constant, or a linear warm-up over warmup_steps then a cosine to 0 at the step budget
+    lr_schedule: Literal["constant", "warmup_cosine"] = "constant"
+    warmup_steps: int = 0
+    # optimiser steps at most (0 = epochs alone); the last epoch stops at the budget. The
+    # schedules are functions of the step, so a resumed run is bit-equal (CPU)
+    max_steps: int = 0
+    grad_clip: float = 0.0  # max global gradient norm (0 = no clipping)
+    # early stopping watches val_loss (paper) or val_tip_max: the mean over the val split of the
+    # max-over-path pen-tip error decoded from z = mu, the quantity Table 2's AP punishes
+    monitor: Literal["val_loss", "val_tip_max"] = "val_loss"
+    patience: int = 8  # epochs without a better monitored value before stopping
+    patience_steps: int = 0  # > 0: patience in optimiser steps instead of epochs
     min_delta: float = 0.0  # an improvement must beat the best validation loss by more than this
     seed: int = 0  # model init, data order and reparameterisation noise are functions of it
     threads: int = 2  # torch.set_num_threads (the workers have 2 cores)
@@ -88,20 +127,46 @@ class TrainConfig:
     progress: bool = True  # rich progress bar on stderr
 
 
+# Recipes: named overrides of the model / loss / loop sections (catalog ``train.recipes``). A
+# recipe names a model family (registry.model_name); these are always defined, the catalog may
+# add more or override them.
+BUILTIN_RECIPES: dict[str, dict[str, dict[str, Any]]] = {
+    "paper": {},  # the sections as written: the paper's recipe (SPEC 6)
+    "task-space": {"loss": {"kind": "task-space"}},  # the paper's, plus the mean pen-tip term
+}
+
+
+def recipes(data: dict[str, Any] | None) -> dict[str, dict[str, dict[str, Any]]]:
+    """Every recipe of a ``train`` section: the built-in ones updated by ``recipes``."""
+    return {**BUILTIN_RECIPES, **((data or {}).get("recipes") or {})}
+
+
+def default_recipe(data: dict[str, Any] | None) -> str:
+    return (data or {}).get("recipe") or "paper"
+
+
 @dataclass(frozen=True)
 class TrainSection:
-    """The catalog's ``train`` section: model, loss and loop configuration."""
+    """The catalog's ``train`` section: model, loss and loop configuration of one recipe."""
 
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     loop: TrainConfig = field(default_factory=TrainConfig)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any] | None) -> "TrainSection":
+    def from_dict(cls, data: dict[str, Any] | None, recipe: str | None = None) -> "TrainSection":
+        """The sections with ``recipe``'s overrides (default: the section's ``recipe``)."""
         data = data or {}
-        reject_unknown(data, {"model", "loss", "loop"}, "train configuration sections")
-        return cls(model=model_from_dict(data.get("model")), loss=loss_from_dict(data.get("loss")),
-                   loop=train_from_dict(data.get("loop")))
+        reject_unknown(data, {"model", "loss", "loop", "recipe", "recipes"}, "train configuration sections")
+        known = recipes(data)
+        name = recipe or default_recipe(data)
+        if name not in known:
+            raise ConfigError(f"train recipe {name!r}: must be one of {sorted(known)} (catalog train.recipes)")
+        over = known[name] or {}
+        reject_unknown(over, {"model", "loss", "loop"}, f"sections of train recipe {name!r}")
+        merged = {k: {**(data.get(k) or {}), **(over.get(k) or {})} for k in ("model", "loss", "loop")}
+        return cls(model=model_from_dict(merged["model"]), loss=loss_from_dict(merged["loss"]),
+                   loop=train_from_dict(merged["loop"]))
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -116,6 +181,7 @@ def model_from_dict(data: dict[str, Any] | None) -> ModelConfig:
     if cfg.n_steps % cfg.stride ** len(cfg.channels):
         raise ConfigError(f"train.model.n_steps = {cfg.n_steps}: must be divisible by stride^layers "
                           f"= {cfg.stride}^{len(cfg.channels)}")
+    _one_of("model", cfg, normalization=NORMALIZATIONS, residual=RESIDUALS, output=OUTPUTS)
     return cfg
 
 
@@ -133,6 +199,7 @@ def train_from_dict(data: dict[str, Any] | None) -> TrainConfig:
             raise ConfigError(f"train.loop.{name} = {getattr(cfg, name)!r}: must be one of {list(SPLIT_NAMES)}")
     if cfg.device not in DEVICES:
         raise ConfigError(f"train.loop.device = {cfg.device!r}: must be one of {list(DEVICES)}")
+    _one_of("loop", cfg, optimizer=OPTIMIZERS, lr_schedule=LR_SCHEDULES, monitor=MONITORS)
     if not (isinstance(cfg.preload, bool) or cfg.preload == "auto"):
         raise ConfigError(f"train.loop.preload = {cfg.preload!r}: must be true, false or auto")
     for name in ("progress", "stream_copy"):
@@ -144,15 +211,26 @@ def train_from_dict(data: dict[str, Any] | None) -> TrainConfig:
 # Allowed ranges: (kind, lower, upper, lower bound exclusive); None = unbounded.
 _RANGES: dict[str, tuple[type, float | None, float | None, bool]] = {
     "model.kernel": (int, 1, None, False), "model.stride": (int, 1, None, False),
-    "model.hidden": (int, 0, None, False), "model.n_joints": (int, 1, None, False),
+    "model.hidden": (int, 0, None, False), "model.blocks": (int, 0, None, False), "model.n_joints": (int, 1, None, False),
     "model.n_steps": (int, 1, None, False), "model.n_tasks": (int, 1, None, False),
     "loss.kl_weight": (float, 0, None, False), "loss.task_space_weight": (float, 0, None, False),
+    "loss.kl_warmup_steps": (int, 0, None, False), "loss.free_bits": (float, 0, None, False),
+    "loss.tip_weight": (float, 0, None, False), "loss.tip_temperature": (float, 0, None, True),
+    "loop.weight_decay": (float, 0, None, False), "loop.warmup_steps": (int, 0, None, False),
+    "loop.max_steps": (int, 0, None, False), "loop.grad_clip": (float, 0, None, False),
+    "loop.patience_steps": (int, 0, None, False),
     "loop.epochs": (int, 1, None, False), "loop.batch_size": (int, 1, None, False),
     "loop.learning_rate": (float, 0, None, True), "loop.rmsprop_alpha": (float, 0, 1, False),
     "loop.rmsprop_eps": (float, 0, None, True), "loop.patience": (int, 1, None, False),
     "loop.min_delta": (float, 0, None, False), "loop.seed": (int, 0, 2**63 - 1, False),
     "loop.threads": (int, 1, None, False), "loop.block_rows": (int, 1, None, False),
 }
+
+
+def _one_of(section: str, cfg: Any, **allowed: tuple[str, ...]) -> None:
+    for name, values in allowed.items():
+        if getattr(cfg, name) not in values:
+            raise ConfigError(f"train.{section}.{name} = {getattr(cfg, name)!r}: must be one of {list(values)}")
 
 
 def _is_int(v: Any) -> bool:

@@ -13,6 +13,21 @@ Shapes (defaults; all derived from :class:`ModelConfig`, none hard-coded)::
 
 See config.py for the choices the paper leaves open.
 
+Fit space. The network never sees the shards' values directly: ``to_fit`` maps them to the
+space it is trained in, and ``decode`` maps its output back, so every caller (evaluation,
+generation) passes and receives the shards' [0, 1] joints whatever the model's settings:
+
+- ``normalization: limits`` (the paper): the identity; ``dataset``: u = (x - fit_offset) /
+  fit_scale per joint, the train split's mean and std (``fit_statistics``). By the paper's
+  limits the drawings fill a narrow band (per-joint spread 0.005-0.07, joint 7 constant), which
+  makes coding any detail worth less than its KL (issue 20's review); LeRobot and robomimic
+  normalise by dataset statistics for the same reason;
+- ``residual: task_mean``: the encoder reads, and the decoder writes, u - task_mean[y], the
+  residual from the train split's mean trajectory of the task (fit space);
+- ``output: linear`` drops the sigmoid, which bounds [0, 1] only in the limits space.
+
+The statistics are buffers: they are saved in ``model.safetensors`` with the weights.
+
 Implementation note: each 1-D convolution runs as a Conv2d / ConvTranspose2d with a (1, k)
 kernel over a (B, C, 1, L) tensor in channels-last memory format. The arithmetic is that of
 Conv1d; the layout is oneDNN's native one, which saves a reorder per layer and measured
@@ -26,10 +41,28 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
 from trajectory_lib.model.config import ModelConfig
+
+# floor of a joint's fit scale, in the shards' units (0.1 % of the joint's range, ~0.5 mm at the tip)
+MIN_FIT_SCALE = 1e-3
+
+
+class ResBlock(nn.Module):
+    """x + conv(relu(conv(relu(x)))), kernel 3, same length (pre-activation, He et al. 2016)."""
+
+    def __init__(self, channels: int):
+        super().__init__()
+        self.body = nn.Sequential(nn.ReLU(), nn.Conv2d(channels, channels, (1, 3), padding=(0, 1)),
+                                  nn.ReLU(), nn.Conv2d(channels, channels, (1, 3), padding=(0, 1)))
+        nn.init.zeros_(self.body[-1].weight)  # starts as the identity
+        nn.init.zeros_(self.body[-1].bias)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x + self.body(x)
 
 
 class CVAE(nn.Module):
@@ -55,6 +88,7 @@ class CVAE(nn.Module):
         c_in = cfg.n_joints + cfg.n_tasks
         for c in cfg.channels:
             layers += [nn.Conv2d(c_in, c, (1, k), stride=(1, s), padding=(0, pad)), nn.ReLU()]
+            layers += [ResBlock(c) for _ in range(cfg.blocks)]
             c_in = c
         self.encoder = nn.Sequential(*layers)
         self.encoder_dense = nn.Sequential(nn.Linear(flat, cfg.hidden), nn.ReLU()) if cfg.hidden else nn.Identity()
@@ -71,20 +105,66 @@ class CVAE(nn.Module):
         self.decoder_dense = nn.Sequential(*dense)
         up: list[nn.Module] = []
         widths = list(reversed(cfg.channels))
-        for c_from, c_to in zip(widths, widths[1:] + [cfg.n_joints]):
+        # with blocks, the last transposed conv keeps channels[0] and a 1-step conv maps them to
+        # the joints after blocks at full resolution (512 steps)
+        last = cfg.channels[0] if cfg.blocks else cfg.n_joints
+        for c_from, c_to in zip(widths, widths[1:] + [last]):
             up += [nn.ConvTranspose2d(c_from, c_to, (1, k), stride=(1, s), padding=(0, pad),
                                       output_padding=(0, out_pad)), nn.ReLU()]
+            up += [ResBlock(c_to) for _ in range(cfg.blocks)]
+        if cfg.blocks:
+            up += [nn.Conv2d(last, cfg.n_joints, (1, 1)), nn.ReLU()]
         up[-1] = nn.Sigmoid()  # the last layer: [0, 1] like the normalised joints (SPEC 3.5)
+        if cfg.output == "linear":
+            up.pop()
         self.decoder = nn.Sequential(*up)
         self.encoder.to(memory_format=torch.channels_last)
         self.decoder.to(memory_format=torch.channels_last)
+        if cfg.normalization == "dataset":
+            self.register_buffer("fit_offset", torch.zeros(cfg.n_joints))
+            self.register_buffer("fit_scale", torch.ones(cfg.n_joints))
+        if cfg.residual == "task_mean":
+            self.register_buffer("task_mean", torch.zeros(cfg.n_tasks, cfg.n_steps * cfg.n_joints))
+
+    @torch.no_grad()
+    def fit_statistics(self, joint_mean: np.ndarray, joint_std: np.ndarray, task_mean: np.ndarray,
+                       min_scale: float = MIN_FIT_SCALE) -> None:
+        """Set the fit-space buffers from the train split's moments in the shards' units
+        (data.split_moments): per-joint mean and std (J,), each task's mean trajectory (T, L, J).
+        ``min_scale`` floors the std (joint 7 of the drawings is constant)."""
+        offset = torch.as_tensor(joint_mean, dtype=torch.float64)
+        scale = torch.as_tensor(joint_std, dtype=torch.float64).clamp_min(min_scale)
+        if self.cfg.normalization == "dataset":
+            self.fit_offset.copy_(offset)
+            self.fit_scale.copy_(scale)
+        if self.cfg.residual == "task_mean":
+            self.task_mean.copy_(self.to_fit(torch.as_tensor(task_mean, dtype=torch.float64))
+                                 .reshape(self.cfg.n_tasks, -1))
+
+    def to_fit(self, x: Tensor) -> Tensor:
+        """Shard values -> the space the network fits (identity for the paper's limits)."""
+        if self.cfg.normalization == "dataset":
+            return (x - self.fit_offset.to(x.dtype)) / self.fit_scale.to(x.dtype)
+        return x
+
+    def from_fit(self, u: Tensor) -> Tensor:
+        if self.cfg.normalization == "dataset":
+            return u * self.fit_scale.to(u.dtype) + self.fit_offset.to(u.dtype)
+        return u
+
+    def _task_mean(self, y: Tensor) -> Tensor:
+        """The one-hot's task mean trajectory (B, L, 7), fit space."""
+        return (y @ self.task_mean.to(y.dtype)).view(len(y), self.cfg.n_steps, self.cfg.n_joints)
 
     def one_hot(self, label: Tensor) -> Tensor:
         return nn.functional.one_hot(label.long(), self.cfg.n_tasks).to(self.mu.weight.dtype)
 
     def encode(self, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
-        """x (B, n_steps, n_joints), y one-hot (B, T) -> mu, logvar (B, k)."""
-        h = torch.cat([x, y[:, None, :].expand(-1, x.shape[1], -1)], dim=2)  # (B, L, 7 + T)
+        """x (B, n_steps, n_joints) as in the shards, y one-hot (B, T) -> mu, logvar (B, k)."""
+        u = self.to_fit(x)
+        if self.cfg.residual == "task_mean":
+            u = u - self._task_mean(y)
+        h = torch.cat([u, y[:, None, :].expand(-1, x.shape[1], -1)], dim=2)  # (B, L, 7 + T)
         h = self.encoder(h[:, None].permute(0, 3, 1, 2))  # (B, C, 1, L) in channels-last: no copy
         # flatten in memory order (step-major): a view, not a copy
         h = self.encoder_dense(h.permute(0, 2, 3, 1).reshape(len(h), -1))
@@ -97,12 +177,15 @@ class CVAE(nn.Module):
         return mu + torch.exp(0.5 * logvar) * eps
 
     def decode(self, z: Tensor, y: Tensor) -> Tensor:
-        """z (B, k), y one-hot (B, T) -> x_hat (B, n_steps, n_joints) in (0, 1)."""
+        """z (B, k), y one-hot (B, T) -> x_hat (B, n_steps, n_joints) as in the shards."""
         h = self.decoder_dense(torch.cat([z, y], dim=1))
         # step-major like the encoder's flatten: a channels-last (B, C, 1, L) view, no copy
         h = h.view(len(z), 1, self.cfg.bottleneck_steps, self.cfg.channels[-1]).permute(0, 3, 1, 2)
         h = self.decoder(h)  # (B, 7, 1, L) channels-last
-        return h[:, :, 0].transpose(1, 2)  # (B, L, 7), contiguous
+        u = h[:, :, 0].transpose(1, 2)  # (B, L, 7), contiguous
+        if self.cfg.residual == "task_mean":
+            u = u + self._task_mean(y)
+        return self.from_fit(u)
 
     def forward(self, x: Tensor, label: Tensor, generator: torch.Generator | None = None
                 ) -> tuple[Tensor, Tensor, Tensor]:

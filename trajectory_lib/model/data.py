@@ -232,3 +232,25 @@ def prune_stream_copies(keep: str | os.PathLike[str]) -> list[Path]:
     for p in gone:
         shutil.rmtree(p, ignore_errors=True)
     return gone
+
+
+def split_moments(data: ShardBatches) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-joint mean and std over every sample and step of a split, and each task's mean
+    trajectory, in one pass in float64 (cvae.py's fit space): ((J,), (J,), (T, L, J))."""
+    n_tasks = len(data.tasks)
+    task_sum = np.zeros((n_tasks, *data.sample_shape))
+    counts = np.zeros(n_tasks)
+    s1 = np.zeros(data.sample_shape[-1])
+    s2 = np.zeros_like(s1)
+    for x, label in data.epoch(0, 0, shuffle=False):
+        xd = x.numpy().astype(np.float64)
+        lab = label.numpy()
+        np.add.at(task_sum, lab, xd)
+        counts += np.bincount(lab, minlength=n_tasks)
+        flat = xd.reshape(-1, xd.shape[-1])
+        s1 += flat.sum(0)
+        s2 += np.square(flat).sum(0)
+    n = max(counts.sum() * data.sample_shape[0], 1)
+    mean = s1 / n
+    std = np.sqrt(np.maximum(s2 / n - mean ** 2, 0.0))
+    return mean, std, task_sum / np.maximum(counts, 1)[:, None, None]

@@ -15,9 +15,23 @@ Reduction (the paper's eq. 1 divides by N, "the total number of data pairs"):
 
 ``total = recon + kl_weight * kl [+ task_space_weight * task_space]`` (eq. 3 with weights; the
 task-space term only for ``kind == "task-space"``).
+
+Against posterior collapse (config.py): ``kl_scale`` (the training loop's KL warm-up, 0 -> 1)
+multiplies the KL weight, and with ``free_bits`` > 0 the KL that enters ``total`` is
+sum_k max(free_bits, KL_k), KL_k the batch-mean KL of unit k (Kingma et al. 2016, eq. 15);
+``kl`` is always the plain KL. ``fit_scale`` (a model fitted on dataset-standardised joints,
+cvae.py) divides the errors of ``recon`` per joint, so the loss is taken in the model's fit
+space; ``mae`` stays in the shards' units, comparable across models.
+
+Aimed at the max-over-path metric (Table 2's path accuracy): with ``tip_weight`` > 0,
+``tip_smax`` = mean over the batch of t log(mean_steps exp(d / t)), the smooth maximum over the
+path of the pen-tip distance d (m) at temperature t = ``tip_temperature`` (the mean as t grows,
+the max as t -> 0), enters ``total`` with that weight (per metre).
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import Tensor
@@ -26,28 +40,42 @@ from trajectory_lib.model.config import LossConfig
 from trajectory_lib.model.torch_fk import TorchFK
 
 
+def kl_per_unit(mu: Tensor, logvar: Tensor) -> Tensor:
+    """Closed-form KL(N(mu, s^2) || N(0, I)) of each latent unit, averaged over the batch: (k,)."""
+    return (-0.5 * (1 + logvar - mu.square() - logvar.exp())).mean(dim=0)
+
+
 def kl_divergence(mu: Tensor, logvar: Tensor) -> Tensor:
     """Closed-form KL(N(mu, s^2) || N(0, I)) summed over the latent, averaged over the batch."""
-    return (-0.5 * (1 + logvar - mu.square() - logvar.exp()).sum(dim=1)).mean()
+    return kl_per_unit(mu, logvar).sum()
 
 
 def cvae_loss(cfg: LossConfig, x_hat: Tensor, x: Tensor, mu: Tensor, logvar: Tensor,
-              fk: TorchFK | None = None, with_task_space: bool | None = None) -> dict[str, Tensor]:
+              fk: TorchFK | None = None, with_task_space: bool | None = None, kl_scale: float = 1.0,
+              fit_scale: Tensor | None = None) -> dict[str, Tensor]:
     """Loss parts {recon, mae, kl, task_space, total} (module docstring for the reductions).
 
     ``task_space`` is computed when the kind is "task-space" (then it enters ``total``), or
     when ``with_task_space`` asks for it as a metric (e.g. on validation); NaN otherwise."""
     abs_err = (x_hat - x).abs()
-    recon = abs_err.sum(dim=(1, 2)).mean()
-    kl = kl_divergence(mu, logvar)
-    total = recon + cfg.kl_weight * kl
+    recon = (abs_err if fit_scale is None else abs_err / fit_scale).sum(dim=(1, 2)).mean()
+    kl_k = kl_per_unit(mu, logvar)
+    kl = kl_k.sum()
+    kl_term = kl_k.clamp_min(cfg.free_bits).sum() if cfg.free_bits > 0 else kl
+    total = recon + (cfg.kl_weight * kl_scale) * kl_term
     use_ts = cfg.kind == "task-space"
-    if use_ts or with_task_space:
+    nan = torch.full((), float("nan"), device=x.device)
+    ts, smax = nan, nan
+    if use_ts or with_task_space or cfg.tip_weight > 0:
         if fk is None:
-            raise ValueError("the task-space term needs a TorchFK")
-        ts = fk.tip_distance(x_hat, x)
+            raise ValueError("the task-space and tip terms need a TorchFK")
+        d = fk.tip_distances(x_hat, x)  # (B, L), m
+        ts = d.mean()
         if use_ts:
             total = total + cfg.task_space_weight * ts
-    else:
-        ts = torch.full((), float("nan"), device=x.device)
-    return {"recon": recon, "mae": abs_err.mean().detach(), "kl": kl, "task_space": ts, "total": total}
+        if cfg.tip_weight > 0:
+            t = cfg.tip_temperature
+            smax = (t * (torch.logsumexp(d / t, dim=1) - math.log(d.shape[1]))).mean()
+            total = total + cfg.tip_weight * smax
+    return {"recon": recon, "mae": abs_err.mean().detach(), "kl": kl, "task_space": ts, "tip_smax": smax,
+            "total": total}

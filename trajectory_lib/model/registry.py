@@ -29,6 +29,7 @@ from trajectory_lib import __version__
 
 EXPERIMENT = "cvae-training"
 CHAMPION = "champion"
+PCA = "pca"  # the linear baseline's recipe name
 
 
 class TaskMismatch(ValueError):
@@ -50,9 +51,13 @@ def tracking_uri(default_db: str | os.PathLike[str]) -> str:
     return f"sqlite:///{Path(default_db).resolve()}"
 
 
-def model_name(latent: int, loss_kind: str) -> str:
-    """Registered-model family: ``cvae-latent64`` or ``cvae-latent64-task-space``."""
-    return f"cvae-latent{latent}" + ("" if loss_kind == "paper" else f"-{loss_kind}")
+def model_name(latent: int, recipe: str) -> str:
+    """Registered-model family of a recipe (model/config.py): ``cvae-latent64`` for the paper's,
+    ``cvae-latent64-<recipe>`` for another (``cvae-latent64-fit``), ``pca-latent64`` for the
+    linear baseline (model/pca.py)."""
+    if recipe == PCA:
+        return f"pca-latent{latent}"
+    return f"cvae-latent{latent}" + ("" if recipe == "paper" else f"-{recipe}")
 
 
 def _client(uri: str) -> Any:
@@ -89,15 +94,15 @@ def log_training(result: Any, uri: str, *, artifact_root: str | os.PathLike[str]
 
     client = _client(uri)
     exp_id = _experiment_id(client, experiment, Path(artifact_root) if artifact_root else _default_artifacts(uri))
-    name = model_name(result.model_config.latent, result.loss_config.kind)
+    name = model_name(result.model_config.latent, result.recipe)
     tags = {"dataset_version": result.dataset_version, "code_version": __version__,
             "early_stopping_epoch": str(result.best_epoch), "stopped_early": str(result.stopped_early),
-            "model_family": name, "device": result.device, **(extra_tags or {})}
+            "model_family": name, "recipe": result.recipe, "device": result.device, **(extra_tags or {})}
     run = client.create_run(exp_id, run_name=run_name or name, tags=tags)
     run_id = run.info.run_id
     params = {**_flatten("model", asdict(result.model_config)), **_flatten("loss", asdict(result.loss_config)),
               **_flatten("train", asdict(result.train_config)),
-              "latent": str(result.model_config.latent), "loss": result.loss_config.kind,
+              "latent": str(result.model_config.latent), "loss": result.loss_config.kind, "recipe": result.recipe,
               "tasks": json.dumps(result.tasks)}
     now = int(time.time() * 1000)
     metrics = []
@@ -119,6 +124,30 @@ def log_training(result: Any, uri: str, *, artifact_root: str | os.PathLike[str]
         client.log_artifact(run_id, str(cfg))
         client.log_artifact(run_id, str(loss_curve(result.history, Path(tmp) / "loss_curve.png", title=name)))
     client.set_tag(run_id, "mlflow.runName", run_name or name)
+    client.set_terminated(run_id)
+    return run_id
+
+
+def log_baseline(weights: str | os.PathLike[str], sidecar: str | os.PathLike[str], uri: str, *,
+                 artifact_root: str | os.PathLike[str] | None = None, experiment: str = EXPERIMENT) -> str:
+    """Log a saved pca baseline (model/pca.py) as one MLflow run like a training's: the same
+    ``model`` artifacts, tags and params, so it registers and evaluates like a CVAE."""
+    from mlflow.entities import Metric, Param
+
+    meta = json.loads(Path(sidecar).read_text())
+    latent = int(meta["model_config"]["latent"])
+    name = model_name(latent, PCA)
+    client = _client(uri)
+    exp_id = _experiment_id(client, experiment, Path(artifact_root) if artifact_root else _default_artifacts(uri))
+    run = client.create_run(exp_id, run_name=name, tags={
+        "dataset_version": meta["dataset_version"], "code_version": __version__, "model_family": name,
+        "recipe": PCA, "stopped_early": "False", "early_stopping_epoch": "0", "device": "cpu"})
+    run_id = run.info.run_id
+    client.log_batch(run_id, metrics=[Metric("explained_variance", float(meta["explained"]), int(time.time() * 1000), 0),
+                                      Metric("noise_variance", float(meta["noise_var"]), int(time.time() * 1000), 0)],
+                     params=[Param("latent", str(latent)), Param("recipe", PCA), Param("tasks", json.dumps(meta["tasks"]))])
+    client.log_artifact(run_id, str(weights), "model")
+    client.log_artifact(run_id, str(sidecar), "model")
     client.set_terminated(run_id)
     return run_id
 

@@ -107,15 +107,18 @@ class TorchFK(nn.Module):
         shape = q.shape[:-1]
         return tip.t().reshape(*shape, 3), R.permute(2, 0, 1).reshape(*shape, 3, 3)
 
-    def tip_distance(self, x_hat: Tensor, x: Tensor) -> Tensor:
-        """Mean pen-tip distance (m) between normalised trajectories x_hat and x (..., 7).
-
-        The target carries no gradient: its FK runs without building a graph."""
+    def tip_distances(self, x_hat: Tensor, x: Tensor) -> Tensor:
+        """Pen-tip distance (m) at every step between normalised trajectories x_hat and x
+        (..., 7) -> (...). The target carries no gradient: its FK runs without building a graph."""
         tip_hat = self._tip_columns(self.lower + self._to_t(x_hat) * self.span)
         with torch.no_grad():
             tip = self._tip_columns(self.lower + self._to_t(x) * self.span)
         # clamp: a finite (zero) gradient where both tips coincide (d sqrt / d0 is infinite)
-        return (tip_hat - tip).square().sum(dim=0).clamp_min(1e-18).sqrt().mean()
+        return (tip_hat - tip).square().sum(dim=0).clamp_min(1e-18).sqrt().reshape(x.shape[:-1])
+
+    def tip_distance(self, x_hat: Tensor, x: Tensor) -> Tensor:
+        """Mean pen-tip distance (m) between normalised trajectories x_hat and x (..., 7)."""
+        return self.tip_distances(x_hat, x).mean()
 
     def forward(self, q: Tensor) -> Tensor:
         return self.tip_position(q)

@@ -1,4 +1,10 @@
-"""The CVAE training loop (SPEC 6): RMSprop, mini-batches, early stopping, resumable.
+"""The CVAE training loop (SPEC 6): mini-batches, early stopping, a step budget, resumable.
+
+The recipe is configuration (config.py): the paper's RMSprop at a constant rate, KL weight 1
+from step 0 and early stopping on the validation loss, or AdamW with a warm-up + cosine
+schedule, KL warm-up, free bits, gradient clipping and early stopping on the validation tip
+error. Learning rate and KL scale are pure functions of the optimiser step (``schedule``),
+which is why a resumed run stays bit-equal.
 
 ``train(...)`` knows nothing of Prefect or MLflow: it reports each epoch to plain callbacks
 (``callback(metrics)`` or ``callback.on_epoch_end(metrics)``) and writes into ``out_dir``::
@@ -34,11 +40,14 @@ from trajectory_lib.model.checkpoint import (CHECKPOINT, SIDECAR, WEIGHTS, confi
                                              read_checkpoint_state, save_checkpoint, save_weights)
 from trajectory_lib.model.config import LossConfig, ModelConfig, TrainConfig
 from trajectory_lib.model.cvae import CVAE
-from trajectory_lib.model.data import ShardBatches
+from trajectory_lib.model.data import ShardBatches, split_moments
 from trajectory_lib.model.losses import cvae_loss
 from trajectory_lib.model.torch_fk import TorchFK
 
-PARTS = ("total", "recon", "mae", "kl", "task_space")
+PARTS = ("total", "recon", "mae", "kl", "task_space", "tip_smax")
+# validation only, decoded from z = mu: pen-tip error (m) max and mean over the path, per-sample
+# means; active units (Burda et al. 2016: Cov_x E[z_k | x] > 0.01)
+VAL_EXTRAS = ("tip_max", "tip_mean", "active_units")
 
 
 @dataclass(frozen=True)
@@ -49,8 +58,10 @@ class EpochMetrics:
     samples_per_s: float  # training samples per second of the training phase
     seconds: float  # the whole epoch, validation included
     best_epoch: int
-    best_val_loss: float
-    improved: bool
+    best_val_loss: float  # the val loss at best_epoch
+    improved: bool  # the monitored value (train_config.monitor) improved
+    step: int = 0  # optimiser steps done at the end of the epoch
+    lr: float = float("nan")  # learning rate of the epoch's last step
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "EpochMetrics":
@@ -75,6 +86,7 @@ class TrainResult:
     dataset_version: str
     device: str
     model: Any = field(default=None, repr=False, compare=False)  # the CVAE holding the best weights
+    recipe: str = "paper"  # the recipe's name (config.py): names the model family
 
 
 Callback = Callable[[EpochMetrics], Any]
@@ -84,6 +96,26 @@ def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)
+
+
+def schedule(cfg: TrainConfig, loss_cfg: LossConfig, step: int, total_steps: int) -> tuple[float, float]:
+    """(learning rate, KL scale) of optimiser step ``step`` (0-based) of ``total_steps``."""
+    lr = cfg.learning_rate
+    if cfg.lr_schedule == "warmup_cosine":
+        if step < cfg.warmup_steps:
+            lr *= (step + 1) / cfg.warmup_steps
+        else:
+            span = max(total_steps - cfg.warmup_steps, 1)
+            lr *= 0.5 * (1 + math.cos(math.pi * min((step - cfg.warmup_steps) / span, 1.0)))
+    kl_scale = min(1.0, (step + 1) / loss_cfg.kl_warmup_steps) if loss_cfg.kl_warmup_steps else 1.0
+    return lr, kl_scale
+
+
+def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
+    if cfg.optimizer == "adamw":
+        return torch.optim.AdamW(model.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
+    return torch.optim.RMSprop(model.parameters(), lr=cfg.learning_rate, alpha=cfg.rmsprop_alpha,
+                               eps=cfg.rmsprop_eps, weight_decay=cfg.weight_decay)
 
 
 def _seed_int(*key: int | str) -> int:
@@ -122,9 +154,10 @@ def run_key(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig
 
 def train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig, manifest_path: str | os.PathLike[str],
           out_dir: str | os.PathLike[str], callbacks: Iterable[Callback] = (), resume: bool = True,
-          tasks: Sequence[str] | None = None, stream_copy_dir: str | os.PathLike[str] | None = None
-          ) -> TrainResult:
-    """Train a CVAE on a shard manifest; ``tasks`` (optional) must equal the dataset's list.
+          tasks: Sequence[str] | None = None, stream_copy_dir: str | os.PathLike[str] | None = None,
+          recipe: str = "paper") -> TrainResult:
+    """Train a CVAE on a shard manifest; ``tasks`` (optional) must equal the dataset's list;
+    ``recipe`` (the configuration's name) is recorded in the sidecar.
     ``stream_copy_dir``: where a streamed split's uncompressed copy lives (``train_cfg.stream_copy``;
     without a folder, streaming decodes the shards)."""
     out = Path(out_dir)
@@ -151,13 +184,16 @@ def train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig, 
     random.seed(train_cfg.seed)
     np.random.seed(train_cfg.seed % 2**32)
     torch.manual_seed(train_cfg.seed)
-    model = CVAE(model_cfg).to(device)
-    opt = torch.optim.RMSprop(model.parameters(), lr=train_cfg.learning_rate, alpha=train_cfg.rmsprop_alpha,
-                              eps=train_cfg.rmsprop_eps)
+    model = CVAE(model_cfg)
+    if model_cfg.normalization != "limits" or model_cfg.residual != "none":
+        model.fit_statistics(*split_moments(train_data))
+    model = model.to(device)
+    opt = make_optimizer(model, train_cfg)
     fk = TorchFK().to(device)
     fp = _fingerprint(model_cfg, loss_cfg, train_cfg, train_data.dataset_version)
     state: dict[str, Any] = {"fingerprint": fp, "epoch": 0, "best_val_loss": float("inf"), "best_epoch": 0,
-                             "bad_epochs": 0, "stopped_early": False, "history": []}
+                             "best_score": float("inf"), "best_step": 0, "bad_epochs": 0, "stopped_early": False,
+                             "history": []}
     best: dict[str, torch.Tensor] | None = None
     ckpt = out / CHECKPOINT
     if resume and ckpt.exists():
@@ -169,31 +205,39 @@ def train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig, 
 
     meta = {"model_config": config_dict(model_cfg), "loss_config": config_dict(loss_cfg),
             "train_config": config_dict(train_cfg), "tasks": train_data.tasks,
-            "dataset_version": train_data.dataset_version, "code_version": __version__}
+            "dataset_version": train_data.dataset_version, "code_version": __version__, "recipe": recipe}
     history = [EpochMetrics.from_dict(h) for h in state["history"]]
-    with _progress(train_cfg.progress, len(train_data)) as bar:
+    per_epoch = len(train_data)
+    total_steps = min(train_cfg.max_steps or math.inf, train_cfg.epochs * per_epoch)
+    with _progress(train_cfg.progress, per_epoch) as bar:
         for epoch in range(state["epoch"] + 1, train_cfg.epochs + 1):
-            if state["stopped_early"]:
+            step0 = (epoch - 1) * per_epoch  # every earlier epoch ran whole (the budget ends the loop)
+            if state["stopped_early"] or step0 >= total_steps:
                 break
             t0 = time.perf_counter()
             bar.start_epoch(epoch, train_cfg.epochs)
-            train_parts = _train_epoch(model, opt, train_data, loss_cfg, fk, device, train_cfg.seed, epoch, bar)
+            train_parts, lr, n_seen = _train_epoch(model, opt, train_data, loss_cfg, train_cfg, fk, device, epoch,
+                                                   step0, int(total_steps), bar)
             t_train = time.perf_counter() - t0
             if not math.isfinite(train_parts["total"]):  # before the checkpoint: the last one stays sound
                 raise FloatingPointError(f"epoch {epoch}: training loss is {train_parts['total']}")
             val = _evaluate(model, val_data, loss_cfg, fk, device, train_cfg.seed)
-            improved = val["total"] < state["best_val_loss"] - train_cfg.min_delta
+            step = min(step0 + per_epoch, int(total_steps))
+            score = val["tip_max"] if train_cfg.monitor == "val_tip_max" else val["total"]
+            improved = score < state["best_score"] - train_cfg.min_delta
             if improved:
-                state.update(best_val_loss=val["total"], best_epoch=epoch, bad_epochs=0)
+                state.update(best_val_loss=val["total"], best_score=score, best_epoch=epoch, best_step=step,
+                             bad_epochs=0)
                 best = {k: v.detach().clone() for k, v in model.state_dict().items()}
-                save_weights(out, best, {**meta, "epoch": epoch, "val_loss": val["total"], "val": val})
+                save_weights(out, best, {**meta, "epoch": epoch, "step": step, "val_loss": val["total"], "val": val})
             else:
                 state["bad_epochs"] += 1
-            m = EpochMetrics(epoch, train_parts, val, train_data.n_samples / t_train, time.perf_counter() - t0,
-                             state["best_epoch"], state["best_val_loss"], bool(improved))
+            m = EpochMetrics(epoch, train_parts, val, n_seen / t_train, time.perf_counter() - t0,
+                             state["best_epoch"], state["best_val_loss"], bool(improved), step, lr)
             history.append(m)
-            state.update(epoch=epoch, history=[asdict(h) for h in history],
-                         stopped_early=state["bad_epochs"] >= train_cfg.patience)
+            patience_out = (step - state["best_step"] >= train_cfg.patience_steps if train_cfg.patience_steps
+                            else state["bad_epochs"] >= train_cfg.patience)
+            state.update(epoch=epoch, history=[asdict(h) for h in history], stopped_early=patience_out)
             save_checkpoint(ckpt, model, opt, state, best)
             bar.end_epoch(m)
             for c in cb:
@@ -204,25 +248,38 @@ def train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig, 
         model.load_state_dict(best)  # keep the best weights (early stopping)
     return TrainResult(out, out / WEIGHTS, out / SIDECAR, ckpt, state["best_epoch"], state["best_val_loss"],
                        state["epoch"], state["stopped_early"], history, model_cfg, loss_cfg, train_cfg,
-                       train_data.tasks, train_data.dataset_version, str(device), model)
+                       train_data.tasks, train_data.dataset_version, str(device), model, recipe)
 
 
-def _train_epoch(model: CVAE, opt: torch.optim.Optimizer, data: ShardBatches, loss_cfg: LossConfig, fk: TorchFK,
-                 device: torch.device, seed: int, epoch: int, bar: "_progress") -> dict[str, float]:
-    """One pass over the training split; batch order and noise from (seed, epoch) alone."""
+def _train_epoch(model: CVAE, opt: torch.optim.Optimizer, data: ShardBatches, loss_cfg: LossConfig,
+                 train_cfg: TrainConfig, fk: TorchFK, device: torch.device, epoch: int, step0: int, total_steps: int,
+                 bar: "_progress") -> tuple[dict[str, float], float, int]:
+    """One pass over the training split (cut at the step budget); batch order and noise from
+    (seed, epoch) alone, learning rate and KL scale from the step. Returns (loss-part means,
+    last learning rate, samples seen)."""
     model.train()
-    gen = torch.Generator(device).manual_seed(_seed_int(seed, epoch))
+    gen = torch.Generator(device).manual_seed(_seed_int(train_cfg.seed, epoch))
     sums = _Sums()
-    for x, label in data.epoch(seed, epoch):
+    scale = model.fit_scale if model.cfg.normalization == "dataset" else None
+    lr = float("nan")
+    for i, (x, label) in enumerate(data.epoch(train_cfg.seed, epoch)):
+        step = step0 + i
+        if step >= total_steps:
+            break
+        lr, kl_scale = schedule(train_cfg, loss_cfg, step, total_steps)
+        for group in opt.param_groups:
+            group["lr"] = lr
         x, label = x.to(device, non_blocking=True), label.to(device, non_blocking=True)
         x_hat, mu, logvar = model(x, label, generator=gen)
-        parts = cvae_loss(loss_cfg, x_hat, x, mu, logvar, fk)
+        parts = cvae_loss(loss_cfg, x_hat, x, mu, logvar, fk, kl_scale=kl_scale, fit_scale=scale)
         opt.zero_grad(set_to_none=True)
         parts["total"].backward()
+        if train_cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
         opt.step()
         sums.add(parts, len(x))
         bar.advance(parts["total"])
-    return sums.means()
+    return sums.means(), lr, sums.n
 
 
 class _Sums:
@@ -257,11 +314,21 @@ def _evaluate(model: CVAE, data: ShardBatches, loss_cfg: LossConfig, fk: TorchFK
     model.eval()
     gen = torch.Generator(device).manual_seed(_seed_int(seed, "val"))
     sums = _Sums()
+    scale = model.fit_scale if model.cfg.normalization == "dataset" else None
+    tip_max, tip_mean, mus = [], [], []
     for x, label in data.epoch(seed, 0, shuffle=False):
         x, label = x.to(device), label.to(device)
         x_hat, mu, logvar = model(x, label, generator=gen)
-        sums.add(cvae_loss(loss_cfg, x_hat, x, mu, logvar, fk, with_task_space=True), len(x))
-    return sums.means()
+        sums.add(cvae_loss(loss_cfg, x_hat, x, mu, logvar, fk, with_task_space=True, fit_scale=scale), len(x))
+        d = fk.tip_distances(model.decode(mu, model.one_hot(label)), x)  # (B, L), m
+        tip_max.append(d.amax(dim=1))
+        tip_mean.append(d.mean(dim=1))
+        mus.append(mu)
+    out = sums.means()
+    mu_all = torch.cat(mus)
+    out.update(tip_max=float(torch.cat(tip_max).mean()), tip_mean=float(torch.cat(tip_mean).mean()),
+               active_units=float((mu_all.var(dim=0) > 0.01).sum()) if len(mu_all) > 1 else float("nan"))
+    return out
 
 
 class _progress:
@@ -292,7 +359,8 @@ class _progress:
     def end_epoch(self, m: EpochMetrics) -> None:
         if self.bar is not None:
             self.bar.update(self.task, info=f"train {m.train['total']:.2f} val {m.val['total']:.2f} "
-                                            f"tip {1000 * m.val['task_space']:.1f} mm {m.samples_per_s:.0f}/s")
+                                            f"tip max {1000 * m.val['tip_max']:.1f} mm, KL {m.val['kl']:.1f}, "
+                                            f"{m.val['active_units']:.0f} units, {m.samples_per_s:.0f}/s")
 
     def __exit__(self, *exc: object) -> None:
         if self.bar is not None:

@@ -1,0 +1,187 @@
+"""Training recipes side by side: train each on one dataset, score it the paper's way, print a table.
+
+    python benchmarks/train_experiments.py --manifest PATH --recipes paper,fit [--latent 64]
+        [--max-steps 1500] [--epochs 400] [--set fit:model.channels=[32,64,128,256] ...]
+        [--pca] [--log benchmarks/results/train_experiments.jsonl] [--label NAME]
+
+For each recipe (catalog ``train.recipes``; ``--set RECIPE:section.key=JSON`` adds overrides,
+so a variant needs no catalog edit) the library's ``train()`` runs on the manifest with the
+given step budget (``max_steps``; the recipe's early stopping may end it sooner), then:
+
+- val MAE per element (shards' units), KL and active units at the best epoch (the loop's own
+  validation), and the steps, wall time and samples/s of the training;
+- mu-decode pen-tip error on the test split: max over the path and mean over the path, each
+  averaged over the test trajectories (cm);
+- Table 2 path accuracy / repeatability (cm, time-step pairing, clean input) on the test and
+  train command paths (evaluation/study.py with the catalog's evaluate settings: 10 commands
+  per task, 10 posterior samples each): the numbers the main job reports.
+
+``--pca`` adds the linear baseline of the same latent size (model/pca.py) scored the same way.
+Each row is appended as one JSON line to ``--log`` and the table is printed. Run it alone on
+the machine: a second process halves the samples/s of both.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from trajectory_lib.core.catalog import Catalog  # noqa: E402
+from trajectory_lib.evaluation.config import EvalConfig  # noqa: E402
+from trajectory_lib.evaluation.run import command_sets  # noqa: E402
+from trajectory_lib.evaluation.study import evaluate_model  # noqa: E402
+from trajectory_lib.model.config import TrainSection, recipes  # noqa: E402
+from trajectory_lib.model.data import ShardBatches  # noqa: E402
+from trajectory_lib.model.torch_fk import TorchFK  # noqa: E402
+from trajectory_lib.model.training import train  # noqa: E402
+
+
+def parse_sets(items: list[str]) -> dict[str, dict[str, dict[str, Any]]]:
+    """``RECIPE:section.key=JSON`` -> {recipe: {section: {key: value}}}."""
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for item in items:
+        head, value = item.split("=", 1)
+        recipe, path = head.split(":", 1)
+        section, key = path.split(".", 1)
+        out.setdefault(recipe, {}).setdefault(section, {})[key] = json.loads(value)
+    return out
+
+
+def recipe_sections(train_section: dict[str, Any], recipe: str, extra: dict[str, dict[str, Any]]) -> TrainSection:
+    """The recipe's configuration with the command line's overrides on top; a variant named
+    ``BASE+TAG`` starts from recipe BASE."""
+    known = recipes(train_section)
+    base = known.get(recipe.split("+", 1)[0])
+    if base is None:
+        raise SystemExit(f"recipe {recipe!r}: must be one of {sorted(known)} (or BASE+TAG)")
+    over = {s: {**(base.get(s) or {}), **(extra.get(s) or {})} for s in ("model", "loss", "loop")}
+    return TrainSection.from_dict({**train_section, "recipes": {**(train_section.get("recipes") or {}), recipe: over}},
+                                  recipe=recipe)
+
+
+@torch.no_grad()
+def mu_tip_errors(model: torch.nn.Module, manifest: Path, split: str) -> tuple[float, float]:
+    """Mean over the split of the (max, mean) over the path of the z = mu tip error, cm."""
+    fk = TorchFK()
+    mx, mn = [], []
+    with ShardBatches(manifest, split, 256) as data:
+        for x, label in data.epoch(0, 0, shuffle=False):
+            y = model.one_hot(label)
+            mu, _ = model.encode(x, y)
+            d = fk.tip_distances(model.decode(mu, y), x)
+            mx.append(d.amax(1))
+            mn.append(d.mean(1))
+    return 100 * float(torch.cat(mx).mean()), 100 * float(torch.cat(mn).mean())
+
+
+def table2(model: torch.nn.Module, manifest: Path, eval_section: dict[str, Any]) -> dict[str, float]:
+    cfg = replace(EvalConfig.from_dict(eval_section), split="test", compare_split="train", conditions=("clean",))
+    ev = evaluate_model(model, {}, command_sets(manifest, cfg), cfg, extras=False)
+    out = {}
+    split = np.asarray(ev.paths["split"])
+    for s in ("test", "train"):
+        sel = split == s
+        out[f"ap_{s}_cm"] = float(np.mean(np.asarray(ev.paths["path_accuracy_cm"])[sel]))
+        out[f"rp_{s}_cm"] = float(np.mean(np.asarray(ev.paths["path_repeatability_cm"])[sel]))
+    return out
+
+
+def run_recipe(recipe: str, section: TrainSection, manifest: Path, args: argparse.Namespace, eval_section: dict
+               ) -> dict[str, Any]:
+    model_cfg = replace(section.model, latent=args.latent)
+    loop = replace(section.loop, progress=False, epochs=args.epochs)
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="exp-") as tmp:
+        out = args.save / f"{args.label}_{recipe}_latent{args.latent}" if args.save else tmp
+        res = train(model_cfg, section.loss, loop, manifest, out, resume=False, recipe=recipe.split("+", 1)[0])
+    minutes = (time.perf_counter() - t0) / 60
+    best = next(h for h in res.history if h.epoch == res.best_epoch)
+    last = res.history[-1]
+    model = res.model.cpu().eval()
+    tip_max, tip_mean = mu_tip_errors(model, manifest, "test")
+    row = {"label": args.label, "recipe": recipe, "latent": args.latent, "steps": last.step,
+           "best_step": best.step, "epochs": res.epochs_run, "stopped_early": res.stopped_early,
+           "minutes": round(minutes, 2), "samples_per_s": round(float(np.median([h.samples_per_s for h in res.history])), 1),
+           "val_mae": best.val["mae"], "val_kl": best.val["kl"], "active_units": best.val["active_units"],
+           "val_tip_max_cm": 100 * best.val["tip_max"], "test_tip_max_cm": tip_max, "test_tip_mean_cm": tip_mean,
+           **table2(model, manifest, eval_section), "manifest": str(manifest),
+           "dataset_version": res.dataset_version,
+           "config": {"model": model_cfg.__dict__, "loss": section.loss.__dict__, "loop": loop.__dict__}}
+    return row
+
+
+def pca_row(manifest: Path, args: argparse.Namespace, eval_section: dict) -> dict[str, Any]:
+    from trajectory_lib.model.pca import fit_pca
+
+    t0 = time.perf_counter()
+    model = fit_pca(manifest, args.latent)
+    minutes = (time.perf_counter() - t0) / 60
+    tip_max, tip_mean = mu_tip_errors(model, manifest, "test")
+    return {"label": args.label, "recipe": "pca", "latent": args.latent, "steps": 0, "minutes": round(minutes, 2),
+            "test_tip_max_cm": tip_max, "test_tip_mean_cm": tip_mean, **table2(model, manifest, eval_section),
+            "manifest": str(manifest)}
+
+
+COLUMNS = [("recipe", "{}"), ("latent", "{}"), ("steps", "{}"), ("minutes", "{:.1f}"), ("samples_per_s", "{:.0f}"),
+           ("val_mae", "{:.4f}"), ("val_kl", "{:.1f}"), ("active_units", "{:.0f}"), ("test_tip_max_cm", "{:.2f}"),
+           ("test_tip_mean_cm", "{:.2f}"), ("ap_test_cm", "{:.2f}"), ("rp_test_cm", "{:.2f}"),
+           ("ap_train_cm", "{:.2f}"), ("rp_train_cm", "{:.2f}")]
+
+
+def print_table(rows: list[dict[str, Any]]) -> None:
+    print("| " + " | ".join(c for c, _ in COLUMNS) + " |")
+    print("|" + "---|" * len(COLUMNS))
+    for r in rows:
+        print("| " + " | ".join(f.format(r[c]) if r.get(c) is not None else "-" for c, f in COLUMNS) + " |")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--manifest", type=Path, required=True)
+    p.add_argument("--recipes", default="paper,fit")
+    p.add_argument("--latent", type=int, default=64)
+    p.add_argument("--max-steps", type=int, default=None, help="step budget (default: the recipe's)")
+    p.add_argument("--epochs", type=int, default=10_000, help="epoch cap (the step budget normally ends a run)")
+    p.add_argument("--set", action="append", default=[], help="RECIPE:section.key=JSON override")
+    p.add_argument("--pca", action="store_true", help="add the pca baseline of the same latent size")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--label", default="")
+    p.add_argument("--save", type=Path, help="keep each training's folder (weights, checkpoint) under this folder")
+    p.add_argument("--log", type=Path, default=ROOT / "benchmarks" / "results" / "train_experiments.jsonl")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    catalog = Catalog.load(None)
+    extra = parse_sets(args.set)
+    rows = []
+    if args.pca:
+        rows.append(pca_row(args.manifest, args, catalog.evaluate_defaults))
+    for recipe in [r for r in args.recipes.split(",") if r]:
+        over = extra.get(recipe, {})
+        if args.max_steps is not None:  # a recipe's own --set loop.max_steps wins
+            over = {**over, "loop": {"max_steps": args.max_steps, **over.get("loop", {})}}
+        section = recipe_sections(catalog.train_defaults, recipe, over)
+        rows.append(run_recipe(recipe, section, args.manifest, args, catalog.evaluate_defaults))
+        print_table(rows[-1:])
+        sys.stdout.flush()
+    args.log.parent.mkdir(parents=True, exist_ok=True)
+    with args.log.open("a") as fh:
+        for r in rows:
+            fh.write(json.dumps(r, default=str) + "\n")
+    print_table(rows)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

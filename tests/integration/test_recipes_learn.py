@@ -1,0 +1,124 @@
+"""The default recipe learns its command (issue 20): a tiny overfit on real trajectories, the paper's
+recipe beside it, the step budget and resume, and the pca baseline through the registry."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from safetensors.torch import load_file
+
+from trajectory_lib.core.config import RunConfig
+from trajectory_lib.dataset import shards as sh
+from trajectory_lib.model.config import TrainSection
+from trajectory_lib.model.data import ShardBatches
+from trajectory_lib.model.torch_fk import TorchFK
+from trajectory_lib.model.training import train
+from trajectory_lib.pipeline import plan_and_validate
+from trajectory_lib.sketches.canvas import build_waypoint_set, save_waypoint_set
+from trajectory_lib.sketches.quickdraw import ingest_file, read_drawings
+
+ROOT = Path(__file__).resolve().parents[2]
+OVERFIT_STEPS = 300
+
+
+@pytest.fixture(scope="module")
+def overfit_set(sample_dir, tmp_path_factory) -> Path:
+    """32 real training trajectories (two bundled categories x 20 drawings, 80 % train)."""
+    tmp = tmp_path_factory.mktemp("overfit")
+    tasks = sorted(p.stem for p in (sample_dir / "simplified").glob("*.ndjson"))[2:4]
+    cfg = RunConfig()
+    batches = []
+    for label, cat in enumerate(tasks):
+        ingest_file(sample_dir / "simplified" / f"{cat}.ndjson", "simplified", cat, drawings_out=tmp / f"{cat}.d",
+                    quarantine_out=tmp / f"{cat}.q")
+        ws = build_waypoint_set(read_drawings(tmp / f"{cat}.d"), label, cfg.canvas, cfg.pen)
+        batches.append(plan_and_validate(save_waypoint_set(ws, tmp / f"{cat}.npz"), 0, 20, cfg,
+                                         tmp / f"{cat}.traj.npz")["path"])
+    manifest = tmp / "shards" / "manifest.json"
+    sh.write_shards(batches, tmp / "shards", manifest, tasks=tasks, config=cfg.trajectory_dict(),
+                    split_fractions={"train": 0.8, "val": 0.1, "test": 0.1}, shard_size=64)
+    with ShardBatches(manifest, "train") as train_split:
+        assert train_split.n_samples == 32
+    return manifest
+
+
+def _recipe(name: str) -> TrainSection:
+    return TrainSection.from_dict(yaml.safe_load((ROOT / "data_catalog.yaml").read_text())["train"], recipe=name)
+
+
+def _overfit(name: str, manifest: Path, out: Path):
+    """The recipe on the 32 trajectories for OVERFIT_STEPS steps, scored on them (train = val)."""
+    s = _recipe(name)
+    loop = replace(s.loop, batch_size=8, max_steps=OVERFIT_STEPS, epochs=10_000, warmup_steps=20,
+                   patience=10_000, patience_steps=0, val_split="train", device="cpu", progress=False)
+    loss = replace(s.loss, kl_warmup_steps=min(s.loss.kl_warmup_steps, 100))
+    result = train(replace(s.model, latent=16), loss, loop, manifest, out, resume=False, recipe=name)
+    return result, _mu_tip_max_cm(result.model, manifest)
+
+
+@torch.no_grad()
+def _mu_tip_max_cm(model: torch.nn.Module, manifest: Path) -> float:
+    model = model.cpu().eval()
+    fk = TorchFK()
+    with ShardBatches(manifest, "train", 64) as data:
+        x, label = next(iter(data.epoch(0, 0, shuffle=False)))
+    y = model.one_hot(label)
+    mu, _ = model.encode(x, y)
+    return 100 * float(fk.tip_distances(model.decode(mu, y), x).amax(1).mean())
+
+
+def test_default_recipe_overfits_32_trajectories_and_the_paper_recipe_does_not(overfit_set, tmp_path):
+    fit, fit_cm = _overfit("fit", overfit_set, tmp_path / "fit")
+    paper, paper_cm = _overfit("paper", overfit_set, tmp_path / "paper")
+    assert fit.history[-1].step == paper.history[-1].step == OVERFIT_STEPS
+    assert fit_cm < 4.0, fit_cm  # the fit recipe codes each drawing
+    assert paper_cm > 8.0, paper_cm  # the paper's: the class-shaped blur (posterior collapse)
+    assert fit.history[-1].val["active_units"] >= 8 and paper.history[-1].val["kl"] < 1.0
+    assert fit_cm < 0.5 * paper_cm
+
+
+def test_step_budget_ends_mid_epoch_and_resume_is_bit_equal(overfit_set, tmp_path):
+    s = _recipe("fit")
+    loop = replace(s.loop, batch_size=8, max_steps=10, epochs=100, warmup_steps=2, device="cpu", progress=False)
+    model = replace(s.model, latent=16, channels=(8, 16, 32, 64))
+    ref = train(model, s.loss, loop, overfit_set, tmp_path / "ref", recipe="fit")
+    assert [h.step for h in ref.history] == [4, 8, 10] and ref.epochs_run == 3  # 4 batches an epoch
+
+    class Kill(RuntimeError):
+        pass
+
+    def kill(m):
+        if m.epoch == 2:
+            raise Kill
+
+    with pytest.raises(Kill):
+        train(model, s.loss, loop, overfit_set, tmp_path / "cut", callbacks=[kill], recipe="fit")
+    resumed = train(model, s.loss, loop, overfit_set, tmp_path / "cut", recipe="fit")
+    assert [h.val for h in resumed.history] == [h.val for h in ref.history]
+    a, b = load_file(ref.weights), load_file(resumed.weights)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert "fit_scale" in a and "task_mean" in a  # the fit space travels with the weights
+
+
+def test_pca_baseline_registers_loads_and_reconstructs_its_training_set(overfit_set, tmp_path):
+    from trajectory_lib.model import registry
+    from trajectory_lib.model.pca import fit_pca, save
+
+    model = fit_pca(overfit_set, 32)  # 32 components for 32 residuals of rank <= 32: exact
+    assert _mu_tip_max_cm(model, overfit_set) < 0.05
+    small = fit_pca(overfit_set, 4)
+    assert 0 < small.meta["explained"] < model.meta["explained"] <= 1.0
+    assert _mu_tip_max_cm(small, overfit_set) > _mu_tip_max_cm(model, overfit_set)
+    weights, sidecar = save(small, tmp_path / "pca")
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    run_id = registry.log_baseline(weights, sidecar, uri, artifact_root=tmp_path / "artifacts")
+    name = registry.model_name(4, registry.PCA)
+    assert name == "pca-latent4" and registry.register(run_id, name, uri) == 1
+    loaded, meta = registry.load_model(f"models:/{name}@champion", uri, manifest_path=overfit_set)
+    assert meta["format"] == "trajectory_lib.pca/1"
+    for k, v in small.state_dict().items():
+        assert torch.equal(v, loaded.state_dict()[k])

@@ -1,0 +1,135 @@
+"""The linear baseline: per-task mean trajectory + k principal components, as a probabilistic PCA.
+
+A CVAE that does not beat linear compression of the same size has learned nothing a closed
+form could not. The ``pca`` family is that closed form, fitted on the train split in seconds
+and scored by the same evaluation as the CVAEs (Table 2 rows ``pca-latent{k}``).
+
+Model (Tipping & Bishop 1999, "Probabilistic principal component analysis", eqs. 6-7 and
+the posterior of section 3.2): r = x - m_y, the residual (D = 512 x 7 values, the shards'
+units) from the train mean trajectory of task y, is r = W z + e, z ~ N(0, I_k), e ~ N(0, s^2 I).
+With the eigen-decomposition of the residual covariance, lambda_1 >= ... >= lambda_D and
+eigenvectors U:
+
+    s^2 = mean of lambda_{k+1..D}                     (maximum likelihood)
+    W   = U_k (Lambda_k - s^2 I)^(1/2)
+    q(z | x, y) = N(M^-1 W^T r, s^2 M^-1),  M = W^T W + s^2 I = Lambda_k  (diagonal)
+    decode: E[x | z, y] = m_y + W z
+
+So ``encode`` returns the posterior mean and log-variance like the CVAE's encoder, and the
+evaluation's posterior sampling gives the PCA's own repeatability. With s^2 -> 0 the
+mu-decode is the orthogonal projection onto the first k components.
+
+Saved like a model (``save`` / ``load``): ``model.safetensors`` (tensors ``task_mean`` (T, D),
+``W`` (D, k), ``E`` (D, k) = U_k (Lambda_k - s^2)^(1/2) Lambda_k^-1, so mu = r E, ``post_logvar`` (k,)) and a
+``model.json`` sidecar of format ``trajectory_lib.pca/1`` (latent, tasks, dataset version,
+eigenvalues kept, s^2, weights sha256).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from trajectory_lib.model.checkpoint import PCA_FORMAT, SIDECAR, WEIGHTS, _write_atomic
+from trajectory_lib.model.data import ShardBatches, split_moments
+
+
+@dataclass(frozen=True)
+class PCAConfig:
+    latent: int  # k components
+    n_tasks: int
+    n_steps: int = 512
+    n_joints: int = 7
+
+
+class PCAModel(nn.Module):
+    """Probabilistic PCA with the CVAE's interface: one_hot, encode -> (mu, logvar), decode."""
+
+    def __init__(self, cfg: PCAConfig):
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.n_steps * cfg.n_joints
+        # parameters (not trained) so that callers find the model's device the usual way
+        self.task_mean = nn.Parameter(torch.zeros(cfg.n_tasks, d), requires_grad=False)
+        self.W = nn.Parameter(torch.zeros(d, cfg.latent), requires_grad=False)
+        self.E = nn.Parameter(torch.zeros(d, cfg.latent), requires_grad=False)  # M^-1 W^T, transposed
+        self.post_logvar = nn.Parameter(torch.zeros(cfg.latent), requires_grad=False)
+
+    def one_hot(self, label: Tensor) -> Tensor:
+        return nn.functional.one_hot(label.long(), self.cfg.n_tasks).to(self.W.dtype)
+
+    def encode(self, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+        r = x.reshape(len(x), -1) - y @ self.task_mean
+        mu = r @ self.E
+        return mu, self.post_logvar.expand_as(mu)
+
+    def decode(self, z: Tensor, y: Tensor) -> Tensor:
+        return (y @ self.task_mean + z @ self.W.t()).reshape(len(z), self.cfg.n_steps, self.cfg.n_joints)
+
+    def forward(self, x: Tensor, label: Tensor, generator: torch.Generator | None = None
+                ) -> tuple[Tensor, Tensor, Tensor]:
+        y = self.one_hot(label)
+        mu, logvar = self.encode(x, y)
+        eps = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
+        return self.decode(mu + torch.exp(0.5 * logvar) * eps, y), mu, logvar
+
+
+def fit_pca(manifest_path: str | os.PathLike[str], latent: int, split: str = "train") -> PCAModel:
+    """Fit the baseline on a split: task means, then the residual covariance streamed in
+    float64 (any dataset size: D x D = 3584^2), then its eigen-decomposition."""
+    with ShardBatches(manifest_path, split, 256) as data:
+        n_steps, n_joints = data.sample_shape
+        _, _, task_mean = split_moments(data)
+        mean_flat = task_mean.reshape(len(data.tasks), -1)
+        d = n_steps * n_joints
+        cov = np.zeros((d, d))
+        for x, label in data.epoch(0, 0, shuffle=False):
+            r = x.numpy().reshape(len(x), -1).astype(np.float64) - mean_flat[label.numpy()]
+            cov += r.T @ r
+        cov /= max(data.n_samples, 1)
+        tasks, version = data.tasks, data.dataset_version
+    lam, U = np.linalg.eigh(cov)
+    lam, U = lam[::-1].clip(min=0.0), U[:, ::-1]
+    if latent >= d:
+        raise ValueError(f"latent {latent} must be below the data dimension {d}")
+    s2 = float(lam[latent:].mean())
+    lam_k = np.maximum(lam[:latent], s2 + 1e-12)
+    model = PCAModel(PCAConfig(latent, len(tasks), n_steps, n_joints))
+    with torch.no_grad():
+        model.task_mean.copy_(torch.as_tensor(mean_flat))
+        model.W.copy_(torch.as_tensor(U[:, :latent] * np.sqrt(lam_k - s2)))
+        model.E.copy_(torch.as_tensor(U[:, :latent] * (np.sqrt(lam_k - s2) / lam_k)))
+        model.post_logvar.copy_(torch.as_tensor(np.log(np.maximum(s2, 1e-30) / lam_k)))
+    model.meta = {"tasks": tasks, "dataset_version": version, "eigenvalues": lam[:latent].tolist(), "noise_var": s2,
+                  "explained": float(lam[:latent].sum() / max(lam.sum(), 1e-30))}
+    return model.eval()
+
+
+def save(model: PCAModel, out_dir: str | os.PathLike[str]) -> tuple[Path, Path]:
+    """``model.safetensors`` + ``model.json`` (format ``trajectory_lib.pca/1``), both atomic."""
+    from safetensors.torch import save as st_save
+
+    from trajectory_lib.core.fileio import sha256_file, write_json_atomic
+
+    out = Path(out_dir)
+    weights = out / WEIGHTS
+    _write_atomic(weights, st_save({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}))
+    side = {"format": PCA_FORMAT, "model_config": model.cfg.__dict__, **getattr(model, "meta", {}),
+            "weights_sha256": sha256_file(weights)}
+    return weights, write_json_atomic(side, out / SIDECAR)
+
+
+def load(weights_path: str | os.PathLike[str], meta: dict[str, Any], device: str | torch.device = "cpu") -> PCAModel:
+    from safetensors.torch import load_file
+
+    model = PCAModel(PCAConfig(**meta["model_config"]))
+    model.load_state_dict(load_file(str(weights_path), device=str(device)))
+    model.meta = {k: v for k, v in meta.items() if k not in ("format", "model_config", "weights_sha256")}
+    return model.to(device).eval()
+
