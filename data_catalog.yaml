@@ -111,6 +111,9 @@ run:
     per_class: 50000              # paper: 50,000 drawings per task; deterministic by key_id hash
     max_line_bytes: 1000000       # longer lines are quarantined as line_too_long
     rdp_epsilon: 2.0              # raw -> simplified frame (SPEC 1)
+    augment: 0                    # K similarity-transformed copies per drawing, each planned + validated (--augment K)
+    augment_rotation_deg: 10.0    # copy rotation uniform in [-r, r] degrees about the canvas centre
+    augment_scale: [0.75, 1.0]    # copy scale uniform in [low, high] (then a shift inside the margin)
   split:
     train: 0.8
     val: 0.1

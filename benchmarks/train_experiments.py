@@ -43,7 +43,6 @@ from trajectory_lib.evaluation.config import EvalConfig  # noqa: E402
 from trajectory_lib.evaluation.run import command_sets  # noqa: E402
 from trajectory_lib.evaluation.study import evaluate_model  # noqa: E402
 from trajectory_lib.model.config import TrainSection, recipes  # noqa: E402
-from trajectory_lib.model.data import ShardBatches  # noqa: E402
 from trajectory_lib.model.torch_fk import TorchFK  # noqa: E402
 from trajectory_lib.model.training import train  # noqa: E402
 
@@ -73,12 +72,25 @@ def recipe_sections(train_section: dict[str, Any], recipe: str, extra: dict[str,
 
 @torch.no_grad()
 def mu_tip_errors(model: torch.nn.Module, manifest: Path, split: str) -> tuple[float, float]:
-    """Mean over the split of the (max, mean) over the path of the z = mu tip error, cm."""
+    """Mean over the split's original drawings (no augmented copies) of the (max, mean) over the
+    path of the z = mu tip error, cm."""
+    import h5py
+
+    from trajectory_lib.dataset.shards import SPLITS
+    from trajectory_lib.sketches.canvas import is_augmented
+
     fk = TorchFK()
     mx, mn = [], []
-    with ShardBatches(manifest, split, 256) as data:
-        for x, label in data.epoch(0, 0, shuffle=False):
-            y = model.one_hot(label)
+    for entry in json.loads(manifest.read_text())["shards"]:
+        with h5py.File(manifest.parent / entry["file"], "r") as f:
+            keep = [i for i, (k, s) in enumerate(zip(f["key_id"][:], f["split"][:]))
+                    if s == SPLITS.index(split) and not is_augmented(k.decode())]
+            if not keep:
+                continue
+            x_all, lab_all = f["joints"][:][keep], f["label"][:][keep]
+        for i in range(0, len(keep), 256):
+            x = torch.as_tensor(x_all[i:i + 256])
+            y = model.one_hot(torch.as_tensor(lab_all[i:i + 256].astype(np.int64)))
             mu, _ = model.encode(x, y)
             d = fk.tip_distances(model.decode(mu, y), x)
             mx.append(d.amax(1))

@@ -209,7 +209,9 @@ def build_dataset(source: str | None = None, format: str | None = None, categori
     root = str(catalog.data_root)
     storage = dict(result_storage=Path(catalog.path("task_results")))
     ingest_cfg = {"per_class": cfg.ingest.per_class, "max_line_bytes": cfg.ingest.max_line_bytes,
-                  "rdp_epsilon": cfg.ingest.rdp_epsilon}
+                  "rdp_epsilon": cfg.ingest.rdp_epsilon, "augment": cfg.ingest.augment,
+                  "augment_rotation_deg": cfg.ingest.augment_rotation_deg,
+                  "augment_scale": list(cfg.ingest.augment_scale)}
     canvas, pen = cfg.to_dict()["canvas"], cfg.to_dict()["pen"]
     logger.info("build-dataset: %d categories (%s) from %s into %s", len(cats), fmt, src, root)
     failures: dict[str, str] = {}

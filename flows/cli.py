@@ -4,7 +4,7 @@ Usage::
 
     flow run pipeline [build-dataset and train options]   # the main job: build, train, evaluate
     flow run build-dataset [--source URL|DIR] [--format simplified|raw] [--categories a,b]
-                           [--per-class N] [--data-root DIR] [--report PATH]
+                           [--per-class N] [--augment K] [--data-root DIR] [--report PATH]
     flow run train [--latent 16,32,64,128] [--recipe fit,paper,task-space,pca] [--epochs N] [--data-root DIR]
     flow run retrain [same options]                     # only where the dataset changed
     flow run evaluate [--models 16,32,64,128 | --model-uri URI] [--recipe fit,pca] [--split test]
@@ -60,6 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--format", choices=("simplified", "raw"), help="Quick-Draw file format")
     b.add_argument("--categories", type=_csv, help="comma-separated categories (default: the 8 tasks)")
     b.add_argument("--per-class", type=int, help="cap per category (deterministic by key_id hash)")
+    b.add_argument("--augment", type=int, metavar="K",
+                   help="K randomly rotated, scaled and shifted copies of every drawing, each planned and validated "
+                        "(split by source drawing; default: the catalog's run.ingest.augment, 0)")
     b.add_argument("--data-root", help="data root (default: $TRAJECTORY_DATA_ROOT or ./data)")
     b.add_argument("--report", help="also copy the build report here")
     b.add_argument("--workers", type=int, help="processes for the planning tasks (default 2)")
@@ -175,7 +178,7 @@ def _check_build_args(args: argparse.Namespace) -> str | None:
 
 def _build_overrides(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
     return {"execution": {"workers": args.workers, "batch_size": args.batch_size, "dask_address": args.dask_address},
-            "planning": {"force_ompl": args.force_ompl}}
+            "planning": {"force_ompl": args.force_ompl}, "ingest": {"augment": args.augment}}
 
 
 def _run_build_dataset(args: argparse.Namespace) -> int:

@@ -23,6 +23,13 @@ class IngestConfig:
     per_class: int | None = 50_000  # cap per category, chosen by key_id hash; None = no cap
     max_line_bytes: int = 1_000_000  # longer ndjson lines are quarantined (line_too_long)
     rdp_epsilon: float = 2.0  # Ramer-Douglas-Peucker epsilon for raw drawings (simplified frame)
+    # drawing-level augmentation (sketches/canvas.py, similarity_copies): each drawing also gives
+    # this many copies under random similarity transforms on the canvas, key "<key_id>~a<j>",
+    # each planned and validated like any drawing; the split follows the source drawing and the
+    # evaluation commands originals only. 0 = none
+    augment: int = 0
+    augment_rotation_deg: float = 10.0  # rotation uniform in [-r, r] about the canvas centre
+    augment_scale: tuple[float, float] = (0.75, 1.0)  # uniform scale of the fitted drawing
 
 
 @dataclass(frozen=True)
@@ -159,7 +166,8 @@ class ConfigError(ValueError):
 # Allowed ranges of the numeric fields: (kind, lower, upper, lower bound exclusive).
 _RANGES: dict[str, tuple[type, float | None, float | None, bool]] = {
     "ingest.per_class": (int, 1, None, False), "ingest.max_line_bytes": (int, 1, None, False),
-    "ingest.rdp_epsilon": (float, 0, None, False),
+    "ingest.rdp_epsilon": (float, 0, None, False), "ingest.augment": (int, 0, 64, False),
+    "ingest.augment_rotation_deg": (float, 0, 180, False),
     "split.train": (float, 0, 1, False), "split.val": (float, 0, 1, False), "split.test": (float, 0, 1, False),
     "canvas.yaw": (float, None, None, False), "canvas.size": (float, 0, None, True),
     "canvas.thickness": (float, 0, None, True), "canvas.margin": (float, 0, None, False),
@@ -220,6 +228,11 @@ def _build(cls: type, values: dict[str, Any], section: str) -> Any:
 def _check(obj: Any, section: str) -> None:
     for f in fields(obj):
         _check_range(section, f.name, getattr(obj, f.name))
+    if section == "ingest":
+        lo_hi = obj.augment_scale
+        if not (len(lo_hi) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in lo_hi)
+                and 0 < lo_hi[0] <= lo_hi[1] <= 1):
+            raise ConfigError(f"run.ingest.augment_scale = {list(lo_hi)}: must be [low, high] with 0 < low <= high <= 1")
     if isinstance(obj, IngestConfig):
         if obj.format not in ("simplified", "raw"):
             raise ConfigError(f"run.ingest.format = {obj.format!r}: must be 'simplified' or 'raw'")

@@ -71,6 +71,7 @@ from trajectory_lib import __version__
 from trajectory_lib.core.fileio import sha256_file, write_json_atomic
 from trajectory_lib.core.hashing import SPLIT_DOMAIN, key_unit
 from trajectory_lib.robot.panda import PAPER_LOWER, PAPER_UPPER, normalise_joints
+from trajectory_lib.sketches.canvas import source_key
 
 SHARD_FORMAT = "trajectory_lib.shard/1"
 SPLITS = ("train", "val", "test")
@@ -82,8 +83,10 @@ DEFAULT_COMPRESSION: dict[str, Any] = {"compression": "lzf", "shuffle": True}
 def split_of(key_ids: Sequence[str] | np.ndarray, fractions: dict[str, float]) -> np.ndarray:
     """0/1/2 (train/val/test) from the key_id's split hash (core/hashing.py): a key_id keeps its
     split when data is added, the simplified and raw versions of one drawing share it, and it
-    is independent of the per-class cap's order (a capped build has every split)."""
-    u = np.array([key_unit(SPLIT_DOMAIN, str(k)) for k in key_ids], float)
+    is independent of the per-class cap's order (a capped build has every split). An augmented
+    copy (``<key_id>~a<j>``, sketches/canvas.py) takes its source drawing's split, so no drawing
+    is seen in training and scored in test."""
+    u = np.array([key_unit(SPLIT_DOMAIN, source_key(str(k))) for k in key_ids], float)
     edges = np.cumsum([fractions["train"], fractions["val"]])
     return np.searchsorted(edges, u, side="right").clip(0, 2).astype(np.uint8)
 

@@ -20,7 +20,7 @@ import numpy as np
 from trajectory_lib.core.config import CanvasConfig
 from trajectory_lib.dataset.shards import SPLITS
 from trajectory_lib.planning.scene import SceneConfig
-from trajectory_lib.sketches.canvas import world_T_canvas
+from trajectory_lib.sketches.canvas import is_augmented, world_T_canvas
 
 
 @dataclass(frozen=True)
@@ -60,7 +60,8 @@ def choose_commands(manifest_path: str | os.PathLike[str], split: str = "test", 
         with h5py.File(manifest_path.parent / entry["file"], "r") as f:
             rows = np.nonzero(f["split"][:] == want)[0]
             labels, keys = f["label"][:], f["key_id"][:]
-            candidates += [(int(labels[r]), _rank(k := keys[r].decode()), k, s, int(r)) for r in rows]
+            candidates += [(int(labels[r]), _rank(k), k, s, int(r)) for r in rows
+                           if not is_augmented(k := keys[r].decode())]  # originals only
     available = {t: 0 for t in tasks}
     chosen: list[tuple[int, bytes, str, int, int]] = []
     for label, task in enumerate(tasks):

@@ -7,6 +7,13 @@ robot) and Quick-Draw "right" to canvas -y, so the drawing is not mirrored seen 
 A drawing is scaled uniformly (aspect kept) so its larger extent spans ``size - 2 * margin``,
 and centred.
 
+Augmentation (``similarity_copies``): a copy of a drawing is that fitted drawing under a
+similarity transform in the canvas plane, drawn from a generator seeded by (key_id, copy):
+rotation uniform in [-r, r] about the canvas centre, scale uniform in [s_lo, s_hi] (shrunk
+further if the rotated drawing would leave the free square), then a shift uniform over the room
+left inside the margin. Its key is ``<key_id>~a<j>`` (j = 1..K): the split of a copy is its
+source drawing's (dataset/shards.py split_of) and the evaluation commands originals only.
+
 Waypoint sequence of one drawing, for each stroke k: a *hover* point ``lift_height`` above the
 stroke's first point (pen up), the stroke densified to <= ``max_spacing`` (pen down; a
 one-point stroke, a dot, becomes two identical points), then a *lift* point above its last
@@ -68,6 +75,43 @@ def strokes_to_canvas_xy(strokes: Sequence[np.ndarray], canvas: CanvasConfig) ->
     return out
 
 
+AUGMENT_SEP = "~a"  # "<key_id>~a<j>": copy j of drawing key_id (Quick, Draw! key_ids are digits)
+
+
+def source_key(key_id: str) -> str:
+    """The drawing a key belongs to: itself, or the source of an augmented copy."""
+    return key_id.split(AUGMENT_SEP, 1)[0]
+
+
+def is_augmented(key_id: str) -> bool:
+    return AUGMENT_SEP in key_id
+
+
+def similarity_copies(xy_strokes: Sequence[np.ndarray], key_id: str, copies: int, canvas: CanvasConfig,
+                      rotation_deg: float, scale: tuple[float, float]) -> list[list[np.ndarray]]:
+    """``copies`` transformed versions of a fitted drawing (canvas-frame metres, module docstring)."""
+    import hashlib
+
+    pts = np.concatenate(xy_strokes)
+    half = canvas.size / 2 - canvas.margin  # the free square is [-half, half]^2
+    out = []
+    for j in range(1, copies + 1):
+        seed = int.from_bytes(hashlib.sha256(f"augment/{key_id}/{j}".encode()).digest()[:8], "little")
+        rng = np.random.default_rng(seed)
+        theta = np.deg2rad(rng.uniform(-rotation_deg, rotation_deg))
+        s = rng.uniform(*scale)
+        c, si = np.cos(theta), np.sin(theta)
+        canvas_R_copy = np.array([[c, -si], [si, c]])
+        rotated = pts @ canvas_R_copy.T
+        lo, hi = rotated.min(axis=0), rotated.max(axis=0)
+        centre = (lo + hi) / 2
+        s = min(s, 2 * half / max(float((hi - lo).max()), 1e-12))  # stays inside the margin
+        room = half - s * (hi - lo) / 2  # per axis, >= 0
+        shift = rng.uniform(-room, room) - s * centre
+        out.append([(st @ canvas_R_copy.T) * s + shift for st in xy_strokes])
+    return out
+
+
 def densify(points: np.ndarray, max_spacing: float) -> np.ndarray:
     """Insert points so consecutive ones are <= max_spacing apart; original vertices are kept."""
     return densify_with_vertices(points, max_spacing)[0]
@@ -110,8 +154,13 @@ class DrawingWaypoints:
 
 def drawing_waypoints(strokes: Sequence[np.ndarray], canvas: CanvasConfig, pen: PenConfig) -> DrawingWaypoints:
     """Per stroke: a hover point, the densified stroke (pen down), a lift point (module docstring)."""
+    return canvas_waypoints(strokes_to_canvas_xy(strokes, canvas), canvas, pen)
+
+
+def canvas_waypoints(xy_strokes: Sequence[np.ndarray], canvas: CanvasConfig, pen: PenConfig) -> DrawingWaypoints:
+    """:func:`drawing_waypoints` of strokes already on the canvas (canvas-frame metres)."""
     T = world_T_canvas(canvas)
-    dense, is_vertex, per_stroke = densify_strokes(strokes_to_canvas_xy(strokes, canvas), pen.max_spacing)
+    dense, is_vertex, per_stroke = densify_strokes(xy_strokes, pen.max_spacing)
     world = np.column_stack([dense, np.zeros(len(dense))]) @ T[:3, :3].T + T[:3, 3]
     # stroke k's rows: its hover, its dense points, its lift
     n = len(per_stroke)
@@ -157,18 +206,25 @@ class WaypointSet:
         return DrawingWaypoints(self.points[a:b], self.pen_down[a:b], self.stroke[a:b], self.vertex[a:b])
 
 
-def build_waypoint_set(drawings: Iterable[Drawing], label: int, canvas: CanvasConfig, pen: PenConfig) -> WaypointSet:
+def build_waypoint_set(drawings: Iterable[Drawing], label: int, canvas: CanvasConfig, pen: PenConfig,
+                       augment: int = 0, rotation_deg: float = 10.0, scale: tuple[float, float] = (0.75, 1.0)
+                       ) -> WaypointSet:
+    """The waypoints of every drawing, each followed by its ``augment`` copies (module docstring)."""
     pts, down, stroke, vert, offsets, keys, words, ccs = [], [], [], [], [0], [], [], []
     for d in drawings:
-        w = drawing_waypoints(d.strokes, canvas, pen)
-        pts.append(w.points)
-        down.append(w.pen_down)
-        stroke.append(w.stroke)
-        vert.append(w.vertex)
-        offsets.append(offsets[-1] + len(w.points))
-        keys.append(d.key_id)
-        words.append(d.word)
-        ccs.append(d.countrycode or "")
+        xy = strokes_to_canvas_xy(d.strokes, canvas)
+        versions = [(d.key_id, xy)] + [(f"{d.key_id}{AUGMENT_SEP}{j}", c) for j, c in enumerate(
+            similarity_copies(xy, d.key_id, augment, canvas, rotation_deg, scale) if augment else [], start=1)]
+        for key, strokes_xy in versions:
+            w = canvas_waypoints(strokes_xy, canvas, pen)
+            pts.append(w.points)
+            down.append(w.pen_down)
+            stroke.append(w.stroke)
+            vert.append(w.vertex)
+            offsets.append(offsets[-1] + len(w.points))
+            keys.append(key)
+            words.append(d.word)
+            ccs.append(d.countrycode or "")
     n = len(keys)
     return WaypointSet(
         points=np.vstack(pts) if pts else np.zeros((0, 3)),

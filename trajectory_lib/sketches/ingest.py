@@ -16,15 +16,19 @@ from trajectory_lib.sketches.quickdraw import ingest_file, read_drawings
 def ingest_to_waypoints(raw_path: str | Path, fmt: str, category: str, paths: dict[str, str | Path], label: int,
                         canvas: CanvasConfig, pen: PenConfig, per_class: int | None = None,
                         max_line_bytes: int = 1_000_000, rdp_epsilon: float = 2.0,
-                        progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+                        progress: Callable[[int], None] | None = None, augment: int = 0,
+                        augment_rotation_deg: float = 10.0, augment_scale: tuple[float, float] = (0.75, 1.0)
+                        ) -> dict[str, Any]:
     """Parse, validate, quarantine, de-duplicate and cap one category file, then scale its
     drawings to canvas waypoints. ``paths``: where the drawings, quarantine, ingest stats and
-    waypoints go (the catalog's). Returns the ingest stats and the waypoint count."""
+    waypoints go (the catalog's); ``augment`` copies per drawing (canvas.py). Returns the ingest
+    stats, the waypoint count and the number of drawings in the waypoint set."""
     paths = {k: Path(v) for k, v in paths.items()}
     stats = ingest_file(raw_path, fmt, category, drawings_out=paths["drawings"], quarantine_out=paths["quarantine"],
                         per_class=per_class, max_line_bytes=max_line_bytes, rdp_epsilon=rdp_epsilon,
                         progress=progress)
     write_json_atomic(stats.to_dict(), paths["ingest_stats"])
-    ws = build_waypoint_set(read_drawings(paths["drawings"]), label, canvas, pen)
+    ws = build_waypoint_set(read_drawings(paths["drawings"]), label, canvas, pen, augment, augment_rotation_deg,
+                            tuple(augment_scale))
     save_waypoint_set(ws, paths["waypoints"])
-    return {**stats.to_dict(), "waypoints": len(ws.points)}
+    return {**stats.to_dict(), "waypoints": len(ws.points), "drawings": len(ws), "augmented": len(ws) - stats.accepted}
