@@ -137,6 +137,11 @@ run:
     time_budget: 1.0                # s per OMPL query
     resolution: 0.02                # rad, collision checking along joint paths
     force_ompl: false               # true: OMPL for every transit (no straight segments)
+    # resampling weight of a transit's joint-space length (rad) against strokes (m): the tip moves
+    # ~0.30 m per joint radian in a transit, so 0.30 gives one tip speed per step in the air and on
+    # the paper (0.05, the first datasets: transits got ~6x fewer steps per tip metre, and 91 % of
+    # a model's worst tip errors fell on them; docs/experiments.md)
+    transit_metres_per_rad: 0.30
   validation:
     max_tip_error: 0.001            # m, pen-down tip to the commanded stroke
     max_joint_step: 0.25            # rad per joint between consecutive steps
@@ -157,9 +162,10 @@ run:
 train:
   recipe: fit                       # what `flow run train` / `pipeline` trains unless --recipe says
   recipes:                          # paper and task-space are built in (paper: the sections as written)
-    fit:                            # learns the command: dataset-standardised joints, task-mean residual
-      model: {normalization: dataset, residual: task_mean, output: linear}
-      loss: {kl_warmup_steps: 1000, free_bits: 0.05}
+    fit:                            # learns the command (docs/experiments.md): dataset-standardised joints,
+      # a linear head, KL weight 0.1 with warm-up and free bits, a smooth-max pen-tip error term
+      model: {normalization: dataset, residual: none, output: linear}
+      loss: {kl_weight: 0.1, kl_warmup_steps: 1000, free_bits: 0.05, tip_weight: 5000.0, tip_temperature: 0.005}
       loop: {optimizer: adamw, learning_rate: 0.002, weight_decay: 0.0001, lr_schedule: warmup_cosine,
              warmup_steps: 100, max_steps: 2000, grad_clip: 100.0, monitor: val_tip_max,
              patience: 1000000, patience_steps: 600}

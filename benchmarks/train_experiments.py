@@ -146,7 +146,7 @@ def pca_row(manifest: Path, args: argparse.Namespace, eval_section: dict) -> dic
             "manifest": str(manifest)}
 
 
-COLUMNS = [("recipe", "{}"), ("latent", "{}"), ("steps", "{}"), ("minutes", "{:.1f}"), ("samples_per_s", "{:.0f}"),
+COLUMNS = [("label", "{}"), ("recipe", "{}"), ("latent", "{}"), ("steps", "{}"), ("minutes", "{:.1f}"), ("samples_per_s", "{:.0f}"),
            ("val_mae", "{:.4f}"), ("val_kl", "{:.1f}"), ("active_units", "{:.0f}"), ("test_tip_max_cm", "{:.2f}"),
            ("test_tip_mean_cm", "{:.2f}"), ("ap_test_cm", "{:.2f}"), ("rp_test_cm", "{:.2f}"),
            ("ap_train_cm", "{:.2f}"), ("rp_train_cm", "{:.2f}")]
@@ -161,7 +161,8 @@ def print_table(rows: list[dict[str, Any]]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--manifest", type=Path, required=True)
+    p.add_argument("--manifest", type=Path, help="the dataset's shard manifest (required unless --table)")
+    p.add_argument("--table", action="store_true", help="print the table of every row in --log and stop")
     p.add_argument("--recipes", default="paper,fit")
     p.add_argument("--latent", type=int, default=64)
     p.add_argument("--max-steps", type=int, default=None, help="step budget (default: the recipe's)")
@@ -173,6 +174,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--save", type=Path, help="keep each training's folder (weights, checkpoint) under this folder")
     p.add_argument("--log", type=Path, default=ROOT / "benchmarks" / "results" / "train_experiments.jsonl")
     args = p.parse_args(argv)
+    if args.table:
+        print_table([json.loads(line) for line in args.log.read_text().splitlines() if line.strip()])
+        return 0
+    if args.manifest is None:
+        p.error("--manifest is required")
     torch.set_num_threads(args.threads)
     catalog = Catalog.load(None)
     extra = parse_sets(args.set)

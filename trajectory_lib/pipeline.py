@@ -35,8 +35,9 @@ class _Worker:
         self.robot = PandaModel(tip_offset=cfg.pen.tip_offset)
         canvas = CanvasConfig(**{**asdict(cfg.canvas), "center_xyz": tuple(cfg.canvas.center_xyz)})
         self.scene = SceneConfig.from_dict(canvas, asdict(cfg.scene))
-        traj = TrajectoryConfig(planning=PlanningConfig(**asdict(cfg.planning)),
-                                max_joint_step=cfg.validation.max_joint_step)
+        planning = asdict(cfg.planning)
+        traj = TrajectoryConfig(transit_metres_per_rad=planning.pop("transit_metres_per_rad"),
+                                planning=PlanningConfig(**planning), max_joint_step=cfg.validation.max_joint_step)
         self.builder = TrajectoryBuilder(self.robot, self.scene, cfg.pen, traj)
         validation = ValidationConfig(max_tip_error=cfg.validation.max_tip_error,
                                       max_joint_step=cfg.validation.max_joint_step,

@@ -122,3 +122,22 @@ def test_pca_baseline_registers_loads_and_reconstructs_its_training_set(overfit_
     assert meta["format"] == "trajectory_lib.pca/1"
     for k, v in small.state_dict().items():
         assert torch.equal(v, loaded.state_dict()[k])
+
+
+def test_resampling_gives_the_pen_tip_one_speed_in_the_air_and_on_the_paper(overfit_set):
+    """transit_metres_per_rad = 0.30 (the catalog's): a transit's steps follow its tip travel, so
+    a step moves the tip about as far in a transit as on a stroke (with 0.05: ~5x farther)."""
+    import h5py
+    import json
+
+    import numpy as np
+
+    entry = json.loads(overfit_set.read_text())["shards"][0]
+    with h5py.File(overfit_set.parent / entry["file"], "r") as f:
+        x, pen = f["joints"][:], f["pen"][:].astype(bool)
+    fk = TorchFK()
+    tip = fk.tip_position(fk.denormalise(torch.as_tensor(x))).numpy()
+    step = np.linalg.norm(np.diff(tip, axis=1), axis=2)
+    up, down = ~pen[:, 1:] & ~pen[:, :-1], pen[:, 1:] & pen[:, :-1]
+    ratio = step[up].mean() / step[down].mean()
+    assert 0.6 < ratio < 1.6, ratio

@@ -69,6 +69,11 @@ class PlanningSection:
     time_budget: float = 1.0  # s per OMPL query
     resolution: float = 0.02  # rad, collision-checking resolution along joint paths
     force_ompl: bool = False  # plan every transit with OMPL
+    # resampling (planning/resample.py): a transit's share of the 512 steps weighs its joint-space
+    # length (rad) times this against the strokes' length (m); the pen tip moves ~0.30 m per
+    # joint radian in a transit, so 0.30 gives about one tip speed per step in the air and on
+    # the paper; 0.05 (the first datasets) gave transits ~6x fewer steps per tip metre
+    transit_metres_per_rad: float = 0.30
 
 
 @dataclass(frozen=True)
@@ -175,6 +180,7 @@ _RANGES: dict[str, tuple[type, float | None, float | None, bool]] = {
     "pen.max_spacing": (float, 0, None, True),
     "scene.pen_up_clearance": (float, 0, None, False), "scene.planner_padding": (float, 0, None, False),
     "planning.time_budget": (float, 0, None, True), "planning.resolution": (float, 0, None, True),
+    "planning.transit_metres_per_rad": (float, 0, None, True),
     "validation.max_tip_error": (float, 0, None, True), "validation.max_joint_step": (float, 0, None, True),
     "execution.batch_size": (int, 1, None, False), "execution.workers": (int, 1, None, False),
     "execution.piece_size": (int, 1, None, False),

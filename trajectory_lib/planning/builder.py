@@ -32,7 +32,7 @@ class TrajectoryConfig:
     n_max: int = N_MAX
     max_joint_step: float = 0.25  # rad; the validator's bound between consecutive steps
     step_margin: float = 0.7  # transits are sampled to stay under margin * bound
-    transit_metres_per_rad: float = 0.05  # weight of transit length vs pen-down length
+    transit_metres_per_rad: float = 0.30  # weight of transit length (rad) vs pen-down length (m); RunConfig.planning
     chain_iterations: int = 30  # IK iterations per stroke sample (warm-started)
 
 

@@ -40,7 +40,7 @@ def largest_remainder(weights: np.ndarray, total: int) -> np.ndarray:
 
 
 def allocate(stroke_lengths: np.ndarray, transit_lengths: np.ndarray, transit_min_interior: np.ndarray,
-             n_max: int = N_MAX, transit_metres_per_rad: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+             n_max: int = N_MAX, transit_metres_per_rad: float = 0.30) -> tuple[np.ndarray, np.ndarray]:
     """Samples per stroke (>= 2) and interior samples per transit (>= its minimum)."""
     S = len(stroke_lengths)
     assert len(transit_lengths) == S + 1 == len(transit_min_interior)
