@@ -167,7 +167,7 @@ train:
       model: {normalization: dataset, residual: none, output: linear}
       loss: {kl_weight: 0.1, kl_warmup_steps: 1000, free_bits: 0.05, tip_weight: 5000.0, tip_temperature: 0.005}
       loop: {optimizer: adamw, learning_rate: 0.002, weight_decay: 0.0001, lr_schedule: warmup_cosine,
-             warmup_steps: 100, max_steps: 2000, grad_clip: 100.0, monitor: val_tip_max,
+             warmup_steps: 100, max_steps: 3000, grad_clip: 100.0, monitor: val_tip_max,
              patience: 1000000, patience_steps: 600}
   model:
     latent: 64                      # k, one of 16, 32, 64, 128 (the paper's Models 16..128)

@@ -38,8 +38,9 @@ deployments:
 
   - name: default
     description: >-
-      The main job on the embedded sample: build the dataset, then train the CVAE at the four
-      latent sizes (paper loss) and register the models in MLflow.
+      The main job on the embedded sample: build the dataset, train Model 64 with the catalog's
+      recipe (fit) and the pca baseline, register them in MLflow and evaluate them (Table 2);
+      parameter latents [16, 32, 64, 128] for the whole table.
     entrypoint: flows/pipeline.py:pipeline
     tags: [trajectory_lib, build, train]
     parameters: {}
@@ -50,8 +51,9 @@ deployments:
 
   - name: default
     description: >-
-      Train the CVAE at the four latent sizes on the published dataset (the catalog's loss) and
-      register each as a version of cvae-latent{k}; the champion alias moves by the promotion
+      Train the CVAE at the four latent sizes on the published dataset with the catalog's recipe
+      (fit) and the pca baseline, and register each as a version of its family (cvae-latent{k}-fit,
+      pca-latent{k}; parameter recipes, e.g. [paper]); the champion alias moves by the promotion
       rule (trajectory_lib/model/promotion.py).
     entrypoint: flows/train.py:train
     tags: [trajectory_lib, train]
@@ -93,7 +95,7 @@ deployments:
 
   - name: default
     description: >-
-      Generate 16 drawings of a task (parameter `task`, default apple) with cvae-latent64@champion,
+      Generate 16 drawings of a task (parameter `task`, default apple) with cvae-latent64-fit@champion,
       check each in pybullet, time the feasible ones under the Panda's limits and write a ROS 2
       bag (MCAP) with the URDF and a JSON sidecar; the feasibility summary table is updated.
     entrypoint: flows/generate.py:generate

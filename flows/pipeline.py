@@ -8,9 +8,10 @@
 A failed build stops the chain before training: the published dataset and the registry stay as
 they were.
 
-The main job trains Model 64 (``MAIN_JOB_LATENTS``) with the catalog's recipe (``fit``: a step
-budget, ~3 min on 2 cores on the embedded default) and the pca baseline of the same size, so
-that README command 1 stays within minutes; ``latents`` (CLI ``--latent 16,32,64,128``) gives the
+The main job builds the embedded default with 3 augmented copies of every drawing
+(``MAIN_JOB_AUGMENT``; ``--augment 0`` for none) and trains Model 64 (``MAIN_JOB_LATENTS``) with
+the catalog's recipe (``fit``: a step budget, ~4.5 min on 2 cores) and the pca baseline of the
+same size, so that README command 1 stays within minutes; ``latents`` (CLI ``--latent 16,32,64,128``) gives the
 whole Table 2, ``recipes`` (``--recipe fit,paper``) other recipes, ``epochs`` caps the epochs.
 """
 
@@ -26,6 +27,10 @@ from flows.train import check_train_args, train
 from trajectory_lib.core.catalog import Catalog
 
 MAIN_JOB_LATENTS = [64]
+# the main job's dataset: every drawing and 3 augmented copies (docs/experiments.md: test path
+# accuracy 3.73 cm against 3.94 without, at the same step budget); a build of its own
+# (`flow run build-dataset`) takes the catalog's run.ingest.augment (0) unless --augment says
+MAIN_JOB_AUGMENT = 3
 
 
 @flow(name="pipeline")
@@ -35,6 +40,8 @@ def pipeline(source: str | None = None, format: str | None = None, categories: l
              overrides: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
     catalog = Catalog.load(data_root)
     latents = latents or MAIN_JOB_LATENTS
+    given = {k: v for k, v in ((overrides or {}).get("ingest") or {}).items() if v is not None}
+    overrides = {**(overrides or {}), "ingest": {"augment": MAIN_JOB_AUGMENT, **given}}
     check_train_args(latents, recipes, epochs, catalog.train_defaults)  # fail before hours of building
     built = build_dataset(source=source, format=format, categories=categories, per_class=per_class,
                           data_root=str(catalog.data_root), overrides=overrides)

@@ -179,6 +179,13 @@ def test_local_folder_and_file_url_sources(sample_dir, tmp_path):
         qd.download_category(str(sample_dir), "raw", "zigzag", tmp_path / "z.ndjson")
 
 
+def test_a_relative_source_folder_is_read_from_the_working_directory(sample_dir, tmp_path, monkeypatch):
+    monkeypatch.chdir(sample_dir.parent)
+    result = qd.download_category(sample_dir.name, "raw", "pig", tmp_path / "pig.ndjson")
+    assert result.url.startswith("file:///") and result.url.endswith(f"/{sample_dir.name}/raw/pig.ndjson")
+    assert (tmp_path / "pig.ndjson").read_bytes() == (sample_dir / "raw" / "pig.ndjson").read_bytes()
+
+
 def test_invalid_category_is_refused_before_any_request(server, tmp_path):
     handler, url = server
     with pytest.raises(qd.InvalidCategoryError):

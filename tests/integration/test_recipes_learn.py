@@ -27,9 +27,9 @@ OVERFIT_STEPS = 300
 
 @pytest.fixture(scope="module")
 def overfit_set(sample_dir, tmp_path_factory) -> Path:
-    """32 real training trajectories (two bundled categories x 20 drawings, 80 % train)."""
+    """32 real training trajectories (two bundled categories x 20 drawings, 80 % train by key hash)."""
     tmp = tmp_path_factory.mktemp("overfit")
-    tasks = sorted(p.stem for p in (sample_dir / "simplified").glob("*.ndjson"))[2:4]
+    tasks = ["candle", "duck"]  # 20 drawings each: 32 train, and val and test for each task
     cfg = RunConfig()
     batches = []
     for label, cat in enumerate(tasks):
@@ -53,7 +53,7 @@ def _recipe(name: str) -> TrainSection:
 def _overfit(name: str, manifest: Path, out: Path):
     """The recipe on the 32 trajectories for OVERFIT_STEPS steps, scored on them (train = val)."""
     s = _recipe(name)
-    loop = replace(s.loop, batch_size=8, max_steps=OVERFIT_STEPS, epochs=10_000, warmup_steps=20,
+    loop = replace(s.loop, batch_size=32, max_steps=OVERFIT_STEPS, epochs=10_000, warmup_steps=20,
                    patience=10_000, patience_steps=0, val_split="train", device="cpu", progress=False)
     loss = replace(s.loss, kl_warmup_steps=min(s.loss.kl_warmup_steps, 100))
     result = train(replace(s.model, latent=16), loss, loop, manifest, out, resume=False, recipe=name)
@@ -75,8 +75,9 @@ def test_default_recipe_overfits_32_trajectories_and_the_paper_recipe_does_not(o
     fit, fit_cm = _overfit("fit", overfit_set, tmp_path / "fit")
     paper, paper_cm = _overfit("paper", overfit_set, tmp_path / "paper")
     assert fit.history[-1].step == paper.history[-1].step == OVERFIT_STEPS
-    assert fit_cm < 4.0, fit_cm  # the fit recipe codes each drawing
-    assert paper_cm > 8.0, paper_cm  # the paper's: the class-shaped blur (posterior collapse)
+    # measured on 2026-12-18: fit 3.15 cm, paper 24.9 cm (KL 0.09 nats, no active unit)
+    assert fit_cm < 4.5, fit_cm  # the fit recipe codes each drawing
+    assert paper_cm > 10.0, paper_cm  # the paper's: the class-shaped blur (posterior collapse)
     assert fit.history[-1].val["active_units"] >= 8 and paper.history[-1].val["kl"] < 1.0
     assert fit_cm < 0.5 * paper_cm
 

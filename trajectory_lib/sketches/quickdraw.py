@@ -119,11 +119,12 @@ def category_url(source: str, fmt: str, category: str) -> str:
 
 
 def local_source_root(source: str | os.PathLike[str]) -> Path:
-    """The local folder or file a non-HTTP source names (a path or a ``file://`` URL)."""
+    """The local folder or file a non-HTTP source names (a path or a ``file://`` URL), absolute
+    (a relative path is taken from the working directory: ``--source ../data`` works)."""
     s = str(source)
     if s.startswith("file://"):
         s = urllib.parse.unquote(urllib.parse.urlparse(s).path)
-    return Path(s).expanduser()
+    return Path(s).expanduser().absolute()
 
 
 def local_source_file(source: str | os.PathLike[str], fmt: str, category: str) -> Path:
