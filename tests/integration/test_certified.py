@@ -44,6 +44,22 @@ def real(panda, sample_dir, tmp_path_factory) -> list:
     return out
 
 
+@pytest.fixture(scope="module")
+def coarse(panda, sample_dir, tmp_path_factory) -> list:
+    """200 real drawings planned with coarse transits (transit_metres_per_rad 0.05, the first
+    datasets' weight): transit steps move the tip centimetres, room for a block between states."""
+    tmp = tmp_path_factory.mktemp("certified-coarse")
+    drawings = []
+    for src in sorted((sample_dir / "simplified").glob("*.ndjson"))[:4]:
+        ingest_file(src, "simplified", src.stem, drawings_out=tmp / src.name, quarantine_out=tmp / f"{src.stem}.q")
+        drawings += list(read_drawings(tmp / src.name))[:50]
+    scene, pen = SceneConfig(), PenConfig()
+    ws = build_waypoint_set(drawings, 0, scene.canvas, pen)
+    cfg = TrajectoryConfig(transit_metres_per_rad=0.05)
+    planned, _ = TrajectoryBuilder(panda, scene, pen, cfg).build(ws, list(range(len(ws))))
+    return [planned[i] for i in sorted(planned)]
+
+
 def _verdicts(panda, scene, trajectories, check):
     with validation_session(panda, scene, ValidationConfig(collision_check=check)) as sim:
         return [sim.validate(p.joints, p.pen, p.stroke, p.polylines) for p in trajectories]
@@ -60,9 +76,11 @@ def test_certified_and_exhaustive_agree_on_every_real_trajectory(panda, real):
     assert queries < 512 / 2, queries
 
 
-def test_adversarial_walls_and_thin_obstacles(panda, real):
+def test_adversarial_walls_and_thin_obstacles(panda, real, coarse):
     """A wall 3 mm above the elbow's highest point passes both; 1 mm into it fails both; a small
-    block that the pen sweeps through between two transit states fails only the certified check."""
+    block that the pen sweeps through between two transit states fails only the certified check
+    (on coarse transits: with the default resampling a step moves the tip ~4 mm, too little to
+    fit a 6 mm block between two states that both clear it)."""
     p = next(t for t in real if (~t.pen.astype(bool)).sum() > 60)
     with PybulletWorld(panda, SceneConfig()) as world:
         checker = CertifiedChecker(world)
@@ -87,7 +105,7 @@ def test_adversarial_walls_and_thin_obstacles(panda, real):
         move = np.linalg.norm(np.diff(tips[:, :2], axis=0), axis=1) * (up[:-1] & up[1:])
         return float(move.max()), int(np.argmax(move))
 
-    candidates = sorted(real[:200], key=lambda t: -longest_step(t)[0])
+    candidates = sorted(coarse, key=lambda t: -longest_step(t)[0])
     for p in candidates[:10]:  # the first whose states all stay clear of the block
         k = longest_step(p)[1]
         with PybulletWorld(panda, SceneConfig()) as world:

@@ -102,7 +102,7 @@ def test_step_budget_ends_mid_epoch_and_resume_is_bit_equal(overfit_set, tmp_pat
     assert [h.val for h in resumed.history] == [h.val for h in ref.history]
     a, b = load_file(ref.weights), load_file(resumed.weights)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-    assert "fit_scale" in a and "task_mean" in a  # the fit space travels with the weights
+    assert {"fit_offset", "fit_scale"} <= a.keys()  # the fit space travels with the weights
 
 
 def test_pca_baseline_registers_loads_and_reconstructs_its_training_set(overfit_set, tmp_path):

@@ -45,6 +45,7 @@ from trajectory_lib.model.losses import cvae_loss
 from trajectory_lib.model.torch_fk import TorchFK
 
 PARTS = ("total", "recon", "mae", "kl", "task_space", "tip_smax")
+OPTIONAL_PARTS = ("task_space", "tip_smax")  # NaN when the loss does not compute them
 # validation only, decoded from z = mu: pen-tip error (m) max and mean over the path, per-sample
 # means; active units (Burda et al. 2016: Cov_x E[z_k | x] > 0.01)
 VAL_EXTRAS = ("tip_max", "tip_mean", "active_units")
@@ -294,8 +295,9 @@ class _Sums:
         self.n += n
 
     def means(self) -> dict[str, float]:
+        """The means; a part the loss did not compute (task_space, tip_smax: NaN) is left out."""
         values = (self.s / max(self.n, 1)).tolist() if self.s is not None else [float("nan")] * len(PARTS)
-        return dict(zip(PARTS, values))
+        return {k: v for k, v in zip(PARTS, values) if not (k in OPTIONAL_PARTS and math.isnan(v))}
 
 
 def evaluate_split(model: CVAE, manifest_path: str | os.PathLike[str], loss_cfg: LossConfig, split: str = "val",
