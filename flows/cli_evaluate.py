@@ -90,9 +90,7 @@ def print_evaluation(result: dict[str, Any]) -> None:
                              f"({split})" for k in sorted(set(c.latent)))
             console.print(f"path accuracy on {compare} vs {split} command paths, cm: {line}")
     console.print(table2.recipe_summary(t2, split, result["settings"].get("compare_split")))
-    budget = ", ".join(f"{m['model']} v{m['model_version']}: best epoch {m['best_epoch']} of {m['epochs_run']} run "
-                       f"({m['epoch_budget']} allowed{', early stop' if m['stopped_early'] else ''})"
-                       for m in result["models"])
+    budget = ", ".join(f"{m['model']} v{m['model_version']}: {_budget(m)}" for m in result["models"])
     console.print(f"training budget: {budget}")
     console.print(table2.data_note(result["tasks"], result["train_per_task"], result["dataset_version"]))
     if result["missing"]:
@@ -101,6 +99,16 @@ def print_evaluation(result: dict[str, Any]) -> None:
     console.print(f"figures: {len(result['figures'])} in {_folder(result['figures'])}")
     if result.get("dump"):
         console.print(f"samples: {result['dump']}")
+
+
+def _budget(m: dict[str, Any]) -> str:
+    """How long a model trained: steps for a step budget, epochs otherwise; pca: closed form."""
+    if m.get("recipe") == "pca":
+        return "fitted in closed form"
+    stop = ", early stop" if m["stopped_early"] else ""
+    if m.get("step_budget"):
+        return f"best at step {m['best_step']} (epoch {m['best_epoch']}) of {m['step_budget']} steps allowed{stop}"
+    return f"best epoch {m['best_epoch']} of {m['epochs_run']} run ({m['epoch_budget']} allowed{stop})"
 
 
 def _folder(paths: dict[str, str]) -> str:

@@ -82,6 +82,7 @@ def model_info(model_uri: str, uri: str, meta: dict[str, Any], manifest: dict[st
             "best_epoch": int(meta.get("epoch", 0)), "best_val_loss": float(meta.get("val_loss", float("nan"))),
             "epochs_run": int(run.data.metrics.get("epochs_run", 0)) or _epochs_run(client, meta["run_id"]),
             "epoch_budget": int(meta.get("train_config", {}).get("epochs", 0)),
+            "best_step": int(meta.get("step", 0)), "step_budget": int(meta.get("train_config", {}).get("max_steps", 0)),
             "stopped_early": run.data.tags.get("stopped_early") == "True",
             "train_trajectories": sum(counts.values()) if counts else None}
 
