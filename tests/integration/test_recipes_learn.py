@@ -17,9 +17,7 @@ from trajectory_lib.model.config import TrainSection
 from trajectory_lib.model.data import ShardBatches
 from trajectory_lib.model.torch_fk import TorchFK
 from trajectory_lib.model.training import train
-from trajectory_lib.pipeline import plan_and_validate
-from trajectory_lib.sketches.canvas import build_waypoint_set, save_waypoint_set
-from trajectory_lib.sketches.quickdraw import ingest_file, read_drawings
+from tests.planned import planned_batches
 
 ROOT = Path(__file__).resolve().parents[2]
 OVERFIT_STEPS = 300
@@ -31,13 +29,7 @@ def overfit_set(sample_dir, tmp_path_factory) -> Path:
     tmp = tmp_path_factory.mktemp("overfit")
     tasks = ["candle", "duck"]  # 20 drawings each: 32 train, and val and test for each task
     cfg = RunConfig()
-    batches = []
-    for label, cat in enumerate(tasks):
-        ingest_file(sample_dir / "simplified" / f"{cat}.ndjson", "simplified", cat, drawings_out=tmp / f"{cat}.d",
-                    quarantine_out=tmp / f"{cat}.q")
-        ws = build_waypoint_set(read_drawings(tmp / f"{cat}.d"), label, cfg.canvas, cfg.pen)
-        batches.append(plan_and_validate(save_waypoint_set(ws, tmp / f"{cat}.npz"), 0, 20, cfg,
-                                         tmp / f"{cat}.traj.npz")["path"])
+    batches = planned_batches(sample_dir, tmp, tasks, 20, cfg)
     manifest = tmp / "shards" / "manifest.json"
     sh.write_shards(batches, tmp / "shards", manifest, tasks=tasks, config=cfg.trajectory_dict(),
                     split_fractions={"train": 0.8, "val": 0.1, "test": 0.1}, shard_size=64)
