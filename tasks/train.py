@@ -49,6 +49,12 @@ def train_configs(train_section: dict[str, Any], latent: int, recipe: str, epoch
     return model_cfg, section.loss, loop
 
 
+def _artifact_root(catalog: Catalog, uri: str) -> Any:
+    """Artifacts under the data root only for the local default store; a server keeps its own."""
+    local = uri == registry_mod.tracking_uri(catalog.path("model_registry")) and "MLFLOW_TRACKING_URI" not in os.environ
+    return catalog.path("mlflow_artifacts") if local else None
+
+
 def _registry_key(params: dict[str, Any]) -> str:
     """A cached training names a run and version of one registry: the key holds which."""
     return registry_uri(Catalog.load(params["data_root"]))
@@ -79,9 +85,7 @@ def train_cvae(manifest_path: str, latent: int, recipe: str, train_section: dict
     result = training_mod.train(model_cfg, loss_cfg, loop, manifest_path, out_dir, callbacks=[report],
                                 stream_copy_dir=copy_dir, recipe=recipe)
     uri = registry_uri(catalog)
-    # artifacts under the data root only for the local default store; a server keeps its own
-    local = uri == registry_mod.tracking_uri(catalog.path("model_registry")) and "MLFLOW_TRACKING_URI" not in os.environ
-    run_id = registry_mod.log_training(result, uri, artifact_root=catalog.path("mlflow_artifacts") if local else None)
+    run_id = registry_mod.log_training(result, uri, artifact_root=_artifact_root(catalog, uri))
     name = registry_mod.model_name(latent, recipe)
     model_version = registry_mod.register(run_id, name, uri, alias=None)
     figure = catalog.path("figures", name=f"loss_curve_{recipe}_latent{latent}")
@@ -122,9 +126,7 @@ def fit_pca_baseline(manifest_path: str, latent: int, data_root: str) -> dict[st
                            run_key=pca_mod.PCA_FORMAT.rsplit("/", 1)[-1])
     weights, sidecar = pca_mod.save(model, out_dir)
     uri = registry_uri(catalog)
-    local = uri == registry_mod.tracking_uri(catalog.path("model_registry")) and "MLFLOW_TRACKING_URI" not in os.environ
-    run_id = registry_mod.log_baseline(weights, sidecar, uri,
-                                       artifact_root=catalog.path("mlflow_artifacts") if local else None)
+    run_id = registry_mod.log_baseline(weights, sidecar, uri, artifact_root=_artifact_root(catalog, uri))
     name = registry_mod.model_name(latent, registry_mod.PCA)
     model_version = registry_mod.register(run_id, name, uri, alias=None)
     get_run_logger().info("%s v%d (run %s): %.1f %% of the residual variance in %d components", name, model_version,
