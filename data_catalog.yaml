@@ -224,9 +224,17 @@ generate:
   feasibility:                      # trajectory_lib/simulation/feasibility.py
     max_joint_step: 0.25            # rad between consecutive steps (the build's bound)
     pen_down_height: 0.002          # m: tip at most this above the surface (over the canvas) = pen down
-    max_penetration: 0.002          # m: deepest allowed tip below the drawing surface
+    pen_compliance_mm: 2.0          # mm the tip may go below the surface: rigid pen 2, spring-loaded holder ~8
     penetration_tolerance: 0.0001   # m: contacts shallower than this are touching, not colliding
     max_substep: 0.05               # rad: the motion between states is checked at sub-states this close
+    min_pen_down_fraction: 0.05     # fewer pen-down states than this fraction draw nothing (empty_drawing)
+  repair:                           # before the check, trajectory_lib/generation/repair.py (false: off)
+    enabled: true
+    pen_down_below: 0.012           # m above the surface: a lower pen-up tip puts the pen down (hysteresis)
+    pen_up_above: 0.018             # m: a higher pen-down tip lifts the pen (between the two the state holds)
+    min_run: 2                      # steps: a shorter pen run between two of the other state is a flicker
+    surface_tolerance: 0.0002       # m: pen-down tips this close to the surface stay as they are
+    clearance: 0.010                # m: lower pen-up tips are lifted to this height over the canvas or table
   timing:                           # time-optimal (TOPP-RA), trajectory_lib/export/timing.py
     velocity_limits: [2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61]   # rad/s, Franka Panda datasheet
     acceleration_limits: [15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0]    # rad/s^2, Franka Panda datasheet

@@ -67,9 +67,10 @@ def run_generate(args: argparse.Namespace) -> int:
     if status:
         return status
     s = result["summary"]
-    print(f"{s['model']} v{s['model_version']}: {s['task']} ({s['source']}, seed {s['seed']}): "
-          f"{s['feasible']} of {s['n']} feasible ({100 * s['feasibility_rate']:.0f}%)"
-          + (f"; rejected: {s['reasons']}" if s["feasible"] < s["n"] else ""))
+    for row in result["summaries"]:
+        print(f"{row['model']} v{row['model_version']}: {row['task']} ({row['source']}, seed {row['seed']}, "
+              f"{'after repair' if row['repair'] else 'as decoded'}): {row['feasible']} of {row['n']} feasible "
+              f"({100 * row['feasibility_rate']:.0f}%)" + (f"; rejected: {row['reasons']}" if row["feasible"] < row["n"] else ""))
     if s["median_duration_s"] is not None:
         print(f"median duration at the Panda's limits: {s['median_duration_s']:.2f} s")
     print(f"bag: {result['bag']}\nsidecar: {result['sidecar']}\ntable: {result['table']} "

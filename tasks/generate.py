@@ -20,9 +20,10 @@ def generate_drawings(model_uri: str, manifest_path: str, task_name: str, settin
     result = generate_for_robot(model_uri, registry_uri(catalog), manifest_path, task_name,
                                 GenerateConfig.from_dict(settings), out_dir, from_test,
                                 summary_path=catalog.path("metric_tables", table="feasibility"))
-    s = result["summary"]
-    get_run_logger().info("%s v%s, %s (%s): %d of %d feasible (%.0f%%), rejected: %s", s["model"], s["model_version"],
-                          task_name, s["source"], s["feasible"], s["n"], 100 * s["feasibility_rate"], s["reasons"])
+    for s in result["summaries"]:
+        get_run_logger().info("%s v%s, %s (%s, %s): %d of %d feasible (%.0f%%), rejected: %s", s["model"],
+                              s["model_version"], task_name, s["source"], "after repair" if s["repair"] else "as decoded",
+                              s["feasible"], s["n"], 100 * s["feasibility_rate"], s["reasons"])
     return result
 
 

@@ -19,7 +19,7 @@ from trajectory_lib.model import registry
 from trajectory_lib.model.config import LossConfig, ModelConfig, TrainConfig
 from trajectory_lib.model.training import train
 from trajectory_lib.robot.panda import FEASIBLE_UPPER, PandaModel, denormalise_joints
-from trajectory_lib.simulation.feasibility import FeasibilityConfig, feasibility_session
+from trajectory_lib.simulation.feasibility import REASONS, FeasibilityConfig, feasibility_session
 
 
 def _dataset_joints(manifest, n: int = 3) -> list[np.ndarray]:
@@ -135,8 +135,8 @@ def test_generate_for_robot_and_export_write_bag_sidecar_table_figure(tiny_datas
     assert side["model"]["run_id"] == run_id and side["task"] == tasks[0] and side["seed"] == 3
     assert len(side["drawings"]) == 5 and (tmp_path / "gen" / "panda_pen.urdf").stat().st_size > 1000
     per = pd.read_parquet(out["table"])
-    assert len(per) == 5 and set(per.reason) <= {"", "non_finite", "joint_limits", "joint_step", "self_collision",
-                                                 "collision", "pen_penetration", "timing_failed"}
+    assert len(per) == 5 and set(per.reason) <= {"", *REASONS, "timing_failed"}
+    assert set(per.reason_as_decoded) <= {"", *REASONS, "timing_failed"}
     assert (per.valid == (per.reason == "")).all()
     msgs = list(read_bag(out["bag"]))
     assert len(msgs) == int(per.bag_index.notna().sum()) == out["summary"]["feasible"]
@@ -144,7 +144,8 @@ def test_generate_for_robot_and_export_write_bag_sidecar_table_figure(tiny_datas
     again = generate_for_robot("models:/cvae-latent16@champion", uri, manifest, tasks[0], cfg, tmp_path / "gen2",
                                from_test=2, summary_path=summary)
     assert json.loads((tmp_path / "gen2" / "generation.json").read_text())["drawings"] == side["drawings"]  # seeded
-    assert len(pd.read_parquet(summary)) == 1 and again["summary"]["n"] == 5  # the rerun replaced its row
+    table = pd.read_parquet(summary)  # one row as decoded, one after repair: the rerun replaced both
+    assert sorted(table.repair) == [False, True] and again["summary"]["n"] == 5 and again["summary"]["repair"]
     n_test = sum(json.loads(manifest.read_text())["counts"]["test"].values())
     exported = export_dataset(manifest, "test", tmp_path / "export", cfg, limit=2)
     assert exported["n"] == min(2, n_test) and len(list(read_bag(exported["bag"]))) == exported["n"]
@@ -166,12 +167,13 @@ def test_a_collision_between_two_states_is_found(tiny_dataset):
     a = q[0].copy()  # the start pose: pen up, high above the canvas
     b = a.copy()
     b[0] += 0.20  # one step of joint 1, within the 0.25 rad bound: sub-states every 0.05 rad
-    with feasibility_session(robot, scene, FeasibilityConfig()) as free:
+    two_states = FeasibilityConfig(min_pen_down_fraction=0.0)  # pen up: no drawing, only the motion is judged
+    with feasibility_session(robot, scene, two_states) as free:
         mid_tip = free.world.tip_position((a + b) / 2)
         assert np.linalg.norm(free.world.tip_position(a) - mid_tip) > 0.025  # the box stays clear of both ends
         assert free.check(np.stack([a, b])).valid
     walled = replace(scene, obstacles=(BoxObstacle(center=tuple(mid_tip), size=(0.01, 0.01, 0.01)),))
-    with feasibility_session(robot, walled, FeasibilityConfig()) as chk:
+    with feasibility_session(robot, walled, two_states) as chk:
         assert chk.check(np.stack([a, a])).valid and chk.check(np.stack([b, b])).valid  # both states are free
         r = chk.check(np.stack([a, b]))
         assert r.reason == "collision" and r.step == 1 and "between steps 0 and 1" in r.detail, r.detail

@@ -7,6 +7,7 @@ from typing import Any
 
 from trajectory_lib.core.config import ConfigError, check_range, reject_unknown
 from trajectory_lib.export.timing import TimingConfig
+from trajectory_lib.generation.repair import RepairConfig
 from trajectory_lib.simulation.feasibility import FeasibilityConfig
 
 
@@ -16,18 +17,21 @@ class GenerateConfig:
     seed: int = 0
     feasibility: FeasibilityConfig = FeasibilityConfig()
     timing: TimingConfig = TimingConfig()
+    repair: RepairConfig = RepairConfig()  # `repair: false` or a mapping of RepairConfig's fields
 
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None) -> "GenerateConfig":
         d = dict(d or {})
-        reject_unknown(d, {"n", "seed", "feasibility", "timing"}, "generate keys", show_allowed=True)
+        reject_unknown(d, {"n", "seed", "feasibility", "timing", "repair"}, "generate keys", show_allowed=True)
         for k in ("n", "seed"):
             if k in d:
                 check_range("generate", k, d[k], {"n": (int, 1, None, False), "seed": (int, 0, None, False)})
         feas = dict(d.get("feasibility") or {})
         reject_unknown(feas, {f.name for f in fields(FeasibilityConfig)}, "generate.feasibility keys", show_allowed=True)
         for k, v in feas.items():
-            check_range("generate.feasibility", k, v, {f.name: (float, 0.0, None, True) for f in fields(FeasibilityConfig)})
+            check_range("generate.feasibility", k, v, {f.name: (float, 0.0, None, f.name != "min_pen_down_fraction")
+                                                       for f in fields(FeasibilityConfig)})
+        repair = _repair_config(d.get("repair", True))
         tim = dict(d.get("timing") or {})
         reject_unknown(tim, {f.name for f in fields(TimingConfig)}, "generate.timing keys", show_allowed=True)
         for k in ("velocity_limits", "acceleration_limits"):
@@ -39,7 +43,30 @@ class GenerateConfig:
         if "scale" in tim:
             check_range("generate.timing", "scale", tim["scale"], {"scale": (float, 0.0, 1.0, True)})
         return cls(n=d.get("n", cls.n), seed=d.get("seed", cls.seed), feasibility=FeasibilityConfig(**feas),
-                   timing=TimingConfig(**tim))
+                   timing=TimingConfig(**tim), repair=repair)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+def _repair_config(value: Any) -> RepairConfig:
+    """``generate.repair``: true / false, or a mapping of RepairConfig's fields (on unless it says)."""
+    if isinstance(value, bool):
+        return RepairConfig(enabled=value)
+    if not isinstance(value, dict):
+        raise ConfigError(f"generate.repair = {value!r}: must be true, false or a mapping of settings")
+    allowed = {f.name: f for f in fields(RepairConfig)}
+    reject_unknown(value, set(allowed), "generate.repair keys", show_allowed=True)
+    for k, v in value.items():
+        if k == "enabled":
+            if not isinstance(v, bool):
+                raise ConfigError(f"generate.repair.enabled = {v!r}: must be true or false")
+        elif k in ("min_run", "ik_iterations"):
+            check_range("generate.repair", k, v, {k: (int, 1 if k == "min_run" else 0, None, False)})
+        else:
+            check_range("generate.repair", k, v, {k: (float, 0.0, None, True)})
+    cfg = RepairConfig(**value)
+    if cfg.pen_down_below > cfg.pen_up_above:
+        raise ConfigError(f"generate.repair: pen_down_below {cfg.pen_down_below} must not exceed pen_up_above "
+                          f"{cfg.pen_up_above} (the hysteresis band)")
+    return cfg

@@ -4,8 +4,11 @@
 posterior of test drawings (``from_test = K``: the task's first K command paths of the
 evaluation, evaluation/commands.py, cycled; one z ~ q(z | x, y) each), decoded and de-normalised
 to radians. ``make_robot_ready``: every trajectory through the feasibility rules
-(simulation/feasibility.py); the feasible ones time-parameterised under the Panda's limits
-(export/timing.py). Both are pure functions of their inputs and the seed.
+(simulation/feasibility.py) as decoded and, with repair on, again after repair
+(generation/repair.py); the feasible ones time-parameterised under the Panda's limits
+(export/timing.py). A drawing the check accepts as decoded but rejects after repair is exported
+as decoded (``reverted``), so repair never costs a feasible drawing. Both functions are pure
+functions of their inputs and the seed.
 """
 
 from __future__ import annotations
@@ -17,10 +20,12 @@ import numpy as np
 import torch
 
 from trajectory_lib.export.timing import TimedTrajectory, TimingConfig, TimingFailed, time_parameterise
+from trajectory_lib.generation.repair import RepairConfig, RepairReport, repair
 from trajectory_lib.model.training import _seed_int  # one seed derivation for training and generation
 from trajectory_lib.planning.scene import SceneConfig
+from trajectory_lib.robot.kinematics import BatchKinematics
 from trajectory_lib.robot.panda import PandaModel, denormalise_joints
-from trajectory_lib.simulation.feasibility import Feasibility, FeasibilityConfig, feasibility_session
+from trajectory_lib.simulation.feasibility import Feasibility, FeasibilityChecker, FeasibilityConfig, feasibility_session
 
 
 @dataclass(frozen=True)
@@ -34,8 +39,10 @@ class Generated:
 
 
 @dataclass(frozen=True)
-class RobotReady:
-    generated: Generated
+class Verdicts:
+    """The check and timing of one version of the drawings (as decoded, or repaired)."""
+
+    joints: np.ndarray  # (n, 512, 7) rad, what was checked
     feasibility: list[Feasibility]
     timed: list[TimedTrajectory | None]  # None where infeasible (or the timing failed)
     timing_errors: list[str]
@@ -44,6 +51,36 @@ class RobotReady:
     def n_feasible(self) -> int:
         """Drawings that passed every rule *and* were time-parameterised (what reaches the bag)."""
         return sum(t is not None for t in self.timed)
+
+
+@dataclass(frozen=True)
+class RobotReady:
+    generated: Generated
+    decoded: Verdicts  # the decoder's output as it is
+    repaired: Verdicts | None  # after repair (None with repair off); reverted drawings as decoded
+    repairs: list[RepairReport] | None
+    reverted: list[bool] | None  # feasible as decoded, not after repair: exported as decoded
+
+    @property
+    def final(self) -> Verdicts:
+        """What is exported: the repaired drawings with repair on, else the decoded ones."""
+        return self.repaired if self.repaired is not None else self.decoded
+
+    @property
+    def feasibility(self) -> list[Feasibility]:
+        return self.final.feasibility
+
+    @property
+    def timed(self) -> list[TimedTrajectory | None]:
+        return self.final.timed
+
+    @property
+    def timing_errors(self) -> list[str]:
+        return self.final.timing_errors
+
+    @property
+    def n_feasible(self) -> int:
+        return self.final.n_feasible
 
 
 @torch.no_grad()
@@ -80,19 +117,38 @@ def generate_trajectories(model: torch.nn.Module, tasks: list[str], task: str, n
 
 
 def make_robot_ready(gen: Generated, robot: PandaModel, scene: SceneConfig, feasibility: FeasibilityConfig,
-                     timing: TimingConfig) -> RobotReady:
-    """Feasibility of each trajectory, then the time parameterisation of the feasible ones."""
-    checks, timed, errors = [], [], []
+                     timing: TimingConfig, repair_cfg: RepairConfig = RepairConfig()) -> RobotReady:
+    """Feasibility of each trajectory as decoded and (repair on) repaired, then the time
+    parameterisation of the feasible ones (module docstring)."""
     with feasibility_session(robot, scene, feasibility) as checker:
-        for q in gen.joints:
-            f = checker.check(q)
-            checks.append(f)
-            t, err = None, ""
-            if f.valid:
-                try:
-                    t = time_parameterise(q, timing)
-                except TimingFailed as exc:
-                    err = str(exc)
-            timed.append(t)
-            errors.append(err)
-    return RobotReady(gen, checks, timed, errors)
+        decoded = check_and_time(gen.joints, checker, timing)
+        if not repair_cfg.enabled:
+            return RobotReady(gen, decoded, None, None, None)
+        kin = BatchKinematics(robot)
+        fixed = [repair(q, kin, scene.canvas, repair_cfg) if np.isfinite(q).all() else None for q in gen.joints]
+        joints = np.stack([r.joints if r is not None else q for r, q in zip(fixed, gen.joints)])
+        repaired = check_and_time(joints, checker, timing)
+    reverted = [d.valid and not r.valid for d, r in zip(decoded.feasibility, repaired.feasibility)]
+    pick = lambda a, b: [x if back else y for x, y, back in zip(a, b, reverted)]  # noqa: E731
+    final = Verdicts(np.where(np.array(reverted)[:, None, None], gen.joints, joints),
+                     pick(decoded.feasibility, repaired.feasibility), pick(decoded.timed, repaired.timed),
+                     pick(decoded.timing_errors, repaired.timing_errors))
+    reports = [r.report if r is not None else None for r in fixed]
+    return RobotReady(gen, decoded, final, reports, reverted)
+
+
+def check_and_time(joints: np.ndarray, checker: FeasibilityChecker, timing: TimingConfig) -> Verdicts:
+    """Every trajectory through ``checker``; the feasible ones timed."""
+    checks, timed, errors = [], [], []
+    for q in joints:
+        f = checker.check(q)
+        t, err = None, ""
+        if f.valid:
+            try:
+                t = time_parameterise(q, timing)
+            except TimingFailed as exc:
+                err = str(exc)
+        checks.append(f)
+        timed.append(t)
+        errors.append(err)
+    return Verdicts(np.asarray(joints), checks, timed, errors)

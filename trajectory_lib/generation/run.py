@@ -30,7 +30,7 @@ def generate_for_robot(model_uri: str, uri: str, manifest_path: str | os.PathLik
     scene, tip_offset = dataset_scene(manifest_path)
     robot = PandaModel(tip_offset=tip_offset)
     gen = generate_trajectories(model, meta["tasks"], task, cfg.n, cfg.seed, from_test, manifest_path)
-    ready = make_robot_ready(gen, robot, scene, cfg.feasibility, cfg.timing)
+    ready = make_robot_ready(gen, robot, scene, cfg.feasibility, cfg.timing, cfg.repair)
     return write_outputs(ready, info, out_dir, robot.urdf_path, world_T_canvas(scene.canvas),
                          manifest["dataset_version"], cfg.to_dict(), summary_path)
 

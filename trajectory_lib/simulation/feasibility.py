@@ -2,21 +2,32 @@
 
 A generated trajectory has no strokes and no pen flags: the pen is *down* where its tip is over
 the canvas and at most ``pen_down_height`` above the drawing surface (below it counts as down
-too). Rules, checked in this order (the first one found is reported with its step):
+too). The motion *between* two states is checked as well, at interpolated sub-states no more
+than ``max_substep`` apart in any joint (a model may jump 0.25 rad, ~20 cm at the tip, between
+states); every sub-state takes its pen state from its own tip height, like a state. This is a
+denser sampling, not a certificate. Rules, checked in this order (the first one found is
+reported with its step):
 
 * ``non_finite``: a NaN or infinite joint value (before anything reaches pybullet);
 * ``joint_limits``: a joint outside the feasibility limits (robot/panda.py);
 * ``joint_step``: consecutive states differ by more than ``max_joint_step`` in a joint;
+* ``pen_penetration``: a state or sub-state over the canvas with its tip deeper than
+  ``pen_compliance_mm`` below the drawing surface, reported with its depth. It runs before the
+  collision rule: a pen pushed through the 5 mm board would otherwise be reported as a
+  collision of the pen with the table;
 * ``self_collision`` / ``collision``: robot-robot contact, or any link with the table, the canvas
-  board or an obstacle; the only contact allowed is the pen with the canvas on pen-down steps
-  (the same replay as the build's validator, simulation/world.py). The motion *between* two
-  states is checked too, at interpolated sub-states no more than ``max_substep`` apart in any
-  joint (a model may jump 0.25 rad, ~20 cm at the tip, between states); a sub-state is pen-down
-  only when both its states are. This is a denser sampling, not a certificate;
-* ``pen_penetration``: the tip deeper than ``max_penetration`` below the drawing surface.
+  board or an obstacle (the same replay as the build's validator, simulation/world.py). The only
+  contacts allowed are the pen's with the board and the table on pen-down states: a pen at most
+  ``pen_compliance_mm`` deep is held by a compliant holder that retracts it;
+* ``empty_drawing``: fewer than ``min_pen_down_fraction`` of the states are pen-down, so the
+  trajectory draws (almost) nothing: a pen hovering over the canvas collides with nothing, but it
+  is no drawing (the dataset's drawings are 20-60 % pen-down).
 
-Unlike the build's validator there is no tip-error or pen-up-clearance rule: there is no
-commanded stroke to compare with, and the pen state is read from the height itself.
+``pen_compliance_mm``: how far below the surface the commanded tip may go. 2 mm (the default)
+suits a rigid pen in a stiff holder, the build's own assumption; drawing robots and plotters
+mostly hold the pen in a spring-loaded holder with 5-10 mm of travel (8 mm is the study's
+compliant setting). Unlike the build's validator there is no tip-error or pen-up-clearance
+rule: there is no commanded stroke to compare with, and the pen state is read from the height.
 """
 
 from __future__ import annotations
@@ -33,16 +44,18 @@ from trajectory_lib.simulation import checks
 from trajectory_lib.simulation.checks import Violation
 from trajectory_lib.simulation.world import PybulletWorld
 
-REASONS = ("non_finite", "joint_limits", "joint_step", "self_collision", "collision", "pen_penetration")
+REASONS = ("non_finite", "joint_limits", "joint_step", "pen_penetration", "self_collision", "collision",
+           "empty_drawing")
 
 
 @dataclass(frozen=True)
 class FeasibilityConfig:
     max_joint_step: float = 0.25  # rad between consecutive steps (the build's bound)
     pen_down_height: float = 0.002  # m: tip at most this above the surface (over the canvas) = pen down
-    max_penetration: float = 0.002  # m: deepest allowed tip below the drawing surface
+    pen_compliance_mm: float = 2.0  # deepest allowed tip below the drawing surface (rigid pen: 2; compliant: 8)
     penetration_tolerance: float = 1e-4  # m: contact distances above -tol are touching, not colliding
     max_substep: float = 0.05  # rad: the motion between states is checked at sub-states this close
+    min_pen_down_fraction: float = 0.05  # of the states: fewer pen-down ones draw nothing (empty_drawing)
 
 
 @dataclass(frozen=True)
@@ -77,42 +90,51 @@ class FeasibilityChecker:
             return Feasibility(False, bad.reason, bad.step, bad.detail, np.zeros(len(q), bool),
                                np.full((len(q), 3), np.nan), float("nan"))
         first = checks.joint_limits(q, FEASIBLE_LOWER, FEASIBLE_UPPER) or checks.joint_steps(q, cfg.max_joint_step)
-        tips = self.world.replay(q, np.zeros(len(q), bool), check_collisions=False).tips
-        down, height = pen_state(tips, self.world.scene, cfg.pen_down_height)
-        if first is None:
-            dense, dense_down, origin = _densify(q, down, cfg.max_substep)
-            hit = self.world.replay(dense, dense_down).collision
-            if hit is not None:
-                s = int(origin[hit.step])
-                exact = np.array_equal(dense[hit.step], q[s])
-                where = f"step {s}" if exact else f"between steps {s - 1} and {s}"
-                first = Violation(hit.reason, s, where + hit.detail[hit.detail.index(":"):])
+        # a joint violation is reported as it is: no sub-states, tips of the states for the report
+        dense, origin = (q, np.arange(len(q))) if first else _densify(q, cfg.max_substep)
+        dense_tips = self.world.replay(dense, np.zeros(len(dense), bool), check_collisions=False).tips
+        dense_down, height = pen_state(dense_tips, self.world.scene, cfg.pen_down_height)
+        states = np.searchsorted(origin, np.arange(len(q)), side="right") - 1  # last of each origin: the state
         depth = np.where(np.isfinite(height), -height, 0.0)
-        if first is None and depth.max(initial=0.0) > cfg.max_penetration:
-            s = int(np.argmax(depth))
-            first = Violation("pen_penetration", s, f"step {s}: tip {depth[s] * 1e3:.2f} mm below the surface "
-                                                    f"(at most {cfg.max_penetration * 1e3:.1f})")
+        deepest = float(max(depth.max(initial=0.0), 0.0))
+        if first is None and deepest > cfg.pen_compliance_mm * 1e-3:
+            d = int(np.argmax(depth > cfg.pen_compliance_mm * 1e-3))
+            first = Violation("pen_penetration", int(origin[d]),
+                              f"{_where(dense, q, origin, d)}: tip {depth[d] * 1e3:.2f} mm below the surface "
+                              f"(deepest {deepest * 1e3:.2f} mm; the pen's compliance is {cfg.pen_compliance_mm:g} mm)")
+        if first is None:
+            hit = self.world.replay(dense, dense_down, compliant_pen=True).collision
+            if hit is not None:
+                first = Violation(hit.reason, int(origin[hit.step]),
+                                  _where(dense, q, origin, hit.step) + hit.detail[hit.detail.index(":"):])
+        down = dense_down[states]
+        if first is None and down.mean() < cfg.min_pen_down_fraction:
+            first = Violation("empty_drawing", -1, f"{int(down.sum())} of {len(q)} states pen-down "
+                                                   f"(at least {cfg.min_pen_down_fraction:.0%})")
         return Feasibility(first is None, first.reason if first else "", first.step if first else -1,
-                           first.detail if first else "", down, tips, float(max(depth.max(initial=0.0), 0.0)))
+                           first.detail if first else "", down, dense_tips[states], deepest)
 
 
-def _densify(q: np.ndarray, down: np.ndarray, max_substep: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _where(dense: np.ndarray, q: np.ndarray, origin: np.ndarray, d: int) -> str:
+    """'step s' for a state, 'between steps s - 1 and s' for a sub-state before state s."""
+    s = int(origin[d])
+    return f"step {s}" if np.array_equal(dense[d], q[s]) else f"between steps {s - 1} and {s}"
+
+
+def _densify(q: np.ndarray, max_substep: float) -> tuple[np.ndarray, np.ndarray]:
     """States with interpolated sub-states between any two more than ``max_substep`` apart:
-    (states, pen down, the original step each belongs to: the state it moves towards)."""
+    (states, the original step each belongs to: the state it moves towards, last of its group)."""
     k = np.maximum(1, np.ceil(np.abs(np.diff(q, axis=0)).max(axis=1, initial=0.0) / max_substep)).astype(int)
     if (k == 1).all():
-        return q, down, np.arange(len(q))
-    states, pens, origin = [q[:1]], [down[:1]], [np.zeros(1, int)]
+        return q, np.arange(len(q))
+    states, origin = [q[:1]], [np.zeros(1, int)]
     for i, n in enumerate(k.tolist()):
         f = np.arange(1, n + 1) / n
         sub = q[i] + f[:, None] * (q[i + 1] - q[i])
         sub[-1] = q[i + 1]  # exactly the state, not its rounding
         states.append(sub)
-        pen = np.full(n, bool(down[i] and down[i + 1]))
-        pen[-1] = down[i + 1]  # the last one is state i + 1 itself
-        pens.append(pen)
         origin.append(np.full(n, i + 1))
-    return np.concatenate(states), np.concatenate(pens), np.concatenate(origin)
+    return np.concatenate(states), np.concatenate(origin)
 
 
 @contextmanager

@@ -120,13 +120,17 @@ class PybulletWorld:
         return self.link_name.get(c[3], str(c[3])), other
 
     # ------------------------------------------------------------------ whole trajectories
-    def replay(self, joints: np.ndarray, pen_down: np.ndarray, check_collisions: bool = True) -> Replay:
+    def replay(self, joints: np.ndarray, pen_down: np.ndarray, check_collisions: bool = True,
+               compliant_pen: bool = False) -> Replay:
         """Every state in turn: the tip positions of all, and the first penetrating contact (the
         pen may touch the canvas on pen-down steps). The collision check stops at the first hit;
-        the tips are read for every state."""
+        the tips are read for every state. ``compliant_pen``: on pen-down steps the pen may touch
+        the table too (a spring-loaded holder retracts the pen instead of pushing it through the
+        board; the feasibility check bounds how far, ``pen_compliance_mm``)."""
         pb, cid = self.pb, self.client
         n = len(joints)
-        body, arm, tip_link, canvas, pen_link = self.body, self.arm, self.tip_link, self.canvas, self.pen_link
+        body, arm, tip_link, pen_link = self.body, self.arm, self.tip_link, self.pen_link
+        free_on_down = [self.canvas, self.table] if compliant_pen else [self.canvas]
         tol = -self.penetration_tolerance
         pen_down = np.asarray(pen_down, bool)
         reset, link_state = pb.resetJointStatesMultiDof, pb.getLinkState
@@ -145,7 +149,8 @@ class PybulletWorld:
             for a, b in zip(np.concatenate([[0], edges]).tolist(), np.concatenate([edges, [n]]).tolist()):
                 down = bool(pen_down[a])
                 if down:
-                    pb.setCollisionFilterPair(body, canvas, pen_link, -1, 0, physicsClientId=cid)
+                    for other in free_on_down:
+                        pb.setCollisionFilterPair(body, other, pen_link, -1, 0, physicsClientId=cid)
                 try:
                     for s in range(a, b):
                         reset(body, arm, Q[s], physicsClientId=cid)
@@ -157,7 +162,8 @@ class PybulletWorld:
                             break
                 finally:
                     if down:
-                        pb.setCollisionFilterPair(body, canvas, pen_link, -1, 1, physicsClientId=cid)
+                        for other in free_on_down:
+                            pb.setCollisionFilterPair(body, other, pen_link, -1, 1, physicsClientId=cid)
                 if collision:
                     s += 1
                     break
