@@ -82,6 +82,11 @@ datasets:
     path: 07_model_output/generation/{model}/{task}_{source}_seed{seed}
     format: rosbag2-mcap
     description: "One `flow run generate`: ROS 2 bag, URDF, JSON sidecar, per-drawing feasibility, figure; layout in trajectory_lib/generation/outputs.py."
+  feasibility_study:
+    layer: 07_model_output
+    path: 07_model_output/feasibility/{model}_seed{seed}
+    format: rosbag2-mcap
+    description: "One feasibility study (`flow run generate --all-tasks`, the main job's last step): bag of the feasible drawings, URDF, study.json, drawings.parquet, a grid figure per source; layout in trajectory_lib/generation/study.py."
   ros_export:
     layer: 07_model_output
     path: 07_model_output/ros_export/{dataset_version}_{split}

@@ -4,13 +4,17 @@ Usage::
 
     flow run generate --task NAME [--n 16] [--latent 64 | --model-uri URI] [--recipe fit|paper|task-space]
                       [--from-test K | --prior] [--seed S] [--out DIR] [--data-root DIR]
+    flow run generate --all-tasks [--n 8] [--sources test,prior] [--compliance 2,8] [--latent 64 | --model-uri URI]
     flow export ros [--split test] [--limit N] [--out DIR] [--data-root DIR]
 
 ``generate`` decodes n drawings of a task (from the prior, or from the posterior of the task's
 first K test drawings), checks each in pybullet (simulation/feasibility.py), time-parameterises
 the feasible ones under the Panda's limits (export/timing.py) and writes an MCAP bag with one
 ``trajectory_msgs/JointTrajectory`` each, the URDF, a JSON sidecar, a table and a figure; it
-prints the feasibility rate and the rejection reasons.
+prints the feasibility rate as decoded and after repair (generation/repair.py), and the rejection
+reasons. ``--all-tasks`` runs the feasibility study instead (generation/study.py): n drawings of
+every task from each source, as decoded and repaired, at each pen compliance; a table of rates
+per task, a grid figure per source and one bag of the feasible drawings.
 """
 
 from __future__ import annotations
@@ -21,8 +25,14 @@ import sys
 
 def add_generate_parsers(run: argparse._SubParsersAction, sub: argparse._SubParsersAction) -> None:
     g = run.add_parser("generate", help="generate drawings, check feasibility, time them, write a ROS 2 bag")
-    g.add_argument("--task", required=True, help="the category to draw (one of the dataset's tasks)")
-    g.add_argument("--n", type=int, help="how many drawings (default 16)")
+    what = g.add_mutually_exclusive_group(required=True)
+    what.add_argument("--task", help="the category to draw (one of the dataset's tasks)")
+    what.add_argument("--all-tasks", action="store_true",
+                      help="the feasibility study: every task, test posteriors and prior, repair off and on")
+    g.add_argument("--n", type=int, help="how many drawings (default 16; per task and source with --all-tasks: 8)")
+    g.add_argument("--sources", type=_names, help="with --all-tasks: test,prior (default both)")
+    g.add_argument("--compliance", type=_numbers, metavar="MM,MM",
+                   help="with --all-tasks: pen compliances in mm (default: the catalog's, 2, and 8)")
     which = g.add_mutually_exclusive_group()
     which.add_argument("--latent", type=int, help="use cvae-latent<k>@champion (default 64)")
     which.add_argument("--model-uri", help="models:/name@alias, models:/name/N or runs:/ID")
@@ -43,10 +53,27 @@ def add_generate_parsers(run: argparse._SubParsersAction, sub: argparse._SubPars
     r.add_argument("--format", choices=("simplified", "raw"), help="dataset format (default: the catalog's)")
 
 
+def _names(text: str) -> list[str]:
+    return [t.strip() for t in text.split(",") if t.strip()]
+
+
+def _numbers(text: str) -> list[float]:
+    try:
+        return [float(t) for t in _names(text)]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give numbers separated by commas, e.g. 2,8") from None
+
+
 def run_generate(args: argparse.Namespace) -> int:
     from flows.generate import check_generate_args
     from trajectory_lib.core.catalog import Catalog
     from trajectory_lib.core.config import ConfigError
+
+    if args.all_tasks:
+        return run_study(args)
+    if args.sources or args.compliance:
+        print("flow: --sources and --compliance go with --all-tasks", file=sys.stderr)
+        return 2
 
     try:
         check_generate_args(args.task, args.n, args.latent, args.recipe, args.from_test, args.seed,
@@ -76,6 +103,55 @@ def run_generate(args: argparse.Namespace) -> int:
     print(f"bag: {result['bag']}\nsidecar: {result['sidecar']}\ntable: {result['table']} "
           f"(summary: {result['summary_table']})\nfigure: {result['figure']}")
     return 0
+
+
+def run_study(args: argparse.Namespace) -> int:
+    from flows.generate import check_study_args, feasibility, model_settings
+    from flows.local_api import run_cli_flow
+    from flows.train import NoDataset
+    from trajectory_lib.core.catalog import Catalog
+    from trajectory_lib.core.config import ConfigError
+
+    if args.from_test or args.prior:
+        print("flow: with --all-tasks give --sources test,prior (the test source uses n test drawings per task)",
+              file=sys.stderr)
+        return 2
+    try:
+        model_settings(None, args.latent, args.recipe, args.seed, Catalog.load(args.data_root))
+        check_study_args(args.n, args.sources, args.compliance)
+    except ConfigError as exc:
+        print(f"flow: {exc}", file=sys.stderr)
+        return 2
+    result, status = run_cli_flow(
+        lambda: feasibility(n=args.n, latent=args.latent, recipe=args.recipe, model_uri=args.model_uri,
+                            sources=args.sources, compliance=args.compliance, seed=args.seed, out=args.out,
+                            format=args.format, data_root=args.data_root),
+        (NoDataset, ValueError), missing_hint="; train it first (`flow run train`)")
+    if status:
+        return status
+    print_study(result)
+    return 0
+
+
+def print_study(result: dict) -> None:
+    """The study's rates per task and source (as decoded / repaired, per compliance) and its files."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from trajectory_lib.generation.study import rate_table
+
+    m = result["model"]
+    wide = rate_table(result["rows"])
+    table = Table(title=f"feasibility of {m['model']} v{m.get('model_version')} ({m['recipe']}): rate per task")
+    for col in wide.columns:
+        table.add_column(str(col), justify="left" if col in ("source", "task") else "right")
+    for _, row in wide.iterrows():
+        table.add_row(*[f"{v:.0%}" if isinstance(v, float) and c not in ("median s",) else
+                        (f"{v:.1f}" if isinstance(v, float) and v == v else str(v)) for c, v in row.items()])
+    console = Console(width=None if sys.stdout.isatty() else 160)
+    console.print(table)
+    console.print(f"{result['n_exported']} feasible drawings in the bag: {result['bag']}\n"
+                  f"figures: {', '.join(result['figures'].values())}\nsidecar: {result['sidecar']}")
 
 
 def run_export(args: argparse.Namespace) -> int:

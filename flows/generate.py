@@ -7,6 +7,11 @@
    check each in pybullet, time the feasible ones under the Panda's limits, write the bag, URDF,
    sidecar, table and figure, and merge the feasibility summary table.
 
+``feasibility`` (``flow run generate --all-tasks``): the feasibility study of one model
+(generation/study.py): every task, from test posteriors and the prior, as decoded and after
+repair, at each pen compliance; the rates into ``metric_tables/feasibility.parquet``, a grid
+figure per source and a bag of the feasible drawings. The main job ends with a small one.
+
 ``export-ros``: the trajectories of one dataset split, timed the same way, as a bag.
 """
 
@@ -17,10 +22,11 @@ from typing import Any
 from prefect import flow
 
 from flows.train import published_manifest
-from tasks.generate import export_ros, generate_drawings
+from tasks.generate import export_ros, feasibility_study, generate_drawings
 from trajectory_lib.core.catalog import Catalog
 from trajectory_lib.core.config import ConfigError
 from trajectory_lib.generation.config import GenerateConfig
+from trajectory_lib.generation.study import SOURCES, StudySettings
 from trajectory_lib.model.config import LATENT_SIZES, default_recipe
 from trajectory_lib.model.registry import model_name
 
@@ -30,18 +36,24 @@ def check_generate_args(task: str, n: int | None, latent: int | None, recipe: st
     """(settings, source label); ConfigError (one line) on a bad value."""
     if not task:
         raise ConfigError("task: give the category to draw (one of the dataset's tasks)")
+    if from_test is not None and (not isinstance(from_test, int) or from_test < 1):
+        raise ConfigError(f"from_test = {from_test!r}: must be an integer >= 1")
+    return model_settings(n, latent, recipe, seed, catalog), f"test{from_test}" if from_test else "prior"
+
+
+def model_settings(n: int | None, latent: int | None, recipe: str | None, seed: int | None, catalog: Catalog
+                   ) -> dict[str, Any]:
+    """The catalog's generate settings with n and seed given; ConfigError on a bad latent or recipe."""
     if latent is not None and latent not in LATENT_SIZES:
         raise ConfigError(f"latent = {latent!r}: must be one of {list(LATENT_SIZES)}")
     from flows.train import recipe_names
 
     if recipe is not None and recipe not in recipe_names(catalog.train_defaults):
         raise ConfigError(f"recipe = {recipe!r}: must be one of {recipe_names(catalog.train_defaults)}")
-    if from_test is not None and (not isinstance(from_test, int) or from_test < 1):
-        raise ConfigError(f"from_test = {from_test!r}: must be an integer >= 1")
     settings = {**catalog.generate_defaults, **({"n": n} if n is not None else {}),
                 **({"seed": seed} if seed is not None else {})}
     GenerateConfig.from_dict(settings)
-    return settings, f"test{from_test}" if from_test else "prior"
+    return settings
 
 
 @flow(name="generate")
@@ -59,6 +71,38 @@ def generate(task: str = "apple", n: int | None = None, latent: int | None = Non
     out_dir = out or str(catalog.path("generation_run", model=family, task=task.replace(" ", "_"), source=source,
                                       seed=settings.get("seed", 0)))
     return generate_drawings(uri, str(manifest), task, settings, str(catalog.data_root), out_dir, from_test)
+
+
+def check_study_args(n: int | None, sources: list[str] | None, compliance: list[float] | None) -> dict[str, Any]:
+    """The study's settings (StudySettings fields); ConfigError (one line) on a bad value."""
+    study = {k: v for k, v in (("n_per_task", n), ("sources", tuple(sources) if sources else None),
+                               ("compliance_mm", tuple(float(c) for c in compliance) if compliance else None))
+             if v is not None}
+    try:
+        StudySettings(**study)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    return study
+
+
+@flow(name="feasibility")
+def feasibility(n: int | None = None, latent: int | None = None, recipe: str | None = None,
+                model_uri: str | None = None, sources: list[str] | None = None, compliance: list[float] | None = None,
+                seed: int | None = None, out: str | None = None, format: str | None = None,
+                data_root: str | None = None) -> dict[str, Any]:
+    """The feasibility study of ``cvae-latent{latent}`` x ``recipe`` (champion) or ``model_uri``: n drawings per task
+    from each of ``sources`` (test posteriors, prior), as decoded and repaired, at each pen ``compliance`` (mm; the
+    first is the catalog's and the exported one, then 8)."""
+    catalog = Catalog.load(data_root)
+    settings = model_settings(None, latent, recipe, seed, catalog)
+    base = float(GenerateConfig.from_dict(settings).feasibility.pen_compliance_mm)
+    study = check_study_args(n, sources or list(SOURCES), compliance or sorted({base, 8.0}, key=lambda c: c != base))
+    recipe = recipe or default_recipe(catalog.train_defaults)
+    manifest = published_manifest(catalog, format)
+    family = model_name(latent or 64, recipe) if not model_uri else model_uri.split("/")[1].split("@")[0]
+    uri = model_uri or f"models:/{family}@champion"
+    out_dir = out or str(catalog.path("feasibility_study", model=family, seed=settings.get("seed", 0)))
+    return feasibility_study(uri, str(manifest), settings, study, str(catalog.data_root), out_dir)
 
 
 @flow(name="export-ros")

@@ -10,7 +10,8 @@ from prefect.cache_policies import NO_CACHE
 from tasks.train import registry_uri
 from trajectory_lib.core.catalog import Catalog
 from trajectory_lib.generation.config import GenerateConfig
-from trajectory_lib.generation.run import export_dataset, generate_for_robot
+from trajectory_lib.generation.run import export_dataset, generate_for_robot, study_for_robot
+from trajectory_lib.generation.study import StudySettings, rate_table
 
 
 @task(task_run_name="generate[{task_name}]", cache_policy=NO_CACHE)
@@ -24,6 +25,21 @@ def generate_drawings(model_uri: str, manifest_path: str, task_name: str, settin
         get_run_logger().info("%s v%s, %s (%s, %s): %d of %d feasible (%.0f%%), rejected: %s", s["model"],
                               s["model_version"], task_name, s["source"], "after repair" if s["repair"] else "as decoded",
                               s["feasible"], s["n"], 100 * s["feasibility_rate"], s["reasons"])
+    return result
+
+
+@task(task_run_name="feasibility-study[{model_uri}]", cache_policy=NO_CACHE)
+def feasibility_study(model_uri: str, manifest_path: str, settings: dict[str, Any], study: dict[str, Any],
+                      data_root: str, out_dir: str) -> dict[str, Any]:
+    """Every task from test posteriors and the prior, repair off and on, at each pen compliance;
+    logs the rate per task and source, writes the bag of the feasible ones (generation/study.py)."""
+    logger = get_run_logger()
+    catalog = Catalog.load(data_root)
+    result = study_for_robot(model_uri, registry_uri(catalog), manifest_path, GenerateConfig.from_dict(settings),
+                             StudySettings(**study), out_dir, catalog.path("metric_tables", table="feasibility"),
+                             progress=lambda k, n, what: logger.info("feasibility study: %d/%d %s", k, n, what))
+    logger.info("feasibility (rate per task and source):\n%s", rate_table(result["rows"]).to_string(index=False))
+    logger.info("%d feasible drawings exported to %s", result["n_exported"], result["bag"])
     return result
 
 

@@ -7,7 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
+from trajectory_lib.core.config import CanvasConfig
 from trajectory_lib.generation.generate import RobotReady
+
+CANVAS_HALF = CanvasConfig().size / 2  # m: every panel shows the whole (default) canvas
 
 
 def generated_on_canvas(ready: RobotReady, world_T_canvas: np.ndarray, title: str, out: str | os.PathLike[str],
@@ -21,31 +24,65 @@ def generated_on_canvas(ready: RobotReady, world_T_canvas: np.ndarray, title: st
     rows = max(1, -(-n // columns))
     fig, axes = plt.subplots(rows, min(columns, max(n, 1)), figsize=(1.9 * min(columns, max(n, 1)), 2.1 * rows),
                              squeeze=False)
-    R, t = world_T_canvas[:3, :3], world_T_canvas[:3, 3]
     for ax in axes.ravel():
         ax.set_axis_off()
     for i, f in enumerate(ready.feasibility):
-        ok_i = ready.timed[i] is not None
-        ax = axes.ravel()[i]
-        tips = f.tips if np.isfinite(f.tips).all() else np.zeros((0, 3))
-        p = (tips - t) @ R
-        colour = "tab:green" if ok_i else "tab:red"
-        down = np.where(f.pen_down[:, None], p, np.nan) if len(p) else p
-        up = np.where(~f.pen_down[:, None], p, np.nan) if len(p) else p
-        ax.plot(-up[:, 1], up[:, 0], ":", color="0.6", lw=0.6)
-        ax.plot(-down[:, 1], down[:, 0], "-", color=colour, lw=1.0)
-        ax.set_aspect("equal")
-        ax.set_axis_on()
-        ax.set_xticks([])
-        ax.set_yticks([])
-        for side in ax.spines.values():
-            side.set_color(colour)
-        reason = f"{f.reason} @ {f.step}" if not f.valid else "timing_failed"
-        ax.set_title("feasible" if ok_i else reason, fontsize=7, color=colour)
+        _draw(axes.ravel()[i], f, ready.timed[i] is not None, world_T_canvas, fontsize=7)
     ok = ready.n_feasible
     fig.suptitle(f"{title}: {ok}/{n} feasible (green; rejected in red with reason and step)", fontsize=9)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return out
+
+
+def _draw(ax, f, ok: bool, world_T_canvas: np.ndarray, fontsize: int, half_size: float = CANVAS_HALF) -> None:
+    """One drawing on the canvas (canvas frame, seen from above, the whole canvas square): green
+    if feasible, else red."""
+    R, t = world_T_canvas[:3, :3], world_T_canvas[:3, 3]
+    tips = f.tips if np.isfinite(f.tips).all() else np.zeros((0, 3))
+    p = (tips - t) @ R
+    colour = "tab:green" if ok else "tab:red"
+    down = np.where(f.pen_down[:, None], p, np.nan) if len(p) else p
+    up = np.where(~f.pen_down[:, None], p, np.nan) if len(p) else p
+    ax.plot(-up[:, 1], up[:, 0], ":", color="0.6", lw=0.6)
+    ax.plot(-down[:, 1], down[:, 0], "-", color=colour, lw=1.0)
+    ax.set_aspect("equal")
+    ax.set_xlim(-half_size, half_size)
+    ax.set_ylim(-half_size, half_size)
+    ax.set_axis_on()
+    ax.set_xticks([])
+    ax.set_yticks([])
+    for side in ax.spines.values():
+        side.set_color(colour)
+    reason = f"{f.reason} @ {f.step}" if not f.valid else "timing_failed"
+    ax.set_title("feasible" if ok else reason, fontsize=fontsize, color=colour)
+
+
+def feasibility_grid(readies: list[tuple[str, RobotReady]], world_T_canvas: np.ndarray, title: str,
+                     out: str | os.PathLike[str]) -> Path:
+    """One row per task, one column per drawing: the pen-down path in green (feasible) or red
+    (rejected, with the reason), pen-up moves dotted; the task's rate at the row's start."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = max(len(r.feasibility) for _, r in readies)
+    fig, axes = plt.subplots(len(readies), cols, figsize=(1.3 * cols + 0.8, 1.45 * len(readies)), squeeze=False)
+    for ax in axes.ravel():
+        ax.set_axis_off()
+    for row, (task, ready) in enumerate(readies):
+        for i, f in enumerate(ready.feasibility):
+            _draw(axes[row, i], f, ready.timed[i] is not None, world_T_canvas, fontsize=6)
+        axes[row, 0].text(-0.12, 0.5, f"{task}\n{ready.n_feasible}/{len(ready.feasibility)}", transform=axes[row, 0].transAxes,
+                          ha="right", va="center", fontsize=8)
+    ok = sum(r.n_feasible for _, r in readies)
+    n = sum(len(r.feasibility) for _, r in readies)
+    fig.suptitle(f"{title}: {ok}/{n} feasible (green; rejected in red with reason)", fontsize=9)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100, bbox_inches="tight")
     plt.close(fig)
     return out

@@ -14,6 +14,7 @@ from trajectory_lib.evaluation.commands import dataset_scene
 from trajectory_lib.generation.config import GenerateConfig
 from trajectory_lib.generation.generate import generate_trajectories, make_robot_ready
 from trajectory_lib.generation.outputs import write_outputs
+from trajectory_lib.generation.study import StudySettings
 from trajectory_lib.robot.panda import PandaModel
 from trajectory_lib.sketches.canvas import world_T_canvas
 
@@ -33,6 +34,24 @@ def generate_for_robot(model_uri: str, uri: str, manifest_path: str | os.PathLik
     ready = make_robot_ready(gen, robot, scene, cfg.feasibility, cfg.timing, cfg.repair)
     return write_outputs(ready, info, out_dir, robot.urdf_path, world_T_canvas(scene.canvas),
                          manifest["dataset_version"], cfg.to_dict(), summary_path)
+
+
+def study_for_robot(model_uri: str, uri: str, manifest_path: str | os.PathLike[str], cfg: GenerateConfig,
+                    settings: StudySettings, out_dir: str | os.PathLike[str],
+                    summary_path: str | os.PathLike[str] | None = None, progress: Any = None) -> dict[str, Any]:
+    """The feasibility study (generation/study.py) of one registered model on every dataset task."""
+    from trajectory_lib.evaluation.run import model_info
+    from trajectory_lib.generation.study import run_study
+    from trajectory_lib.model.registry import load_model
+
+    manifest = json.loads(Path(manifest_path).read_text())
+    model, meta = load_model(model_uri, uri, manifest_path=manifest_path)
+    info = model_info(model_uri, uri, meta, manifest)
+    scene, tip_offset = dataset_scene(manifest_path)
+    result = run_study(model, info, list(meta["tasks"]), manifest_path, PandaModel(tip_offset=tip_offset), scene,
+                       world_T_canvas(scene.canvas), manifest["dataset_version"], cfg, settings, out_dir,
+                       summary_path, progress)
+    return {**result, "model": info}
 
 
 def export_dataset(manifest_path: str | os.PathLike[str], split: str, out_dir: str | os.PathLike[str],

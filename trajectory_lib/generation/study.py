@@ -1,0 +1,148 @@
+"""Feasibility study of one model: every task, from test posteriors and from the prior, repair off
+and on, at each pen compliance (SPEC 8; ``flow run generate --all-tasks``, the main job's last step).
+
+For each task and source, ``n_per_task`` drawings are decoded once (generate.py, seeded per task
+and source); each compliance setting checks them as decoded and after repair
+(``make_robot_ready``). Results:
+
+* SUMMARY rows (generation/outputs.py) per task x source x repair x compliance: rate, reasons,
+  median TOPP-RA duration; merged into ``metric_tables/feasibility.parquet``;
+* the export: the drawings feasible after repair at the catalog's compliance, from the first
+  source, as one ROS 2 bag, and their per-drawing rows (``drawings.parquet``, PER_DRAWING);
+* a figure per source: a grid of drawings, one row per task, green feasible, red with reasons.
+
+Output layout (this module owns it)::
+
+    <out>/                         catalog ``feasibility_study``
+    ├── bag/                       the exported drawings (one JointTrajectory each)
+    ├── panda_pen.urdf
+    ├── study.json                 model, settings, rows, and per exported drawing: task, index, key_id
+    ├── drawings.parquet           PER_DRAWING rows of every drawing at every setting (+ task order)
+    └── feasibility_<source>.png   the grid (after repair, at the catalog's compliance)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from trajectory_lib.export.ros2 import TOPIC, write_bag
+from trajectory_lib.generation.config import GenerateConfig
+from trajectory_lib.generation.generate import RobotReady, generate_trajectories, make_robot_ready
+from trajectory_lib.generation.outputs import PER_DRAWING, drawing_rows, merge_summary, summary_rows
+from trajectory_lib.planning.scene import SceneConfig
+from trajectory_lib.robot.panda import PandaModel
+
+FORMAT = "trajectory_lib.feasibility_study/1"
+SOURCES = ("test", "prior")
+
+
+@dataclass(frozen=True)
+class StudySettings:
+    n_per_task: int = 8
+    sources: tuple[str, ...] = SOURCES  # "test": posteriors of the task's first n test drawings; "prior": N(0, I)
+    compliance_mm: tuple[float, ...] = (2.0, 8.0)  # the first is the exported setting
+    repair_off_too: bool = True  # also report the rate as decoded
+
+    def __post_init__(self) -> None:
+        if self.n_per_task < 1:
+            raise ValueError(f"n_per_task = {self.n_per_task}: must be >= 1")
+        if not self.sources or set(self.sources) - set(SOURCES):
+            raise ValueError(f"sources {list(self.sources)}: must be some of {list(SOURCES)}")
+        if not self.compliance_mm or min(self.compliance_mm) <= 0:
+            raise ValueError(f"compliance_mm {list(self.compliance_mm)}: must be positive millimetres")
+
+
+def run_study(model: Any, model_info: dict[str, Any], tasks: list[str], manifest_path: str | os.PathLike[str],
+              robot: PandaModel, scene: SceneConfig, world_T_canvas: np.ndarray, dataset_version: str,
+              cfg: GenerateConfig, settings: StudySettings, out_dir: str | os.PathLike[str],
+              summary_path: str | os.PathLike[str] | None = None,
+              progress: Callable[[int, int, str], None] | None = None) -> dict[str, Any]:
+    """The study of the module docstring; returns rows, paths and the per-task table of the export."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    n = settings.n_per_task
+    summaries: list[dict[str, Any]] = []
+    drawings: list[dict[str, Any]] = []
+    exported: list[tuple[str, RobotReady]] = []  # (task, ready) at the exported setting
+    grids: dict[str, list[tuple[str, RobotReady]]] = {}
+    total, done = len(tasks) * len(settings.sources), 0
+    for source in settings.sources:
+        for task in tasks:
+            gen = generate_trajectories(model, tasks, task, n, cfg.seed, n if source == "test" else None, manifest_path)
+            keys = {**_model_keys(model_info), "task": task, "source": gen.source, "seed": gen.seed}
+            for c, compliance in enumerate(settings.compliance_mm):
+                feas = replace(cfg.feasibility, pen_compliance_mm=float(compliance))
+                ready = make_robot_ready(gen, robot, scene, feas, cfg.timing, cfg.repair)
+                rows = summary_rows(ready, keys, float(compliance), dataset_version)
+                summaries += rows if settings.repair_off_too else rows[-1:]
+                export = c == 0 and source == settings.sources[0]
+                drawings += [{**r, "repair": ready.repaired is not None, "pen_compliance_mm": float(compliance),
+                              "bag_index": None, "_exported": export} for r in drawing_rows(ready, keys)]
+                if c == 0:
+                    grids.setdefault(gen.source, []).append((task, ready))
+                if export:
+                    exported.append((task, ready))
+            done += 1
+            if progress:
+                progress(done, total, f"{task} ({source})")
+    bag_rows, timed = [], []
+    for task, ready in exported:
+        for i, t in enumerate(ready.timed):
+            if t is not None:
+                bag_rows.append({"bag_index": len(timed), "task": task, "index": i,
+                                 "key_id": ready.generated.key_ids[i], "duration_s": t.duration})
+                timed.append(t)
+    bag = write_bag(out / "bag", timed)
+    shutil.copyfile(robot.urdf_path, out / "panda_pen.urdf")
+    at = {(r["task"], r["index"]): r["bag_index"] for r in bag_rows}
+    for r in drawings:
+        if r.pop("_exported"):
+            r["bag_index"] = at.get((r["task"], r["index"]))
+    per = pd.DataFrame(drawings)
+    schema = PER_DRAWING.append(pa.field("repair", pa.bool_())).append(pa.field("pen_compliance_mm", pa.float64()))
+    pq.write_table(pa.Table.from_pandas(per[schema.names], schema=schema, preserve_index=False),
+                   out / "drawings.parquet")
+    figures = {}
+    from trajectory_lib.generation.plots import feasibility_grid
+
+    for source, readies in grids.items():
+        name = source.split(":")[0]
+        figures[name] = str(feasibility_grid(readies, world_T_canvas, f"{model_info['model']} v{model_info.get('model_version')}"
+                                             f" from {source}, after repair, pen compliance {settings.compliance_mm[0]:g} mm",
+                                             out / f"feasibility_{name}.png"))
+    sidecar = {"format": FORMAT, "topic": TOPIC, "bag": "bag", "urdf": "panda_pen.urdf", "model": model_info,
+               "dataset_version": dataset_version, "study": {**settings.__dict__},
+               "settings": cfg.to_dict(), "rows": summaries, "exported": bag_rows}
+    (out / "study.json").write_text(json.dumps(sidecar, indent=2, default=str))
+    if summary_path is not None:
+        merge_summary(summaries, summary_path)
+    return {"rows": summaries, "bag": str(bag), "n_exported": len(timed), "sidecar": str(out / "study.json"),
+            "drawings": str(out / "drawings.parquet"), "figures": figures,
+            "summary_table": str(summary_path) if summary_path else None}
+
+
+def _model_keys(info: dict[str, Any]) -> dict[str, Any]:
+    return {"model": info["model"], "model_version": info.get("model_version"), "run_id": info["run_id"],
+            "latent": info["latent"], "recipe": info["recipe"]}
+
+
+def rate_table(rows: list[dict[str, Any]]) -> pd.DataFrame:
+    """Rows -> one line per task x source: the rate as decoded and after repair, per compliance,
+    and the median duration after repair (the printed study table)."""
+    df = pd.DataFrame(rows)
+    df["setting"] = df.apply(lambda r: f"{'repaired' if r.repair else 'decoded'} {r.pen_compliance_mm:g} mm", axis=1)
+    wide = df.pivot_table(index=["source", "task"], columns="setting", values="feasibility_rate", sort=False)
+    first = df[df.repair & (df.pen_compliance_mm == df.pen_compliance_mm.iloc[0])]
+    wide["median s"] = first.set_index(["source", "task"]).median_duration_s
+    return wide.reset_index()
