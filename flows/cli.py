@@ -83,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     from flows.cli_generate import add_generate_parsers
 
     add_generate_parsers(run, sub)
-    pl = run.add_parser("pipeline", help="the main job: build the dataset, train, evaluate")
+    pl = run.add_parser("pipeline", help="the main job: build the dataset, train, evaluate, check what Model 64 draws")
     for action in b._actions:
         if action.option_strings and action.dest != "help":
             pl._add_action(action)
@@ -248,6 +248,10 @@ def _run_pipeline(args: argparse.Namespace) -> int:
     _print_summary(report_path, result["build"].get("task_states", {}))
     print_training(result["train"])
     print_evaluation(result["evaluate"])
+    from flows.cli_generate import print_study
+
+    if result["feasibility"] is not None:
+        print_study(result["feasibility"])
     return 0
 
 

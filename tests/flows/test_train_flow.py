@@ -131,14 +131,33 @@ def test_cli_generate_writes_bag_table_figure_and_prints_the_rate(built, capsys)
     capsys.readouterr()
     assert main(["run", "generate", "--task", CATS[0], "--n", "3", "--latent", "16", "--data-root", str(root)]) == 0
     out = capsys.readouterr().out
-    assert f"cvae-latent16-fit v1: {CATS[0]} (prior, seed 0): " in out and " of 3 feasible (" in out
+    assert f"cvae-latent16-fit v1: {CATS[0]} (prior, seed 0, as decoded): " in out and " of 3 feasible (" in out
+    assert f"cvae-latent16-fit v1: {CATS[0]} (prior, seed 0, after repair): " in out
     catalog = Catalog.load(root)
     run_dir = catalog.path("generation_run", model="cvae-latent16-fit", task=CATS[0].replace(" ", "_"), source="prior", seed=0)
     side = json.loads((run_dir / "generation.json").read_text())
     assert len(side["drawings"]) == 3 and (run_dir / "generated.png").exists() and (run_dir / "panda_pen.urdf").exists()
     assert len(list(read_bag(run_dir / "bag"))) == side["summary"]["feasible"]
     summary = pd.read_parquet(catalog.path("metric_tables", table="feasibility"))
-    assert list(summary.task) == [CATS[0]] and summary.n.iloc[0] == 3
+    assert list(summary.task) == [CATS[0]] * 2 and list(summary.n) == [3, 3] and sorted(summary.repair) == [False, True]
+    # the feasibility study: every task x source x repair x compliance, one bag of the feasible ones
+    assert main(["run", "generate", "--all-tasks", "--n", "2", "--latent", "16", "--data-root", str(root)]) == 0
+    out = capsys.readouterr().out
+    assert "feasibility of cvae-latent16-fit v1 (fit): rate per task" in out and "repaired 8 mm" in out
+    summary = pd.read_parquet(catalog.path("metric_tables", table="feasibility"))
+    study = summary[summary.source.isin(["test:2", "prior"])]
+    # the generate run's two rows (same run, task, source, seed, repair, compliance) are replaced by the study's
+    assert len(study) == len(CATS) * 2 * 2 * 2 and len(summary) == len(study)
+    assert set(study.pen_compliance_mm) == {2.0, 8.0} and (study.n == 2).all()
+    study_dir = catalog.path("feasibility_study", model="cvae-latent16-fit", seed=0)
+    side = json.loads((study_dir / "study.json").read_text())
+    exported = study[(study.source == "test:2") & study.repair & (study.pen_compliance_mm == 2.0)].feasible.sum()
+    assert len(side["exported"]) == exported == len(list(read_bag(study_dir / "bag")))
+    assert (study_dir / "feasibility_test.png").exists() and (study_dir / "feasibility_prior.png").exists()
+    per = pd.read_parquet(study_dir / "drawings.parquet")
+    assert len(per) == len(CATS) * 2 * 2 * 2 and per.bag_index.notna().sum() == exported
+    assert main(["run", "generate", "--all-tasks", "--sources", "tests", "--data-root", str(root)]) == 2
+    assert "sources ['tests']: must be some of" in capsys.readouterr().err
     assert main(["run", "generate", "--task", "not a task", "--latent", "16", "--data-root", str(root)]) == 1
     assert "is not one of the model's tasks" in capsys.readouterr().err
     assert main(["export", "ros", "--data-root", str(root), "--limit", "2"]) == 0
