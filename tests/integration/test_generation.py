@@ -91,6 +91,10 @@ def test_timing_respects_the_limits_at_every_point_and_keeps_the_positions(tiny_
         assert np.all(np.abs(t.velocities) <= PANDA_VELOCITY_LIMITS * (1 + 1e-6))
         assert np.all(np.abs(t.accelerations) <= PANDA_ACCELERATION_LIMITS * (1 + 1e-6))
         assert np.abs(t.velocities[[0, -1]]).max() < 1e-6  # rest to rest
+        # the path profile is consistent: s_dot advances by s_ddot dt over every interval
+        dt = np.diff(t.time_from_start)
+        sd, sdd = t.path_velocity, t.path_acceleration
+        np.testing.assert_allclose(sd[1:], sd[:-1] + sdd * dt, rtol=0, atol=1e-9 * sd.max())
         # time-optimal: some joint reaches its (scaled) velocity or acceleration bound
         use = max((np.abs(t.velocities) / PANDA_VELOCITY_LIMITS).max(), (np.abs(t.accelerations) / PANDA_ACCELERATION_LIMITS).max())
         assert use > 0.85 * cfg.scale

@@ -9,6 +9,15 @@ constrained; the test checks them against the limits at every point. Between way
 spline is not checked (as in every TOPP-RA use); ``scale`` < 1 keeps a margin for that and for
 the solver's tolerance. Rest to rest: s_dot = 0 at both ends.
 
+Consistency: the path profile is exact. Over interval i the path acceleration s_ddot_i is
+constant and is derived from the solver's squared path speeds, s_ddot_i = (s_dot_{i+1}^2 -
+s_dot_i^2) / (2 ds_i) (TOPP-RA's own ``sdd_vec`` agrees to ~1e-9), and dt_i = 2 ds_i / (s_dot_i +
+s_dot_{i+1}); so s_dot_{i+1} = s_dot_i + s_ddot_i dt_i holds to rounding (tested to 1e-9 relative).
+The joint velocities and accelerations are the chain rule at each waypoint, q' s_dot and
+q'' s_dot^2 + q' s_ddot (s_ddot of the interval that starts there). A finite difference of joint
+velocities between waypoints differs from them by O(dt) where the path curves: that is the
+spline, not an inconsistency, and a check of that kind (the ~1e-4 once noted) measures it.
+
 Consecutive identical waypoints (a pen dwell) have no path length; they are merged and the
 output lists each distinct waypoint once (``index`` maps output points to input steps).
 
@@ -43,6 +52,8 @@ class TimedTrajectory:
     velocities: np.ndarray  # (M, 7) rad/s, 0 at both ends
     accelerations: np.ndarray  # (M, 7) rad/s^2
     index: np.ndarray  # (M,) the input step of each output point
+    path_velocity: np.ndarray | None = None  # (M,) s_dot, path parameter s = cumulative joint-space distance
+    path_acceleration: np.ndarray | None = None  # (M - 1,) s_ddot, constant over each interval
 
     @property
     def duration(self) -> float:
@@ -68,7 +79,7 @@ def time_parameterise(joints: np.ndarray, cfg: TimingConfig = TimingConfig()) ->
     q = q[keep]
     if len(q) < 2:  # nothing moves
         z = np.zeros_like(q)
-        return TimedTrajectory(np.zeros(1), q[:1], z[:1], z[:1], index[:1])
+        return TimedTrajectory(np.zeros(1), q[:1], z[:1], z[:1], index[:1], np.zeros(1), np.zeros(0))
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q, axis=0), axis=1))])
     path = ta.SplineInterpolator(s, q)
     v = np.asarray(cfg.velocity_limits) * cfg.scale
@@ -81,12 +92,12 @@ def time_parameterise(joints: np.ndarray, cfg: TimingConfig = TimingConfig()) ->
     if data.return_code != algo.ParameterizationReturnCode.Ok or data.sd_vec is None:
         raise TimingFailed(f"TOPP-RA: {data.return_code}")
     sd = np.maximum(np.asarray(data.sd_vec, float), 0.0)
-    sdd = np.asarray(data.sdd_vec, float)  # per interval
     ds = np.diff(s)
+    sdd = (sd[1:] ** 2 - sd[:-1] ** 2) / (2.0 * ds)  # per interval, exactly consistent with sd (docstring)
     dt = 2.0 * ds / np.maximum(sd[:-1] + sd[1:], 1e-12)  # constant path acceleration per interval
     t = np.concatenate([[0.0], np.cumsum(dt)])
     d1, d2 = path(s, 1), path(s, 2)
     u = np.concatenate([sdd, sdd[-1:]])  # the last point: the final interval's deceleration
     vel = d1 * sd[:, None]
     acc = d2 * sd[:, None] ** 2 + d1 * u[:, None]
-    return TimedTrajectory(t, q, vel, acc, index)
+    return TimedTrajectory(t, q, vel, acc, index, sd, sdd)
