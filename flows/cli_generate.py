@@ -4,7 +4,7 @@ Usage::
 
     flow run generate --task NAME [--n 16] [--latent 64 | --model-uri URI] [--recipe fit|paper|task-space]
                       [--from-test K | --prior] [--seed S] [--out DIR] [--data-root DIR]
-    flow run generate --all-tasks [--n 8] [--sources test,prior] [--compliance 2,8] [--latent 64 | --model-uri URI]
+    flow run generate --all-tasks [--n 8] [--sources test,prior,aggregate] [--compliance 2,8] [--latent 64 | --model-uri URI]
     flow export ros [--split test] [--limit N] [--out DIR] [--data-root DIR]
 
 ``generate`` decodes n drawings of a task (from the prior, or from the posterior of the task's
@@ -30,7 +30,7 @@ def add_generate_parsers(run: argparse._SubParsersAction, sub: argparse._SubPars
     what.add_argument("--all-tasks", action="store_true",
                       help="the feasibility study: every task, test posteriors and prior, repair off and on")
     g.add_argument("--n", type=int, help="how many drawings (default 16; per task and source with --all-tasks: 8)")
-    g.add_argument("--sources", type=_names, help="with --all-tasks: test,prior (default both)")
+    g.add_argument("--sources", type=_names, help="with --all-tasks: some of test,prior,aggregate (default all three)")
     g.add_argument("--compliance", type=_numbers, metavar="MM,MM",
                    help="with --all-tasks: pen compliances in mm (default: the catalog's, 2, and 8)")
     which = g.add_mutually_exclusive_group()
@@ -113,7 +113,7 @@ def run_study(args: argparse.Namespace) -> int:
     from trajectory_lib.core.config import ConfigError
 
     if args.from_test or args.prior:
-        print("flow: with --all-tasks give --sources test,prior (the test source uses n test drawings per task)",
+        print("flow: with --all-tasks give --sources test,prior,aggregate (test: the posteriors of n test drawings per task)",
               file=sys.stderr)
         return 2
     try:
@@ -142,11 +142,13 @@ def print_study(result: dict) -> None:
 
     m = result["model"]
     wide = rate_table(result["rows"])
-    table = Table(title=f"feasibility of {m['model']} v{m.get('model_version')} ({m['recipe']}): rate per task")
+    table = Table(title=f"feasibility of {m['model']} v{m.get('model_version')} ({m['recipe']}): rate per task",
+                  caption="decoded / repaired: as the model decodes it / after repair, at a pen compliance of N mm; "
+                          "median s: TOPP-RA duration; repair mm: repair's median pen-tip move (median over drawings)")
     for col in wide.columns:
         table.add_column(str(col), justify="left" if col in ("source", "task") else "right")
     for _, row in wide.iterrows():
-        table.add_row(*[f"{v:.0%}" if isinstance(v, float) and c not in ("median s",) else
+        table.add_row(*[f"{v:.0%}" if isinstance(v, float) and c not in ("median s", "repair mm") else
                         (f"{v:.1f}" if isinstance(v, float) and v == v else str(v)) for c, v in row.items()])
     console = Console(width=None if sys.stdout.isatty() else 160)
     console.print(table)

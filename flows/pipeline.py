@@ -6,8 +6,9 @@
 3. ``evaluate`` the champions of those families (ISO 9283, the paper's Table 2) into the
    Parquet tables and figures;
 4. a small ``feasibility`` study of the champion Model 64 of the catalog's recipe (or the first
-   latent trained): ``MAIN_JOB_STUDY_N`` drawings per task from test posteriors, as decoded and
-   repaired, at the catalog's pen compliance and at 8 mm; the feasible ones as a ROS 2 bag.
+   latent trained): ``MAIN_JOB_STUDY_N`` drawings per task from test posteriors and new ones from
+   the fitted aggregate posterior, as decoded and repaired, at the catalog's pen compliance and
+   at 8 mm; the feasible test ones as a ROS 2 bag.
 A failed build stops the chain before training: the published dataset and the registry stay as
 they were.
 
@@ -35,7 +36,8 @@ MAIN_JOB_LATENTS = [64]
 # accuracy 3.73 cm against 3.94 without, at the same step budget); a build of its own
 # (`flow run build-dataset`) takes the catalog's run.ingest.augment (0) unless --augment says
 MAIN_JOB_AUGMENT = 3
-MAIN_JOB_STUDY_N = 8  # drawings per task of the closing feasibility study (from test posteriors)
+MAIN_JOB_STUDY_N = 8  # drawings per task of the closing feasibility study
+MAIN_JOB_STUDY_SOURCES = ("test", "aggregate")  # reconstructions of test drawings and new drawings (generate.py)
 
 
 @flow(name="pipeline")
@@ -60,6 +62,6 @@ def pipeline(source: str | None = None, format: str | None = None, categories: l
     cvae = [r for r in names if r != PCA]  # the study is of a generative model: none if only pca was trained
     recipe = default_recipe(catalog.train_defaults)
     studied = feasibility(n=MAIN_JOB_STUDY_N, latent=64 if 64 in lat else lat[0],
-                          recipe=recipe if recipe in cvae else cvae[0], sources=["test"], format=fmt,
+                          recipe=recipe if recipe in cvae else cvae[0], sources=list(MAIN_JOB_STUDY_SOURCES), format=fmt,
                           data_root=str(catalog.data_root)) if cvae else None
     return {"build": built, "train": trained, "evaluate": scored, "feasibility": studied}

@@ -145,17 +145,17 @@ def test_cli_generate_writes_bag_table_figure_and_prints_the_rate(built, capsys)
     out = capsys.readouterr().out
     assert "feasibility of cvae-latent16-fit v1 (fit): rate per task" in out and "repaired 8 mm" in out
     summary = pd.read_parquet(catalog.path("metric_tables", table="feasibility"))
-    study = summary[summary.source.isin(["test:2", "prior"])]
+    study = summary[summary.source.isin(["test:2", "prior", "aggregate:256"])]
     # the generate run's two rows (same run, task, source, seed, repair, compliance) are replaced by the study's
-    assert len(study) == len(CATS) * 2 * 2 * 2 and len(summary) == len(study)
+    assert len(study) == len(CATS) * 3 * 2 * 2 and len(summary) == len(study)
     assert set(study.pen_compliance_mm) == {2.0, 8.0} and (study.n == 2).all()
     study_dir = catalog.path("feasibility_study", model="cvae-latent16-fit", seed=0)
     side = json.loads((study_dir / "study.json").read_text())
     exported = study[(study.source == "test:2") & study.repair & (study.pen_compliance_mm == 2.0)].feasible.sum()
     assert len(side["exported"]) == exported == len(list(read_bag(study_dir / "bag")))
-    assert (study_dir / "feasibility_test.png").exists() and (study_dir / "feasibility_prior.png").exists()
+    assert all((study_dir / f"feasibility_{s}.png").exists() for s in ("test", "prior", "aggregate"))
     per = pd.read_parquet(study_dir / "drawings.parquet")
-    assert len(per) == len(CATS) * 2 * 2 * 2 and per.bag_index.notna().sum() == exported
+    assert len(per) == len(CATS) * 3 * 2 * 2 and per.bag_index.notna().sum() == exported
     assert main(["run", "generate", "--all-tasks", "--sources", "tests", "--data-root", str(root)]) == 2
     assert "sources ['tests']: must be some of" in capsys.readouterr().err
     assert main(["run", "generate", "--task", "not a task", "--latent", "16", "--data-root", str(root)]) == 1

@@ -1,9 +1,16 @@
 """Generate drawings with a trained CVAE and make them robot-ready (SPEC 8).
 
-``generate_trajectories``: n trajectories of one task, from the prior z ~ N(0, I) or from the
-posterior of test drawings (``from_test = K``: the task's first K command paths of the
-evaluation, evaluation/commands.py, cycled; one z ~ q(z | x, y) each), decoded and de-normalised
-to radians. ``make_robot_ready``: every trajectory through the feasibility rules
+``generate_trajectories``: n trajectories of one task, decoded and de-normalised to radians, with
+z drawn from one of three sources:
+
+* ``prior``: z ~ N(0, I), the CVAE's prior (the paper's generation);
+* ``test:K``: the posterior of test drawings (``from_test = K``: the task's first K command
+  paths of the evaluation, evaluation/commands.py, cycled; one z ~ q(z | x, y) each);
+* ``aggregate:K``: z ~ N(m_y, S_y), a Gaussian fitted to the posterior means of the task's first
+  K train drawings (``from_aggregate = K``): ex-post density estimation (Ghosh et al. 2020, "From
+  Variational to Deterministic Autoencoders", sec. 4). It samples where the decoder was trained
+  when the aggregate posterior is far from N(0, I), which a KL weight below 1 allows.
+ ``make_robot_ready``: every trajectory through the feasibility rules
 (simulation/feasibility.py) as decoded and, with repair on, again after repair
 (generation/repair.py); the feasible ones time-parameterised under the Panda's limits
 (export/timing.py). A drawing the check accepts as decoded but rejects after repair is exported
@@ -85,23 +92,27 @@ class RobotReady:
 
 @torch.no_grad()
 def generate_trajectories(model: torch.nn.Module, tasks: list[str], task: str, n: int, seed: int = 0,
-                          from_test: int | None = None, manifest_path: str | os.PathLike[str] | None = None
-                          ) -> Generated:
-    """n trajectories of ``task`` (module docstring); ``from_test`` needs the dataset's manifest."""
+                          from_test: int | None = None, manifest_path: str | os.PathLike[str] | None = None,
+                          from_aggregate: int | None = None) -> Generated:
+    """n trajectories of ``task`` (module docstring); ``from_test`` and ``from_aggregate`` need the
+    dataset's manifest."""
     if task not in tasks:
         raise ValueError(f"task {task!r} is not one of the model's tasks {tasks}")
+    if from_test and from_aggregate:
+        raise ValueError("give from_test or from_aggregate, not both")
+    if (from_test or from_aggregate) and manifest_path is None:
+        raise ValueError("from_test and from_aggregate need the dataset's manifest")
     label = tasks.index(task)
     model = model.eval()
     device = next(model.parameters()).device
-    gen = torch.Generator(device).manual_seed(_seed_int(seed, task, from_test or "prior"))
+    salt = from_test or (f"aggregate{from_aggregate}" if from_aggregate else "prior")
+    gen = torch.Generator(device).manual_seed(_seed_int(seed, task, salt))
     y = model.one_hot(torch.full((n,), label, device=device))
     k = model.cfg.latent
     keys = [""] * n
     if from_test:
         from trajectory_lib.evaluation.commands import choose_commands
 
-        if manifest_path is None:
-            raise ValueError("from_test needs the dataset's manifest")
         cs = choose_commands(manifest_path, "test", from_test)
         mine = np.nonzero(cs.label == label)[0]
         pick = mine[np.arange(n) % len(mine)]
@@ -109,11 +120,35 @@ def generate_trajectories(model: torch.nn.Module, tasks: list[str], task: str, n
         z = mu + torch.exp(0.5 * logvar) * torch.randn(mu.shape, generator=gen, device=device)
         keys = [cs.key_id[i] for i in pick]
         source = f"test:{from_test}"
+    elif from_aggregate:
+        mean, chol = aggregate_posterior(model, manifest_path, label, from_aggregate)
+        eps = torch.randn((n, k), generator=gen, device=device, dtype=torch.float64)
+        z = (mean + eps @ chol.T).float()
+        source = f"aggregate:{from_aggregate}"
     else:
         z = torch.randn((n, k), generator=gen, device=device)
         source = "prior"
     x = model.decode(z, y).cpu().numpy().astype(np.float64)
     return Generated(task, label, source, seed, denormalise_joints(x), keys)
+
+
+@torch.no_grad()
+def aggregate_posterior(model: torch.nn.Module, manifest_path: str | os.PathLike[str], label: int, k: int
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(mean (d,), Cholesky factor (d, d)) of the Gaussian fitted to the posterior means of the
+    first k train drawings of task ``label`` (float64; the covariance shrunk by 1e-4 I, which
+    also keeps it positive definite when k <= d)."""
+    from trajectory_lib.evaluation.commands import choose_commands
+
+    cs = choose_commands(manifest_path, "train", k)
+    mine = np.nonzero(cs.label == label)[0]
+    device = next(model.parameters()).device
+    y = model.one_hot(torch.full((len(mine),), label, device=device))
+    mu = model.encode(torch.as_tensor(cs.x[mine], device=device), y)[0].double()
+    mean = mu.mean(0)
+    cov = torch.cov(mu.T).reshape(len(mean), len(mean)) if len(mine) > 1 else torch.zeros(len(mean), len(mean))
+    cov = cov.to(mu) + 1e-4 * torch.eye(len(mean), dtype=torch.float64, device=device)
+    return mean, torch.linalg.cholesky(cov)
 
 
 def make_robot_ready(gen: Generated, robot: PandaModel, scene: SceneConfig, feasibility: FeasibilityConfig,

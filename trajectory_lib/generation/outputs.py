@@ -47,6 +47,7 @@ PER_DRAWING = pa.schema(_KEYS + [
     pa.field("steps_projected", pa.int32(), metadata={"description": "pen-down tips repair put on the surface"}),
     pa.field("steps_lifted", pa.int32(), metadata={"description": "pen-up tips repair lifted to the clearance"}),
     pa.field("max_tip_correction_mm", pa.float64(), metadata={"unit": "mm"}),
+    pa.field("median_tip_correction_mm", pa.float64(), metadata={"unit": "mm", "description": "over the steps moved"}),
     pa.field("duration_s", pa.float64(), metadata={"unit": "s", "description": "time-optimal, null if infeasible"}),
     pa.field("bag_index", pa.int32(), metadata={"description": "message index on the bag's topic, null if not exported"})])
 SUMMARY = pa.schema(_KEYS + [
@@ -54,7 +55,11 @@ SUMMARY = pa.schema(_KEYS + [
     pa.field("pen_compliance_mm", pa.float64(), metadata={"unit": "mm"}),
     pa.field("n", pa.int32()), pa.field("feasible", pa.int32()), pa.field("feasibility_rate", pa.float64()),
     pa.field("reasons", pa.string(), metadata={"description": "JSON {reason: count} of the rejected"}),
-    pa.field("median_duration_s", pa.float64(), metadata={"unit": "s"}), pa.field("dataset_version", pa.string())])
+    pa.field("median_duration_s", pa.float64(), metadata={"unit": "s"}),
+    pa.field("median_tip_correction_mm", pa.float64(),
+             metadata={"unit": "mm", "description": "after repair: median over drawings of the median tip move "
+                                                    "over the steps repair moved"}),
+    pa.field("dataset_version", pa.string())])
 
 
 def write_outputs(ready: RobotReady, model: dict[str, Any], out_dir: str | os.PathLike[str], urdf: str | os.PathLike[str],
@@ -111,7 +116,8 @@ def drawing_rows(ready: RobotReady, keys: dict[str, Any]) -> list[dict[str, Any]
                      "reverted": bool(ready.reverted[i]) if ready.reverted else False,
                      "steps_projected": rep.steps_projected if rep else None,
                      "steps_lifted": rep.steps_lifted if rep else None,
-                     "max_tip_correction_mm": rep.max_tip_correction_mm if rep else None})
+                     "max_tip_correction_mm": rep.max_tip_correction_mm if rep else None,
+                     "median_tip_correction_mm": rep.median_tip_correction_mm if rep else None})
         exported += t is not None
     return rows
 
@@ -126,10 +132,12 @@ def summary_rows(ready: RobotReady, keys: dict[str, Any], pen_compliance_mm: flo
         reasons = Counter((f.reason or "timing_failed") for f, t in zip(v.feasibility, v.timed) if t is None)
         durations = [t.duration for t in v.timed if t is not None]
         n = len(v.timed)
+        moves = [r.median_tip_correction_mm for r in ready.repairs or [] if r is not None] if repaired else []
         out.append({**keys, "repair": repaired, "pen_compliance_mm": pen_compliance_mm, "n": n,
                     "feasible": v.n_feasible, "feasibility_rate": v.n_feasible / max(n, 1),
                     "reasons": json.dumps(dict(reasons)),
                     "median_duration_s": float(np.median(durations)) if durations else None,
+                    "median_tip_correction_mm": float(np.median(moves)) if moves else None,
                     "dataset_version": dataset_version})
     return out
 

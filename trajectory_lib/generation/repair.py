@@ -67,6 +67,7 @@ class RepairReport:
     steps_projected: int  # pen-down tips put on the surface
     steps_lifted: int  # pen-up tips lifted to the clearance
     max_tip_correction_mm: float  # largest tip move of projection and lift
+    median_tip_correction_mm: float  # median tip move over the steps projected or lifted (0 if none)
     max_joint_correction_rad: float  # largest joint change of the whole repair
     ik_unconverged: int  # corrected tips left farther than ik_tolerance from their target
 
@@ -101,15 +102,16 @@ def repair(joints: np.ndarray, kin: BatchKinematics, canvas: CanvasConfig, cfg: 
     lift = ~down & (tips[:, 2] - under_z < cfg.clearance)
     target_z = np.where(down, surface_z, under_z + cfg.clearance)
     fix = np.flatnonzero(project | lift)
-    unconverged, tip_move = 0, 0.0
+    unconverged, tip_move, tip_median = 0, 0.0, 0.0
     if len(fix):
         targets = tips[fix].copy()
         targets[:, 2] = target_z[fix]
         q[fix], err = solve_pose(kin, q[fix], targets, rot[fix], cfg, lower, upper)
         unconverged = int((err > cfg.ik_tolerance).sum())
-        tip_move = float(np.linalg.norm(kin.tip(q[fix])[0] - tips[fix], axis=1).max())
+        moves = np.linalg.norm(kin.tip(q[fix])[0] - tips[fix], axis=1)
+        tip_move, tip_median = float(moves.max()), float(np.median(moves))
     report = RepairReport(clamped, respread, flickers, int(down.sum()), int(project.sum()), int(lift.sum()),
-                          1e3 * tip_move, float(np.abs(q - q0).max(initial=0.0)), unconverged)
+                          1e3 * tip_move, 1e3 * tip_median, float(np.abs(q - q0).max(initial=0.0)), unconverged)
     return Repaired(q, down, report)
 
 

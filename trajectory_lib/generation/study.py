@@ -1,7 +1,9 @@
 """Feasibility study of one model: every task, from test posteriors and from the prior, repair off
 and on, at each pen compliance (SPEC 8; ``flow run generate --all-tasks``, the main job's last step).
 
-For each task and source, ``n_per_task`` drawings are decoded once (generate.py, seeded per task
+Sources (generate.py): ``test`` (posteriors of the task's test drawings), ``prior`` (N(0, I)) and
+``aggregate`` (a Gaussian fitted to the task's train posteriors). For each task and source,
+``n_per_task`` drawings are decoded once (generate.py, seeded per task
 and source); each compliance setting checks them as decoded and after repair
 (``make_robot_ready``). Results:
 
@@ -44,13 +46,16 @@ from trajectory_lib.planning.scene import SceneConfig
 from trajectory_lib.robot.panda import PandaModel
 
 FORMAT = "trajectory_lib.feasibility_study/1"
-SOURCES = ("test", "prior")
+SOURCES = ("test", "prior", "aggregate")
+AGGREGATE_FIT = 256  # train drawings per task the aggregate source is fitted to (generate.py)
 
 
 @dataclass(frozen=True)
 class StudySettings:
     n_per_task: int = 8
-    sources: tuple[str, ...] = SOURCES  # "test": posteriors of the task's first n test drawings; "prior": N(0, I)
+    # "test": posteriors of the task's first n test drawings; "prior": N(0, I); "aggregate": the
+    # Gaussian fitted to the task's train posteriors (generate.py)
+    sources: tuple[str, ...] = SOURCES
     compliance_mm: tuple[float, ...] = (2.0, 8.0)  # the first is the exported setting
     repair_off_too: bool = True  # also report the rate as decoded
 
@@ -79,7 +84,8 @@ def run_study(model: Any, model_info: dict[str, Any], tasks: list[str], manifest
     total, done = len(tasks) * len(settings.sources), 0
     for source in settings.sources:
         for task in tasks:
-            gen = generate_trajectories(model, tasks, task, n, cfg.seed, n if source == "test" else None, manifest_path)
+            gen = generate_trajectories(model, tasks, task, n, cfg.seed, n if source == "test" else None, manifest_path,
+                                        AGGREGATE_FIT if source == "aggregate" else None)
             keys = {**_model_keys(model_info), "task": task, "source": gen.source, "seed": gen.seed}
             for c, compliance in enumerate(settings.compliance_mm):
                 feas = replace(cfg.feasibility, pen_compliance_mm=float(compliance))
@@ -139,10 +145,12 @@ def _model_keys(info: dict[str, Any]) -> dict[str, Any]:
 
 def rate_table(rows: list[dict[str, Any]]) -> pd.DataFrame:
     """Rows -> one line per task x source: the rate as decoded and after repair, per compliance,
-    and the median duration after repair (the printed study table)."""
+    the median duration and repair's median tip correction (the printed study table)."""
     df = pd.DataFrame(rows)
     df["setting"] = df.apply(lambda r: f"{'repaired' if r.repair else 'decoded'} {r.pen_compliance_mm:g} mm", axis=1)
     wide = df.pivot_table(index=["source", "task"], columns="setting", values="feasibility_rate", sort=False)
     first = df[df.repair & (df.pen_compliance_mm == df.pen_compliance_mm.iloc[0])]
-    wide["median s"] = first.set_index(["source", "task"]).median_duration_s
+    first = first.set_index(["source", "task"])
+    wide["median s"] = first.median_duration_s
+    wide["repair mm"] = first.median_tip_correction_mm
     return wide.reset_index()
