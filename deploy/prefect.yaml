@@ -96,9 +96,23 @@ deployments:
   - name: default
     description: >-
       Generate 16 drawings of a task (parameter `task`, default apple) with cvae-latent64-fit@champion,
-      check each in pybullet, time the feasible ones under the Panda's limits and write a ROS 2
-      bag (MCAP) with the URDF and a JSON sidecar; the feasibility summary table is updated.
+      repair them, check each in pybullet, time the feasible ones under the Panda's limits and write
+      a ROS 2 bag (MCAP) with the URDF and a JSON sidecar; the feasibility summary table is updated.
     entrypoint: flows/generate.py:generate
+    tags: [trajectory_lib, generate]
+    parameters: {}
+    work_pool:
+      name: trajectory-process
+      work_queue_name: default
+    concurrency_limit: 1
+
+  - name: default
+    description: >-
+      Feasibility study of cvae-latent64-fit@champion: 8 drawings of every task from test
+      posteriors, the prior and the fitted aggregate posterior, as decoded and after repair, at a
+      rigid (2 mm) and a compliant (8 mm) pen; rates into metrics/feasibility.parquet, a grid
+      figure per source and a ROS 2 bag of the feasible drawings.
+    entrypoint: flows/generate.py:feasibility
     tags: [trajectory_lib, generate]
     parameters: {}
     work_pool:

@@ -78,7 +78,8 @@ def _retraining_on_the_server(prefect: str, env: dict[str, str], data_root: Path
     from mlflow import MlflowClient
 
     listed = subprocess.run([prefect, "deployment", "ls"], env=env, capture_output=True, text=True, timeout=60)
-    for name in ("train/default", "retrain/scheduled", "pipeline/default", "build-dataset/default", "evaluate/default"):
+    for name in ("train/default", "retrain/scheduled", "pipeline/default", "build-dataset/default", "evaluate/default",
+                 "generate/default", "feasibility/default"):
         assert name in listed.stdout, listed.stdout
     inspect = subprocess.run([prefect, "deployment", "inspect", "retrain/scheduled"], env=env, capture_output=True,
                              text=True, timeout=60)

@@ -183,3 +183,42 @@ def test_tracking_uri_prefers_the_environment(tmp_path, monkeypatch):
     assert registry.tracking_uri(db) == f"sqlite:///{db}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:5000")
     assert registry.tracking_uri(db) == "http://127.0.0.1:5000"
+
+
+class _Planted:
+    """Unpickling this writes a marker file: proof that a loader unpickled what it was given."""
+
+    def __init__(self, marker: str):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.write_text, (Path(self.marker), "unpickled"))
+
+
+@pytest.mark.parametrize("how", ["pickle", "torch.save"])
+def test_a_pickled_checkpoint_or_weights_file_planted_in_the_folder_is_refused(tiny_dataset, tmp_path, how):
+    import pickle
+
+    import torch
+
+    from trajectory_lib.core.fileio import sha256_file
+    from trajectory_lib.model.checkpoint import CHECKPOINT, NotSafetensors, load_weights
+
+    manifest, _ = tiny_dataset
+    out = tmp_path / "run"
+    cfg = (ModelConfig(latent=16, channels=(8, 16, 32, 64), kernel=5), LossConfig(),
+           TrainConfig(epochs=1, batch_size=8, block_rows=4, threads=1, device="cpu", progress=False))
+    result = train(*cfg, manifest, out)
+    marker = tmp_path / "marker.txt"
+    for target in (out / CHECKPOINT, result.weights):
+        if how == "pickle":
+            target.write_bytes(pickle.dumps({"model": _Planted(str(marker))}))
+        else:
+            torch.save({"model": _Planted(str(marker))}, target)
+    side = json.loads(result.sidecar.read_text())  # a sidecar that matches the planted file's sha256
+    result.sidecar.write_text(json.dumps({**side, "weights_sha256": sha256_file(result.weights)}))
+    with pytest.raises(NotSafetensors, match="refused"):
+        train(*cfg, manifest, out)  # the resume reads the checkpoint first
+    with pytest.raises(NotSafetensors, match="never unpickled"):
+        load_weights(result.weights)
+    assert not marker.exists()  # nothing was unpickled

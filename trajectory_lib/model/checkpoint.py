@@ -97,16 +97,37 @@ def save_checkpoint(path: str | os.PathLike[str], model: torch.nn.Module, optimi
     return path
 
 
+class NotSafetensors(ValueError):
+    """A weights or checkpoint file that is not safetensors (a pickle, a zip, damage): refused."""
+
+
+def require_safetensors(path: str | os.PathLike[str]) -> Path:
+    """``path`` if it is a safetensors file (an 8-byte little-endian header length, then that
+    many bytes of a JSON header inside the file); else NotSafetensors. Checked before any
+    reader sees the file: a pickle planted under a weights name is never unpickled."""
+    path = Path(path)
+    size = path.stat().st_size
+    with path.open("rb") as f:
+        head = f.read(9)
+    n = int.from_bytes(head[:8], "little") if len(head) == 9 else -1
+    if not (2 <= n <= size - 8 and head[8:9] == b"{"):
+        kind = ("a pickle" if head[:1] == b"\x80" else "a zip archive (torch.save)" if head[:2] == b"PK"
+                else "not safetensors")
+        raise NotSafetensors(f"{path}: {kind}, refused (weights and checkpoints are read only as safetensors, "
+                             "never unpickled); delete the file or restore it")
+    return path
+
+
 def read_checkpoint_state(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The JSON ``state`` of a checkpoint, without reading its tensors."""
-    with safe_open(str(path), "pt") as f:
+    with safe_open(str(require_safetensors(path)), "pt") as f:
         return json.loads(f.metadata()["state"])["state"]
 
 
 def load_checkpoint(path: str | os.PathLike[str], model: torch.nn.Module, optimizer: torch.optim.Optimizer,
                     restore_rng: bool = True) -> tuple[dict[str, Any], dict[str, torch.Tensor] | None]:
     """Restore model, optimiser (and RNG) in place; returns (JSON state, best weights or None)."""
-    path = Path(path)
+    path = require_safetensors(path)
     with safe_open(str(path), "pt") as f:
         meta = json.loads(f.metadata()["state"])
     tensors = load_file(str(path))
@@ -155,6 +176,7 @@ def load_weights(weights_path: str | os.PathLike[str], device: str | torch.devic
     from trajectory_lib.model.cvae import CVAE
 
     meta = read_sidecar(weights_path)
+    require_safetensors(weights_path)
     if sha256_file(weights_path) != meta["weights_sha256"]:
         raise ValueError(f"{weights_path}: sha256 differs from its sidecar (corrupt or replaced)")
     if meta["format"] == PCA_FORMAT:
