@@ -14,6 +14,8 @@ Usage::
     flow export ros [--split test] [--limit N] [--data-root DIR]   # dataset trajectories as a bag
     flow dataset info [--data-root DIR] [--format simplified|raw]     # counts, version, per-class table
     flow dataset verify [--data-root DIR] [--format simplified|raw]   # checksums, shapes, ranges, splits
+    flow run generate --all-tasks [--n 8]               # the feasibility study of Model 64
+    flow registry check [--data-root DIR]           # every version's artifacts present and unaltered
     flow stack up [--port 4200] [--data-root DIR]   # Prefect server + work pool + deployments + worker
     flow stack down
     flow stack status
@@ -95,6 +97,10 @@ def build_parser() -> argparse.ArgumentParser:
         d.add_argument("--data-root", help="data root (default: $TRAJECTORY_DATA_ROOT or ./data)")
         d.add_argument("--format", choices=("simplified", "raw"), default="simplified")
 
+    reg = sub.add_parser("registry", help="the MLflow model registry").add_subparsers(dest="registry_cmd", required=True)
+    rc = reg.add_parser("check", help="every registered version: weights and sidecar present, sha256 as logged")
+    rc.add_argument("--data-root", help="data root (default: $TRAJECTORY_DATA_ROOT or ./data)")
+
     stack = sub.add_parser("stack", help="local Prefect stack").add_subparsers(dest="stack_cmd", required=True)
     up = stack.add_parser("up", help="start server, pool, deployments and a 2-slot worker")
     up.add_argument("--port", type=int, default=4200)
@@ -141,6 +147,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         return run_export(args)
     if args.command == "run" and args.flow_name == "pipeline":
         return _run_pipeline(args)
+    if args.command == "registry":
+        return _registry_check(args)
     if args.command == "dataset":
         return _dataset(args)
     if args.command == "stack":
@@ -253,6 +261,25 @@ def _run_pipeline(args: argparse.Namespace) -> int:
     if result["feasibility"] is not None:
         print_study(result["feasibility"])
     return 0
+
+
+def _registry_check(args: argparse.Namespace) -> int:
+    """``flow registry check``: one line per registered version, its problems; exit 1 if any."""
+    from tasks.train import registry_uri
+    from trajectory_lib.core.catalog import Catalog
+    from trajectory_lib.model.registry import check_registry
+
+    uri = registry_uri(Catalog.load(args.data_root))
+    rows = check_registry(uri)
+    bad = [r for r in rows if r["problems"]]
+    for r in rows:
+        alias = f" @{','.join(r['aliases'])}" if r["aliases"] else ""
+        print(f"{'PROBLEM' if r['problems'] else 'ok     '} {r['name']} v{r['version']}{alias} (run {r['run_id']})"
+              + "".join(f"\n        {p}" for p in r["problems"]))
+    print(f"registry check {uri}: {len(rows)} version(s), "
+          + ("all whole" if not bad else f"{len(bad)} with problems"
+             + (f", {sum(bool(r['aliases']) for r in bad)} of them behind an alias" if any(r['aliases'] for r in bad) else "")))
+    return 1 if bad else 0
 
 
 def _dataset(args: argparse.Namespace) -> int:

@@ -57,6 +57,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
         print(f"flow: {problem}", file=sys.stderr)
         return 2
     from flows.evaluate import NoModels, evaluate
+    from trajectory_lib.model.registry import ModelFilesMissing
     from flows.local_api import run_cli_flow
     from flows.train import NoDataset
 
@@ -64,7 +65,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
     result, status = run_cli_flow(
         lambda: evaluate(latents=args.models, recipes=args.recipe, model_uri=args.model_uri, split=args.split,
                          format=args.format, data_root=args.data_root, dump_samples=args.dump_samples),
-        (NoDataset, NoModels, ValueError), missing_hint="")
+        (NoDataset, NoModels, ValueError, ModelFilesMissing), missing_hint="")
     if status:
         return status
     print_evaluation(result)

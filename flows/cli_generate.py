@@ -84,13 +84,14 @@ def run_generate(args: argparse.Namespace) -> int:
     from flows.generate import generate
     from flows.local_api import run_cli_flow
     from flows.train import NoDataset
+    from trajectory_lib.model.registry import ModelFilesMissing
 
     # ValueError: an unknown task, another task list
     result, status = run_cli_flow(
         lambda: generate(task=args.task, n=args.n, latent=args.latent, recipe=args.recipe, model_uri=args.model_uri,
                          from_test=args.from_test, seed=args.seed, out=args.out, format=args.format,
                          data_root=args.data_root),
-        (NoDataset, ValueError), missing_hint="; train it first (`flow run train`)")
+        (NoDataset, ValueError, ModelFilesMissing), missing_hint="; train it first (`flow run train`)")
     if status:
         return status
     s = result["summary"]
@@ -109,6 +110,7 @@ def run_study(args: argparse.Namespace) -> int:
     from flows.generate import check_study_args, feasibility, model_settings
     from flows.local_api import run_cli_flow
     from flows.train import NoDataset
+    from trajectory_lib.model.registry import ModelFilesMissing
     from trajectory_lib.core.catalog import Catalog
     from trajectory_lib.core.config import ConfigError
 
@@ -126,7 +128,7 @@ def run_study(args: argparse.Namespace) -> int:
         lambda: feasibility(n=args.n, latent=args.latent, recipe=args.recipe, model_uri=args.model_uri,
                             sources=args.sources, compliance=args.compliance, seed=args.seed, out=args.out,
                             format=args.format, data_root=args.data_root),
-        (NoDataset, ValueError), missing_hint="; train it first (`flow run train`)")
+        (NoDataset, ValueError, ModelFilesMissing), missing_hint="; train it first (`flow run train`)")
     if status:
         return status
     print_study(result)

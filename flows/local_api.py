@@ -252,12 +252,41 @@ def prefect_api() -> Iterator[str]:
         server.stop()
 
 
+@contextmanager
+def no_console_traceback(expected: tuple[type[BaseException], ...]) -> Iterator[None]:
+    """While inside: Prefect's console log of a failed task or flow run keeps its one-line
+    message but drops the traceback when the exception is ``expected`` (the CLI then says what
+    happened in one line). Unexpected errors keep theirs. The run still ends Failed."""
+    import logging
+
+    from prefect.logging.handlers import PrefectConsoleHandler
+
+    class _Drop(logging.Filter):
+        def filter(self, record: logging.LogRecord) -> bool:
+            if record.exc_info and isinstance(record.exc_info[1], expected):
+                record.exc_info, record.exc_text = None, None
+            return True
+
+    drop = _Drop()
+    handlers = {h for lg in [logging.getLogger(), *(logging.getLogger(n) for n in logging.root.manager.loggerDict
+                                                    if n.startswith("prefect"))]
+                for h in getattr(lg, "handlers", []) if isinstance(h, PrefectConsoleHandler)}
+    for h in handlers:
+        h.addFilter(drop)
+    try:
+        yield
+    finally:
+        for h in handlers:
+            h.removeFilter(drop)
+
+
 def run_cli_flow(call: Callable[[], Any], expected: tuple[type[BaseException], ...],
                  missing_hint: str | None = None) -> tuple[Any, int]:
     """(result, 0) of ``call()`` on the local API; an ``expected`` error, or (with
-    ``missing_hint``) a registry error meaning "no such model", is one line on stderr and exit 1."""
+    ``missing_hint``) a registry error meaning "no such model", is one line on stderr and exit 1
+    (Prefect's console log of the failed run keeps its message line, without the traceback)."""
     try:
-        with prefect_api():
+        with prefect_api(), no_console_traceback(expected):
             return call(), 0
     except expected as exc:
         print(f"flow: {exc}", file=sys.stderr)

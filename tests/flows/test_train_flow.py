@@ -162,3 +162,29 @@ def test_cli_generate_writes_bag_table_figure_and_prints_the_rate(built, capsys)
     assert "is not one of the model's tasks" in capsys.readouterr().err
     assert main(["export", "ros", "--data-root", str(root), "--limit", "2"]) == 0
     assert "2 test trajectories of dataset" in capsys.readouterr().out
+
+
+def test_a_deleted_weights_file_is_one_line_for_evaluate_and_generate_and_registry_check_names_it(built, capsys):
+    from mlflow import MlflowClient
+
+    from flows.cli import main
+
+    root = built
+    trained = train(latents=[16], recipes=["fit"], epochs=1, data_root=str(root))
+    capsys.readouterr()
+    assert main(["registry", "check", "--data-root", str(root)]) == 0
+    out = capsys.readouterr().out
+    assert "ok      cvae-latent16-fit v1 @champion" in out and "1 version(s), all whole" in out
+    run_id = trained["models"][0]["run_id"]
+    artifacts = MlflowClient(_uri(root)).get_run(run_id).info.artifact_uri.removeprefix("file://")
+    (Path(artifacts) / "model" / "model.safetensors").unlink()
+    for argv in (["run", "evaluate", "--models", "16", "--recipe", "fit"], ["run", "generate", "--task", CATS[0], "--latent", "16"]):
+        assert main([*argv, "--data-root", str(root)]) == 1
+        stderr = capsys.readouterr().err
+        err = [line for line in stderr.splitlines() if line.startswith("flow: ")]
+        assert len(err) == 1 and "cvae-latent16-fit" in err[0] and "model.safetensors is missing" in err[0], err
+        assert "Traceback" not in stderr, stderr[-2000:]  # Prefect's log keeps its line, not the traceback
+    assert main(["registry", "check", "--data-root", str(root)]) == 1
+    out = capsys.readouterr().out
+    assert "PROBLEM cvae-latent16-fit v1 @champion" in out and "model.safetensors is missing" in out
+    assert "1 with problems, 1 of them behind an alias" in out

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from trajectory_lib import __version__
+from trajectory_lib.core.fileio import sha256_file
 
 EXPERIMENT = "cvae-training"
 CHAMPION = "champion"
@@ -34,6 +35,10 @@ PCA = "pca"  # the linear baseline's recipe name
 
 class TaskMismatch(ValueError):
     """A model and a dataset with different task lists (the label would mean another category)."""
+
+
+class ModelFilesMissing(LookupError):
+    """A registered version whose weights or sidecar are gone from its run's artifacts."""
 
 
 def is_missing(exc: Exception) -> bool:
@@ -97,7 +102,8 @@ def log_training(result: Any, uri: str, *, artifact_root: str | os.PathLike[str]
     name = model_name(result.model_config.latent, result.recipe)
     tags = {"dataset_version": result.dataset_version, "code_version": __version__,
             "early_stopping_epoch": str(result.best_epoch), "stopped_early": str(result.stopped_early),
-            "model_family": name, "recipe": result.recipe, "device": result.device, **(extra_tags or {})}
+            "model_family": name, "recipe": result.recipe, "device": result.device,
+            "weights_sha256": sha256_file(result.weights), **(extra_tags or {})}
     run = client.create_run(exp_id, run_name=run_name or name, tags=tags)
     run_id = run.info.run_id
     params = {**_flatten("model", asdict(result.model_config)), **_flatten("loss", asdict(result.loss_config)),
@@ -141,7 +147,8 @@ def log_baseline(weights: str | os.PathLike[str], sidecar: str | os.PathLike[str
     exp_id = _experiment_id(client, experiment, Path(artifact_root) if artifact_root else _default_artifacts(uri))
     run = client.create_run(exp_id, run_name=name, tags={
         "dataset_version": meta["dataset_version"], "code_version": __version__, "model_family": name,
-        "recipe": PCA, "stopped_early": "False", "early_stopping_epoch": "0", "device": "cpu"})
+        "recipe": PCA, "stopped_early": "False", "early_stopping_epoch": "0", "device": "cpu",
+        "weights_sha256": sha256_file(weights)})
     run_id = run.info.run_id
     client.log_batch(run_id, metrics=[Metric("explained_variance", float(meta["explained"]), int(time.time() * 1000), 0),
                                       Metric("noise_variance", float(meta["noise_var"]), int(time.time() * 1000), 0)],
@@ -206,7 +213,7 @@ def load_model(model_uri: str, uri: str, *, tasks: Sequence[str] | None = None,
     with tempfile.TemporaryDirectory(prefix="cvae-") as tmp:
         dst = Path(cache_dir) if cache_dir else Path(tmp)  # cache_dir: keep the downloaded files
         dst.mkdir(parents=True, exist_ok=True)
-        local = Path(client.download_artifacts(run_id, "model", str(dst)))  # weights + sidecar only
+        local = _download_model(client, run_id, dst, model_uri)  # weights + sidecar only
         model, meta = load_weights(local / WEIGHTS, device=device)
     if manifest_path is not None:
         tasks = json.loads(Path(manifest_path).read_text())["tasks"]
@@ -214,3 +221,61 @@ def load_model(model_uri: str, uri: str, *, tasks: Sequence[str] | None = None,
         raise TaskMismatch(f"{model_uri} was trained on tasks {meta['tasks']}, the dataset has {list(tasks)}: "
                          "labels would mean other categories")
     return model, {**meta, "run_id": run_id, "model_uri": model_uri}
+
+
+def _download_model(client: Any, run_id: str, dst: Path, label: str) -> Path:
+    """The run's ``model`` artifacts in ``dst``; ModelFilesMissing (one line naming the model and
+    the file) when the weights or the sidecar are gone."""
+    from trajectory_lib.model.checkpoint import SIDECAR, WEIGHTS
+
+    run = client.get_run(run_id)
+    where = f"{run.info.artifact_uri}/model"
+    family = run.data.tags.get("model_family")
+    label = f"{family} ({label})" if family and family not in label else label
+    try:
+        local = Path(client.download_artifacts(run_id, "model", str(dst)))
+    except Exception as exc:  # a local store raises OSError, a server MlflowException
+        if isinstance(exc, OSError) or is_missing(exc):
+            raise ModelFilesMissing(f"{label} (run {run_id}): its artifacts {where} are gone; "
+                                    "`flow registry check` lists every such version") from None
+        raise
+    for name in (WEIGHTS, SIDECAR):
+        if not (local / name).is_file():
+            raise ModelFilesMissing(f"{label} (run {run_id}): {name} is missing from {where}; "
+                                    "`flow registry check` lists every such version")
+    return local
+
+
+def check_registry(uri: str) -> list[dict[str, Any]]:
+    """Every registered version of every model, with its problems (empty: whole): the weights and
+    sidecar present in the run's artifacts, the weights' sha256 equal to the run's
+    ``weights_sha256`` tag (runs logged before the tag: the sidecar's) and to the sidecar's, and
+    each alias on a whole version. Rows: name, version, run_id, aliases, problems."""
+    from trajectory_lib.model.checkpoint import SIDECAR, WEIGHTS
+
+    client = _client(uri)
+    rows = []
+    for rm in client.search_registered_models():
+        aliases: dict[str, list[str]] = {}
+        for alias, version in (rm.aliases or {}).items():
+            aliases.setdefault(str(version), []).append(alias)
+        for mv in client.search_model_versions(f"name='{rm.name}'"):
+            problems: list[str] = []
+            with tempfile.TemporaryDirectory(prefix="registry-check-") as tmp:
+                try:
+                    local = _download_model(client, mv.run_id, Path(tmp), f"{rm.name} v{mv.version}")
+                except ModelFilesMissing as exc:
+                    problems.append(str(exc))
+                except Exception as exc:  # a run deleted from the store, an unreadable store
+                    problems.append(f"{rm.name} v{mv.version} (run {mv.run_id}): {type(exc).__name__}: {exc}")
+                else:
+                    actual = sha256_file(local / WEIGHTS)
+                    side = json.loads((local / SIDECAR).read_text()).get("weights_sha256")
+                    tagged = client.get_run(mv.run_id).data.tags.get("weights_sha256", side)
+                    if actual != tagged:
+                        problems.append(f"{WEIGHTS}: sha256 {actual[:12]} differs from the run's tag {str(tagged)[:12]}")
+                    if actual != side:
+                        problems.append(f"{WEIGHTS}: sha256 {actual[:12]} differs from its {SIDECAR} {str(side)[:12]}")
+            rows.append({"name": rm.name, "version": int(mv.version), "run_id": mv.run_id,
+                         "aliases": aliases.get(str(mv.version), []), "problems": problems})
+    return sorted(rows, key=lambda r: (r["name"], r["version"]))
