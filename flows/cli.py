@@ -195,7 +195,8 @@ def _run_build_dataset(args: argparse.Namespace) -> int:
         print(f"flow: {problem}", file=sys.stderr)
         return 2
     from flows.build_dataset import BuildFailed, build_dataset
-    from flows.local_api import prefect_api
+    from flows.local_api import no_console_traceback, prefect_api
+    from trajectory_lib.dataset.shards import IncompleteDataset
     from trajectory_lib.core.catalog import Catalog
 
     catalog = Catalog.load(args.data_root)
@@ -204,7 +205,7 @@ def _run_build_dataset(args: argparse.Namespace) -> int:
     result: dict[str, Any] = {}
     report_path = catalog.path("build_report", format=fmt)
     try:
-        with prefect_api():
+        with prefect_api(), no_console_traceback((BuildFailed, IncompleteDataset)):
             result = build_dataset(source=args.source, format=args.format, categories=args.categories,
                                    per_class=args.per_class, data_root=str(catalog.data_root),
                                    overrides=_build_overrides(args))
@@ -233,7 +234,8 @@ def _run_pipeline(args: argparse.Namespace) -> int:
         print(f"flow: {problem}", file=sys.stderr)
         return 2
     from flows.build_dataset import BuildFailed
-    from flows.local_api import prefect_api
+    from flows.local_api import no_console_traceback, prefect_api
+    from trajectory_lib.dataset.shards import IncompleteDataset
     from flows.pipeline import pipeline
     from trajectory_lib.core.catalog import Catalog
 
@@ -241,7 +243,7 @@ def _run_pipeline(args: argparse.Namespace) -> int:
     fmt = args.format or catalog.run_defaults.get("ingest", {}).get("format", "simplified")
     report_path = catalog.path("build_report", format=fmt)
     try:
-        with prefect_api():
+        with prefect_api(), no_console_traceback((BuildFailed, IncompleteDataset)):
             result = pipeline(source=args.source, format=args.format, categories=args.categories,
                               per_class=args.per_class, data_root=str(catalog.data_root), latents=args.latent,
                               recipes=args.recipe, epochs=args.epochs, overrides=_build_overrides(args))

@@ -46,6 +46,18 @@ def test_cli_missing_category_file_fails_that_category_with_exit_1(fixtures_dir,
     assert "zigzag" in rep["categories"]["zigzag"]["error"] and "SourceNotFoundError" in rep["categories"]["zigzag"]["error"]
 
 
+def test_a_build_refused_for_an_empty_split_says_so_in_one_line_without_a_traceback(tmp_path):
+    """Four bundled tasks of 4 drawings each leave a val or test split empty: the dataset is not
+    published; the user sees Prefect's run lines and one `flow:` line, no traceback."""
+    proc = subprocess.run(
+        [*FLOW, "run", "build-dataset", "--categories", "ant,apple,cactus,candle", "--per-class", "4",
+         "--data-root", str(tmp_path / "data")], capture_output=True, text=True, env=_env(tmp_path), timeout=300)
+    assert proc.returncode == 1, proc.stderr[-3000:]
+    said = [line for line in proc.stderr.splitlines() if line.startswith("flow: ")]
+    assert len(said) == 1 and "the dataset was not published" in said[0] and "is empty for task" in said[0], said
+    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
+
+
 def test_cli_rejects_a_name_that_is_not_a_category(tmp_path):
     proc = subprocess.run([*FLOW, "run", "build-dataset", "--categories", "apple,../etc"],
                           capture_output=True, text=True, env=_env(tmp_path), timeout=60)
