@@ -27,7 +27,10 @@ import trajectory_lib.model.training as training_mod
 import trajectory_lib.robot.panda as panda_mod
 from tasks.caching import stage_cache_policy, with_outputs
 from trajectory_lib.core.catalog import Catalog
+from trajectory_lib.core.fileio import exclusive_lock
 from trajectory_lib.model.config import TrainSection
+
+REGISTER_LOCK = ".register.lock"  # in the training folder: train, log and register as one step
 
 _MODULES = [hashing_mod, shards_mod, checkpoint_mod, model_config_mod, cvae_mod, data_mod, losses_mod, registry_mod,
             torch_fk_mod, training_mod, panda_mod]
@@ -71,8 +74,8 @@ def train_cvae(manifest_path: str, latent: int, recipe: str, train_section: dict
     catalog = Catalog.load(data_root)
     version = json.loads(Path(manifest_path).read_text())["dataset_version"]
     model_cfg, loss_cfg, loop = train_configs(train_section, latent, recipe, epochs)
-    out_dir = catalog.path("model_dir", dataset_version=version, recipe=recipe, latent=latent,
-                           run_key=training_mod.run_key(model_cfg, loss_cfg, loop, version))
+    key = training_mod.run_key(model_cfg, loss_cfg, loop, version)
+    out_dir = catalog.path("model_dir", dataset_version=version, recipe=recipe, latent=latent, run_key=key)
 
     def report(m: Any) -> None:
         logger.info("latent %d %s, epoch %d (step %d): train %.3f, val %.3f (tip max %.1f / mean %.1f mm), KL %.1f, "
@@ -82,12 +85,22 @@ def train_cvae(manifest_path: str, latent: int, recipe: str, train_section: dict
 
     copy_dir = catalog.path("training_cache", dataset_version=version)
     data_mod.prune_stream_copies(copy_dir)  # copies of older dataset versions (only large, streamed splits have one)
-    result = training_mod.train(model_cfg, loss_cfg, loop, manifest_path, out_dir, callbacks=[report],
-                                stream_copy_dir=copy_dir, recipe=recipe)
     uri = registry_uri(catalog)
-    run_id = registry_mod.log_training(result, uri, artifact_root=_artifact_root(catalog, uri))
     name = registry_mod.model_name(latent, recipe)
-    model_version = registry_mod.register(run_id, name, uri, alias=None)
+    # One trainer per checkpoint, and one version per training: an identical training (same
+    # folder) running elsewhere is waited for, and then its registered version is reused.
+    with exclusive_lock(out_dir / REGISTER_LOCK, on_wait=lambda: logger.info(
+            "an identical training (same configuration and dataset) holds %s: waiting for it to finish", out_dir)):
+        done = registry_mod.version_of_run_key(name, key, uri)
+        if done is not None:
+            logger.info("reusing %s v%d (run %s): the identical training registered it", name, done["version"],
+                        done["run_id"])
+            return _reused(done, out_dir, latent, recipe, version)
+        result = training_mod.train(model_cfg, loss_cfg, loop, manifest_path, out_dir, callbacks=[report],
+                                    stream_copy_dir=copy_dir, recipe=recipe)
+        run_id = registry_mod.log_training(result, uri, artifact_root=_artifact_root(catalog, uri),
+                                           extra_tags={"run_key": key})
+        model_version = registry_mod.register(run_id, name, uri, alias=None)
     figure = catalog.path("figures", name=f"loss_curve_{recipe}_latent{latent}")
     from trajectory_lib.model.plots import loss_curve
 
@@ -102,6 +115,21 @@ def train_cvae(manifest_path: str, latent: int, recipe: str, train_section: dict
                          "loss_curve": str(figure),
                          "samples_per_s": max((h.samples_per_s for h in result.history), default=0.0)},
                         result.weights)  # the figure is the latest training's: not an output to guard
+
+
+def _reused(done: dict[str, Any], out_dir: Path, latent: int, recipe: str, dataset_version: str) -> dict[str, Any]:
+    """train_cvae's result for a version an identical training registered (read from its sidecar)."""
+    from trajectory_lib.model.checkpoint import WEIGHTS, read_checkpoint_state
+
+    state = read_checkpoint_state(out_dir / checkpoint_mod.CHECKPOINT)
+    history = state.get("history", [])
+    return with_outputs({"name": done["name"], "version": done["version"], "run_id": done["run_id"], "latent": latent,
+                         "recipe": recipe, "dataset_version": dataset_version,
+                         "best_val_loss": state["best_val_loss"], "best_epoch": state["best_epoch"],
+                         "epochs_run": state["epoch"], "stopped_early": state["stopped_early"],
+                         "weights": str(out_dir / WEIGHTS), "loss_curve": "", "reused": True,
+                         "samples_per_s": max((h.get("samples_per_s", 0.0) for h in history), default=0.0)},
+                        out_dir / WEIGHTS)
 
 
 @task(task_run_name="promote[{name} v{version}]", cache_policy=NO_CACHE)

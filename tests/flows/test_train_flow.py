@@ -188,3 +188,42 @@ def test_a_deleted_weights_file_is_one_line_for_evaluate_and_generate_and_regist
     out = capsys.readouterr().out
     assert "PROBLEM cvae-latent16-fit v1 @champion" in out and "model.safetensors is missing" in out
     assert "1 with problems, 1 of them behind an alias" in out
+
+
+def test_two_identical_trainings_at_once_make_one_training_and_one_version(built):
+    """Two `flow run train` of the same family on one data root: the second waits for the first
+    (one line), then reuses the version it registered; no error, one registry version."""
+    import fcntl
+    import subprocess
+    import sys
+    import time
+
+    from mlflow import MlflowClient
+
+    root = built
+    cmd = [sys.executable, "-m", "flows.cli", "run", "train", "--latent", "16", "--recipe", "fit", "--epochs", "150",
+           "--data-root", str(root)]
+    first = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+    def held() -> bool:  # the first training holds its folder's lock
+        for lock in root.glob("06_models/*/cvae_fit_latent16_*/.register.lock"):
+            with open(lock) as f:
+                try:
+                    fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    fcntl.flock(f, fcntl.LOCK_UN)
+                except BlockingIOError:
+                    return True
+        return False
+
+    deadline = time.time() + 120
+    while not held() and first.poll() is None and time.time() < deadline:
+        time.sleep(0.2)
+    assert held(), "the first training never took its lock"
+    second = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    out_first = first.communicate(timeout=600)[0]
+    assert first.returncode == 0 and second.returncode == 0, out_first[-2000:] + second.stderr[-2000:]
+    said = second.stdout + second.stderr
+    assert "an identical training (same configuration and dataset) holds" in said and "waiting for it to finish" in said
+    assert "reusing cvae-latent16-fit v1" in said and "reusing" not in out_first
+    versions = MlflowClient(_uri(root)).search_model_versions("name='cvae-latent16-fit'")
+    assert len(versions) == 1

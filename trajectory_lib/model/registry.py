@@ -177,6 +177,23 @@ def register(run_id: str, name: str, uri: str, alias: str | None = CHAMPION) -> 
     return int(mv.version)
 
 
+def version_of_run_key(name: str, run_key: str, uri: str) -> dict[str, Any] | None:
+    """The newest version of ``name`` whose run carries the tag ``run_key`` (the training
+    folder's key: same configuration, budget and dataset), or None."""
+    client = _client(uri)
+    try:
+        versions = client.search_model_versions(f"name='{name}'")
+    except Exception as exc:
+        if is_missing(exc):
+            return None
+        raise
+    for mv in sorted(versions, key=lambda v: -int(v.version)):
+        run = client.get_run(mv.run_id)
+        if run.data.tags.get("run_key") == run_key:
+            return {"name": name, "version": int(mv.version), "run_id": mv.run_id, "tags": dict(run.data.tags)}
+    return None
+
+
 def get_champion(name: str, uri: str) -> dict[str, Any]:
     """The version behind ``name@champion``: {name, version, run_id, source, tags}."""
     mv = _client(uri).get_model_version_by_alias(name, CHAMPION)

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from trajectory_lib import __version__
+from trajectory_lib.core.fileio import exclusive_lock
 from trajectory_lib.model.checkpoint import (CHECKPOINT, SIDECAR, WEIGHTS, config_dict, load_checkpoint,
                                              read_checkpoint_state, save_checkpoint, save_weights)
 from trajectory_lib.model.config import LossConfig, ModelConfig, TrainConfig
@@ -153,15 +154,30 @@ def run_key(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig
                           .encode()).hexdigest()[:10]
 
 
+TRAIN_LOCK = ".train.lock"  # in the training folder: one trainer per checkpoint
+
+
 def train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig, manifest_path: str | os.PathLike[str],
           out_dir: str | os.PathLike[str], callbacks: Iterable[Callback] = (), resume: bool = True,
           tasks: Sequence[str] | None = None, stream_copy_dir: str | os.PathLike[str] | None = None,
-          recipe: str = "paper") -> TrainResult:
+          recipe: str = "paper", on_wait: Callable[[], None] | None = None) -> TrainResult:
     """Train a CVAE on a shard manifest; ``tasks`` (optional) must equal the dataset's list;
     ``recipe`` (the configuration's name) is recorded in the sidecar.
     ``stream_copy_dir``: where a streamed split's uncompressed copy lives (``train_cfg.stream_copy``;
-    without a folder, streaming decodes the shards)."""
+    without a folder, streaming decodes the shards).
+
+    One trainer per checkpoint: the folder's lock (``TRAIN_LOCK``) is held throughout; a second
+    training of the same folder calls ``on_wait()``, waits, then resumes from the checkpoint the
+    first one left (a finished training: no epoch to run, the same result)."""
     out = Path(out_dir)
+    with exclusive_lock(out / TRAIN_LOCK, on_wait):
+        return _train(model_cfg, loss_cfg, train_cfg, manifest_path, out, callbacks, resume, tasks,
+                      stream_copy_dir, recipe)
+
+
+def _train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig, manifest_path: str | os.PathLike[str],
+           out: Path, callbacks: Iterable[Callback], resume: bool, tasks: Sequence[str] | None,
+           stream_copy_dir: str | os.PathLike[str] | None, recipe: str) -> TrainResult:
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(train_cfg.threads)
     device = resolve_device(train_cfg.device)
