@@ -110,8 +110,42 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def check_catalog(data_root: str | None) -> str | None:
+    """The whole catalog, every section, as the commands will read it: None, or one line naming
+    the first bad setting (a recipe whose kernel cannot undo its stride, an unknown recipe, a
+    latent size, a generate or evaluate setting)."""
+    from trajectory_lib.core.catalog import Catalog, CatalogError
+    from trajectory_lib.core.config import ConfigError, RunConfig
+    from trajectory_lib.evaluation.config import EvalConfig
+    from trajectory_lib.generation.config import GenerateConfig
+    from trajectory_lib.model.config import check_train_section
+
+    try:
+        catalog = Catalog.load(data_root)
+        RunConfig.resolve(catalog.run_defaults)
+        check_train_section(catalog.train_defaults)
+        EvalConfig.from_dict(catalog.evaluate_defaults)
+        GenerateConfig.from_dict(catalog.generate_defaults)
+    except (ConfigError, CatalogError, OSError) as exc:
+        return f"{exc.args[0] if exc.args else exc} (catalog {_catalog_file()})"
+    return None
+
+
+def _catalog_file() -> str:
+    import os
+
+    from trajectory_lib.core.catalog import CATALOG_ENV, default_catalog_path
+
+    return os.environ.get(CATALOG_ENV) or str(default_catalog_path())
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.command != "stack" or args.stack_cmd == "up":
+        problem = check_catalog(getattr(args, "data_root", None))
+        if problem:
+            print(f"flow: {problem}", file=sys.stderr)
+            return 2
     if args.command not in ("run", "export"):
         return _dispatch(args)
     # Without a configured Prefect API, the temporary server starts now: it gets ready while

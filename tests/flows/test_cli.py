@@ -151,3 +151,31 @@ def test_cli_runs_share_one_migrated_server_database_and_record_their_runs(fixtu
     states = dict(tasks)
     # per run: ingest (a local source: no download task), 1 plan batch, shards, report, figure
     assert states == {"COMPLETED": 3 * 5}, states
+
+
+def test_a_bad_catalog_setting_is_one_line_and_exit_2_when_the_catalog_is_loaded(tmp_path):
+    """A recipe whose kernel cannot undo its stride, or an unknown default recipe, is caught
+    before any command works (not when a model is built), with one line and exit 2."""
+    import yaml
+
+    from trajectory_lib.core.catalog import default_catalog_path
+
+    raw = yaml.safe_load(default_catalog_path().read_text())
+    cases = []
+    bad_kernel = json.loads(json.dumps(raw))
+    bad_kernel["train"]["recipes"]["fit"] = {**bad_kernel["train"]["recipes"]["fit"],
+                                             "model": {**bad_kernel["train"]["recipes"]["fit"].get("model", {}),
+                                                       "kernel": 4, "stride": 1}}
+    cases.append((bad_kernel, "train recipe 'fit': train.model.kernel = 4 with stride 1"))
+    unknown = json.loads(json.dumps(raw))
+    unknown["train"]["recipe"] = "fast"
+    cases.append((unknown, "train.recipe = 'fast': must be one of"))
+    for i, (catalog, expected) in enumerate(cases):
+        path = tmp_path / f"catalog{i}.yaml"
+        path.write_text(yaml.safe_dump(catalog))
+        for argv in (["run", "train", "--latent", "16"], ["run", "evaluate"], ["registry", "check"]):
+            proc = subprocess.run([*FLOW, *argv, "--data-root", str(tmp_path / "data")], capture_output=True, text=True,
+                                  env={**_env(tmp_path), "TRAJECTORY_CATALOG": str(path)}, timeout=120)
+            lines = proc.stderr.strip().splitlines()
+            assert proc.returncode == 2 and len(lines) == 1 and expected in lines[0], (argv, proc.stderr[-2000:])
+    assert not (tmp_path / "data").exists()  # nothing started

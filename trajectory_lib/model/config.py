@@ -145,6 +145,20 @@ def default_recipe(data: dict[str, Any] | None) -> str:
     return (data or {}).get("recipe") or "paper"
 
 
+def check_train_section(data: dict[str, Any] | None) -> None:
+    """Every recipe of a catalog ``train`` section builds a valid configuration (ConfigError,
+    one line, naming the recipe, otherwise): run where the catalog is loaded, before any work."""
+    known = recipes(data)
+    if default_recipe(data) not in known:
+        raise ConfigError(f"train.recipe = {default_recipe(data)!r}: must be one of {sorted(known)} "
+                          "(catalog train.recipes)")
+    for name in known:
+        try:
+            TrainSection.from_dict(data, recipe=name)
+        except ConfigError as exc:
+            raise ConfigError(f"train recipe {name!r}: {exc}") from None
+
+
 @dataclass(frozen=True)
 class TrainSection:
     """The catalog's ``train`` section: model, loss and loop configuration of one recipe."""
@@ -181,6 +195,12 @@ def model_from_dict(data: dict[str, Any] | None) -> ModelConfig:
     if cfg.n_steps % cfg.stride ** len(cfg.channels):
         raise ConfigError(f"train.model.n_steps = {cfg.n_steps}: must be divisible by stride^layers "
                           f"= {cfg.stride}^{len(cfg.channels)}")
+    # the decoder's ConvTranspose1d must multiply the length by exactly the stride (cvae.py):
+    # output_padding = stride - kernel + 2 (kernel - 1) // 2 must lie in [0, stride)
+    if not (_is_int(cfg.kernel) and _is_int(cfg.stride) and cfg.kernel >= 1 and cfg.stride >= 1
+            and 0 <= cfg.stride - cfg.kernel + 2 * ((cfg.kernel - 1) // 2) < cfg.stride):
+        raise ConfigError(f"train.model.kernel = {cfg.kernel!r} with stride {cfg.stride!r}: the decoder cannot "
+                          "undo the stride exactly; use an odd kernel (the paper's: kernel 5, stride 2)")
     _one_of("model", cfg, normalization=NORMALIZATIONS, residual=RESIDUALS, output=OUTPUTS)
     return cfg
 
