@@ -68,6 +68,8 @@ deployments:
       Nightly: for every model family whose champion was trained on an older dataset version,
       train a challenger and promote it only if its mean path accuracy (ISO 9283) on the published
       dataset's validation command paths is better. An unchanged dataset trains nothing and says so.
+      One run at a time: a trigger while one runs waits (state AwaitingConcurrencySlot, shown in
+      the UI and `prefect flow-run ls`) and starts when it ends.
     entrypoint: flows/train.py:retrain
     tags: [trajectory_lib, train, scheduled]
     parameters: {}
@@ -78,7 +80,9 @@ deployments:
     work_pool:
       name: trajectory-process
       work_queue_name: default
-    concurrency_limit: 1
+    concurrency_limit:
+      limit: 1
+      collision_strategy: ENQUEUE   # a second trigger waits; CANCEL_NEW would skip it
 
   - name: default
     description: >-

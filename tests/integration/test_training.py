@@ -222,3 +222,35 @@ def test_a_pickled_checkpoint_or_weights_file_planted_in_the_folder_is_refused(t
     with pytest.raises(NotSafetensors, match="never unpickled"):
         load_weights(result.weights)
     assert not marker.exists()  # nothing was unpickled
+
+
+@pytest.mark.parametrize("fails", ["fsync", "replace"])
+def test_a_write_failure_during_a_checkpoint_save_leaves_the_previous_checkpoint_loadable(tiny_dataset, tmp_path,
+                                                                                         monkeypatch, fails):
+    """A disk-full during the next epoch's checkpoint (its data write, or its rename) stops the
+    training with the error; the previous checkpoint still loads, and a rerun resumes from it."""
+    import os
+
+    import trajectory_lib.model.checkpoint as ck
+    from trajectory_lib.model.checkpoint import CHECKPOINT, read_checkpoint_state
+
+    manifest, _ = tiny_dataset
+    out = tmp_path / "run"
+    cfg = (ModelConfig(latent=16, channels=(8, 16, 32, 64), kernel=5), LossConfig(),
+           TrainConfig(epochs=1, batch_size=8, block_rows=4, threads=1, device="cpu", progress=False))
+    train(*cfg, manifest, out)
+    before = (out / CHECKPOINT).read_bytes()
+    two = (cfg[0], cfg[1], replace(cfg[2], epochs=2))
+    real = getattr(os, fails)
+
+    def broken(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(ck.os, fails, broken)
+    with pytest.raises(OSError, match="No space left"):
+        train(*two, manifest, out)
+    monkeypatch.setattr(ck.os, fails, real)
+    assert (out / CHECKPOINT).read_bytes() == before and read_checkpoint_state(out / CHECKPOINT)["epoch"] == 1
+    assert not list(out.glob("*.tmp"))  # no half-written file left behind
+    resumed = train(*two, manifest, out)
+    assert resumed.epochs_run == 2

@@ -39,13 +39,19 @@ SIDECAR = "model.json"
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
+    """Write to a temporary name, fsync, rename: a failed or killed write leaves the previous
+    file whole (and no temporary behind, when the failure is an exception)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def _cpu(t: torch.Tensor) -> torch.Tensor:
