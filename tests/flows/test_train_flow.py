@@ -227,3 +227,64 @@ def test_two_identical_trainings_at_once_make_one_training_and_one_version(built
     assert "reusing cvae-latent16-fit v1" in said and "reusing" not in out_first
     versions = MlflowClient(_uri(root)).search_model_versions("name='cvae-latent16-fit'")
     assert len(versions) == 1
+
+
+def test_kill_9_mid_training_then_a_rerun_resumes_to_the_uninterrupted_weights(built, tmp_path):
+    """`flow run train` killed (SIGKILL, the whole process group) mid-training: the registry keeps
+    its one version and its champion; the rerun resumes from the last checkpoint and ends with
+    weights bit-equal to an uninterrupted training, and registers exactly one more version."""
+    import re
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from mlflow import MlflowClient
+    from safetensors.torch import load_file
+
+    from tasks.train import train_configs
+    from trajectory_lib.model.checkpoint import CHECKPOINT, read_checkpoint_state
+    from trajectory_lib.model.training import train as train_library
+
+    root = built
+    train(latents=[16], recipes=["fit"], epochs=1, data_root=str(root))  # v1, the champion
+    client = MlflowClient(_uri(root))
+    assert int(client.get_model_version_by_alias("cvae-latent16-fit", "champion").version) == 1
+    cmd = [sys.executable, "-m", "flows.cli", "run", "train", "--latent", "16", "--recipe", "fit", "--epochs", "60",
+           "--data-root", str(root)]
+    before = set(root.glob("06_models/*/cvae_fit_latent16_*"))
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline, ckpt = time.time() + 180, None
+    while ckpt is None and time.time() < deadline and proc.poll() is None:
+        for folder in set(root.glob("06_models/*/cvae_fit_latent16_*")) - before:  # this training's
+            c = folder / CHECKPOINT
+            if c.exists() and read_checkpoint_state(c)["epoch"] >= 3:
+                ckpt = c
+        time.sleep(0.05)
+    assert ckpt is not None and proc.poll() is None, "the training ended before it could be killed"
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=30)
+    killed_at = read_checkpoint_state(ckpt)["epoch"]
+    assert 3 <= killed_at < 60
+    assert [int(v.version) for v in client.search_model_versions("name='cvae-latent16-fit'")] == [1]
+    assert int(client.get_model_version_by_alias("cvae-latent16-fit", "champion").version) == 1
+    rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert rerun.returncode == 0, rerun.stderr[-3000:]
+    epochs = [int(e) for e in re.findall(r"latent 16 fit, epoch (\d+) ", rerun.stdout + rerun.stderr)]
+    assert epochs and epochs[0] > killed_at - 1, epochs[:5]  # resumed, not restarted
+    assert sorted(int(v.version) for v in client.search_model_versions("name='cvae-latent16-fit'")) == [1, 2]
+    # the uninterrupted reference: the same configuration on the same dataset, in one go
+    model_cfg, loss_cfg, loop = train_configs(Catalog.load(root).train_defaults, 16, "fit", 60)
+    ref = train_library(model_cfg, loss_cfg, loop, _manifest_of(root), tmp_path / "reference", recipe="fit")
+    a, b = load_file(str(ckpt.parent / "model.safetensors")), load_file(str(ref.weights))
+    assert a.keys() == b.keys() and all(torch_equal(a[k], b[k]) for k in a)
+
+
+def _manifest_of(root: Path) -> Path:
+    return Catalog.load(root).path("shard_manifest", format="simplified")
+
+
+def torch_equal(x, y) -> bool:
+    import torch
+
+    return bool(torch.equal(x, y))
