@@ -288,3 +288,39 @@ def torch_equal(x, y) -> bool:
     import torch
 
     return bool(torch.equal(x, y))
+
+
+def test_kill_9_between_registering_and_promoting_leaves_a_consistent_registry(built, capsys):
+    """Killed after its version is registered and before the champion moves: the registry holds
+    the new, whole version, the old champion, and `flow registry check` passes; the rerun
+    (a cache hit on the finished training) promotes by the rule without a third version."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from mlflow import MlflowClient
+
+    from flows.cli import main
+
+    root = built
+    train(latents=[16], recipes=["fit"], epochs=1, data_root=str(root))  # v1, the champion
+    client = MlflowClient(_uri(root))
+    cmd = [sys.executable, "-m", "flows.cli", "run", "train", "--latent", "16", "--recipe", "fit", "--epochs", "3",
+           "--data-root", str(root)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 180
+    while time.time() < deadline and proc.poll() is None:
+        if len(client.search_model_versions("name='cvae-latent16-fit'")) == 2:
+            os.killpg(proc.pid, signal.SIGKILL)  # registered; the promotion decision (an evaluation) is under way
+            break
+        time.sleep(0.02)
+    proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
+    assert int(client.get_model_version_by_alias("cvae-latent16-fit", "champion").version) == 1
+    capsys.readouterr()
+    assert main(["registry", "check", "--data-root", str(root)]) == 0
+    assert "2 version(s), all whole" in capsys.readouterr().out
+    rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert rerun.returncode == 0, rerun.stderr[-3000:]
+    assert sorted(int(v.version) for v in client.search_model_versions("name='cvae-latent16-fit'")) == [1, 2]
