@@ -21,6 +21,7 @@ from flows.train import published_manifest
 from tasks.evaluate import evaluate_model, publish_evaluation
 from tasks.train import registry_uri
 from trajectory_lib.core.catalog import Catalog
+from trajectory_lib.model.registry import data_format_of
 from trajectory_lib.core.config import ConfigError
 from trajectory_lib.evaluation.config import EvalConfig
 from trajectory_lib.evaluation.run import resolve_models
@@ -61,7 +62,7 @@ def evaluate(latents: list[int] | None = None, recipes: list[str] | None = None,
     manifest = published_manifest(catalog, format)
     uri = registry_uri(catalog)
     logger = get_run_logger()
-    refs, missing = resolve_models(latents, recipes, uri, model_uri)
+    refs, missing = resolve_models(latents, recipes, uri, model_uri, data_format_of(manifest))
     if missing:
         logger.info("no champion for %s: not evaluated (train them with `flow run train`)", ", ".join(missing))
     if not refs:

@@ -28,7 +28,7 @@ from trajectory_lib.core.config import ConfigError
 from trajectory_lib.generation.config import GenerateConfig
 from trajectory_lib.generation.study import SOURCES, StudySettings
 from trajectory_lib.model.config import LATENT_SIZES, default_recipe
-from trajectory_lib.model.registry import model_name
+from trajectory_lib.model.registry import data_format_of, model_name
 
 
 def check_generate_args(task: str, n: int | None, latent: int | None, recipe: str | None, from_test: int | None,
@@ -66,8 +66,9 @@ def generate(task: str = "apple", n: int | None = None, latent: int | None = Non
     settings, source = check_generate_args(task, n, latent, recipe, from_test, seed, catalog)
     recipe = recipe or default_recipe(catalog.train_defaults)
     manifest = published_manifest(catalog, format)
-    uri = model_uri or f"models:/{model_name(latent or 64, recipe)}@champion"
-    family = model_name(latent or 64, recipe) if not model_uri else model_uri.split("/")[1].split("@")[0]
+    name = model_name(latent or 64, recipe, data_format_of(manifest))
+    uri = model_uri or f"models:/{name}@champion"
+    family = name if not model_uri else model_uri.split("/")[1].split("@")[0]
     out_dir = out or str(catalog.path("generation_run", model=family, task=task.replace(" ", "_"), source=source,
                                       seed=settings.get("seed", 0)))
     return generate_drawings(uri, str(manifest), task, settings, str(catalog.data_root), out_dir, from_test)
@@ -99,7 +100,8 @@ def feasibility(n: int | None = None, latent: int | None = None, recipe: str | N
     study = check_study_args(n, sources or list(SOURCES), compliance or sorted({base, 8.0}, key=lambda c: c != base))
     recipe = recipe or default_recipe(catalog.train_defaults)
     manifest = published_manifest(catalog, format)
-    family = model_name(latent or 64, recipe) if not model_uri else model_uri.split("/")[1].split("@")[0]
+    name = model_name(latent or 64, recipe, data_format_of(manifest))
+    family = name if not model_uri else model_uri.split("/")[1].split("@")[0]
     uri = model_uri or f"models:/{family}@champion"
     out_dir = out or str(catalog.path("feasibility_study", model=family, seed=settings.get("seed", 0)))
     return feasibility_study(uri, str(manifest), settings, study, str(catalog.data_root), out_dir)

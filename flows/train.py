@@ -33,7 +33,7 @@ from trajectory_lib.dataset.shards import verify
 from trajectory_lib.model import promotion
 from trajectory_lib.model.config import LATENT_SIZES, TrainSection, default_recipe
 from trajectory_lib.model.config import recipes as catalog_recipes
-from trajectory_lib.model.registry import PCA, model_name
+from trajectory_lib.model.registry import PCA, data_format_of, model_name
 
 
 class NoDataset(RuntimeError):
@@ -135,8 +135,9 @@ def retrain(latents: list[int] | None = None, recipes: list[str] | None = None, 
     unchanged = []
     for recipe in recipes:
         for latent in latents:
-            champion = promotion.champion_or_none(latent, recipe, uri)
-            name = model_name(latent, recipe)
+            fmt = data_format_of(manifest)
+            champion = promotion.champion_or_none(latent, recipe, uri, fmt)
+            name = model_name(latent, recipe, fmt)
             done = promotion.trained_on(name, version, uri)
             if champion is not None and (champion["tags"].get("dataset_version") == version or done):
                 unchanged.append({"name": name, "champion_version": champion["version"],

@@ -86,7 +86,8 @@ def train_cvae(manifest_path: str, latent: int, recipe: str, train_section: dict
     copy_dir = catalog.path("training_cache", dataset_version=version)
     data_mod.prune_stream_copies(copy_dir)  # copies of older dataset versions (only large, streamed splits have one)
     uri = registry_uri(catalog)
-    name = registry_mod.model_name(latent, recipe)
+    fmt = registry_mod.data_format_of(manifest_path)
+    name = registry_mod.model_name(latent, recipe, fmt)
     # One trainer per checkpoint, and one version per training: an identical training (same
     # folder) running elsewhere is waited for, and then its registered version is reused.
     with exclusive_lock(out_dir / REGISTER_LOCK, on_wait=lambda: logger.info(
@@ -99,7 +100,7 @@ def train_cvae(manifest_path: str, latent: int, recipe: str, train_section: dict
         result = training_mod.train(model_cfg, loss_cfg, loop, manifest_path, out_dir, callbacks=[report],
                                     stream_copy_dir=copy_dir, recipe=recipe)
         run_id = registry_mod.log_training(result, uri, artifact_root=_artifact_root(catalog, uri),
-                                           extra_tags={"run_key": key})
+                                           extra_tags={"run_key": key}, data_format=fmt)
         model_version = registry_mod.register(run_id, name, uri, alias=None)
     figure = catalog.path("figures", name=f"loss_curve_{recipe}_latent{latent}")
     from trajectory_lib.model.plots import loss_curve
@@ -154,8 +155,10 @@ def fit_pca_baseline(manifest_path: str, latent: int, data_root: str) -> dict[st
                            run_key=pca_mod.PCA_FORMAT.rsplit("/", 1)[-1])
     weights, sidecar = pca_mod.save(model, out_dir)
     uri = registry_uri(catalog)
-    run_id = registry_mod.log_baseline(weights, sidecar, uri, artifact_root=_artifact_root(catalog, uri))
-    name = registry_mod.model_name(latent, registry_mod.PCA)
+    fmt = registry_mod.data_format_of(manifest_path)
+    run_id = registry_mod.log_baseline(weights, sidecar, uri, artifact_root=_artifact_root(catalog, uri),
+                                       data_format=fmt)
+    name = registry_mod.model_name(latent, registry_mod.PCA, fmt)
     model_version = registry_mod.register(run_id, name, uri, alias=None)
     get_run_logger().info("%s v%d (run %s): %.1f %% of the residual variance in %d components", name, model_version,
                           run_id, 100 * model.meta["explained"], latent)

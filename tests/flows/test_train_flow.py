@@ -324,3 +324,24 @@ def test_kill_9_between_registering_and_promoting_leaves_a_consistent_registry(b
     rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 0, rerun.stderr[-3000:]
     assert sorted(int(v.version) for v in client.search_model_versions("name='cvae-latent16-fit'")) == [1, 2]
+
+
+def test_family_names_carry_the_data_format(built):
+    """Models of the raw format register as their own families (`-raw`): a raw training never
+    adds a version to, or moves the champion of, the simplified family."""
+    from mlflow import MlflowClient
+
+    root = built
+    train(latents=[16], recipes=["fit"], epochs=1, data_root=str(root))  # simplified (the built dataset)
+    build_dataset(source=str(root.parent / "source"), format="raw", categories=CATS, data_root=str(root),
+                  overrides={"split": {"train": 0.6, "val": 0.2, "test": 0.2}})
+    raw = train(latents=[16], recipes=["fit", "pca"], epochs=1, format="raw", data_root=str(root))
+    assert sorted(m["name"] for m in raw["models"]) == ["cvae-latent16-fit-raw", "pca-latent16-raw"]
+    client = MlflowClient(_uri(root))
+    assert [int(v.version) for v in client.search_model_versions("name='cvae-latent16-fit'")] == [1]
+    raw_run = client.get_run(raw["models"][0]["run_id"])
+    assert raw_run.data.tags["data_format"] == "raw" and raw_run.data.tags["model_family"] == "cvae-latent16-fit-raw"
+    from flows.evaluate import evaluate
+
+    scored = evaluate(latents=[16], recipes=["fit"], format="raw", data_root=str(root))
+    assert [m["model"] for m in scored["models"]] == ["cvae-latent16-fit-raw"]

@@ -43,8 +43,8 @@ class ModelRef:
     recipe: str | None = None
 
 
-def resolve_models(latents: list[int], recipes: list[str], uri: str, model_uri: str | None = None
-                   ) -> tuple[list[ModelRef], list[str]]:
+def resolve_models(latents: list[int], recipes: list[str], uri: str, model_uri: str | None = None,
+                   data_format: str = "simplified") -> tuple[list[ModelRef], list[str]]:
     """The champions of the requested families (or the one ``model_uri``); and the families
     that have no champion."""
     from trajectory_lib.model.promotion import champion_or_none
@@ -55,8 +55,8 @@ def resolve_models(latents: list[int], recipes: list[str], uri: str, model_uri: 
     found, missing = [], []
     for recipe in recipes:
         for k in latents:
-            name = model_name(k, recipe)
-            if champion_or_none(k, recipe, uri) is None:
+            name = model_name(k, recipe, data_format)
+            if champion_or_none(k, recipe, uri, data_format) is None:
                 missing.append(name)
             else:
                 found.append(ModelRef(f"models:/{name}@champion", name, k, recipe))

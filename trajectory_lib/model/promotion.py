@@ -21,14 +21,14 @@ RULE = ("promote if there is no champion, the champion's tasks differ from the d
         "(ties keep the champion)")
 
 
-def champion_or_none(latent: int, recipe: str, uri: str) -> dict[str, Any] | None:
+def champion_or_none(latent: int, recipe: str, uri: str, data_format: str = "simplified") -> dict[str, Any] | None:
     """The family's champion, None when it has none (any other registry error is raised)."""
     from mlflow.exceptions import MlflowException
 
     from trajectory_lib.model.registry import get_champion, is_missing, model_name
 
     try:
-        return get_champion(model_name(latent, recipe), uri)
+        return get_champion(model_name(latent, recipe, data_format), uri)
     except MlflowException as exc:
         if is_missing(exc):
             return None

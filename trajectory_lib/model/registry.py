@@ -56,13 +56,23 @@ def tracking_uri(default_db: str | os.PathLike[str]) -> str:
     return f"sqlite:///{Path(default_db).resolve()}"
 
 
-def model_name(latent: int, recipe: str) -> str:
-    """Registered-model family of a recipe (model/config.py): ``cvae-latent64`` for the paper's,
-    ``cvae-latent64-<recipe>`` for another (``cvae-latent64-fit``), ``pca-latent64`` for the
-    linear baseline (model/pca.py)."""
-    if recipe == PCA:
-        return f"pca-latent{latent}"
-    return f"cvae-latent{latent}" + ("" if recipe == "paper" else f"-{recipe}")
+DEFAULT_FORMAT = "simplified"  # the Quick, Draw! format whose families carry no suffix
+
+
+def model_name(latent: int, recipe: str, data_format: str = DEFAULT_FORMAT) -> str:
+    """Registered-model family of a recipe (model/config.py) on a data format: ``cvae-latent64``
+    for the paper's, ``cvae-latent64-<recipe>`` for another (``cvae-latent64-fit``),
+    ``pca-latent64`` for the linear baseline (model/pca.py); models trained on another format
+    than simplified add it (``cvae-latent64-fit-raw``), so incomparable models never share a
+    family, and the simplified families keep the names they always had."""
+    base = f"pca-latent{latent}" if recipe == PCA else f"cvae-latent{latent}" + ("" if recipe == "paper" else f"-{recipe}")
+    return base if data_format == DEFAULT_FORMAT else f"{base}-{data_format}"
+
+
+def data_format_of(manifest_path: str | os.PathLike[str]) -> str:
+    """The Quick, Draw! format of a published dataset: its manifest's folder (the catalog's
+    ``shard_manifest``: 05_model_input/shards/{format}/manifest.json)."""
+    return Path(manifest_path).resolve().parent.name
 
 
 def _client(uri: str) -> Any:
@@ -91,7 +101,7 @@ def _flatten(prefix: str, d: dict[str, Any]) -> dict[str, str]:
 
 def log_training(result: Any, uri: str, *, artifact_root: str | os.PathLike[str] | None = None,
                  experiment: str = EXPERIMENT, run_name: str | None = None,
-                 extra_tags: dict[str, str] | None = None) -> str:
+                 extra_tags: dict[str, str] | None = None, data_format: str = DEFAULT_FORMAT) -> str:
     """Log a TrainResult (training.py) as one MLflow run; returns the run id."""
     from mlflow.entities import Metric, Param
 
@@ -99,8 +109,8 @@ def log_training(result: Any, uri: str, *, artifact_root: str | os.PathLike[str]
 
     client = _client(uri)
     exp_id = _experiment_id(client, experiment, Path(artifact_root) if artifact_root else _default_artifacts(uri))
-    name = model_name(result.model_config.latent, result.recipe)
-    tags = {"dataset_version": result.dataset_version, "code_version": __version__,
+    name = model_name(result.model_config.latent, result.recipe, data_format)
+    tags = {"dataset_version": result.dataset_version, "data_format": data_format, "code_version": __version__,
             "early_stopping_epoch": str(result.best_epoch), "stopped_early": str(result.stopped_early),
             "model_family": name, "recipe": result.recipe, "device": result.device,
             "weights_sha256": sha256_file(result.weights), **(extra_tags or {})}
@@ -135,18 +145,20 @@ def log_training(result: Any, uri: str, *, artifact_root: str | os.PathLike[str]
 
 
 def log_baseline(weights: str | os.PathLike[str], sidecar: str | os.PathLike[str], uri: str, *,
-                 artifact_root: str | os.PathLike[str] | None = None, experiment: str = EXPERIMENT) -> str:
+                 artifact_root: str | os.PathLike[str] | None = None, experiment: str = EXPERIMENT,
+                 data_format: str = DEFAULT_FORMAT) -> str:
     """Log a saved pca baseline (model/pca.py) as one MLflow run like a training's: the same
     ``model`` artifacts, tags and params, so it registers and evaluates like a CVAE."""
     from mlflow.entities import Metric, Param
 
     meta = json.loads(Path(sidecar).read_text())
     latent = int(meta["model_config"]["latent"])
-    name = model_name(latent, PCA)
+    name = model_name(latent, PCA, data_format)
     client = _client(uri)
     exp_id = _experiment_id(client, experiment, Path(artifact_root) if artifact_root else _default_artifacts(uri))
     run = client.create_run(exp_id, run_name=name, tags={
-        "dataset_version": meta["dataset_version"], "code_version": __version__, "model_family": name,
+        "dataset_version": meta["dataset_version"], "data_format": data_format, "code_version": __version__,
+        "model_family": name,
         "recipe": PCA, "stopped_early": "False", "early_stopping_epoch": "0", "device": "cpu",
         "weights_sha256": sha256_file(weights)})
     run_id = run.info.run_id
