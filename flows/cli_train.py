@@ -62,10 +62,13 @@ def run_train(args: argparse.Namespace, which: str) -> int:
         return 2
     from flows.local_api import run_cli_flow
     from flows.train import NoDataset, retrain, train
+    from trajectory_lib.model.checkpoint import NotSafetensors
+    from trajectory_lib.model.training import Diverged
 
     fn = train if which == "train" else retrain
     result, status = run_cli_flow(lambda: fn(latents=args.latent, recipes=args.recipe, epochs=args.epochs,
-                                             format=args.format, data_root=args.data_root), (NoDataset,))
+                                             format=args.format, data_root=args.data_root),
+                                  (NoDataset, Diverged, NotSafetensors))
     if status:
         return status
     print_training(result)

@@ -345,3 +345,38 @@ def test_family_names_carry_the_data_format(built):
 
     scored = evaluate(latents=[16], recipes=["fit"], format="raw", data_root=str(root))
     assert [m["model"] for m in scored["models"]] == ["cvae-latent16-fit-raw"]
+
+
+def test_a_diverging_training_stops_in_one_line_and_keeps_the_checkpoint_and_the_champion(built, tmp_path, capsys,
+                                                                                            monkeypatch):
+    """A learning rate that blows the weights up: the loss turns non-finite in the first epoch
+    that runs; `flow run train` says so in one line (exit 1, no traceback), the last good
+    checkpoint stays loadable and the champion stays where it was."""
+    import yaml
+    from mlflow import MlflowClient
+
+    from flows.cli import main
+    from trajectory_lib.core.catalog import default_catalog_path
+    from trajectory_lib.model.checkpoint import CHECKPOINT, read_checkpoint_state
+
+    root = built
+    train(latents=[16], recipes=["fit"], epochs=1, data_root=str(root))  # v1, the champion
+    raw = yaml.safe_load(default_catalog_path().read_text())
+    fit = raw["train"]["recipes"]["fit"]
+    raw["train"]["recipes"]["fit"] = {**fit, "loop": {**fit.get("loop", {}), "learning_rate": 1e12, "grad_clip": 0,
+                                                       "warmup_steps": 0}}
+    catalog = tmp_path / "diverging.yaml"
+    catalog.write_text(yaml.safe_dump(raw))
+    monkeypatch.setenv("TRAJECTORY_CATALOG", str(catalog))
+    capsys.readouterr()
+    assert main(["run", "train", "--latent", "16", "--recipe", "fit", "--epochs", "3", "--data-root", str(root)]) == 1
+    err = capsys.readouterr().err
+    said = [line for line in err.splitlines() if line.startswith("flow: ")]
+    assert len(said) == 1 and "the training diverged at epoch" in said[0], err[-2000:]
+    assert "Traceback" not in err
+    client = MlflowClient(_uri(root))
+    assert [int(v.version) for v in client.search_model_versions("name='cvae-latent16-fit'")] == [1]
+    assert int(client.get_model_version_by_alias("cvae-latent16-fit", "champion").version) == 1
+    ckpts = list(root.glob(f"06_models/*/cvae_fit_latent16_*/{CHECKPOINT}"))
+    assert len(ckpts) == 2  # v1's, and the diverged training's last good one (epoch 1: one step per epoch here)
+    assert all(read_checkpoint_state(c)["epoch"] == 1 for c in ckpts)

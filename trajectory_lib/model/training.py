@@ -70,6 +70,10 @@ class EpochMetrics:
         return cls(**d)
 
 
+class Diverged(FloatingPointError):
+    """A non-finite training loss: the epoch's checkpoint is not written, the last good one stays."""
+
+
 @dataclass(frozen=True)
 class TrainResult:
     out_dir: Path
@@ -237,7 +241,9 @@ def _train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig,
                                                    step0, int(total_steps), bar)
             t_train = time.perf_counter() - t0
             if not math.isfinite(train_parts["total"]):  # before the checkpoint: the last one stays sound
-                raise FloatingPointError(f"epoch {epoch}: training loss is {train_parts['total']}")
+                raise Diverged(f"{out.name}: the training diverged at epoch {epoch} (loss {train_parts['total']}); "
+                               f"the checkpoint of epoch {epoch - 1} and the registry are as they were: lower the "
+                               "learning rate or clip the gradients (train.loop)")
             val = _evaluate(model, val_data, loss_cfg, fk, device, train_cfg.seed)
             step = min(step0 + per_epoch, int(total_steps))
             score = val["tip_max"] if train_cfg.monitor == "val_tip_max" else val["total"]
