@@ -30,6 +30,8 @@ from tasks.train import fit_pca_baseline, promote, registry_uri, train_cvae
 from trajectory_lib.core.catalog import Catalog
 from trajectory_lib.core.config import ConfigError
 from trajectory_lib.dataset.shards import verify
+from trajectory_lib.evaluation.config import EvalConfig
+from trajectory_lib.evaluation.run import path_accuracy_score
 from trajectory_lib.model import promotion
 from trajectory_lib.model.config import LATENT_SIZES, TrainSection, default_recipe
 from trajectory_lib.model.config import recipes as catalog_recipes
@@ -85,6 +87,11 @@ def _train_and_decide(catalog: Catalog, manifest: Path, latents: list[int], reci
     the rule. Returns one decision per family."""
     root = str(catalog.data_root)
     uri = registry_uri(catalog)
+    cfg = EvalConfig.from_dict(catalog.evaluate_defaults)
+
+    def scorer(model_uri: str) -> float:  # the promotion score: val path accuracy (cm), evaluation/run.py
+        return path_accuracy_score(model_uri, uri, manifest, cfg, "val")[0]
+
     decisions = []
     for recipe in recipe_list:
         for latent in latents:
@@ -98,7 +105,7 @@ def _train_and_decide(catalog: Catalog, manifest: Path, latents: list[int], reci
                 # a cache hit naming a version this registry does not hold (the store was reset)
                 get_run_logger().info("%s v%d is not in %s: training again", trained["name"], trained["version"], uri)
                 trained = fit.with_options(refresh_cache=True).submit(**kwargs).result()
-            decision = promotion.decide(trained["name"], trained["version"], manifest, uri, catalog.evaluate_defaults)
+            decision = promotion.decide(trained["name"], trained["version"], uri, scorer)
             if decision["promote"]:
                 promote(trained["name"], trained["version"], root, decision)
             decisions.append({**trained, **decision})

@@ -231,7 +231,7 @@ def test_a_write_failure_during_a_checkpoint_save_leaves_the_previous_checkpoint
     training with the error; the previous checkpoint still loads, and a rerun resumes from it."""
     import os
 
-    import trajectory_lib.model.checkpoint as ck
+    import trajectory_lib.core.fileio as ck  # where checkpoints are written atomically
     from trajectory_lib.model.checkpoint import CHECKPOINT, read_checkpoint_state
 
     manifest, _ = tiny_dataset

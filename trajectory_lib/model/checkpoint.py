@@ -30,28 +30,12 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save
 
-from trajectory_lib.core.fileio import sha256_file, write_json_atomic
+from trajectory_lib.core.fileio import sha256_file, write_bytes_atomic, write_json_atomic
+from trajectory_lib.model.formats import CHECKPOINT, PCA_FORMAT, SIDECAR, WEIGHTS, WEIGHTS_FORMAT
 
-WEIGHTS_FORMAT = "trajectory_lib.cvae/1"
-CHECKPOINT = "checkpoint.safetensors"
-WEIGHTS = "model.safetensors"
-SIDECAR = "model.json"
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    """Write to a temporary name, fsync, rename: a failed or killed write leaves the previous
-    file whole (and no temporary behind, when the failure is an exception)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+__all__ = ["CHECKPOINT", "PCA_FORMAT", "SIDECAR", "WEIGHTS", "WEIGHTS_FORMAT", "NotSafetensors", "load_checkpoint",
+           "load_weights", "read_checkpoint_state", "read_sidecar", "require_safetensors", "save_checkpoint",
+           "save_weights"]
 
 
 def _cpu(t: torch.Tensor) -> torch.Tensor:
@@ -99,7 +83,7 @@ def save_checkpoint(path: str | os.PathLike[str], model: torch.nn.Module, optimi
     tensors.update(rng_t)
     meta = {"state": state, "optim": {"param_groups": opt["param_groups"], "other": opt_other}, "rng": rng_j}
     path = Path(path)
-    _write_atomic(path, save(tensors, metadata={"state": json.dumps(meta)}))
+    write_bytes_atomic(path, save(tensors, metadata={"state": json.dumps(meta)}))
     return path
 
 
@@ -157,12 +141,9 @@ def save_weights(out_dir: str | os.PathLike[str], state_dict: dict[str, torch.Te
     """``model.safetensors`` + ``model.json`` sidecar in ``out_dir`` (both atomic)."""
     out = Path(out_dir)
     weights = out / WEIGHTS
-    _write_atomic(weights, save({k: _cpu(v) for k, v in state_dict.items()}))
+    write_bytes_atomic(weights, save({k: _cpu(v) for k, v in state_dict.items()}))
     side = {"format": WEIGHTS_FORMAT, **metadata, "weights_sha256": sha256_file(weights)}
     return weights, write_json_atomic(side, out / SIDECAR)
-
-
-PCA_FORMAT = "trajectory_lib.pca/1"  # the linear baseline's weights (model/pca.py)
 
 
 def read_sidecar(weights_path: str | os.PathLike[str]) -> dict[str, Any]:

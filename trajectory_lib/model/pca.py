@@ -36,7 +36,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from trajectory_lib.model.checkpoint import PCA_FORMAT, SIDECAR, WEIGHTS, _write_atomic
+from trajectory_lib.core.fileio import write_bytes_atomic
+from trajectory_lib.model.formats import PCA_FORMAT, SIDECAR, WEIGHTS
 from trajectory_lib.model.data import ShardBatches, split_moments
 
 
@@ -119,7 +120,7 @@ def save(model: PCAModel, out_dir: str | os.PathLike[str]) -> tuple[Path, Path]:
 
     out = Path(out_dir)
     weights = out / WEIGHTS
-    _write_atomic(weights, st_save({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}))
+    write_bytes_atomic(weights, st_save({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}))
     side = {"format": PCA_FORMAT, "model_config": model.cfg.__dict__, **getattr(model, "meta", {}),
             "weights_sha256": sha256_file(weights)}
     return weights, write_json_atomic(side, out / SIDECAR)

@@ -4,8 +4,9 @@ Rule (``RULE``): a challenger becomes champion when its family has no champion, 
 champion's task list differs from the dataset's (its labels would mean other categories), or
 when the challenger's mean path accuracy (ISO 9283 as the paper applies it, cm) on the command
 paths of the *published* dataset's validation split is lower than the champion's, both computed
-here on the same commands and the same posterior noise (evaluation/run.py
-``path_accuracy_score``). Path accuracy does not depend on the training loss, so a paper-loss
+on the same commands and the same posterior noise by the scorer the caller gives (the flows pass
+evaluation/run.py ``path_accuracy_score``: the model package does not import the evaluation,
+which imports it). Path accuracy does not depend on the training loss, so a paper-loss
 and a task-space model are measured with one yardstick. Ties keep the champion. The decision,
 both scores and the rule are recorded on the challenger's MLflow run (tags ``promotion.*``,
 metrics ``promotion_*``).
@@ -13,7 +14,7 @@ metrics ``promotion_*``).
 
 from __future__ import annotations
 
-import os
+from collections.abc import Callable
 from typing import Any
 
 RULE = ("promote if there is no champion, the champion's tasks differ from the dataset's, or the challenger's "
@@ -51,20 +52,11 @@ def trained_on(name: str, dataset_version: str, uri: str) -> list[int]:
     return sorted(int(v.version) for v in versions if v.tags.get("dataset_version") == dataset_version)
 
 
-def score(model_uri: str, manifest_path: str | os.PathLike[str], uri: str, settings: dict[str, Any] | None = None,
-          split: str = "val") -> float:
-    """Mean path accuracy (cm) of a registered model on the command paths of a dataset split."""
-    from trajectory_lib.evaluation.config import EvalConfig
-    from trajectory_lib.evaluation.run import path_accuracy_score
-
-    return path_accuracy_score(model_uri, uri, manifest_path, EvalConfig.from_dict(settings), split)[0]
-
-
-def decide(name: str, version: int, manifest_path: str | os.PathLike[str], uri: str,
-           settings: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The rule applied to ``name`` v``version`` against ``name@champion``; recorded on the
-    challenger's run. Returns {promote, reason, rule, challenger_score, champion_version,
-    champion_score}."""
+def decide(name: str, version: int, uri: str, score: Callable[[str], float]) -> dict[str, Any]:
+    """The rule applied to ``name`` v``version`` against ``name@champion``, ``score(model_uri)``
+    being the mean path accuracy (cm) on the published dataset's val command paths (lower is
+    better); recorded on the challenger's run. Returns {promote, reason, rule, challenger_score,
+    champion_version, champion_score}."""
     from mlflow.exceptions import MlflowException
 
     from trajectory_lib.model.registry import CHAMPION, TaskMismatch, _client, is_missing
@@ -76,7 +68,7 @@ def decide(name: str, version: int, manifest_path: str | os.PathLike[str], uri: 
         if not is_missing(exc):
             raise  # trouble reaching the registry is not "no champion"
         champ = None
-    challenger = score(f"models:/{name}/{version}", manifest_path, uri, settings)
+    challenger = score(f"models:/{name}/{version}")
     out: dict[str, Any] = {"rule": RULE, "challenger_version": int(version), "challenger_score": challenger,
                            "champion_version": int(champ.version) if champ else None, "champion_score": None}
     if champ is None:
@@ -85,7 +77,7 @@ def decide(name: str, version: int, manifest_path: str | os.PathLike[str], uri: 
         out.update(promote=False, reason="already the champion", champion_score=challenger)
     else:
         try:
-            out["champion_score"] = score(f"models:/{name}/{champ.version}", manifest_path, uri, settings)
+            out["champion_score"] = score(f"models:/{name}/{champ.version}")
         except TaskMismatch as exc:  # the champion was trained on another task list
             out.update(promote=True, reason=f"the champion cannot score this dataset: {exc}")
         else:
