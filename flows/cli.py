@@ -51,8 +51,27 @@ def _csv(value: str) -> list[str]:
     return [v.strip() for v in value.split(",") if v.strip()]
 
 
+def versions_line() -> str:
+    """``trajectory_lib X (Prefect Y, torch Z, MLflow W)`` from the installed distributions
+    (metadata only: nothing heavy is imported)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    from trajectory_lib import __version__
+
+    def of(dist: str) -> str:
+        try:
+            return version(dist)
+        except PackageNotFoundError:
+            return "not installed"
+
+    mlflow = of("mlflow-skinny") if of("mlflow") == "not installed" else of("mlflow")
+    return f"trajectory_lib {__version__} (Prefect {of('prefect')}, torch {of('torch')}, MLflow {mlflow})"
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="flow", description="trajectory_lib pipeline")
+    p.add_argument("--version", action="version", version=versions_line(),
+                   help="the package's version and those of Prefect, torch and MLflow")
     sub = p.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="run a flow").add_subparsers(dest="flow_name", required=True)

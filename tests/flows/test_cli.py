@@ -179,3 +179,13 @@ def test_a_bad_catalog_setting_is_one_line_and_exit_2_when_the_catalog_is_loaded
             lines = proc.stderr.strip().splitlines()
             assert proc.returncode == 2 and len(lines) == 1 and expected in lines[0], (argv, proc.stderr[-2000:])
     assert not (tmp_path / "data").exists()  # nothing started
+
+
+def test_flow_version_names_the_package_prefect_torch_and_mlflow(tmp_path):
+    from importlib.metadata import version
+
+    proc = subprocess.run([*FLOW, "--version"], capture_output=True, text=True, env=_env(tmp_path), timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    line = proc.stdout.strip()
+    assert line.startswith("trajectory_lib 0.") and f"Prefect {version('prefect')}" in line
+    assert f"torch {version('torch')}" in line and "MLflow " in line and "not installed" not in line
