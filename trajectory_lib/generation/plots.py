@@ -30,11 +30,7 @@ def generated_on_canvas(ready: RobotReady, world_T_canvas: np.ndarray, title: st
         _draw(axes.ravel()[i], f, ready.timed[i] is not None, world_T_canvas, fontsize=7)
     ok = ready.n_feasible
     fig.suptitle(f"{title}: {ok}/{n} feasible (green; rejected in red with reason and step)", fontsize=9)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return out
+    return _save(fig, out, dpi=110)
 
 
 def _draw(ax, f, ok: bool, world_T_canvas: np.ndarray, fontsize: int, half_size: float = CANVAS_HALF) -> None:
@@ -81,8 +77,14 @@ def feasibility_grid(readies: list[tuple[str, RobotReady]], world_T_canvas: np.n
     ok = sum(r.n_feasible for _, r in readies)
     n = sum(len(r.feasibility) for _, r in readies)
     fig.suptitle(f"{title}: {ok}/{n} feasible (green; rejected in red with reason)", fontsize=9)
+    return _save(fig, out, dpi=100)
+
+
+def _save(fig, out: str | os.PathLike[str], dpi: int) -> Path:
+    import matplotlib.pyplot as plt
+
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100, bbox_inches="tight")
+    fig.savefig(out, dpi=dpi, bbox_inches="tight")
     plt.close(fig)
     return out
