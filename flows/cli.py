@@ -110,11 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
             pl._add_action(action)
     add_train_options(pl, with_data_root=False)
 
-    ds = sub.add_parser("dataset", help="inspect the HDF5 dataset").add_subparsers(dest="dataset_cmd", required=True)
-    for name, text in (("info", "counts, version, per-class table"), ("verify", "checksums, shapes, ranges, splits")):
-        d = ds.add_parser(name, help=text)
-        d.add_argument("--data-root", help="data root (default: $TRAJECTORY_DATA_ROOT or ./data)")
-        d.add_argument("--format", choices=("simplified", "raw"), default="simplified")
+    from flows.cli_dataset import add_dataset_parsers
+
+    add_dataset_parsers(sub)
 
     reg = sub.add_parser("registry", help="the MLflow model registry").add_subparsers(dest="registry_cmd", required=True)
     rc = reg.add_parser("check", help="every registered version: weights and sidecar present, sha256 as logged")
@@ -203,7 +201,9 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "registry":
         return _registry_check(args)
     if args.command == "dataset":
-        return _dataset(args)
+        from flows.cli_dataset import run_dataset
+
+        return run_dataset(args)
     if args.command == "stack":
         from flows import stack
 
@@ -335,42 +335,6 @@ def _registry_check(args: argparse.Namespace) -> int:
           + ("all whole" if not bad else f"{len(bad)} with problems"
              + (f", {sum(bool(r['aliases']) for r in bad)} of them behind an alias" if any(r['aliases'] for r in bad) else "")))
     return 1 if bad else 0
-
-
-def _dataset(args: argparse.Namespace) -> int:
-    import json
-
-    from rich.console import Console
-    from rich.table import Table
-
-    from trajectory_lib.core.catalog import Catalog
-    from trajectory_lib.dataset.shards import iter_info, stray_files, verify
-
-    manifest_path = Catalog.load(args.data_root).path("shard_manifest", format=args.format)
-    if not manifest_path.exists():
-        print(f"flow: no dataset manifest at {manifest_path} (run `flow run build-dataset` first)", file=sys.stderr)
-        return 1
-    if args.dataset_cmd == "verify":
-        problems = verify(manifest_path)
-        for p in problems:
-            print(f"PROBLEM {p}")
-        strays = stray_files(manifest_path)
-        if strays:
-            print(f"note: {len(strays)} shard file(s) not in the manifest, left by an interrupted rewrite "
-                  f"(the dataset is whole; the next build removes them): {', '.join(p.name for p in strays[:3])}")
-        print(f"verify {manifest_path}: {'OK' if not problems else f'{len(problems)} problem(s)'}")
-        return 1 if problems else 0
-    m = json.loads(manifest_path.read_text())
-    console = Console(width=None if sys.stdout.isatty() else 120)
-    table = Table(title=f"dataset {m['dataset_version']} ({m['n_trajectories']} trajectories, {m['n_shards']} shards, "
-                        f"{m['bytes_per_trajectory'] / 1024:.1f} KiB each)")
-    for col in ("label", "task", "train", "val", "test", "total"):
-        table.add_column(col, justify="left" if col == "task" else "right")
-    for i, (t, a, b, c) in enumerate(iter_info(m)):
-        table.add_row(str(i), t, str(a), str(b), str(c), str(a + b + c))
-    console.print(table)
-    console.print(f"manifest: {manifest_path}")
-    return 0
 
 
 def _print_summary(report_path: Path, task_states: dict[str, str]) -> None:

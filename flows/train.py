@@ -30,6 +30,7 @@ from tasks.train import fit_pca_baseline, promote, registry_uri, train_cvae
 from trajectory_lib.core.catalog import Catalog
 from trajectory_lib.core.config import ConfigError
 from trajectory_lib.dataset.shards import verify
+from trajectory_lib.dataset import versions
 from trajectory_lib.evaluation.config import EvalConfig
 from trajectory_lib.evaluation.run import path_accuracy_score
 from trajectory_lib.model import promotion
@@ -69,11 +70,14 @@ def check_train_args(latents: list[int] | None, recipe_list: list[str] | None, e
 
 
 def published_manifest(catalog: Catalog, fmt: str | None) -> Path:
-    """The dataset of ``fmt`` (default: the catalog's run.ingest.format), verified."""
+    """The current version of the dataset of ``fmt`` (default: the catalog's run.ingest.format),
+    verified: its own manifest (dataset/versions.py), so every step of one run reads that version
+    even when a build publishes a newer one meanwhile."""
     fmt = fmt or catalog.run_defaults.get("ingest", {}).get("format", "simplified")
-    manifest = catalog.path("shard_manifest", format=fmt)
-    if not manifest.exists():
-        raise NoDataset(f"no published dataset at {manifest}: run `flow run build-dataset` first")
+    pointer = catalog.path("shard_manifest", format=fmt)
+    if not pointer.exists():
+        raise NoDataset(f"no published dataset at {pointer}: run `flow run build-dataset` first")
+    manifest = versions.resolve(pointer.parent, None)
     problems = verify(manifest)
     if problems:
         raise NoDataset(f"the dataset at {manifest} fails verification ({problems[0]}; "

@@ -380,3 +380,56 @@ def test_a_diverging_training_stops_in_one_line_and_keeps_the_checkpoint_and_the
     ckpts = list(root.glob(f"06_models/*/cvae_fit_latent16_*/{CHECKPOINT}"))
     assert len(ckpts) == 2  # v1's, and the diverged training's last good one (epoch 1: one step per epoch here)
     assert all(read_checkpoint_state(c)["epoch"] == 1 for c in ckpts)
+
+
+def test_a_build_publishing_while_a_streaming_training_reads_loses_no_file(built, fixtures_dir, tmp_path):
+    """`flow run train` streaming from the shards (no preload, no stream copy) while
+    `flow run build-dataset` publishes a new version on the same data root: the training ends
+    on the version it started with, and both versions verify afterwards."""
+    import subprocess
+    import sys
+    import time
+
+    import yaml
+
+    from trajectory_lib.core.catalog import CATALOG_ENV, default_catalog_path
+    from trajectory_lib.dataset import versions
+    from trajectory_lib.dataset.shards import verify
+    from trajectory_lib.model.checkpoint import CHECKPOINT, read_checkpoint_state
+
+    root = built
+    raw = yaml.safe_load(default_catalog_path().read_text())
+    raw["train"]["loop"].update(preload=False, stream_copy=False, batch_size=8, progress=False)
+    raw["run"]["split"] = {"train": 0.6, "val": 0.2, "test": 0.2}
+    catalog = tmp_path / "streaming.yaml"
+    catalog.write_text(yaml.safe_dump(raw))
+    env = {**os.environ, CATALOG_ENV: str(catalog)}
+    pointer = _manifest_of(root)
+    old = json.loads(pointer.read_text())["dataset_version"]
+    trainer = subprocess.Popen([sys.executable, "-m", "flows.cli", "run", "train", "--latent", "16", "--recipe", "fit",
+                                "--epochs", "300", "--data-root", str(root)], env=env, stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True)
+    deadline, ckpt = time.time() + 180, None
+    while ckpt is None and time.time() < deadline and trainer.poll() is None:
+        for c in root.glob(f"06_models/{old}/cvae_fit_latent16_*/{CHECKPOINT}"):
+            ckpt = c if read_checkpoint_state(c)["epoch"] >= 1 else None
+        time.sleep(0.1)
+    assert ckpt is not None, "the training never reached its first checkpoint"
+    assert versions.is_pinned(pointer.parent, old)  # it holds the version it reads
+    build = subprocess.run([sys.executable, "-m", "flows.cli", "run", "build-dataset", "--source", str(fixtures_dir),
+                            "--categories", ",".join(CATS), "--per-class", "20", "--data-root", str(root)],
+                           env=env, capture_output=True, text=True, timeout=600)
+    assert build.returncode == 0, build.stderr[-3000:]
+    new = json.loads(pointer.read_text())["dataset_version"]
+    still_reading = trainer.poll() is None
+    out = trainer.communicate(timeout=600)[0]
+    assert trainer.returncode == 0, out[-3000:]
+    assert new != old and still_reading, "the build published after the training had ended: no overlap tested"
+    sidecar = json.loads((ckpt.parent / "model.json").read_text())
+    assert sidecar["dataset_version"] == old
+    assert verify(versions.version_manifest(pointer.parent, old)) == [] and verify(pointer) == []
+    # the old version stays while a model trained on it is registered
+    from flows.cli import main
+
+    assert main(["dataset", "gc", "--data-root", str(root)]) == 0
+    assert verify(versions.version_manifest(pointer.parent, old)) == []

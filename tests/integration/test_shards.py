@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from trajectory_lib.dataset import shards as sh
+from trajectory_lib.dataset import versions
 from trajectory_lib.sketches.canvas import build_waypoint_set, save_waypoint_set
 from trajectory_lib.core.config import RunConfig
 from trajectory_lib.pipeline import plan_and_validate
@@ -197,4 +198,44 @@ def test_a_rewrite_killed_half_way_leaves_the_previous_dataset_whole(batches, tm
                           split_fractions={"train": 0.5, "val": 0.25, "test": 0.25}, shard_size=2)
     assert new["dataset_version"] != old["dataset_version"]
     assert sh.verify(root / "manifest.json") == [] and sh.stray_files(root / "manifest.json") == []
+    # the previous version is immutable: still published and whole beside the new one
+    old_path = versions.version_manifest(root, old["dataset_version"])
+    assert sh.verify(old_path) == [] and json.loads(old_path.read_text()) == json.loads(old_manifest)
+    names = {e["file"] for e in new["shards"]} | {e["file"] for e in old["shards"]}
+    assert sorted(p.name for p in root.glob("shard-*.h5")) == sorted(names)
+    # gc removes the old version while nobody pins it, and only its files
+    report = versions.collect_garbage(root)
+    assert report.removed == [old["dataset_version"]] and report.kept == {new["dataset_version"]: "current"}
     assert sorted(p.name for p in root.glob("shard-*.h5")) == sorted(e["file"] for e in new["shards"])
+    assert sh.verify(root / "manifest.json") == [] and not old_path.exists()
+
+
+def test_a_pinned_version_survives_gc_and_a_gone_one_is_a_clear_error(batches, tmp_path):
+    import subprocess
+    import sys
+
+    root = tmp_path / "d"
+    old = _write(batches, root, shard_size=4)
+    new = sh.write_shards(batches, root, root / "manifest.json", tasks=TASKS, config={"test": 2},
+                          split_fractions=FRACTIONS, shard_size=4)
+    assert [v.current for v in versions.list_versions(root)] == [False, True]
+    old_path = versions.version_manifest(root, old["dataset_version"])
+    # a reader in another process pins the old version (a kill -9 would drop its pin with it)
+    code = ("import sys, time; from trajectory_lib.dataset.versions import pinned\n"
+            f"with pinned({str(old_path)!r}):\n    print('pinned', flush=True); sys.stdin.read()")
+    reader = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    assert reader.stdout.readline().strip() == "pinned"
+    assert versions.is_pinned(root, old["dataset_version"])
+    report = versions.collect_garbage(root)
+    assert report.removed == [] and report.kept[old["dataset_version"]] == "a reader holds it"
+    assert sh.verify(old_path) == []
+    reader.communicate("", timeout=30)  # the reader ends: its pin goes with it
+    assert versions.collect_garbage(root, keep=[old["dataset_version"]]).removed == []  # a model's version stays
+    assert versions.collect_garbage(root, dry_run=True).removed == [old["dataset_version"]] and old_path.exists()
+    assert versions.collect_garbage(root).removed == [old["dataset_version"]]
+    with pytest.raises(versions.DatasetVersionGone, match="removed"):
+        with versions.pinned(old_path):
+            pass
+    with versions.pinned(root / "manifest.json") as current:  # the pointer pins the current version
+        assert current == versions.version_manifest(root, new["dataset_version"])
+        assert versions.is_pinned(root, new["dataset_version"])

@@ -105,6 +105,26 @@ def write_json_atomic(obj: Any, path: str | os.PathLike[str]) -> Path:
     return path
 
 
+def fsync_tree(root: str | os.PathLike[str]) -> None:
+    """fsync every file under ``root``, then every folder (their entries), deepest first."""
+    root = Path(root)
+    folders = [root]
+    for dirpath, dirnames, filenames in os.walk(root):
+        folders += [Path(dirpath) / d for d in dirnames]
+        for name in filenames:
+            fd = os.open(Path(dirpath) / name, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+    for folder in sorted(folders, key=lambda p: len(p.parts), reverse=True):
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
 @contextmanager
 def exclusive_lock(path: str | os.PathLike[str], on_wait: Callable[[], None] | None = None) -> Iterator[None]:
     """Hold an exclusive ``flock`` on ``path`` (created if missing) while inside; a second holder

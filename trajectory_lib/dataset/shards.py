@@ -47,11 +47,13 @@ of their source batches, configuration, storage), so equal content gives an equa
 
 Writing is atomic and resumable: a shard's file name holds its ``content_id``
 (``shard-<index>-<content_id[:12]>.h5``); it is written to ``<name>.tmp`` and renamed when
-complete. A rerun keeps every shard whose content matches and whose bytes still hash to the
-current manifest's sha256 (a damaged file is rewritten), writes the others under new names,
-then the manifest (atomically), and only then deletes the files the new manifest does not name.
-So a reader or ``verify`` that follows a manifest always finds that manifest's shards whole, even
-when a rewrite was killed half-way (its new files are then strays; ``stray_files`` lists them).
+complete. A rerun keeps every shard whose content matches and whose bytes still hash to a
+published manifest's sha256 (a damaged file is rewritten), writes the others under new names,
+then publishes (versions.py: the version's own manifest, then the current pointer, each
+atomically). A published version is never modified: its files stay until ``flow dataset gc``
+removes the version, so a reader that follows a manifest always finds its shards whole, also
+while a newer version is published and when a rewrite was killed half-way (its new files are
+then strays; ``stray_files`` lists them and gc removes them).
 """
 
 from __future__ import annotations
@@ -68,8 +70,9 @@ from typing import Any
 import numpy as np
 
 from trajectory_lib import __version__
-from trajectory_lib.core.fileio import sha256_file, write_json_atomic
+from trajectory_lib.core.fileio import sha256_file
 from trajectory_lib.core.hashing import SPLIT_DOMAIN, key_unit
+from trajectory_lib.dataset import versions
 from trajectory_lib.robot.panda import PAPER_LOWER, PAPER_UPPER, normalise_joints
 from trajectory_lib.sketches.canvas import source_key
 
@@ -134,16 +137,15 @@ def write_shards(batch_paths: Sequence[str], out_dir: str | os.PathLike[str], ma
                  progress: Callable[[int, int], None] | None = None, require_complete: bool = True) -> dict[str, Any]:
     """Write validated trajectories (trajectory_io batches) into shards; returns the manifest.
 
-    Publishes (replaces the manifest, then removes the old version's files) only a dataset in
-    which every task has trajectories in every split of non-zero fraction (``require_complete``);
-    otherwise raises IncompleteDataset and the published dataset stays as it was. One writer at
-    a time per folder (an exclusive lock on ``.lock``): a second one waits."""
-    import fcntl
+    Publishes (a new version beside the old ones, then the current pointer: versions.py) only a
+    dataset in which every task has trajectories in every split of non-zero fraction
+    (``require_complete``); otherwise raises IncompleteDataset and the published dataset stays
+    as it was. One writer at a time per folder (the writer lock): a second one waits."""
+    from trajectory_lib.core.fileio import exclusive_lock
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / ".lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
+    with exclusive_lock(out / versions.WRITER_LOCK):
         return _write_locked(batch_paths, out, Path(manifest_path), tasks, config, split_fractions, shard_size,
                              compression, chunk_rows, progress, require_complete)
 
@@ -166,7 +168,7 @@ def _write_locked(batch_paths: Sequence[str], out: Path, manifest_path: Path, ta
     fixed = json.dumps({"config": config_json, "tasks": list(tasks), "split": split_fractions, "storage": comp,
                         "chunk_rows": chunk_rows, "code": __version__, "format": SHARD_FORMAT,
                         "limits": [PAPER_LOWER.tolist(), PAPER_UPPER.tolist()]}, sort_keys=True)
-    published = _published_sha256(Path(manifest_path))
+    published = _published_sha256(out)
     n_shards = -(-len(rows) // shard_size) if rows else 0
     entries = []
     cache: dict[int, Any] = {}
@@ -185,15 +187,15 @@ def _write_locked(batch_paths: Sequence[str], out: Path, manifest_path: Path, ta
     manifest = _manifest(entries, tasks, split_fractions, config_json, comp, shard_size, chunk_rows)
     problems = completeness_problems(manifest["counts"], tasks, split_fractions) if require_complete else []
     if problems:
-        for new_file in _unnamed_shards(out, set(published)):  # what this attempt wrote
+        for new_file in _unnamed_shards(out, versions.named_files(out)):  # what this attempt wrote
             new_file.unlink(missing_ok=True)
         raise IncompleteDataset(f"not published ({'; '.join(problems[:3])}"
                                 f"{f'; {len(problems) - 3} more' if len(problems) > 3 else ''}): use more drawings "
                                 "per class or other split fractions; the published dataset was left as it was")
-    write_json_atomic(manifest, manifest_path)  # fsynced before the old files go
+    versions.publish(manifest, manifest_path)
     _fsync_dir(out)
-    # only now the files of the previous version go (until here its manifest still held)
-    for stale in _unnamed_shards(out, {e["file"] for e in entries}) + list(out.glob("*.tmp")):
+    # strays of killed writes (no version names them); the older versions stay until gc
+    for stale in _unnamed_shards(out, versions.named_files(out)) + list(out.glob("*.tmp")):
         stale.unlink(missing_ok=True)
     return manifest
 
@@ -207,27 +209,24 @@ def _fsync_dir(folder: Path) -> None:
 
 
 def stray_files(manifest_path: str | os.PathLike[str]) -> list[Path]:
-    """Shard files next to the manifest that it does not name: left by a rewrite that stopped
-    before its manifest was written (the old manifest and its shards are still whole)."""
-    manifest_path = Path(manifest_path)
-    return _unnamed_shards(manifest_path.parent, {e["file"] for e in json.loads(manifest_path.read_text())["shards"]})
+    """Shard files next to the manifest that no published version names: left by a rewrite that
+    stopped before it published (the published versions and their shards are still whole)."""
+    folder = Path(manifest_path).parent
+    return _unnamed_shards(folder, versions.named_files(folder))
 
 
 def _unnamed_shards(folder: Path, named: set[str]) -> list[Path]:
     return sorted(p for p in folder.glob("shard-*.h5") if p.name not in named)
 
 
-def _published_sha256(manifest_path: Path) -> dict[str, str]:
-    """{shard file: sha256} of the current manifest (empty when there is none or it is unreadable)."""
-    try:
-        return {e["file"]: e["sha256"] for e in json.loads(manifest_path.read_text())["shards"]}
-    except (OSError, ValueError, KeyError, TypeError):
-        return {}
+def _published_sha256(folder: Path) -> dict[str, str]:
+    """{shard file: sha256} of every published version in the folder."""
+    return {e["file"]: e["sha256"] for m in versions.manifests(folder).values() for e in m["shards"]}
 
 
 def _intact(path: Path, content_id: str, published: dict[str, str]) -> bool:
-    """Keep an existing shard only when the current manifest names it and its bytes still hash
-    to the manifest's sha256 (a flipped byte keeps its content_id attribute but not its hash)."""
+    """Keep an existing shard only when a published manifest names it and its bytes still hash
+    to that manifest's sha256 (a flipped byte keeps its content_id attribute but not its hash)."""
     return (path.name in published and path.exists() and sha256_file(path) == published[path.name]
             and _content_id(path) == content_id)
 

@@ -27,6 +27,7 @@ from typing import Any, Callable
 import numpy as np
 import pandas as pd
 
+from trajectory_lib.dataset.versions import pinned
 from trajectory_lib.evaluation.commands import CommandSet, choose_commands
 from trajectory_lib.evaluation.config import EvalConfig
 from trajectory_lib.evaluation.study import ModelEvaluation, evaluate_model
@@ -119,28 +120,29 @@ def evaluate_part(model_uri: str, uri: str, manifest_path: str | os.PathLike[str
     """Score one registered model; write its part folder (module docstring)."""
     from trajectory_lib.model.registry import load_model
 
-    manifest = json.loads(Path(manifest_path).read_text())
-    model, meta = load_model(model_uri, uri, manifest_path=manifest_path)
-    info = model_info(model_uri, uri, meta, manifest)
-    sets = command_sets(manifest_path, cfg)
-    ev = evaluate_model(model, info, sets, cfg, keep_samples=dump)
-    part = Path(part_dir)
-    part.mkdir(parents=True, exist_ok=True)
-    keys = {k: info[k] for k in ("model", "model_version", "run_id", "latent", "recipe")}
-    meta_tables = {"models": [info], "dataset_version": manifest["dataset_version"], "settings": cfg.to_dict()}
-    for name in PART_TABLES:
-        cols = getattr(ev, name)
-        df = pd.DataFrame({**{k: [v] * len(next(iter(cols.values()))) for k, v in keys.items()}, **cols})
-        tables.write_table(df, name, part / f"{name}.parquet", meta_tables)
-    _save_figure_data(ev, sets[cfg.split], cfg, part / "figures.npz")
-    if dump:
-        from trajectory_lib.evaluation.dump import write_samples
+    with pinned(manifest_path) as manifest_path:  # the version stays whole while it is read
+        manifest = json.loads(Path(manifest_path).read_text())
+        model, meta = load_model(model_uri, uri, manifest_path=manifest_path)
+        info = model_info(model_uri, uri, meta, manifest)
+        sets = command_sets(manifest_path, cfg)
+        ev = evaluate_model(model, info, sets, cfg, keep_samples=dump)
+        part = Path(part_dir)
+        part.mkdir(parents=True, exist_ok=True)
+        keys = {k: info[k] for k in ("model", "model_version", "run_id", "latent", "recipe")}
+        meta_tables = {"models": [info], "dataset_version": manifest["dataset_version"], "settings": cfg.to_dict()}
+        for name in PART_TABLES:
+            cols = getattr(ev, name)
+            df = pd.DataFrame({**{k: [v] * len(next(iter(cols.values()))) for k, v in keys.items()}, **cols})
+            tables.write_table(df, name, part / f"{name}.parquet", meta_tables)
+        _save_figure_data(ev, sets[cfg.split], cfg, part / "figures.npz")
+        if dump:
+            from trajectory_lib.evaluation.dump import write_samples
 
-        write_samples(part / "samples.h5", info["model"], keys, ev.samples, manifest["dataset_version"], cfg.to_dict())
-    if log_to_run:
-        log_metrics(info["run_id"], uri, ev, manifest["dataset_version"])
-    (part / "model.json").write_text(json.dumps(info, indent=2))
-    return part
+            write_samples(part / "samples.h5", info["model"], keys, ev.samples, manifest["dataset_version"], cfg.to_dict())
+        if log_to_run:
+            log_metrics(info["run_id"], uri, ev, manifest["dataset_version"])
+        (part / "model.json").write_text(json.dumps(info, indent=2))
+        return part
 
 
 def _save_figure_data(ev: ModelEvaluation, cs: CommandSet, cfg: EvalConfig, out: Path) -> None:

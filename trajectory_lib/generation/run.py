@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from trajectory_lib.dataset.versions import pinned
 from trajectory_lib.evaluation.commands import dataset_scene
 from trajectory_lib.generation.config import GenerateConfig
 from trajectory_lib.generation.generate import generate_trajectories, make_robot_ready
@@ -25,15 +26,16 @@ def generate_for_robot(model_uri: str, uri: str, manifest_path: str | os.PathLik
     from trajectory_lib.evaluation.run import model_info
     from trajectory_lib.model.registry import load_model
 
-    manifest = json.loads(Path(manifest_path).read_text())
-    model, meta = load_model(model_uri, uri, manifest_path=manifest_path)
-    info = model_info(model_uri, uri, meta, manifest)
-    scene, tip_offset = dataset_scene(manifest_path)
-    robot = PandaModel(tip_offset=tip_offset)
-    gen = generate_trajectories(model, meta["tasks"], task, cfg.n, cfg.seed, from_test, manifest_path)
-    ready = make_robot_ready(gen, robot, scene, cfg.feasibility, cfg.timing, cfg.repair)
-    return write_outputs(ready, info, out_dir, robot.urdf_path, world_T_canvas(scene.canvas),
-                         manifest["dataset_version"], cfg.to_dict(), summary_path)
+    with pinned(manifest_path) as manifest_path:  # the version stays whole while it is read
+        manifest = json.loads(Path(manifest_path).read_text())
+        model, meta = load_model(model_uri, uri, manifest_path=manifest_path)
+        info = model_info(model_uri, uri, meta, manifest)
+        scene, tip_offset = dataset_scene(manifest_path)
+        robot = PandaModel(tip_offset=tip_offset)
+        gen = generate_trajectories(model, meta["tasks"], task, cfg.n, cfg.seed, from_test, manifest_path)
+        ready = make_robot_ready(gen, robot, scene, cfg.feasibility, cfg.timing, cfg.repair)
+        return write_outputs(ready, info, out_dir, robot.urdf_path, world_T_canvas(scene.canvas),
+                             manifest["dataset_version"], cfg.to_dict(), summary_path)
 
 
 def study_for_robot(model_uri: str, uri: str, manifest_path: str | os.PathLike[str], cfg: GenerateConfig,
@@ -44,14 +46,15 @@ def study_for_robot(model_uri: str, uri: str, manifest_path: str | os.PathLike[s
     from trajectory_lib.generation.study import run_study
     from trajectory_lib.model.registry import load_model
 
-    manifest = json.loads(Path(manifest_path).read_text())
-    model, meta = load_model(model_uri, uri, manifest_path=manifest_path)
-    info = model_info(model_uri, uri, meta, manifest)
-    scene, tip_offset = dataset_scene(manifest_path)
-    result = run_study(model, info, list(meta["tasks"]), manifest_path, PandaModel(tip_offset=tip_offset), scene,
-                       world_T_canvas(scene.canvas), manifest["dataset_version"], cfg, settings, out_dir,
-                       summary_path, progress)
-    return {**result, "model": info}
+    with pinned(manifest_path) as manifest_path:  # the version stays whole while it is read
+        manifest = json.loads(Path(manifest_path).read_text())
+        model, meta = load_model(model_uri, uri, manifest_path=manifest_path)
+        info = model_info(model_uri, uri, meta, manifest)
+        scene, tip_offset = dataset_scene(manifest_path)
+        result = run_study(model, info, list(meta["tasks"]), manifest_path, PandaModel(tip_offset=tip_offset), scene,
+                           world_T_canvas(scene.canvas), manifest["dataset_version"], cfg, settings, out_dir,
+                           summary_path, progress)
+        return {**result, "model": info}
 
 
 def export_dataset(manifest_path: str | os.PathLike[str], split: str, out_dir: str | os.PathLike[str],

@@ -140,6 +140,7 @@ def log_training(result: Any, uri: str, *, artifact_root: str | os.PathLike[str]
         client.log_artifact(run_id, str(cfg))
         client.log_artifact(run_id, str(loss_curve(result.history, Path(tmp) / "loss_curve.png", title=name)))
     client.set_tag(run_id, "mlflow.runName", run_name or name)
+    _make_durable(client, run_id)
     client.set_terminated(run_id)
     return run_id
 
@@ -167,6 +168,7 @@ def log_baseline(weights: str | os.PathLike[str], sidecar: str | os.PathLike[str
                      params=[Param("latent", str(latent)), Param("recipe", PCA), Param("tasks", json.dumps(meta["tasks"]))])
     client.log_artifact(run_id, str(weights), "model")
     client.log_artifact(run_id, str(sidecar), "model")
+    _make_durable(client, run_id)
     client.set_terminated(run_id)
     return run_id
 
@@ -308,3 +310,28 @@ def check_registry(uri: str) -> list[dict[str, Any]]:
             rows.append({"name": rm.name, "version": int(mv.version), "run_id": mv.run_id,
                          "aliases": aliases.get(str(mv.version), []), "problems": problems})
     return sorted(rows, key=lambda r: (r["name"], r["version"]))
+
+
+def dataset_versions_in_use(uri: str) -> set[str]:
+    """The dataset versions that registered model versions were trained on (their tags): a
+    dataset gc keeps them, so each model stays verifiable against the data it saw."""
+    client = _client(uri)
+    try:
+        return {mv.tags.get("dataset_version", "") for rm in client.search_registered_models()
+                for mv in client.search_model_versions(f"name='{rm.name}'")} - {""}
+    except Exception as exc:
+        if is_missing(exc):
+            return set()
+        raise
+
+
+def _make_durable(client: Any, run_id: str) -> None:
+    """fsync a run's local artifacts (files, then folders): a version is registered only after
+    its weights and sidecar are on disk, not in the page cache. Remote stores do their own."""
+    from trajectory_lib.core.fileio import fsync_tree
+
+    root = client.get_run(run_id).info.artifact_uri
+    if root.startswith("file://"):
+        from urllib.parse import unquote, urlparse
+
+        fsync_tree(Path(unquote(urlparse(root).path)))

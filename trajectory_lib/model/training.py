@@ -37,6 +37,7 @@ import torch
 
 from trajectory_lib import __version__
 from trajectory_lib.core.fileio import exclusive_lock
+from trajectory_lib.dataset.versions import pinned
 from trajectory_lib.model.checkpoint import (CHECKPOINT, SIDECAR, WEIGHTS, config_dict, load_checkpoint,
                                              read_checkpoint_state, save_checkpoint, save_weights)
 from trajectory_lib.model.config import LossConfig, ModelConfig, TrainConfig
@@ -170,12 +171,14 @@ def train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig, 
     ``stream_copy_dir``: where a streamed split's uncompressed copy lives (``train_cfg.stream_copy``;
     without a folder, streaming decodes the shards).
 
+    The dataset version the manifest names is pinned while it trains (dataset/versions.py).
     One trainer per checkpoint: the folder's lock (``TRAIN_LOCK``) is held throughout; a second
     training of the same folder calls ``on_wait()``, waits, then resumes from the checkpoint the
     first one left (a finished training: no epoch to run, the same result)."""
     out = Path(out_dir)
-    with exclusive_lock(out / TRAIN_LOCK, on_wait):
-        return _train(model_cfg, loss_cfg, train_cfg, manifest_path, out, callbacks, resume, tasks,
+    # the dataset version is pinned throughout: a build may publish a newer one, a gc waits
+    with exclusive_lock(out / TRAIN_LOCK, on_wait), pinned(manifest_path) as version_manifest:
+        return _train(model_cfg, loss_cfg, train_cfg, version_manifest, out, callbacks, resume, tasks,
                       stream_copy_dir, recipe)
 
 
