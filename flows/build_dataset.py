@@ -26,6 +26,7 @@ from prefect import flow, get_run_logger
 from prefect.futures import as_completed, wait
 from prefect.task_runners import ThreadPoolTaskRunner
 
+from flows import artifacts
 from flows.progress import BuildProgress
 from tasks.caching import OUTPUTS_KEY, outputs_changed
 from tasks.compute_pool import compute_pool
@@ -271,6 +272,7 @@ def build_dataset(source: str | None = None, format: str | None = None, categori
         fmt=fmt, source=src, config_fingerprint=cfg.fingerprint(), data_root=root, dataset=dataset)})["report"]
     states["build-report"] = report_fut.state.name
     report_path = report_fut.result()["path"]
+    artifacts.build_report(json.loads(Path(report_path).read_text()))  # also when a category failed
     first_batches = {c: bs[0]["path"] for c, bs in trajectories.items() if bs and bs[0]["valid"] > 0}
     figure = None
     if first_batches:

@@ -16,6 +16,7 @@ from typing import Any
 from prefect import flow, get_run_logger
 from prefect.task_runners import ThreadPoolTaskRunner
 
+from flows import artifacts
 from flows.build_dataset import settle
 from flows.train import published_manifest
 from tasks.evaluate import evaluate_model, publish_evaluation
@@ -67,13 +68,13 @@ def evaluate(latents: list[int] | None = None, recipes: list[str] | None = None,
         logger.info("no champion for %s: not evaluated (train them with `flow run train`)", ", ".join(missing))
     if not refs:
         raise NoModels(f"no trained model in {uri} for latent {latents}, recipes {recipes}: run `flow run train` first")
-    from trajectory_lib.model.registry import _client, _resolve
+    from trajectory_lib.model.registry import mlflow_client, run_id_of
 
-    client = _client(uri)
+    client = mlflow_client(uri)
     root = str(catalog.data_root)
     parts, models = [], []
     for ref in refs:
-        run_id = _resolve(ref.model_uri, client)
+        run_id = run_id_of(ref.model_uri, client)
         kwargs = dict(model_uri=ref.model_uri, run_id=run_id, family=ref.family or ref.model_uri,
                       manifest_path=str(manifest), settings=settings, data_root=root, dump=bool(dump_samples))
         done = settle(evaluate_model, kwargs, evaluate_model.submit(**kwargs)).result()
@@ -81,5 +82,6 @@ def evaluate(latents: list[int] | None = None, recipes: list[str] | None = None,
         models.append(done["model"])
     published = publish_evaluation(parts, root, dump_samples)
     m = json.loads(manifest.read_text())
+    artifacts.table2(published["tables"]["table2"], settings["split"], m["dataset_version"], data_format_of(manifest))
     return {**published, "models": models, "missing": missing, "registry": uri, "settings": settings,
             "manifest": str(manifest), "tasks": m["tasks"], "train_per_task": m["counts"]["train"]}

@@ -21,6 +21,7 @@ from typing import Any
 
 from prefect import flow
 
+from flows import artifacts
 from flows.train import published_manifest
 from tasks.generate import export_ros, feasibility_study, generate_drawings
 from trajectory_lib.core.catalog import Catalog
@@ -71,7 +72,9 @@ def generate(task: str = "apple", n: int | None = None, latent: int | None = Non
     family = name if not model_uri else model_uri.split("/")[1].split("@")[0]
     out_dir = out or str(catalog.path("generation_run", model=family, task=task.replace(" ", "_"), source=source,
                                       seed=settings.get("seed", 0)))
-    return generate_drawings(uri, str(manifest), task, settings, str(catalog.data_root), out_dir, from_test)
+    result = generate_drawings(uri, str(manifest), task, settings, str(catalog.data_root), out_dir, from_test)
+    artifacts.generation(result["summaries"], data_format_of(manifest))
+    return result
 
 
 def check_study_args(n: int | None, sources: list[str] | None, compliance: list[float] | None) -> dict[str, Any]:
@@ -104,7 +107,9 @@ def feasibility(n: int | None = None, latent: int | None = None, recipe: str | N
     family = name if not model_uri else model_uri.split("/")[1].split("@")[0]
     uri = model_uri or f"models:/{family}@champion"
     out_dir = out or str(catalog.path("feasibility_study", model=family, seed=settings.get("seed", 0)))
-    return feasibility_study(uri, str(manifest), settings, study, str(catalog.data_root), out_dir)
+    result = feasibility_study(uri, str(manifest), settings, study, str(catalog.data_root), out_dir)
+    artifacts.feasibility_study(result, data_format_of(manifest))
+    return result
 
 
 @flow(name="export-ros")

@@ -66,5 +66,7 @@ def publish_evaluation(parts: list[str], data_root: str, dump_samples: str | Non
     catalog = Catalog.load(data_root)
     result = run_mod.publish(parts, lambda n: catalog.path("metric_tables", table=n),
                              lambda n: catalog.path("figures", name=n), dump_samples)
-    get_run_logger().info("evaluation: %d tables, %d figures", len(result["tables"]), len(result["figures"]))
-    return result
+    logged = run_mod.log_evaluation(result, parts, registry_uri(catalog))
+    get_run_logger().info("evaluation: %d tables, %d figures; each model's rows, figures and settings logged to its "
+                          "MLflow run (%d runs)", len(result["tables"]), len(result["figures"]), len(logged))
+    return {**result, "mlflow_artifacts": logged}

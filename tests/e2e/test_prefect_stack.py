@@ -72,6 +72,35 @@ def _deployment_run(prefect: str, env: dict[str, str], name: str, params: dict |
     return logs.stdout
 
 
+def _two_triggers_run_one_after_the_other(prefect: str, env: dict[str, str], name: str, params: dict) -> None:
+    """Two triggers of a deployment with a concurrency limit of 1 (ENQUEUE): the second waits
+    in AwaitingConcurrencySlot, then runs; the two runs never overlap."""
+    import time
+
+    import httpx
+
+    api = json.loads((Path(env["PREFECT_HOME"]) / "trajectory_stack.json").read_text())["api_url"]
+    ids = []
+    for _ in range(2):
+        r = subprocess.run([prefect, "deployment", "run", name, "--params", json.dumps(params)], env=env,
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+        ids.append(re.search(r"UUID: ([0-9a-f-]{36})", r.stdout).group(1))
+    seen: dict[str, set[str]] = {i: set() for i in ids}
+    deadline = time.time() + 600
+    while time.time() < deadline:
+        runs = {i: httpx.get(f"{api}/flow_runs/{i}", timeout=30).json() for i in ids}
+        for i, run in runs.items():
+            seen[i].add(run["state"]["name"])
+        if all(run["state"]["type"] in ("COMPLETED", "FAILED", "CRASHED", "CANCELLED") for run in runs.values()):
+            break
+        time.sleep(0.5)
+    assert all(run["state"]["type"] == "COMPLETED" for run in runs.values()), seen
+    first, second = sorted(runs.values(), key=lambda run: run["start_time"])
+    assert first["end_time"] <= second["start_time"], (first["end_time"], second["start_time"])  # never at once
+    assert any("AwaitingConcurrencySlot" in states for states in seen.values()), seen
+
+
 def _retraining_on_the_server(prefect: str, env: dict[str, str], data_root: Path) -> None:
     """train/default and retrain/scheduled are deployed with the schedule; a retrain acts only
     when the dataset changed, and records its promotion decision in MLflow."""
@@ -93,7 +122,7 @@ def _retraining_on_the_server(prefect: str, env: dict[str, str], data_root: Path
     assert "unchanged for every model family; nothing trained" in logs, logs[-3000:]
     assert len(client.search_model_versions("name='cvae-latent16'")) == 1
     _deployment_run(prefect, env, "build-dataset/default", {"per_class": 300})  # a new dataset version
-    _deployment_run(prefect, env, "retrain/scheduled", small)
+    _two_triggers_run_one_after_the_other(prefect, env, "retrain/scheduled", small)
     versions = {int(v.version): v for v in client.search_model_versions("name='cvae-latent16'")}
     assert sorted(versions) == [1, 2]
     tags = client.get_run(versions[2].run_id).data.tags

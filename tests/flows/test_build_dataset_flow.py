@@ -68,6 +68,13 @@ def test_rerun_hits_the_cache_for_every_task(prefect_api, source, tmp_path):
 
     second = _run(source, root)
     assert set(second["task_states"].values()) == {"Cached"}, second["task_states"]
+    # the build report as a table artifact of the run, also when every step was cached
+    from tests.prefect_artifacts import latest_artifact
+
+    art, flow_name, rows = latest_artifact("build-report-simplified")
+    assert flow_name == "build-dataset" and art.flow_run_id != latest[0].flow_run_id
+    assert {r["category"]: r["valid"] for r in rows} == {c: v["valid"] for c, v in report["categories"].items()}
+    assert first["dataset"]["dataset_version"] in art.description
     assert second["waypoints"] == first["waypoints"]
     assert all(Path(p).read_bytes() == b for p, b in before.items())
 

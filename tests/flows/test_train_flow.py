@@ -105,6 +105,40 @@ def test_cli_evaluate_writes_every_table_and_figure_and_prints_table_2(built, tm
     champion_run = MlflowClient(_uri(root)).get_model_version_by_alias("cvae-latent16-fit", "champion").run_id
     metrics = MlflowClient(_uri(root)).get_run(champion_run).data.metrics
     assert metrics["eval_test_clean_path_accuracy_cm"] > 0
+    _the_evaluation_is_in_the_prefect_and_mlflow_uis(root, t2, champion_run, tmp_path)
+
+
+def _the_evaluation_is_in_the_prefect_and_mlflow_uis(root: Path, t2, champion_run: str, tmp_path: Path) -> None:
+    """Table 2 as Prefect artifacts of the evaluate flow run (the table's values are
+    table2.parquet's), and each model's rows, figures and settings as artifacts of its MLflow run."""
+    import pandas as pd
+    from mlflow import MlflowClient
+
+    from tests.prefect_artifacts import latest_artifact
+
+    table, flow_name, rows = latest_artifact("table2-simplified")
+    assert flow_name == "evaluate" and table.type == "table"
+    clean = t2[(t2.split == "test") & (t2.condition == "clean")]
+    assert len(rows) == len(clean) > 0
+    for r in rows:
+        want = clean[(clean.model == r["model"]) & (clean.task == r["task"].split(" (", 1)[1][:-1])].iloc[0]
+        for col in ("path_accuracy_cm_mean", "path_accuracy_cm_std", "path_repeatability_cm_mean",
+                    "path_repeatability_cm_std"):
+            assert r[col] == float(want[col]), (r, col)
+    task1_16 = [r for r in rows if r["latent"] == 16 and r["task"].startswith("Task 1 ")]
+    assert task1_16 and all(r["paper_accuracy_cm_mean"] == 4.84 for r in task1_16)  # the paper's beside ours
+    md, flow_name, text = latest_artifact("table2-simplified-report")
+    assert flow_name == "evaluate" and md.type == "markdown" and "(4.84 ± 3.22)" in text
+    # MLflow: the champion's run holds its share of the evaluation
+    client = MlflowClient(_uri(root))
+    version = json.loads(_manifest_of(root).read_text())["dataset_version"]
+    names = {Path(a.path).name for a in client.list_artifacts(champion_run, f"evaluation/{version}")}
+    assert {"table2.parquet", "paths.parquet", "pose_steps.parquet", "settings.json", "eval_bars.png",
+            "eval_paths_cvae-latent16-fit.png", "eval_joints_cvae-latent16-fit.png"} <= names, names
+    assert not any("latent32" in n for n in names)  # another model's figures stay on its own run
+    local = client.download_artifacts(champion_run, f"evaluation/{version}/table2.parquet", str(tmp_path))
+    mine = pd.read_parquet(local)
+    assert set(mine.run_id) == {champion_run} and len(mine) == (t2.run_id == champion_run).sum()
 
 
 def test_evaluate_without_models_says_so(built, capsys):
@@ -156,6 +190,13 @@ def test_cli_generate_writes_bag_table_figure_and_prints_the_rate(built, capsys)
     assert all((study_dir / f"feasibility_{s}.png").exists() for s in ("test", "prior", "aggregate"))
     per = pd.read_parquet(study_dir / "drawings.parquet")
     assert len(per) == len(CATS) * 3 * 2 * 2 and per.bag_index.notna().sum() == exported
+    from tests.prefect_artifacts import latest_artifact
+
+    art, flow_name, rows = latest_artifact("feasibility-study-simplified")
+    assert flow_name == "feasibility" and {r["task"] for r in rows} == set(CATS)
+    assert {r["source"] for r in rows} == {"test:2", "prior", "aggregate:256"} and "repaired 8 mm" in rows[0]
+    art, flow_name, rows = latest_artifact("feasibility-simplified")
+    assert flow_name == "generate" and {r["task"] for r in rows} == {CATS[0]} and {r["n"] for r in rows} == {3}
     assert main(["run", "generate", "--all-tasks", "--sources", "tests", "--data-root", str(root)]) == 2
     assert "sources ['tests']: must be some of" in capsys.readouterr().err
     assert main(["run", "generate", "--task", "not a task", "--latent", "16", "--data-root", str(root)]) == 1

@@ -94,3 +94,26 @@ def test_a_planted_cycle_is_found(tmp_path):
     assert find_cycle(package_graph(graph)) == ["trajectory_lib.a", "trajectory_lib.b", "trajectory_lib.a"]
     (pkg / "b" / "second.py").write_text("def g():\n    return 1\n")
     assert find_cycle(import_graph(pkg)) is None
+
+
+def private_imports_across_packages(root: Path) -> list[str]:
+    """``from trajectory_lib.<a>.m import _name`` in a module of another package <b>."""
+    top, out = root.name, []
+    for path in root.rglob("*.py"):
+        own = ".".join(path.relative_to(root.parent).parts[:2])
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ImportFrom) and node.level == 0 and (node.module or "").startswith(f"{top}."):
+                other = ".".join(node.module.split(".")[:2])
+                out += [f"{path.relative_to(root.parent)}: {node.module}.{a.name}" for a in node.names
+                        if a.name.startswith("_") and other != own]
+    return out
+
+
+def test_no_private_helper_crosses_a_package(tmp_path):
+    assert private_imports_across_packages(LIBRARY) == []
+    planted = tmp_path / "lib"
+    (planted / "a").mkdir(parents=True)
+    (planted / "b").mkdir()
+    (planted / "a" / "m.py").write_text("def _helper():\n    return 1\n")
+    (planted / "b" / "n.py").write_text("from lib.a.m import _helper\n")
+    assert private_imports_across_packages(planted) == ["lib/b/n.py: lib.a.m._helper"]

@@ -67,9 +67,9 @@ def resolve_models(latents: list[int], recipes: list[str], uri: str, model_uri: 
 def model_info(model_uri: str, uri: str, meta: dict[str, Any], manifest: dict[str, Any]) -> dict[str, Any]:
     """Identity and training budget of a loaded model (registry version, run tags, sidecar)."""
     from trajectory_lib.model.checkpoint import PCA_FORMAT
-    from trajectory_lib.model.registry import _client, model_name
+    from trajectory_lib.model.registry import mlflow_client, model_name
 
-    client = _client(uri)
+    client = mlflow_client(uri)
     run = client.get_run(meta["run_id"])
     latent = int(meta["model_config"]["latent"])
     # sidecars before recipes: the loss kind, which was the family's name (paper | task-space)
@@ -163,7 +163,7 @@ def log_metrics(run_id: str, uri: str, ev: ModelEvaluation, dataset_version: str
 
     from mlflow.entities import Metric
 
-    from trajectory_lib.model.registry import _client
+    from trajectory_lib.model.registry import mlflow_client
 
     df = pd.DataFrame(ev.paths)
     now = int(time.time() * 1000)
@@ -174,7 +174,7 @@ def log_metrics(run_id: str, uri: str, ev: ModelEvaluation, dataset_version: str
             v = float(g[col].mean())
             if np.isfinite(v):
                 metrics.append(Metric(f"eval_{split}_{condition}_{col}", v, now, 0))
-    client = _client(uri)
+    client = mlflow_client(uri)
     client.log_batch(run_id, metrics=metrics)
     client.set_tag(run_id, "eval.dataset_version", dataset_version)
 
@@ -207,6 +207,42 @@ def publish(parts: list[str | os.PathLike[str]], table_path: Callable[[str], Pat
         os.replace(tmp, dump_path)  # the previous dump stays whole until the new one is
     return {"tables": written, "figures": drawn, "dataset_version": meta["dataset_version"],
             "dump": str(dump_path) if dump_path else None}
+
+
+def log_evaluation(published: dict[str, Any], parts: list[str | os.PathLike[str]], uri: str) -> dict[str, list[str]]:
+    """Each evaluated model's share of a published evaluation, as artifacts of its own MLflow run
+    under ``evaluation/<dataset_version>/``: its rows of every table (Parquet, the tables'
+    schemas and metadata), its figures and the shared bar chart, and ``settings.json`` (the
+    evaluation settings, the dataset version, the model's identity). A re-evaluation on the same
+    dataset replaces them. Returns {run_id: [artifact paths]}."""
+    import tempfile
+
+    from trajectory_lib.model.registry import mlflow_client
+
+    client = mlflow_client(uri)
+    version = published["dataset_version"]
+    logged: dict[str, list[str]] = {}
+    for part in parts:
+        info = json.loads((Path(part) / "model.json").read_text())
+        run_id, name = info["run_id"], info["model"]
+        with tempfile.TemporaryDirectory(prefix="evaluation-artifacts-") as tmp:
+            out = Path(tmp)
+            meta: dict[str, Any] = {}
+            for table, path in published["tables"].items():
+                df = pd.read_parquet(path)
+                if "run_id" in df.columns:
+                    df = df[df.run_id == run_id]
+                meta = tables.read_metadata(path)
+                tables.write_table(df.reset_index(drop=True), table, out / f"{table}.parquet",
+                                   {**meta, "models": [info]})
+            for key, fig in published["figures"].items():
+                if key == "eval_bars" or key.endswith(f"_{name}"):
+                    (out / Path(fig).name).write_bytes(Path(fig).read_bytes())
+            (out / "settings.json").write_text(json.dumps({"dataset_version": version, "model": info,
+                                                           "settings": meta.get("settings")}, indent=2))
+            client.log_artifacts(run_id, str(out), f"evaluation/{version}")
+            logged[run_id] = sorted(f"evaluation/{version}/{p.name}" for p in out.iterdir())
+    return logged
 
 
 def _keep_previous(frames: dict[str, pd.DataFrame], infos: list[dict[str, Any]], meta: dict[str, Any],

@@ -27,7 +27,7 @@ from trajectory_lib.evaluation.commands import CommandSet
 from trajectory_lib.evaluation.config import EvalConfig
 from trajectory_lib.evaluation.sampling import Poses, Sampler
 from trajectory_lib.metrics import iso9283
-from trajectory_lib.model.training import _seed_int  # one seed derivation for training and evaluation
+from trajectory_lib.core.seeding import seed_int  # one seed derivation for training, evaluation, generation
 
 CM = 100.0  # m -> cm
 
@@ -78,9 +78,9 @@ def evaluate_model(model: torch.nn.Module, model_info: dict[str, Any], command_s
     for split, cs in command_sets.items():
         command = sampler.poses(cs.x)
         for condition in (cfg.conditions if split == main else ("clean",)):
-            rng = np.random.default_rng(_seed_int(cfg.seed, split, condition, "noise"))
+            rng = np.random.default_rng(seed_int(cfg.seed, split, condition, "noise"))
             x_in = perturb(cs.x, condition, cfg, rng)
-            gen = torch.Generator(sampler.device).manual_seed(_seed_int(cfg.seed, split, condition, "samples"))
+            gen = torch.Generator(sampler.device).manual_seed(seed_int(cfg.seed, split, condition, "samples"))
             # one draw: all of it for the pose characteristics, its first path_samples as the
             # attained paths (independent draws either way; a quarter less decoding and FK)
             drawn = sampler.poses(sampler.posterior(x_in, cs.label, max(cfg.pose_samples, cfg.path_samples), gen))

@@ -106,3 +106,57 @@ def recipe_summary(table2: pd.DataFrame, split: str = "test", compare: str | Non
                if latent in paper["accuracy"] else "-")
         table.add_row(model, recipe, *cells, ref)
     return table
+
+
+def rows(table2: pd.DataFrame, split: str = "test") -> list[dict[str, Any]]:
+    """Table 2 as records (clean inputs, ``split``'s command paths): one per model x task, ours
+    beside the paper's row of the same index and latent size (None past its 8 tasks). The values
+    are table2.parquet's, unrounded."""
+    t = table2[(table2.split == split) & (table2.condition == "clean")].sort_values(["latent", "model", "label"])
+    out = []
+    for r in t.itertuples(index=False):
+        k = LATENTS.index(r.latent) if r.latent in LATENTS else None
+        acc = PAPER_ACCURACY_CM[r.label][k] if k is not None and r.label < len(PAPER_ACCURACY_CM) else (None, None)
+        rep = PAPER_REPEATABILITY_CM[r.label][k] if k is not None and r.label < len(PAPER_REPEATABILITY_CM) else (None, None)
+        out.append({"model": r.model, "model_version": int(r.model_version), "recipe": r.recipe, "latent": int(r.latent),
+                    "task": f"Task {r.label + 1} ({r.task})",
+                    "path_accuracy_cm_mean": float(r.path_accuracy_cm_mean),
+                    "path_accuracy_cm_std": float(r.path_accuracy_cm_std),
+                    "path_repeatability_cm_mean": float(r.path_repeatability_cm_mean),
+                    "path_repeatability_cm_std": float(r.path_repeatability_cm_std),
+                    "paper_accuracy_cm_mean": acc[0], "paper_accuracy_cm_std": acc[1],
+                    "paper_repeatability_cm_mean": rep[0], "paper_repeatability_cm_std": rep[1]})
+    return out
+
+
+def markdown(table2: pd.DataFrame, split: str = "test", dataset_version: str = "") -> str:
+    """Table 2 in the paper's layout as Markdown, one table per recipe: task rows, Model k
+    columns, ``ours mean ± std (paper mean ± std)``, accuracy then repeatability."""
+    t = table2[(table2.split == split) & (table2.condition == "clean")]
+    paper_mean = paper_means()
+    lines = [f"# Table 2: path accuracy and repeatability, cm ({split} command paths"
+             + (f", dataset {dataset_version})" if dataset_version else ")"),
+             "", "Ours, with the paper's value in brackets (paper rows are paired with ours by index only).", ""]
+    for recipe in sorted(set(t.recipe), key=lambda r: (r == "pca", r != "paper", r)):
+        g = t[t.recipe == recipe]
+        latents = [k for k in LATENTS if k in set(g.latent)]
+        models = ", ".join(f"{m} v{v}" for m, v in sorted(set(zip(g.model, g.model_version))))
+        lines += [f"## recipe `{recipe}` ({models})", "", "| task | " + " | ".join(f"Model {k}" for k in latents) + " |",
+                  "|---|" + "---:|" * len(latents)]
+        tasks = g.sort_values("label")[["label", "task"]].drop_duplicates().itertuples(index=False)
+        tasks = list(tasks)
+        for block, paper, col in (("accuracy", PAPER_ACCURACY_CM, "path_accuracy_cm"),
+                                  ("repeatability", PAPER_REPEATABILITY_CM, "path_repeatability_cm")):
+            lines.append(f"| **{block}** |" + " |" * len(latents))
+            for label, task in tasks:
+                cells = []
+                for k in latents:
+                    r = g[(g.label == label) & (g.latent == k)].iloc[0]
+                    ref = paper[label][LATENTS.index(k)] if label < len(paper) else None
+                    cells.append(f"{r[f'{col}_mean']:.2f} ± {r[f'{col}_std']:.2f}"
+                                 + (f" ({ref[0]:.2f} ± {ref[1]:.2f})" if ref else ""))
+                lines.append(f"| Task {label + 1} ({task}) | " + " | ".join(cells) + " |")
+            lines.append("| mean over tasks | " + " | ".join(
+                f"{g[g.latent == k][f'{col}_mean'].mean():.2f} ({paper_mean[block][k]:.2f})" for k in latents) + " |")
+        lines.append("")
+    return "\n".join(lines)

@@ -28,7 +28,7 @@ import torch
 
 from trajectory_lib.export.timing import TimedTrajectory, TimingConfig, TimingFailed, time_parameterise
 from trajectory_lib.generation.repair import RepairConfig, RepairReport, repair
-from trajectory_lib.model.training import _seed_int  # one seed derivation for training and generation
+from trajectory_lib.core.seeding import seed_int  # one seed derivation for training, evaluation, generation
 from trajectory_lib.planning.scene import SceneConfig
 from trajectory_lib.robot.kinematics import BatchKinematics
 from trajectory_lib.robot.panda import PandaModel, denormalise_joints
@@ -106,7 +106,7 @@ def generate_trajectories(model: torch.nn.Module, tasks: list[str], task: str, n
     model = model.eval()
     device = next(model.parameters()).device
     salt = from_test or (f"aggregate{from_aggregate}" if from_aggregate else "prior")
-    gen = torch.Generator(device).manual_seed(_seed_int(seed, task, salt))
+    gen = torch.Generator(device).manual_seed(seed_int(seed, task, salt))
     y = model.one_hot(torch.full((n,), label, device=device))
     k = model.cfg.latent
     keys = [""] * n

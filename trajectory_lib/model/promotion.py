@@ -41,10 +41,10 @@ def trained_on(name: str, dataset_version: str, uri: str) -> list[int]:
     nightly retrain does not train it again)."""
     from mlflow.exceptions import MlflowException
 
-    from trajectory_lib.model.registry import _client, is_missing
+    from trajectory_lib.model.registry import mlflow_client, is_missing
 
     try:
-        versions = _client(uri).search_model_versions(f"name='{name}'")
+        versions = mlflow_client(uri).search_model_versions(f"name='{name}'")
     except MlflowException as exc:
         if is_missing(exc):
             return []
@@ -59,9 +59,9 @@ def decide(name: str, version: int, uri: str, score: Callable[[str], float]) -> 
     champion_version, champion_score}."""
     from mlflow.exceptions import MlflowException
 
-    from trajectory_lib.model.registry import CHAMPION, TaskMismatch, _client, is_missing
+    from trajectory_lib.model.registry import CHAMPION, TaskMismatch, mlflow_client, is_missing
 
-    client = _client(uri)
+    client = mlflow_client(uri)
     try:
         champ = client.get_model_version_by_alias(name, CHAMPION)
     except MlflowException as exc:
@@ -96,19 +96,19 @@ def decide(name: str, version: int, uri: str, score: Callable[[str], float]) -> 
 
 def set_champion(name: str, version: int, uri: str) -> None:
     """Move the alias (the registry's promotion: no files are copied)."""
-    from trajectory_lib.model.registry import CHAMPION, _client
+    from trajectory_lib.model.registry import CHAMPION, mlflow_client
 
-    _client(uri).set_registered_model_alias(name, CHAMPION, str(version))
+    mlflow_client(uri).set_registered_model_alias(name, CHAMPION, str(version))
 
 
 def version_is(name: str, version: int, run_id: str, uri: str) -> bool:
     """Whether the registry holds ``name`` v``version`` made by ``run_id``."""
     from mlflow.exceptions import MlflowException
 
-    from trajectory_lib.model.registry import _client, is_missing
+    from trajectory_lib.model.registry import mlflow_client, is_missing
 
     try:
-        return _client(uri).get_model_version(name, str(version)).run_id == run_id
+        return mlflow_client(uri).get_model_version(name, str(version)).run_id == run_id
     except MlflowException as exc:
         if is_missing(exc):
             return False

@@ -75,7 +75,8 @@ def data_format_of(manifest_path: str | os.PathLike[str]) -> str:
     return Path(manifest_path).resolve().parent.name
 
 
-def _client(uri: str) -> Any:
+def mlflow_client(uri: str) -> Any:
+    """An MLflow client whose tracking store and model registry are both ``uri``."""
     from mlflow.tracking import MlflowClient
 
     return MlflowClient(tracking_uri=uri, registry_uri=uri)
@@ -107,7 +108,7 @@ def log_training(result: Any, uri: str, *, artifact_root: str | os.PathLike[str]
 
     from trajectory_lib.model.plots import loss_curve
 
-    client = _client(uri)
+    client = mlflow_client(uri)
     exp_id = _experiment_id(client, experiment, Path(artifact_root) if artifact_root else _default_artifacts(uri))
     name = model_name(result.model_config.latent, result.recipe, data_format)
     tags = {"dataset_version": result.dataset_version, "data_format": data_format, "code_version": __version__,
@@ -155,7 +156,7 @@ def log_baseline(weights: str | os.PathLike[str], sidecar: str | os.PathLike[str
     meta = json.loads(Path(sidecar).read_text())
     latent = int(meta["model_config"]["latent"])
     name = model_name(latent, PCA, data_format)
-    client = _client(uri)
+    client = mlflow_client(uri)
     exp_id = _experiment_id(client, experiment, Path(artifact_root) if artifact_root else _default_artifacts(uri))
     run = client.create_run(exp_id, run_name=name, tags={
         "dataset_version": meta["dataset_version"], "data_format": data_format, "code_version": __version__,
@@ -178,7 +179,7 @@ def register(run_id: str, name: str, uri: str, alias: str | None = CHAMPION) -> 
     ``alias`` to it (None: register only). Returns the version number."""
     from mlflow.exceptions import MlflowException
 
-    client = _client(uri)
+    client = mlflow_client(uri)
     try:
         client.get_registered_model(name)
     except MlflowException:
@@ -194,7 +195,7 @@ def register(run_id: str, name: str, uri: str, alias: str | None = CHAMPION) -> 
 def version_of_run_key(name: str, run_key: str, uri: str) -> dict[str, Any] | None:
     """The newest version of ``name`` whose run carries the tag ``run_key`` (the training
     folder's key: same configuration, budget and dataset), or None."""
-    client = _client(uri)
+    client = mlflow_client(uri)
     try:
         versions = client.search_model_versions(f"name='{name}'")
     except Exception as exc:
@@ -210,11 +211,11 @@ def version_of_run_key(name: str, run_key: str, uri: str) -> dict[str, Any] | No
 
 def get_champion(name: str, uri: str) -> dict[str, Any]:
     """The version behind ``name@champion``: {name, version, run_id, source, tags}."""
-    mv = _client(uri).get_model_version_by_alias(name, CHAMPION)
+    mv = mlflow_client(uri).get_model_version_by_alias(name, CHAMPION)
     return {"name": name, "version": int(mv.version), "run_id": mv.run_id, "source": mv.source, "tags": dict(mv.tags)}
 
 
-def _resolve(uri_model: str, client: Any) -> str:
+def run_id_of(uri_model: str, client: Any) -> str:
     """``models:/name@alias``, ``models:/name/version`` or ``runs:/<run_id>[/model]`` -> run id."""
     if uri_model.startswith("models:/"):
         ref = uri_model[len("models:/"):]
@@ -239,8 +240,8 @@ def load_model(model_uri: str, uri: str, *, tasks: Sequence[str] | None = None,
     an index into it), else ValueError. Metadata: the sidecar plus run_id and model_uri."""
     from trajectory_lib.model.checkpoint import WEIGHTS, load_weights
 
-    client = _client(uri)
-    run_id = _resolve(model_uri, client)
+    client = mlflow_client(uri)
+    run_id = run_id_of(model_uri, client)
     with tempfile.TemporaryDirectory(prefix="cvae-") as tmp:
         dst = Path(cache_dir) if cache_dir else Path(tmp)  # cache_dir: keep the downloaded files
         dst.mkdir(parents=True, exist_ok=True)
@@ -284,7 +285,7 @@ def check_registry(uri: str) -> list[dict[str, Any]]:
     each alias on a whole version. Rows: name, version, run_id, aliases, problems."""
     from trajectory_lib.model.checkpoint import SIDECAR, WEIGHTS
 
-    client = _client(uri)
+    client = mlflow_client(uri)
     rows = []
     for rm in client.search_registered_models():
         aliases: dict[str, list[str]] = {}
@@ -315,7 +316,7 @@ def check_registry(uri: str) -> list[dict[str, Any]]:
 def dataset_versions_in_use(uri: str) -> set[str]:
     """The dataset versions that registered model versions were trained on (their tags): a
     dataset gc keeps them, so each model stays verifiable against the data it saw."""
-    client = _client(uri)
+    client = mlflow_client(uri)
     try:
         return {mv.tags.get("dataset_version", "") for rm in client.search_registered_models()
                 for mv in client.search_model_versions(f"name='{rm.name}'")} - {""}

@@ -37,6 +37,7 @@ import torch
 
 from trajectory_lib import __version__
 from trajectory_lib.core.fileio import exclusive_lock
+from trajectory_lib.core.seeding import seed_int
 from trajectory_lib.dataset.versions import pinned
 from trajectory_lib.model.checkpoint import (CHECKPOINT, SIDECAR, WEIGHTS, config_dict, load_checkpoint,
                                              read_checkpoint_state, save_checkpoint, save_weights)
@@ -123,11 +124,6 @@ def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Opti
         return torch.optim.AdamW(model.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
     return torch.optim.RMSprop(model.parameters(), lr=cfg.learning_rate, alpha=cfg.rmsprop_alpha,
                                eps=cfg.rmsprop_eps, weight_decay=cfg.weight_decay)
-
-
-def _seed_int(*key: int | str) -> int:
-    """A 63-bit seed from a tuple (stable across processes, unlike hash())."""
-    return int.from_bytes(hashlib.sha256(json.dumps(key).encode()).digest()[:8], "little") >> 1
 
 
 def _code_digest() -> str:
@@ -284,7 +280,7 @@ def _train_epoch(model: CVAE, opt: torch.optim.Optimizer, data: ShardBatches, lo
     (seed, epoch) alone, learning rate and KL scale from the step. Returns (loss-part means,
     last learning rate, samples seen)."""
     model.train()
-    gen = torch.Generator(device).manual_seed(_seed_int(train_cfg.seed, epoch))
+    gen = torch.Generator(device).manual_seed(seed_int(train_cfg.seed, epoch))
     sums = _Sums()
     scale = model.fit_scale if model.cfg.normalization == "dataset" else None
     lr = float("nan")
@@ -339,7 +335,7 @@ def _evaluate(model: CVAE, data: ShardBatches, loss_cfg: LossConfig, fk: TorchFK
               seed: int) -> dict[str, float]:
     """Loss parts on a split, in file order, with fixed noise (comparable across epochs)."""
     model.eval()
-    gen = torch.Generator(device).manual_seed(_seed_int(seed, "val"))
+    gen = torch.Generator(device).manual_seed(seed_int(seed, "val"))
     sums = _Sums()
     scale = model.fit_scale if model.cfg.normalization == "dataset" else None
     tip_max, tip_mean, mus = [], [], []
