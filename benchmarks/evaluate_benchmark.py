@@ -105,7 +105,7 @@ def main() -> None:
     print(f"{'the 7 tables (4 models)':<42}{statistics.median(publish):>10.2f}")
     print(f"{'whole Table 2, four models: scores + tables':<42}{statistics.median(total):>10.2f}   (target < 30 s)")
     print(f"{'figures (13 PNG), on top':<42}{statistics.median(figures):>10.2f}")
-    print(f"\nstages of one model (latent 64, clean test split only):")
+    print("\nstages of one model (latent 64, clean test split only):")
     for name, v in stages(f"models:/cvae-latent64{'' if a.loss == 'paper' else '-' + a.loss}@champion", uri, manifest,
                           cfg).items():
         print(f"  {name:<40}{v:>10.3f}")

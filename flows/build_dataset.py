@@ -18,25 +18,21 @@ from __future__ import annotations
 
 import json
 import threading
-from collections import deque
 from pathlib import Path
 from typing import Any, Callable
 
 from prefect import flow, get_run_logger
-from prefect.futures import as_completed, wait
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from flows import artifacts
-from flows.progress import BuildProgress
-from tasks.caching import OUTPUTS_KEY, outputs_changed
+from flows.category_pipeline import CategoryPipeline
+from flows.settling import error_message, submit_all
 from tasks.compute_pool import compute_pool
-from tasks.ingest import download_raw, ingest_category
 from tasks.report import plot_trajectories, write_build_report
 from tasks.shards import write_hdf5_shards
-from tasks.trajectories import plan_validate_batch
 from trajectory_lib.core.catalog import Catalog
 from trajectory_lib.core.config import ExecutionSection, RunConfig
-from trajectory_lib.sketches.quickdraw import check_category, is_remote, sample_source
+from trajectory_lib.sketches.quickdraw import check_category, sample_source
 
 
 class BuildFailed(RuntimeError):
@@ -65,23 +61,6 @@ def make_trajectories(execution: ExecutionSection, **kwargs: Any) -> dict[str, A
         return pipeline_categories(lambda task, kw: runner.submit(task, kw), **kwargs)
 
 
-def settle(task: Any, kwargs: dict[str, Any], future: Any) -> Any:
-    """A finished future, or the re-run of a cache hit whose output files have changed since it
-    was made (another run with other settings rewrote them)."""
-    if future.state.name == "Cached" and outputs_changed(future.result()):
-        get_run_logger().info("re-running a cached task whose outputs changed since: %s", future.task_run_id)
-        future = task.with_options(refresh_cache=True).submit(**kwargs)
-        future.wait()
-    return future
-
-
-def submit_all(task: Any, calls: dict[Any, dict[str, Any]]) -> dict[Any, Any]:
-    """Submit one task per call, wait, and settle each."""
-    futures = {k: task.submit(**kw) for k, kw in calls.items()}
-    wait(list(futures.values()))
-    return {k: settle(task, calls[k], f) for k, f in futures.items()}
-
-
 @flow(name="make-trajectories")
 def make_trajectories_on_dask(source: str, fmt: str, categories: list[str], ingest: dict[str, Any],
                               canvas: dict[str, Any], pen: dict[str, Any], trajectory_config: dict[str, Any],
@@ -96,99 +75,10 @@ def pipeline_categories(submit_task: Callable[[Any, dict[str, Any]], Any], sourc
                         categories: list[str], ingest: dict[str, Any], canvas: dict[str, Any], pen: dict[str, Any],
                         trajectory_config: dict[str, Any], batch_size: int, processes: int, data_root: str,
                         result_storage: str, piece_size: int = 32) -> dict[str, Any]:
-    """Download (an HTTP source) -> ingest (with waypoints) -> batches, pipelined per category: a category's batches
-    start planning as soon as its waypoints exist, while later categories are still parsing.
-    ``submit_task(task, kwargs)`` submits a task run and returns its future.
-
-    Returns per category the ingest stats and waypoint paths, the batch results, each task's
-    final state name and the failures (category -> message)."""
-    storage = dict(result_storage=Path(result_storage))
-    tasks = {"download": download_raw.with_options(**storage), "ingest": ingest_category.with_options(**storage),
-             "plan": plan_validate_batch.with_options(**storage)}
-    out: dict[str, Any] = {"ingest": {}, "waypoints": {}, "batches": [], "states": {}, "failures": {}}
-    pending: dict[Any, tuple[str, str, Any, dict[str, Any]]] = {}
-    # Flow control (local pool only). At most 2 batches per process in flight, so threads stay free
-    # for the next categories' preparation. Preparation runs in threads of this process, where
-    # concurrent categories only slow each other down (the GIL, and the 2 cores are computing):
-    # one category until the first batches exist, then one per process (one more when the
-    # batches are about to run dry).
-    plan_limit = 2 * processes if processes else 10**9
-    remote = is_remote(source)
-    todo, plans = deque(categories), deque()
-    in_prep = in_plan = n_batches = 0
-
-    def prep_limit() -> int:
-        if not processes:
-            return 10**9
-        if n_batches == 0:
-            return 1
-        return processes if len(plans) + in_plan >= plan_limit else processes + 1
-
-    def submit(stage: str, name: str, kwargs: dict[str, Any]) -> None:
-        pending[submit_task(tasks[stage], kwargs)] = (stage, name, tasks[stage], kwargs)
-
-    def top_up() -> None:
-        nonlocal in_prep, in_plan
-        while plans and in_plan < plan_limit:
-            name, kwargs = plans.popleft()
-            # The last batches of the build are cut into pieces, so no process idles at the end;
-            # the others stay whole (cutting every batch was not faster: 4 interleaved rounds,
-            # README "Orchestration and scale-out").
-            last = processes > 0 and not todo and in_prep == 0 and len(plans) < processes
-            submit("plan", name, {**kwargs, "piece_size": piece_size if last else batch_size})
-            in_plan += 1
-        while todo and in_prep < prep_limit():
-            c = todo.popleft()
-            if remote:
-                submit("download", c, dict(source=source, fmt=fmt, category=c, data_root=data_root))
-            else:  # a local file: the ingest copies it (no download task run on the critical path)
-                submit("ingest", c, ingest_kwargs(c, raw_path=None, source=source))
-            in_prep += 1
-
-    def ingest_kwargs(category: str, raw_path: str | None, source: str | None = None) -> dict[str, Any]:
-        return dict(raw_path=raw_path, fmt=fmt, category=category, ingest=ingest, label=categories.index(category),
-                    canvas=canvas, pen=pen, data_root=data_root, source=source)
-
-    progress = BuildProgress(get_run_logger())
-    top_up()
-    while pending:
-        future = next(iter(as_completed(list(pending))))
-        future.wait()  # as_completed can yield before the future holds its final state
-        stage, name, task, kwargs = pending.pop(future)
-        future = settle(task, kwargs, future)
-        category = kwargs["category"]
-        out["states"][f"{stage}[{name}]"] = future.state.name
-        ok = future.state.is_completed()
-        if stage == "plan":
-            in_plan -= 1
-        elif stage == "ingest" or not ok:
-            in_prep -= 1
-        if not ok:
-            out["failures"].setdefault(category, (f"batch {kwargs['batch']}: " if stage == "plan" else "")
-                                       + _error_message(future))
-        elif stage == "download":
-            submit("ingest", category, ingest_kwargs(category, raw_path=future.result()["path"]))
-        elif stage == "ingest":
-            out["ingest"][category] = future.result()
-            path = future.result()["waypoints"]
-            digest = future.result()[OUTPUTS_KEY][path]  # checked by settle() on a cache hit
-            out["waypoints"][category] = path
-            n_drawings = _count_drawings(path)
-            progress.add_drawings(n_drawings)
-            for b in range(-(-n_drawings // batch_size)):
-                plans.append((f"{category}#{b}", dict(
-                    waypoints_path=path, waypoints_sha256=digest, fmt=fmt, category=category, batch=b, start=b * batch_size,
-                    stop=(b + 1) * batch_size, trajectory_config=trajectory_config, data_root=data_root,
-                    processes=processes)))
-                n_batches += 1
-        else:
-            out["batches"].append(future.result())
-            progress.batch_done(future.result()["drawings"], future.result()["valid"])
-        top_up()
-    progress.close()
-    get_run_logger().info("%d categories, %d planning batches of up to %d drawings", len(categories), n_batches,
-                          batch_size)
-    return out
+    """Download -> ingest -> planning batches, pipelined per category (flows/category_pipeline.py).
+    ``submit_task(task, kwargs)`` submits a task run and returns its future."""
+    return CategoryPipeline(submit_task, source, fmt, categories, ingest, canvas, pen, trajectory_config, batch_size,
+                            processes, data_root, result_storage, piece_size).run()
 
 
 @flow(name="build-dataset", task_runner=ThreadPoolTaskRunner(max_workers=2), log_prints=False)
@@ -203,23 +93,32 @@ def build_dataset(source: str | None = None, format: str | None = None, categori
     # parameters from a deployment get the CLI's checks, before anything starts
     catalog = Catalog.load(data_root)
     cfg = resolve_config(catalog, format, categories, per_class, overrides)
-    fmt = cfg.ingest.format
     cats = [check_category(c) for c in cfg.ingest.categories]
-    logger = get_run_logger()
     src = source or str(sample_source())
-    root = str(catalog.data_root)
-    storage = dict(result_storage=Path(catalog.path("task_results")))
-    ingest_cfg = {"per_class": cfg.ingest.per_class, "max_line_bytes": cfg.ingest.max_line_bytes,
-                  "rdp_epsilon": cfg.ingest.rdp_epsilon, "augment": cfg.ingest.augment,
-                  "augment_rotation_deg": cfg.ingest.augment_rotation_deg,
-                  "augment_scale": list(cfg.ingest.augment_scale)}
-    canvas, pen = cfg.to_dict()["canvas"], cfg.to_dict()["pen"]
-    logger.info("build-dataset: %d categories (%s) from %s into %s", len(cats), fmt, src, root)
-    failures: dict[str, str] = {}
-    states: dict[str, str] = {}
-
+    get_run_logger().info("build-dataset: %d categories (%s) from %s into %s", len(cats), cfg.ingest.format, src,
+                          catalog.data_root)
     # 1. download; 2. parse, validate, quarantine, de-duplicate, cap; 3. canvas waypoints;
-    # 4. trajectories in batches of seconds of work: pipelined per category.
+    # 4. trajectories in batches of seconds of work: pipelined per category
+    made = _trajectories(catalog, cfg, cats, src)
+    states, failures = dict(made["states"]), dict(made["failures"])
+    built = _ok_categories(made, failures)
+    # 5. HDF5 shards and manifest: a new dataset version, published only when complete
+    dataset = _publish(catalog, cfg, cats, built["trajectories"], failures, states)
+    # 6. the report; 7. a figure of example trajectories
+    report_path, figure = _report(catalog, cfg, src, built, failures, dataset, states)
+    result = {"report": report_path, "figure": figure, "dataset": dataset, "waypoints": built["waypoints"],
+              "failures": failures, "task_states": states,
+              "trajectories": {c: [b["path"] for b in bs] for c, bs in built["trajectories"].items()},
+              "batches": [b for bs in built["trajectories"].values() for b in bs]}
+    if "error" in dataset:
+        failures["<shards>"] = dataset["error"]
+    if failures:
+        raise BuildFailed(_failure_line(failures, report_path))
+    return result
+
+
+def _trajectories(catalog: Catalog, cfg: RunConfig, cats: list[str], src: str) -> dict[str, Any]:
+    """Steps 1-4 where the execution section says (local process pool or a Dask cluster)."""
     traj_cfg = cfg.trajectory_dict()
     execution = cfg.execution
     processes = 0 if execution.dask_address else execution.workers
@@ -230,72 +129,81 @@ def build_dataset(source: str | None = None, format: str | None = None, categori
         # batch does (compute_pool's lock).
         threading.Thread(target=compute_pool, args=(processes, json.dumps(traj_cfg, sort_keys=True)),
                          name="compute-pool-start", daemon=True).start()
-    logger.info("planning in batches of up to %d drawings on %s", execution.batch_size,
-                execution.dask_address or f"{execution.workers} local process(es)")
-    made = make_trajectories(
-        execution, source=src, fmt=fmt, categories=cats, ingest=ingest_cfg, canvas=canvas, pen=pen,
-        trajectory_config=traj_cfg, batch_size=execution.batch_size, processes=processes, data_root=root,
-        result_storage=str(storage["result_storage"]), piece_size=execution.piece_size)
-    states.update(made["states"])
-    failures.update(made["failures"])
-    stats_paths = {c: r["ingest_stats"] for c, r in made["ingest"].items() if c in made["waypoints"]}
-    waypoint_paths = dict(made["waypoints"])
-    trajectories: dict[str, list[dict[str, Any]]] = {c: [] for c in waypoint_paths}
+    get_run_logger().info("planning in batches of up to %d drawings on %s", execution.batch_size,
+                          execution.dask_address or f"{execution.workers} local process(es)")
+    ingest = {"per_class": cfg.ingest.per_class, "max_line_bytes": cfg.ingest.max_line_bytes,
+              "rdp_epsilon": cfg.ingest.rdp_epsilon, "augment": cfg.ingest.augment,
+              "augment_rotation_deg": cfg.ingest.augment_rotation_deg, "augment_scale": list(cfg.ingest.augment_scale)}
+    return make_trajectories(
+        execution, source=src, fmt=cfg.ingest.format, categories=cats, ingest=ingest, canvas=cfg.to_dict()["canvas"],
+        pen=cfg.to_dict()["pen"], trajectory_config=traj_cfg, batch_size=execution.batch_size, processes=processes,
+        data_root=str(catalog.data_root), result_storage=str(catalog.path("task_results")),
+        piece_size=execution.piece_size)
+
+
+def _ok_categories(made: dict[str, Any], failures: dict[str, str]) -> dict[str, dict[str, Any]]:
+    """Ingest stats, waypoints and batches (in order) of the categories that did not fail."""
+    stats = {c: r["ingest_stats"] for c, r in made["ingest"].items() if c in made["waypoints"] and c not in failures}
+    waypoints = {c: p for c, p in made["waypoints"].items() if c not in failures}
+    trajectories: dict[str, list[dict[str, Any]]] = {c: [] for c in waypoints}
     for b in sorted(made["batches"], key=lambda r: (r["category"], r["batch"])):
-        trajectories[b["category"]].append(b)
-    for c in failures:
-        stats_paths.pop(c, None)
-        waypoint_paths.pop(c, None)
-        trajectories.pop(c, None)
+        if b["category"] in trajectories:
+            trajectories[b["category"]].append(b)
+    return {"stats": stats, "waypoints": waypoints, "trajectories": trajectories}
 
-    # 5: HDF5 shards of every valid trajectory, and their manifest. Only a complete build is
-    # published: with a failed category the dataset would lose that class, so the last good
-    # published dataset stays as it is (a smaller task list is a choice made with --categories).
-    batch_paths = sorted(b["path"] for bs in trajectories.values() for b in bs if b["valid"] > 0)
+
+def _publish(catalog: Catalog, cfg: RunConfig, cats: list[str], trajectories: dict[str, list[dict[str, Any]]],
+             failures: dict[str, str], states: dict[str, str]) -> dict[str, Any]:
+    """Step 5. Only a complete build is published: with a failed category the dataset would lose
+    that class, so the last good published version stays current (a smaller task list is a
+    choice made with --categories)."""
+    fmt = cfg.ingest.format
     if failures:
-        dataset: dict[str, Any] = {"published": False, "reason": f"{len(failures)} of {len(cats)} categories failed; "
-                                   "the published dataset was left as it was",
-                                   "previous_version": _published_version(catalog, fmt)}
         states["shards"] = "Skipped"
-    else:
-        shard_fut = submit_all(write_hdf5_shards.with_options(**storage), {"shards": dict(
-            batch_paths=batch_paths, fmt=fmt, tasks=list(cats), config=traj_cfg,
-            split_fractions=cfg.to_dict()["split"], shard_size=cfg.shards.shard_size, data_root=root)})["shards"]
-        states["shards"] = shard_fut.state.name
-        dataset = ({"published": True, **shard_fut.result()} if shard_fut.state.is_completed()
-                   else {"published": False, "error": _error_message(shard_fut),
-                         "previous_version": _published_version(catalog, fmt)})
+        return {"published": False, "reason": f"{len(failures)} of {len(cats)} categories failed; "
+                "the published dataset was left as it was", "previous_version": _published_version(catalog, fmt)}
+    batch_paths = sorted(b["path"] for bs in trajectories.values() for b in bs if b["valid"] > 0)
+    shard_fut = submit_all(write_hdf5_shards.with_options(result_storage=catalog.path("task_results")), {"shards": dict(
+        batch_paths=batch_paths, fmt=fmt, tasks=list(cats), config=cfg.trajectory_dict(),
+        split_fractions=cfg.to_dict()["split"], shard_size=cfg.shards.shard_size,
+        data_root=str(catalog.data_root))})["shards"]
+    states["shards"] = shard_fut.state.name
+    if shard_fut.state.is_completed():
+        return {"published": True, **shard_fut.result()}
+    return {"published": False, "error": error_message(shard_fut), "previous_version": _published_version(catalog, fmt)}
 
-    # 6: the report; 7: a figure of example trajectories.
+
+def _report(catalog: Catalog, cfg: RunConfig, src: str, built: dict[str, dict[str, Any]], failures: dict[str, str],
+            dataset: dict[str, Any], states: dict[str, str]) -> tuple[str, str | None]:
+    """Steps 6-7: the build report (file and Prefect artifact) and the figure; their paths."""
+    fmt, root = cfg.ingest.format, str(catalog.data_root)
+    storage = dict(result_storage=catalog.path("task_results"))
     report_fut = submit_all(write_build_report.with_options(**storage), {"report": dict(
-        stats_paths=stats_paths, waypoint_paths=waypoint_paths, trajectories=trajectories, failures=failures,
-        fmt=fmt, source=src, config_fingerprint=cfg.fingerprint(), data_root=root, dataset=dataset)})["report"]
+        stats_paths=built["stats"], waypoint_paths=built["waypoints"], trajectories=built["trajectories"],
+        failures=failures, fmt=fmt, source=src, config_fingerprint=cfg.fingerprint(), data_root=root,
+        dataset=dataset)})["report"]
     states["build-report"] = report_fut.state.name
     report_path = report_fut.result()["path"]
     artifacts.build_report(json.loads(Path(report_path).read_text()))  # also when a category failed
-    first_batches = {c: bs[0]["path"] for c, bs in trajectories.items() if bs and bs[0]["valid"] > 0}
-    figure = None
-    if first_batches:
-        figure_fut = submit_all(plot_trajectories.with_options(**storage), {"figure": dict(
-            batch_paths=first_batches, fmt=fmt, data_root=root)})["figure"]
-        states["figure-trajectories"] = figure_fut.state.name
-        figure = figure_fut.result()["path"] if figure_fut.state.is_completed() else None
-    result = {"report": report_path, "figure": figure, "dataset": dataset, "waypoints": waypoint_paths,
-              "failures": failures, "task_states": states,
-              "trajectories": {c: [b["path"] for b in bs] for c, bs in trajectories.items()},
-              "batches": [b for bs in trajectories.values() for b in bs]}
-    if "error" in dataset:
-        failures["<shards>"] = dataset["error"]
-    if failures:
-        for c, msg in failures.items():
-            logger.error("category %s failed: %s", c, msg)
-        cats_failed = sorted(c for c in failures if c != "<shards>")
-        parts = ([f"{len(cats_failed)} categor{'y' if len(cats_failed) == 1 else 'ies'} failed ({', '.join(cats_failed)})"]
-                 if cats_failed else [])
-        if "<shards>" in failures:
-            parts.append(f"the dataset was not published: {failures['<shards>']}")
-        raise BuildFailed(f"{'; '.join(parts)}; report at {report_path}")
-    return result
+    first_batches = {c: bs[0]["path"] for c, bs in built["trajectories"].items() if bs and bs[0]["valid"] > 0}
+    if not first_batches:
+        return report_path, None
+    figure_fut = submit_all(plot_trajectories.with_options(**storage), {"figure": dict(
+        batch_paths=first_batches, fmt=fmt, data_root=root)})["figure"]
+    states["figure-trajectories"] = figure_fut.state.name
+    return report_path, (figure_fut.result()["path"] if figure_fut.state.is_completed() else None)
+
+
+def _failure_line(failures: dict[str, str], report_path: str) -> str:
+    logger = get_run_logger()
+    for c, msg in failures.items():
+        logger.error("category %s failed: %s", c, msg)
+    cats_failed = sorted(c for c in failures if c != "<shards>")
+    parts = ([f"{len(cats_failed)} categor{'y' if len(cats_failed) == 1 else 'ies'} failed ({', '.join(cats_failed)})"]
+             if cats_failed else [])
+    if "<shards>" in failures:
+        parts.append(f"the dataset was not published: {failures['<shards>']}")
+    return f"{'; '.join(parts)}; report at {report_path}"
 
 
 def _published_version(catalog: Catalog, fmt: str) -> str | None:
@@ -303,18 +211,3 @@ def _published_version(catalog: Catalog, fmt: str) -> str | None:
         return json.loads(catalog.path("shard_manifest", format=fmt).read_text())["dataset_version"]
     except (OSError, ValueError, KeyError):
         return None
-
-
-def _count_drawings(waypoints_path: str) -> int:
-    import numpy as np
-
-    with np.load(waypoints_path) as z:
-        return int(len(z["offsets"]) - 1)
-
-
-def _error_message(fut: Any) -> str:
-    try:
-        fut.result()
-    except BaseException as exc:  # noqa: BLE001 - we report every kind of failure
-        return f"{type(exc).__name__}: {exc}"
-    return f"task ended {fut.state.name}"

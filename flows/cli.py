@@ -75,7 +75,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="run a flow").add_subparsers(dest="flow_name", required=True)
-    b = run.add_parser("build-dataset", help="download, validate, scale to waypoints, report")
+    from flows.cli_common import add_data_root, subcommand
+
+    b = subcommand(run, "build-dataset", "download, validate, plan, shard: publish a new dataset version",
+                   "flow run build-dataset --categories apple,cactus --per-class 300   (default: the embedded sample)")
     b.add_argument("--source", help="base URL, file:// URL or folder of <category>.ndjson files "
                                     "(default: the embedded sample)")
     b.add_argument("--format", choices=("simplified", "raw"), help="Quick-Draw file format")
@@ -84,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--augment", type=int, metavar="K",
                    help="K randomly rotated, scaled and shifted copies of every drawing, each planned and validated "
                         "(split by source drawing; default: the catalog's run.ingest.augment, 0)")
-    b.add_argument("--data-root", help="data root (default: $TRAJECTORY_DATA_ROOT or ./data)")
+    add_data_root(b)
     b.add_argument("--report", help="also copy the build report here")
     b.add_argument("--workers", type=int, help="processes for the planning tasks (default 2)")
     b.add_argument("--batch-size", type=int, help="drawings per planning task (default 128)")
@@ -93,18 +96,23 @@ def build_parser() -> argparse.ArgumentParser:
 
     from flows.cli_train import add_train_options
 
-    t = run.add_parser("train", help="train the CVAE on the published dataset; register in MLflow")
+    t = subcommand(run, "train", "train the CVAE on the published dataset; register in MLflow",
+                   "flow run train --latent 64 --recipe fit,pca --epochs 30", registry=True, latents=True)
     add_train_options(t)
-    r = run.add_parser("retrain", help="train a challenger where the dataset changed since the champion")
+    r = subcommand(run, "retrain", "train a challenger where the dataset changed since the champion",
+                   "flow run retrain --latent 64", registry=True, latents=True)
     add_train_options(r)
     from flows.cli_evaluate import add_evaluate_options
 
-    ev = run.add_parser("evaluate", help="ISO 9283 accuracy / repeatability of the registered models (Table 2)")
+    ev = subcommand(run, "evaluate", "ISO 9283 accuracy / repeatability of the registered models (Table 2)",
+                    "flow run evaluate --models 64 --recipe fit,pca", registry=True, latents=True)
     add_evaluate_options(ev)
     from flows.cli_generate import add_generate_parsers
 
     add_generate_parsers(run, sub)
-    pl = run.add_parser("pipeline", help="the main job: build the dataset, train, evaluate, check what Model 64 draws")
+    pl = subcommand(run, "pipeline", "the main job: build the dataset, train, evaluate, check what Model 64 draws",
+                    "flow run pipeline   (the embedded sample; --latent 16,32,64,128 for the whole Table 2)",
+                    registry=True)
     for action in b._actions:
         if action.option_strings and action.dest != "help":
             pl._add_action(action)
@@ -115,12 +123,14 @@ def build_parser() -> argparse.ArgumentParser:
     add_dataset_parsers(sub)
 
     reg = sub.add_parser("registry", help="the MLflow model registry").add_subparsers(dest="registry_cmd", required=True)
-    rc = reg.add_parser("check", help="every registered version: weights and sidecar present, sha256 as logged")
-    rc.add_argument("--data-root", help="data root (default: $TRAJECTORY_DATA_ROOT or ./data)")
+    rc = subcommand(reg, "check", "every registered version: weights and sidecar present, sha256 as logged",
+                    "flow registry check", registry=True)
+    add_data_root(rc)
 
     stack = sub.add_parser("stack", help="local Prefect stack").add_subparsers(dest="stack_cmd", required=True)
     up = stack.add_parser("up", help="start server, pool, deployments and a 2-slot worker")
-    up.add_argument("--port", type=int, default=4200)
+    up.add_argument("--port", type=int, default=4200, help="Prefect server and UI port (default 4200)")
+    up.add_argument("--mlflow-port", type=int, default=5000, help="MLflow UI port (default 5000)")
     up.add_argument("--data-root", help="data root the deployments write to")
     stack.add_parser("down", help="stop what `stack up` started")
     stack.add_parser("status", help="show what is running")
@@ -207,7 +217,7 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "stack":
         from flows import stack
 
-        return {"up": lambda: stack.up(port=args.port, data_root=args.data_root),
+        return {"up": lambda: stack.up(port=args.port, data_root=args.data_root, mlflow_port=args.mlflow_port),
                 "down": stack.down, "status": stack.status}[args.stack_cmd]()
     raise AssertionError(args)
 

@@ -28,7 +28,9 @@ def add_evaluate_options(p: argparse.ArgumentParser, with_data_root: bool = True
     if with_data_root:
         p.add_argument("--recipe", "--loss", dest="recipe", type=_names,
                        help="recipes whose champions to score, comma-separated (default: every recipe and pca)")
-        p.add_argument("--data-root", help="data root (default: $TRAJECTORY_DATA_ROOT or ./data)")
+        from flows.cli_common import add_data_root
+
+        add_data_root(p)
         p.add_argument("--format", choices=("simplified", "raw"), help="dataset format (default: the catalog's)")
 
 

@@ -24,7 +24,11 @@ import sys
 
 
 def add_generate_parsers(run: argparse._SubParsersAction, sub: argparse._SubParsersAction) -> None:
-    g = run.add_parser("generate", help="generate drawings, check feasibility, time them, write a ROS 2 bag")
+    from flows.cli_common import add_data_root, subcommand
+
+    g = subcommand(run, "generate", "generate drawings, check feasibility, time them, write a ROS 2 bag",
+                   "flow run generate --task apple --n 16 --latent 64   (or: --all-tasks for the feasibility study)",
+                   registry=True)
     what = g.add_mutually_exclusive_group(required=True)
     what.add_argument("--task", help="the category to draw (one of the dataset's tasks)")
     what.add_argument("--all-tasks", action="store_true",
@@ -42,14 +46,15 @@ def add_generate_parsers(run: argparse._SubParsersAction, sub: argparse._SubPars
     src.add_argument("--prior", action="store_true", help="from the prior N(0, I) (the default)")
     g.add_argument("--seed", type=int, help="random seed (default 0)")
     g.add_argument("--out", help="output folder (default: the catalog's generation_run)")
-    g.add_argument("--data-root", help="data root (default: $TRAJECTORY_DATA_ROOT or ./data)")
+    add_data_root(g)
     g.add_argument("--format", choices=("simplified", "raw"), help="dataset format (default: the catalog's)")
     ex = sub.add_parser("export", help="export dataset trajectories").add_subparsers(dest="export_cmd", required=True)
-    r = ex.add_parser("ros", help="a dataset split as a ROS 2 bag of JointTrajectory messages")
+    r = subcommand(ex, "ros", "a dataset split as a ROS 2 bag of JointTrajectory messages",
+                   "flow export ros --split test --limit 100")
     r.add_argument("--split", choices=("train", "val", "test"), default="test")
     r.add_argument("--limit", type=int, help="at most this many trajectories")
     r.add_argument("--out", help="output folder (default: the catalog's ros_export)")
-    r.add_argument("--data-root", help="data root (default: $TRAJECTORY_DATA_ROOT or ./data)")
+    add_data_root(r)
     r.add_argument("--format", choices=("simplified", "raw"), help="dataset format (default: the catalog's)")
 
 

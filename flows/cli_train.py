@@ -36,7 +36,9 @@ def add_train_options(p: argparse.ArgumentParser, with_data_root: bool = True) -
                         "one of the catalog's train.recipes (default: the catalog's train.recipe, and pca)")
     p.add_argument("--epochs", type=int, help="at most this many epochs (early stopping may end sooner)")
     if with_data_root:
-        p.add_argument("--data-root", help="data root (default: $TRAJECTORY_DATA_ROOT or ./data)")
+        from flows.cli_common import add_data_root
+
+        add_data_root(p)
         p.add_argument("--format", choices=("simplified", "raw"), help="dataset format (default: the catalog's)")
 
 

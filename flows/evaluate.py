@@ -17,7 +17,7 @@ from prefect import flow, get_run_logger
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from flows import artifacts
-from flows.build_dataset import settle
+from flows.settling import settle
 from flows.train import published_manifest
 from tasks.evaluate import evaluate_model, publish_evaluation
 from tasks.train import registry_uri

@@ -1,9 +1,11 @@
-"""The local Prefect stack: server (SQLite, 127.0.0.1), process work pool, deployments, worker.
+"""The local stack: Prefect server and UI (SQLite, 127.0.0.1), process work pool, deployments,
+worker, and the MLflow UI on the data root's registry.
 
 ``up`` starts everything in its own process groups, waits for the API, points the Prefect
 profile at it (``prefect config set PREFECT_API_URL``) so a later
-``prefect deployment run build-dataset/default`` reaches it, and records PIDs in
-``$PREFECT_HOME/trajectory_stack.json``. ``down`` signals the process groups and unsets the URL.
+``prefect deployment run build-dataset/default`` reaches it, records PIDs in
+``$PREFECT_HOME/trajectory_stack.json`` and prints both UIs' URLs. ``down`` signals the process
+groups and unsets the URL.
 """
 
 from __future__ import annotations
@@ -67,7 +69,7 @@ def _wait_healthy(api_url: str, timeout: float, proc: subprocess.Popen[bytes], l
     raise TimeoutError(f"prefect server not healthy after {timeout:.0f} s; see {log}")
 
 
-def up(port: int = 4200, data_root: str | None = None, timeout: float = 90.0) -> int:
+def up(port: int = 4200, data_root: str | None = None, timeout: float = 90.0, mlflow_port: int = 5000) -> int:
     state_file = _state_file()
     if state_file.exists():
         st = json.loads(state_file.read_text())
@@ -84,10 +86,11 @@ def up(port: int = 4200, data_root: str | None = None, timeout: float = 90.0) ->
            "PREFECT_WORKER_QUERY_SECONDS": os.environ.get("PREFECT_WORKER_QUERY_SECONDS", "2"),
            DATA_ROOT_ENV: str(root)}
     server_log = logs / "server.log"
-    server = subprocess.Popen(_prefect_cmd("server", "start", "--host", "127.0.0.1", "--port", str(port), "--no-ui"),
+    server = subprocess.Popen(_prefect_cmd("server", "start", "--host", "127.0.0.1", "--port", str(port)),
                               env=server_environment(env), stdout=open(server_log, "wb"), stderr=subprocess.STDOUT,
                               start_new_session=True, cwd=PROJECT_ROOT)
     state: dict[str, Any] = {"api_url": api_url, "port": port, "server_pid": server.pid, "worker_pid": -1,
+                             "mlflow_pid": -1, "mlflow_url": f"http://127.0.0.1:{mlflow_port}",
                              "data_root": str(root), "logs": str(logs)}
     state_file.write_text(json.dumps(state))
     try:
@@ -102,14 +105,40 @@ def up(port: int = 4200, data_root: str | None = None, timeout: float = 90.0) ->
         state["worker_pid"] = worker.pid
         state_file.write_text(json.dumps(state))
         _run(["config", "set", f"PREFECT_API_URL={api_url}"], env)
+        state["mlflow_pid"] = _start_mlflow_ui(Catalog.load(data_root), mlflow_port, logs / "mlflow.log", env)
+        state_file.write_text(json.dumps(state))
     except Exception as exc:
         print(f"stack up failed: {exc}", file=sys.stderr)
         down()
         return 1
     print(f"stack up: server {api_url}, pool {POOL_NAME!r}, worker with {WORKER_SLOTS} slots, "
-          f"data root {root}\n  now: prefect deployment run build-dataset/default --watch\n"
+          f"data root {root}\n  Prefect UI: {api_url[:-len('/api')]}  (runs, logs, artifacts: Table 2, build report)\n"
+          f"  MLflow UI:  {state['mlflow_url']}  (models, runs, loss curves, evaluation figures)\n"
+          f"  now: prefect deployment run pipeline/default --watch\n"
           f"  logs: {logs}\n  stop: flow stack down")
     return 0
+
+
+def _start_mlflow_ui(catalog: Catalog, port: int, log: Path, env: dict[str, str]) -> int:
+    """``mlflow ui`` on the data root's tracking store (or $MLFLOW_TRACKING_URI); its PID."""
+    from trajectory_lib.model.registry import tracking_uri
+
+    uri = tracking_uri(catalog.path("model_registry"))
+    mlflow = Path(sys.executable).with_name("mlflow")
+    proc = subprocess.Popen([str(mlflow), "ui", "--backend-store-uri", uri, "--host", "127.0.0.1", "--port", str(port),
+                             "--workers", "1"], env=env, stdout=open(log, "wb"), stderr=subprocess.STDOUT,
+                            start_new_session=True, cwd=PROJECT_ROOT)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2) as r:
+                if r.status == 200:
+                    return proc.pid
+        except (urllib.error.URLError, OSError):
+            if proc.poll() is not None:
+                raise RuntimeError(f"the MLflow UI exited ({proc.returncode}); see {log}") from None
+        time.sleep(0.5)
+    raise RuntimeError(f"the MLflow UI did not answer on port {port} within 60 s; see {log}")
 
 
 def _run(args: list[str], env: dict[str, str]) -> None:
@@ -142,6 +171,7 @@ def down() -> int:
         return 0
     st = json.loads(state_file.read_text())
     _stop_group(st.get("worker_pid", -1))
+    _stop_group(st.get("mlflow_pid", -1))
     _stop_group(st.get("server_pid", -1))
     subprocess.run(_prefect_cmd("config", "unset", "PREFECT_API_URL", "-y"), capture_output=True,
                    env={k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"})
@@ -156,7 +186,9 @@ def status() -> int:
         print("stack: not running")
         return 1
     st = json.loads(state_file.read_text())
-    for k in ("server_pid", "worker_pid"):
-        print(f"{k.split('_')[0]}: pid {st[k]} {'running' if _alive(st[k]) else 'stopped'}")
-    print(f"api: {st['api_url']}; data root: {st['data_root']}; logs: {st['logs']}")
+    for k in ("server_pid", "worker_pid", "mlflow_pid"):
+        if k in st:
+            print(f"{k.split('_')[0]}: pid {st[k]} {'running' if _alive(st[k]) else 'stopped'}")
+    print(f"Prefect API: {st['api_url']}; MLflow UI: {st.get('mlflow_url', '-')}; data root: {st['data_root']}; "
+          f"logs: {st['logs']}")
     return 0

@@ -25,7 +25,7 @@ from typing import Any
 from prefect import flow, get_run_logger
 from prefect.task_runners import ThreadPoolTaskRunner
 
-from flows.build_dataset import settle
+from flows.settling import settle
 from tasks.train import fit_pca_baseline, promote, registry_uri, train_cvae
 from trajectory_lib.core.catalog import Catalog
 from trajectory_lib.core.config import ConfigError

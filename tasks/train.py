@@ -18,6 +18,7 @@ import trajectory_lib.model.checkpoint as checkpoint_mod
 import trajectory_lib.model.config as model_config_mod
 import trajectory_lib.model.cvae as cvae_mod
 import trajectory_lib.model.data as data_mod
+import trajectory_lib.model.lifecycle as lifecycle_mod
 import trajectory_lib.model.losses as losses_mod
 import trajectory_lib.model.pca as pca_mod
 import trajectory_lib.model.promotion as promotion_mod
@@ -27,13 +28,11 @@ import trajectory_lib.model.training as training_mod
 import trajectory_lib.robot.panda as panda_mod
 from tasks.caching import stage_cache_policy, with_outputs
 from trajectory_lib.core.catalog import Catalog
-from trajectory_lib.core.fileio import exclusive_lock
 from trajectory_lib.model.config import TrainSection
 
-REGISTER_LOCK = ".register.lock"  # in the training folder: train, log and register as one step
 
 _MODULES = [hashing_mod, shards_mod, checkpoint_mod, model_config_mod, cvae_mod, data_mod, losses_mod, registry_mod,
-            torch_fk_mod, training_mod, panda_mod]
+            torch_fk_mod, training_mod, panda_mod, lifecycle_mod]
 
 
 def registry_uri(catalog: Catalog) -> str:
@@ -69,7 +68,8 @@ def _registry_key(params: dict[str, Any]) -> str:
 def train_cvae(manifest_path: str, latent: int, recipe: str, train_section: dict[str, Any], data_root: str,
                epochs: int | None = None) -> dict[str, Any]:
     """Train one CVAE (resuming its checkpoint after an interruption), log it as an MLflow run
-    and register it as a new version of its model (no alias: promotion is the flow's decision)."""
+    and register it as a new version of its model (model/lifecycle.py; no alias: promotion is
+    the flow's decision). This task resolves the paths and reports progress."""
     logger = get_run_logger()
     catalog = Catalog.load(data_root)
     version = json.loads(Path(manifest_path).read_text())["dataset_version"]
@@ -86,51 +86,21 @@ def train_cvae(manifest_path: str, latent: int, recipe: str, train_section: dict
     copy_dir = catalog.path("training_cache", dataset_version=version)
     data_mod.prune_stream_copies(copy_dir)  # copies of older dataset versions (only large, streamed splits have one)
     uri = registry_uri(catalog)
-    fmt = registry_mod.data_format_of(manifest_path)
-    name = registry_mod.model_name(latent, recipe, fmt)
-    # One trainer per checkpoint, and one version per training: an identical training (same
-    # folder) running elsewhere is waited for, and then its registered version is reused.
-    with exclusive_lock(out_dir / REGISTER_LOCK, on_wait=lambda: logger.info(
-            "an identical training (same configuration and dataset) holds %s: waiting for it to finish", out_dir)):
-        done = registry_mod.version_of_run_key(name, key, uri)
-        if done is not None:
-            logger.info("reusing %s v%d (run %s): the identical training registered it", name, done["version"],
-                        done["run_id"])
-            return _reused(done, out_dir, latent, recipe, version)
-        result = training_mod.train(model_cfg, loss_cfg, loop, manifest_path, out_dir, callbacks=[report],
-                                    stream_copy_dir=copy_dir, recipe=recipe)
-        run_id = registry_mod.log_training(result, uri, artifact_root=_artifact_root(catalog, uri),
-                                           extra_tags={"run_key": key}, data_format=fmt)
-        model_version = registry_mod.register(run_id, name, uri, alias=None)
-    figure = catalog.path("figures", name=f"loss_curve_{recipe}_latent{latent}")
-    from trajectory_lib.model.plots import loss_curve
-
-    loss_curve(result.history, figure, title=f"{name} on dataset {version}")
-    logger.info("%s v%d (run %s): best val loss %.3f at epoch %d of %d%s", name, model_version, run_id,
-                result.best_val_loss, result.best_epoch, result.epochs_run,
-                " (early stop)" if result.stopped_early else "")
-    return with_outputs({"name": name, "version": model_version, "run_id": run_id, "latent": latent, "recipe": recipe,
-                         "dataset_version": version, "best_val_loss": result.best_val_loss,
-                         "best_epoch": result.best_epoch, "epochs_run": result.epochs_run,
-                         "stopped_early": result.stopped_early, "weights": str(result.weights),
-                         "loss_curve": str(figure),
-                         "samples_per_s": max((h.samples_per_s for h in result.history), default=0.0)},
-                        result.weights)  # the figure is the latest training's: not an output to guard
-
-
-def _reused(done: dict[str, Any], out_dir: Path, latent: int, recipe: str, dataset_version: str) -> dict[str, Any]:
-    """train_cvae's result for a version an identical training registered (read from its sidecar)."""
-    from trajectory_lib.model.checkpoint import WEIGHTS, read_checkpoint_state
-
-    state = read_checkpoint_state(out_dir / checkpoint_mod.CHECKPOINT)
-    history = state.get("history", [])
-    return with_outputs({"name": done["name"], "version": done["version"], "run_id": done["run_id"], "latent": latent,
-                         "recipe": recipe, "dataset_version": dataset_version,
-                         "best_val_loss": state["best_val_loss"], "best_epoch": state["best_epoch"],
-                         "epochs_run": state["epoch"], "stopped_early": state["stopped_early"],
-                         "weights": str(out_dir / WEIGHTS), "loss_curve": "", "reused": True,
-                         "samples_per_s": max((h.get("samples_per_s", 0.0) for h in history), default=0.0)},
-                        out_dir / WEIGHTS)
+    done = lifecycle_mod.train_and_register(
+        model_cfg, loss_cfg, loop, manifest_path, out_dir, recipe=recipe, run_key=key, uri=uri,
+        data_format=registry_mod.data_format_of(manifest_path), artifact_root=_artifact_root(catalog, uri),
+        stream_copy_dir=copy_dir, loss_curve_path=catalog.path("figures", name=f"loss_curve_{recipe}_latent{latent}"),
+        on_epoch=report, on_wait=lambda: logger.info(
+            "an identical training (same configuration and dataset) holds %s: waiting for it to finish", out_dir))
+    if done.reused:
+        logger.info("reusing %s v%d (run %s): the identical training registered it", done.name, done.version,
+                    done.run_id)
+    else:
+        logger.info("%s v%d (run %s): best val loss %.3f at epoch %d of %d%s", done.name, done.version, done.run_id,
+                    done.best_val_loss, done.best_epoch, done.epochs_run, " (early stop)" if done.stopped_early else "")
+    # the loss curve is the latest training's figure: not an output to guard
+    return with_outputs({**done.to_dict(), "latent": latent, "recipe": recipe, "dataset_version": version},
+                        done.weights)
 
 
 @task(task_run_name="promote[{name} v{version}]", cache_policy=NO_CACHE)

@@ -37,14 +37,20 @@ def test_deployment_runs_to_completed_on_a_real_server(tmp_path):
     env.update(PREFECT_HOME=str(tmp_path / "home"), TRAJECTORY_DATA_ROOT=str(tmp_path / "data"),
                PREFECT_SERVER_ANALYTICS_ENABLED="false")
     flow = [sys.executable, "-m", "flows.cli"]
-    port = _free_port()
-    up = subprocess.run([*flow, "stack", "up", "--port", str(port)], env=env, cwd=PROJECT_ROOT,
+    port, mlflow_port = _free_port(), _free_port()
+    up = subprocess.run([*flow, "stack", "up", "--port", str(port), "--mlflow-port", str(mlflow_port)], env=env,
+                        cwd=PROJECT_ROOT,
                         capture_output=True, text=True, timeout=240)
     state_file = tmp_path / "home" / "trajectory_stack.json"
     try:
         assert up.returncode == 0, up.stdout + up.stderr
         state = json.loads(state_file.read_text())
         assert state["api_url"] == f"http://127.0.0.1:{port}/api"
+        assert f"MLflow UI:  http://127.0.0.1:{mlflow_port}" in up.stdout and f"Prefect UI: http://127.0.0.1:{port}" in up.stdout
+        import httpx
+
+        assert httpx.get(f"http://127.0.0.1:{mlflow_port}/health", timeout=30).status_code == 200
+        assert "<html" in httpx.get(f"http://127.0.0.1:{port}/", timeout=30).text.lower()  # the Prefect UI is served
         # No PREFECT_API_URL in the environment: `stack up` pointed the profile at the server.
         run = subprocess.run([prefect, "deployment", "run", "build-dataset/default", "--watch"], env=env,
                              capture_output=True, text=True, timeout=400)
@@ -58,7 +64,7 @@ def test_deployment_runs_to_completed_on_a_real_server(tmp_path):
         down = subprocess.run([*flow, "stack", "down"], env=env, capture_output=True, text=True, timeout=120)
     assert down.returncode == 0, down.stderr
     assert not state_file.exists()
-    assert not _alive(state["server_pid"]) and not _alive(state["worker_pid"])
+    assert not any(_alive(state[k]) for k in ("server_pid", "worker_pid", "mlflow_pid"))
 
 
 def _deployment_run(prefect: str, env: dict[str, str], name: str, params: dict | None = None) -> str:

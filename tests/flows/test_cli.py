@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 FLOW = [sys.executable, "-m", "flows.cli"]
 
 
@@ -189,3 +191,23 @@ def test_flow_version_names_the_package_prefect_torch_and_mlflow(tmp_path):
     line = proc.stdout.strip()
     assert line.startswith("trajectory_lib 0.") and f"Prefect {version('prefect')}" in line
     assert f"torch {version('torch')}" in line and "MLflow " in line and "not installed" not in line
+
+
+def test_every_run_subcommand_help_gives_an_example_and_the_defaults_it_will_use(tmp_path, capsys):
+    from flows.cli import main
+
+    root = tmp_path / "root"
+    for argv, wants in ((["run", "build-dataset"], []), (["run", "train"], ["registry", "latent sizes 16,32,64,128"]),
+                        (["run", "retrain"], ["registry"]), (["run", "evaluate"], ["registry"]),
+                        (["run", "generate"], ["registry"]), (["run", "pipeline"], ["registry"]),
+                        (["export", "ros"], []), (["dataset", "gc"], []), (["registry", "check"], ["registry"])):
+        with pytest.raises(SystemExit) as done:
+            import unittest.mock
+
+            with unittest.mock.patch.dict(os.environ, {"TRAJECTORY_DATA_ROOT": str(root)}):
+                main([*argv, "--help"])
+        assert done.value.code == 0
+        out = capsys.readouterr().out
+        example = out.split("example:\n", 1)[1].splitlines()[0].strip()
+        assert example.startswith(f"flow {' '.join(argv)}"), (argv, example)
+        assert f"defaults: data root {root}" in out and all(w in out for w in wants), (argv, out[-600:])

@@ -1,4 +1,4 @@
-"""MLflow tracking and model registry for CVAE trainings (mlflow-skinny, imported lazily).
+"""MLflow tracking and model registry for CVAE trainings (imported lazily).
 
 One run per training: params (the three configs, flattened), per-epoch metrics (step =
 epoch), artifacts (``model/model.safetensors`` + ``model/model.json``, ``config.json``,

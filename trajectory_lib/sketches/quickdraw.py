@@ -290,6 +290,7 @@ class RecordError(ValueError):
         super().__init__(f"{reason}: {detail}")
         self.reason = reason
         self.detail = detail
+        self.obj: Any = None  # the decoded JSON value, when there was one (parse_record)
 
 
 @dataclass(frozen=True)
@@ -499,6 +500,67 @@ def key_rank(key_id: str) -> int:
     return key_hash64(CAP_DOMAIN, key_id)
 
 
+def parse_record(line: bytes, fmt: str, category: str, rdp_epsilon: float) -> tuple[Any, Drawing]:
+    """(the decoded JSON value, the validated drawing) of one non-blank line; RecordError with
+    the reason otherwise (its ``obj`` is the decoded value, None when the line is not JSON)."""
+    obj: Any = None
+    try:
+        try:
+            text = line.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise RecordError(Reason.INVALID_ENCODING, str(exc)) from None
+        try:
+            obj = json.loads(text, parse_constant=_reject_constant)
+        except RecordError:
+            raise  # NaN / Infinity, from _reject_constant
+        except (json.JSONDecodeError, ValueError) as exc:  # ValueError: ints over 4300 digits
+            raise RecordError(Reason.INVALID_JSON, str(exc)) from None
+        except RecursionError:
+            raise RecordError(Reason.INVALID_JSON, "nesting too deep") from None
+        try:
+            return obj, validate_record(obj, fmt, category, rdp_epsilon)
+        except OverflowError as exc:  # an integer too large for a float
+            raise RecordError(Reason.OUT_OF_RANGE, f"number too large: {exc}") from None
+    except RecordError as err:
+        err.obj = obj
+        raise
+
+
+class _QuarantineWriter:
+    """Appends one JSON line per refused record: source, line, reason, detail, key_id and the
+    original line (cut at QUARANTINE_ORIGINAL_MAX bytes, with its sha256)."""
+
+    def __init__(self, fh: Any, source: Path):
+        self.fh, self.source = fh, str(source)
+
+    def __call__(self, line_no: int, raw: bytes, reason: Reason, detail: str, key_id: str | None = None,
+                 truncated: bool = False) -> None:
+        raw = raw.rstrip(b"\r\n")
+        self.fh.write(json.dumps({
+            "source": self.source, "line": line_no, "reason": str(reason), "detail": detail, "key_id": key_id,
+            "original": raw[:QUARANTINE_ORIGINAL_MAX].decode("utf-8", "replace"),
+            "original_truncated": truncated or len(raw) > QUARANTINE_ORIGINAL_MAX,
+            "original_sha256": hashlib.sha256(raw).hexdigest()}) + "\n")
+
+
+class _Cap:
+    """The ``per_class`` drawings of smallest key rank (core/hashing.py) seen so far, O(per_class)
+    memory: a max-heap by rank through negation, (-rank, line_no, json)."""
+
+    def __init__(self, per_class: int | None):
+        self.per_class, self.kept = per_class, []  # type: ignore[var-annotated]
+
+    def offer(self, drawing: Drawing, line_no: int) -> None:
+        item = (-key_rank(drawing.key_id), line_no, drawing.to_json())
+        if self.per_class is None or len(self.kept) < self.per_class:
+            heapq.heappush(self.kept, item)
+        else:
+            heapq.heappushpop(self.kept, item)  # drops the largest rank
+
+    def in_file_order(self) -> list[str]:
+        return [js for _, _, js in sorted(self.kept, key=lambda t: t[1])]
+
+
 def ingest_file(path: str | os.PathLike[str], fmt: str, category: str, *, drawings_out: Path,
                 quarantine_out: Path, per_class: int | None = None, max_line_bytes: int = 1_000_000,
                 rdp_epsilon: float = 2.0,
@@ -513,25 +575,15 @@ def ingest_file(path: str | os.PathLike[str], fmt: str, category: str, *, drawin
     stats = IngestStats(category=category, format=fmt, source_file=str(path), source_sha256=sha256_file(path))
     reasons: Counter[str] = Counter()
     seen: set[str] = set()
-    kept: list[tuple[int, int, str]] = []  # max-heap by rank via negation: (-rank, line_no, json)
-    object_lines = 0
-    valid_unique = 0
+    cap = _Cap(per_class)
+    object_lines = valid_unique = 0
     q_tmp = quarantine_out.with_name(quarantine_out.name + ".tmp")
     d_tmp = drawings_out.with_name(drawings_out.name + ".tmp")
     quarantine_out.parent.mkdir(parents=True, exist_ok=True)
     drawings_out.parent.mkdir(parents=True, exist_ok=True)
     try:
         with open(path, "rb") as fh, open(q_tmp, "w", encoding="utf-8") as qf:
-            def quarantine(line_no: int, raw: bytes, reason: Reason, detail: str,
-                           key_id: str | None = None, truncated: bool = False) -> None:
-                raw = raw.rstrip(b"\r\n")
-                qf.write(json.dumps({
-                    "source": str(path), "line": line_no, "reason": str(reason), "detail": detail,
-                    "key_id": key_id, "original": raw[:QUARANTINE_ORIGINAL_MAX].decode("utf-8", "replace"),
-                    "original_truncated": truncated or len(raw) > QUARANTINE_ORIGINAL_MAX,
-                    "original_sha256": hashlib.sha256(raw).hexdigest(),
-                }) + "\n")
-
+            quarantine = _QuarantineWriter(qf, path)
             for line_no, raw, too_long in _iter_lines(fh, max_line_bytes):
                 stats.lines += 1
                 if progress and line_no % 1000 == 0:
@@ -545,53 +597,31 @@ def ingest_file(path: str | os.PathLike[str], fmt: str, category: str, *, drawin
                 if not stripped:
                     stats.blank_lines += 1
                     continue
-                obj: Any = None
                 try:
-                    try:
-                        text = stripped.decode("utf-8")
-                    except UnicodeDecodeError as exc:
-                        raise RecordError(Reason.INVALID_ENCODING, str(exc)) from None
-                    try:
-                        obj = json.loads(text, parse_constant=_reject_constant)
-                    except RecordError:
-                        raise  # NaN / Infinity, from _reject_constant
-                    except (json.JSONDecodeError, ValueError) as exc:  # ValueError: ints over 4300 digits
-                        raise RecordError(Reason.INVALID_JSON, str(exc)) from None
-                    except RecursionError:
-                        raise RecordError(Reason.INVALID_JSON, "nesting too deep") from None
-                    if isinstance(obj, dict):
-                        object_lines += 1
-                    try:
-                        drawing = validate_record(obj, fmt, category, rdp_epsilon)
-                    except OverflowError as exc:  # an integer too large for a float
-                        raise RecordError(Reason.OUT_OF_RANGE, f"number too large: {exc}") from None
+                    obj, drawing = parse_record(stripped, fmt, category, rdp_epsilon)
                 except RecordError as err:
+                    object_lines += isinstance(err.obj, dict)
                     stats.quarantined += 1
                     reasons[err.reason] += 1
-                    kid = obj.get("key_id") if isinstance(obj, dict) else None
-                    quarantine(line_no, raw, err.reason, err.detail,
-                               str(kid) if isinstance(kid, (str, int)) else None)
+                    kid = err.obj.get("key_id") if isinstance(err.obj, dict) else None
+                    quarantine(line_no, raw, err.reason, err.detail, str(kid) if isinstance(kid, (str, int)) else None)
                     continue
+                object_lines += 1
                 if drawing.key_id in seen:
                     stats.duplicates += 1
                     quarantine(line_no, raw, Reason.DUPLICATE_KEY_ID, "key_id seen earlier in this file", drawing.key_id)
                     continue
                 seen.add(drawing.key_id)
                 valid_unique += 1
-                item = (-key_rank(drawing.key_id), line_no, drawing.to_json())
-                if per_class is None or len(kept) < per_class:
-                    heapq.heappush(kept, item)
-                else:
-                    heapq.heappushpop(kept, item)  # drops the largest rank
+                cap.offer(drawing, line_no)
         if stats.lines - stats.blank_lines > 0 and object_lines == 0:
             raise BadSourceFileError(f"{path}: not ndjson (no line is a JSON object; "
                                      f"{stats.lines} lines, first reason {reasons.most_common(1)[0][0]})")
-        stats.capped = valid_unique - len(kept)
-        stats.accepted = len(kept)
+        kept = cap.in_file_order()
+        stats.capped, stats.accepted = valid_unique - len(kept), len(kept)
         stats.quarantine_reasons = dict(sorted(reasons.items()))
         with open(d_tmp, "w", encoding="utf-8") as df:
-            for _, _, js in sorted(kept, key=lambda t: t[1]):  # original file order
-                df.write(js + "\n")
+            df.writelines(js + "\n" for js in kept)
         os.replace(d_tmp, drawings_out)
         os.replace(q_tmp, quarantine_out)
     finally:
