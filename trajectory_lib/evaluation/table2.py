@@ -56,11 +56,23 @@ def render(table2: pd.DataFrame, recipe: str = "paper", split: str = "test", tit
     table.add_column("task")
     for k in latents:
         table.add_column(f"Model {k}", justify="right")
-    tasks = t.sort_values("label")[["label", "task"]].drop_duplicates().itertuples(index=False)
-    tasks = list(tasks)
-    for block, paper, col in (("Accuracy", PAPER_ACCURACY_CM, "path_accuracy_cm"),
-                              ("Repeatability", PAPER_REPEATABILITY_CM, "path_repeatability_cm")):
-        table.add_row(f"[bold]{block}[/bold]", *[""] * len(latents))
+    for kind, name, cells in _layout(t, latents):
+        if kind == "block":
+            table.add_row(f"[bold]{name.capitalize()}[/bold]", *[""] * len(latents))
+        else:
+            table.add_row(name, *cells, end_section=kind == "mean")
+    return table
+
+
+def _layout(t: pd.DataFrame, latents: list[int]) -> Any:
+    """Table 2's rows in the paper's layout, for one recipe's clean rows ``t``: ("block", name,
+    []) before each of accuracy and repeatability, then ("task", "Task i (name)", cells) per
+    task and ("mean", "mean over tasks", cells); a cell is ``ours mean ± std (paper mean ± std)``."""
+    paper_mean = paper_means()
+    tasks = list(t.sort_values("label")[["label", "task"]].drop_duplicates().itertuples(index=False))
+    for block, paper, col in (("accuracy", PAPER_ACCURACY_CM, "path_accuracy_cm"),
+                              ("repeatability", PAPER_REPEATABILITY_CM, "path_repeatability_cm")):
+        yield "block", block, []
         for label, task in tasks:
             cells = []
             for k in latents:
@@ -68,11 +80,9 @@ def render(table2: pd.DataFrame, recipe: str = "paper", split: str = "test", tit
                 ref = paper[label][LATENTS.index(k)] if label < len(paper) else None
                 cells.append(f"{r[f'{col}_mean']:.2f} ± {r[f'{col}_std']:.2f}"
                              + (f" ({ref[0]:.2f} ± {ref[1]:.2f})" if ref else ""))
-            table.add_row(f"Task {label + 1} ({task})", *cells)
-        means = paper_means()["accuracy" if block == "Accuracy" else "repeatability"]
-        table.add_row("mean over tasks", *[f"{t[t.latent == k][f'{col}_mean'].mean():.2f} ({means[k]:.2f})"
-                                           for k in latents], end_section=True)
-    return table
+            yield "task", f"Task {label + 1} ({task})", cells
+        yield "mean", "mean over tasks", [f"{t[t.latent == k][f'{col}_mean'].mean():.2f} ({paper_mean[block][k]:.2f})"
+                                          for k in latents]
 
 
 def data_note(tasks: list[str], train_per_task: dict[str, int], dataset_version: str) -> str:
@@ -133,7 +143,6 @@ def markdown(table2: pd.DataFrame, split: str = "test", dataset_version: str = "
     """Table 2 in the paper's layout as Markdown, one table per recipe: task rows, Model k
     columns, ``ours mean ± std (paper mean ± std)``, accuracy then repeatability."""
     t = table2[(table2.split == split) & (table2.condition == "clean")]
-    paper_mean = paper_means()
     lines = [f"# Table 2: path accuracy and repeatability, cm ({split} command paths"
              + (f", dataset {dataset_version})" if dataset_version else ")"),
              "", "Ours, with the paper's value in brackets (paper rows are paired with ours by index only).", ""]
@@ -143,20 +152,8 @@ def markdown(table2: pd.DataFrame, split: str = "test", dataset_version: str = "
         models = ", ".join(f"{m} v{v}" for m, v in sorted(set(zip(g.model, g.model_version))))
         lines += [f"## recipe `{recipe}` ({models})", "", "| task | " + " | ".join(f"Model {k}" for k in latents) + " |",
                   "|---|" + "---:|" * len(latents)]
-        tasks = g.sort_values("label")[["label", "task"]].drop_duplicates().itertuples(index=False)
-        tasks = list(tasks)
-        for block, paper, col in (("accuracy", PAPER_ACCURACY_CM, "path_accuracy_cm"),
-                                  ("repeatability", PAPER_REPEATABILITY_CM, "path_repeatability_cm")):
-            lines.append(f"| **{block}** |" + " |" * len(latents))
-            for label, task in tasks:
-                cells = []
-                for k in latents:
-                    r = g[(g.label == label) & (g.latent == k)].iloc[0]
-                    ref = paper[label][LATENTS.index(k)] if label < len(paper) else None
-                    cells.append(f"{r[f'{col}_mean']:.2f} ± {r[f'{col}_std']:.2f}"
-                                 + (f" ({ref[0]:.2f} ± {ref[1]:.2f})" if ref else ""))
-                lines.append(f"| Task {label + 1} ({task}) | " + " | ".join(cells) + " |")
-            lines.append("| mean over tasks | " + " | ".join(
-                f"{g[g.latent == k][f'{col}_mean'].mean():.2f} ({paper_mean[block][k]:.2f})" for k in latents) + " |")
+        for kind, name, cells in _layout(g, latents):
+            lines.append(f"| **{name}** |" + " |" * len(latents) if kind == "block" else
+                         f"| {name} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)
