@@ -181,7 +181,7 @@ def _report(catalog: Catalog, cfg: RunConfig, src: str, built: dict[str, dict[st
     report_fut = submit_all(write_build_report.with_options(**storage), {"report": dict(
         stats_paths=built["stats"], waypoint_paths=built["waypoints"], trajectories=built["trajectories"],
         failures=failures, fmt=fmt, source=src, config_fingerprint=cfg.fingerprint(), data_root=root,
-        dataset=dataset)})["report"]
+        dataset=dataset, augment=cfg.ingest.augment)})["report"]
     states["build-report"] = report_fut.state.name
     report_path = report_fut.result()["path"]
     artifacts.build_report(json.loads(Path(report_path).read_text()))  # also when a category failed

@@ -22,13 +22,13 @@ from trajectory_lib.core.fileio import write_json_atomic
 def write_build_report(stats_paths: dict[str, str], waypoint_paths: dict[str, str],
                        trajectories: dict[str, list[dict[str, Any]]], failures: dict[str, str],
                        fmt: str, source: str, config_fingerprint: str, data_root: str,
-                       dataset: dict[str, Any] | None = None) -> dict[str, Any]:
+                       dataset: dict[str, Any] | None = None, augment: int = 0) -> dict[str, Any]:
     stats = {cat: json.loads(Path(p).read_text()) for cat, p in stats_paths.items()}
     counts = {}
     for cat, p in waypoint_paths.items():
         with np.load(p) as z:
             counts[cat] = int(len(z["offsets"]) - 1)
-    rep = report_mod.build_report(fmt, source, config_fingerprint, stats, failures, counts, trajectories)
+    rep = report_mod.build_report(fmt, source, config_fingerprint, stats, failures, counts, trajectories, augment)
     rep["dataset"] = dataset
     path = write_json_atomic(rep, Catalog.load(data_root).path("build_report", format=fmt))
     return with_outputs({"path": str(path)}, path)

@@ -14,7 +14,8 @@ Schema::
           "lines", "blank_lines", "accepted", "quarantined", "duplicates", "capped": int,
           "quarantine_reasons": {reason: int},
           "source_file": str, "source_sha256": str,
-          "waypoint_drawings": int,       # drawings turned into canvas waypoints
+          "waypoint_drawings": int,       # drawings turned into canvas waypoints: accepted x (1 + augment)
+          "augmented_copies": int,        # of them, augmented copies (accepted x augment)
           "planned": int,                 # trajectories made (then validated)
           "valid": int, "rejected": int,  # waypoint_drawings = valid + rejected
           "rejection_reasons": {reason: int},
@@ -26,7 +27,9 @@ Schema::
         }
       },
       "totals": {same integer counts summed over the ok categories},
-      "reconciles": bool,                 # lines == accepted + quarantined + duplicates + capped + blank_lines
+      "augment": int,                     # copies per accepted drawing (--augment K)
+      "reconciles": bool,                 # lines == accepted + quarantined + duplicates + capped + blank_lines,
+                                          # waypoint_drawings == accepted x (1 + augment) == valid + rejected
       "dataset": {"published": true, "manifest", "dataset_version", "n_trajectories", "n_shards"}
                | {"published": false, "reason" | "error": str, "previous_version": str | null}
                                           # a build with a failed category publishes nothing
@@ -49,7 +52,7 @@ TRAJECTORY_KEYS = ("planned", "valid", "rejected", "transits", "transits_ompl", 
 
 def build_report(fmt: str, source: str, config_fingerprint: str, stats: dict[str, dict[str, Any]],
                  failures: dict[str, str], waypoint_counts: dict[str, int],
-                 trajectories: dict[str, list[dict[str, Any]]] | None = None) -> dict[str, Any]:
+                 trajectories: dict[str, list[dict[str, Any]]] | None = None, augment: int = 0) -> dict[str, Any]:
     categories: dict[str, Any] = {}
     totals: Counter[str] = Counter()
     reasons: Counter[str] = Counter()
@@ -60,6 +63,7 @@ def build_report(fmt: str, source: str, config_fingerprint: str, stats: dict[str
             continue
         s = {k: stats[cat][k] for k in (*COUNT_KEYS, "quarantine_reasons", "source_file", "source_sha256")}
         s["waypoint_drawings"] = waypoint_counts.get(cat, 0)
+        s["augmented_copies"] = s["waypoint_drawings"] - s["accepted"]
         if trajectories is not None:
             batches = sorted(trajectories.get(cat, []), key=lambda b: b["batch"])
             for k in TRAJECTORY_KEYS:
@@ -73,21 +77,25 @@ def build_report(fmt: str, source: str, config_fingerprint: str, stats: dict[str
             rejections.update(rr)
             totals.update({k: s[k] for k in TRAJECTORY_KEYS})
         categories[cat] = {"status": "ok", **s}
-        totals.update({k: s[k] for k in (*COUNT_KEYS, "waypoint_drawings")})
+        totals.update({k: s[k] for k in (*COUNT_KEYS, "waypoint_drawings", "augmented_copies")})
         reasons.update(s["quarantine_reasons"])
-    keys = (*COUNT_KEYS, "waypoint_drawings", *(TRAJECTORY_KEYS if trajectories is not None else ()))
+    keys = (*COUNT_KEYS, "waypoint_drawings", "augmented_copies", *(TRAJECTORY_KEYS if trajectories is not None else ()))
     total = {k: totals.get(k, 0) for k in keys}
     total["quarantine_reasons"] = dict(sorted(reasons.items()))
     if trajectories is not None:
         total["rejection_reasons"] = dict(sorted(rejections.items()))
-    reconciles = all(reconciles_counts(c) for c in categories.values() if c["status"] == "ok")
+    reconciles = all(reconciles_counts(c, augment) for c in categories.values() if c["status"] == "ok")
     return {"format": fmt, "source": source, "config_fingerprint": config_fingerprint,
-            "code_version": __version__, "categories": categories, "totals": total,
+            "code_version": __version__, "categories": categories, "totals": total, "augment": augment,
             "reconciles": reconciles}
 
 
-def reconciles_counts(c: dict[str, Any]) -> bool:
+def reconciles_counts(c: dict[str, Any], augment: int = 0) -> bool:
+    """Every line is accounted for, every accepted drawing (and each of its ``augment`` copies)
+    became waypoints, and every one of those was planned into a valid or a rejected trajectory."""
     ok = c["lines"] == c["accepted"] + c["quarantined"] + c["duplicates"] + c["capped"] + c["blank_lines"]
+    if "waypoint_drawings" in c:
+        ok &= c["waypoint_drawings"] == c["accepted"] * (1 + augment)
     if "valid" in c:
-        ok &= c["waypoint_drawings"] == c["valid"] + c["rejected"] == c["accepted"]
+        ok &= c["waypoint_drawings"] == c["valid"] + c["rejected"]
     return ok
