@@ -168,8 +168,9 @@ train:
   recipe: fit                       # what `flow run train` / `pipeline` trains unless --recipe says
   recipes:                          # paper and task-space are built in (paper: the sections as written)
     fit:                            # learns the command (docs/experiments.md): dataset-standardised joints,
-      # a linear head, KL weight 0.1 with warm-up and free bits, a smooth-max pen-tip error term
-      model: {normalization: dataset, residual: none, output: linear}
+      # a linear head, KL weight 0.1 with warm-up and free bits, a smooth-max pen-tip error term,
+      # and a learned per-task prior p(z | y), so that drawings sampled from the prior are feasible
+      model: {normalization: dataset, residual: none, output: linear, prior: learned}
       loss: {kl_weight: 0.1, kl_warmup_steps: 1000, free_bits: 0.05, tip_weight: 5000.0, tip_temperature: 0.005}
       loop: {optimizer: adamw, learning_rate: 0.002, weight_decay: 0.0001, lr_schedule: warmup_cosine,
              warmup_steps: 100, max_steps: 3000, grad_clip: 100.0, monitor: val_tip_max,

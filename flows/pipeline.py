@@ -7,7 +7,7 @@
    Parquet tables and figures;
 4. a small ``feasibility`` study of the champion Model 64 of the catalog's recipe (or the first
    latent trained): ``MAIN_JOB_STUDY_N`` drawings per task from test posteriors and new ones from
-   the fitted aggregate posterior, as decoded and repaired, at the catalog's pen compliance and
+   the model's prior p(z | y) (`fit` learns it per task), as decoded and repaired, at the catalog's pen compliance and
    at 8 mm; the feasible test ones as a ROS 2 bag.
 A failed build stops the chain before training: the published dataset and the registry stay as
 they were.
@@ -37,7 +37,7 @@ MAIN_JOB_LATENTS = [64]
 # (`flow run build-dataset`) takes the catalog's run.ingest.augment (0) unless --augment says
 MAIN_JOB_AUGMENT = 3
 MAIN_JOB_STUDY_N = 8  # drawings per task of the closing feasibility study
-MAIN_JOB_STUDY_SOURCES = ("test", "aggregate")  # reconstructions of test drawings and new drawings (generate.py)
+MAIN_JOB_STUDY_SOURCES = ("test", "prior")  # reconstructions of test drawings, and new drawings from the model's prior
 
 
 @flow(name="pipeline")

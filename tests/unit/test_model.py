@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import struct
 from dataclasses import replace
 from pathlib import Path
@@ -149,6 +150,29 @@ def test_loss_reductions_as_documented(robot):
     ts = cvae_loss(LossConfig(kind="task-space", task_space_weight=100.0), x_hat, x, mu, logvar, fk)
     assert 0 < float(ts["task_space"]) < 2  # metres
     assert float(ts["total"]) == pytest.approx(float(ts["recon"] + ts["kl"] + 100 * ts["task_space"]), rel=1e-5)
+
+
+def test_kl_against_a_learned_conditional_prior_matches_torch_and_the_prior_samples_it():
+    torch.manual_seed(0)
+    mu, logvar = torch.randn(5, 16), torch.randn(5, 16)
+    m, log_v = torch.randn(5, 16), torch.randn(5, 16)
+    parts = cvae_loss(LossConfig(), torch.zeros(5, 512, 7), torch.zeros(5, 512, 7), mu, logvar, prior=(m, log_v))
+    normal = torch.distributions.Normal
+    ref = torch.distributions.kl_divergence(normal(mu, (0.5 * logvar).exp()), normal(m, (0.5 * log_v).exp()))
+    assert float(parts["kl"]) == pytest.approx(float(ref.sum(1).mean()), rel=1e-5)
+    # a learned prior starts as N(0, I): the same KL and the same prior draws as the standard one
+    cfg = ModelConfig(latent=16, channels=(4, 8), n_steps=32, n_tasks=3)
+    learned, standard = CVAE(replace(cfg, prior="learned")), CVAE(cfg)
+    y = learned.one_hot(torch.tensor([0, 1, 2, 2]))
+    assert standard.prior(y) is None and torch.equal(learned.prior(y)[0], torch.zeros(4, 16))
+    draw = lambda model: model.sample_prior(y, torch.Generator().manual_seed(3))  # noqa: E731
+    assert torch.equal(draw(learned), draw(standard))
+    with torch.no_grad():
+        learned.prior_mu[2] = 5.0
+        learned.prior_logvar[2] = math.log(0.01)
+    big = learned.one_hot(torch.full((4000,), 2))
+    z = learned.sample_prior(big, torch.Generator().manual_seed(0))
+    assert abs(float(z.mean()) - 5.0) < 0.01 and abs(float(z.std()) - 0.1) < 0.01
 
 
 # ----------------------------------------------------------------------------- safetensors

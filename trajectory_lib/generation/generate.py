@@ -126,7 +126,9 @@ def generate_trajectories(model: torch.nn.Module, tasks: list[str], task: str, n
         z = (mean + eps @ chol.T).float()
         source = f"aggregate:{from_aggregate}"
     else:
-        z = torch.randn((n, k), generator=gen, device=device)
+        # the model's prior p(z | y): N(0, I), or the learned conditional prior
+        z = model.sample_prior(y, gen) if hasattr(model, "sample_prior") else torch.randn((n, k), generator=gen,
+                                                                                          device=device)
         source = "prior"
     x = model.decode(z, y).cpu().numpy().astype(np.float64)
     return Generated(task, label, source, seed, denormalise_joints(x), keys)

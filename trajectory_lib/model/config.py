@@ -36,6 +36,7 @@ DEVICES = ("auto", "cpu", "cuda")
 NORMALIZATIONS = ("limits", "dataset")
 RESIDUALS = ("none", "task_mean")
 OUTPUTS = ("sigmoid", "linear")
+PRIORS = ("standard", "learned")
 OPTIMIZERS = ("rmsprop", "adamw")
 LR_SCHEDULES = ("constant", "warmup_cosine")
 MONITORS = ("val_loss", "val_tip_max")
@@ -63,6 +64,9 @@ class ModelConfig:
     # task (stored in the weights); none: the whole trajectory (paper)
     residual: Literal["none", "task_mean"] = "none"
     output: Literal["sigmoid", "linear"] = "sigmoid"  # the decoder's last activation (sigmoid: paper)
+    # p(z | y): standard N(0, I) (paper); learned: N(m_y, diag s_y^2) per task, learnt with the
+    # KL term (a conditional prior, Sohn et al. 2015), so sampling from the prior meets the codes
+    prior: Literal["standard", "learned"] = "standard"
 
     @property
     def bottleneck_steps(self) -> int:
@@ -201,7 +205,7 @@ def model_from_dict(data: dict[str, Any] | None) -> ModelConfig:
             and 0 <= cfg.stride - cfg.kernel + 2 * ((cfg.kernel - 1) // 2) < cfg.stride):
         raise ConfigError(f"train.model.kernel = {cfg.kernel!r} with stride {cfg.stride!r}: the decoder cannot "
                           "undo the stride exactly; use an odd kernel (the paper's: kernel 5, stride 2)")
-    _one_of("model", cfg, normalization=NORMALIZATIONS, residual=RESIDUALS, output=OUTPUTS)
+    _one_of("model", cfg, normalization=NORMALIZATIONS, residual=RESIDUALS, output=OUTPUTS, prior=PRIORS)
     return cfg
 
 

@@ -125,6 +125,9 @@ class CVAE(nn.Module):
             self.register_buffer("fit_scale", torch.ones(cfg.n_joints))
         if cfg.residual == "task_mean":
             self.register_buffer("task_mean", torch.zeros(cfg.n_tasks, cfg.n_steps * cfg.n_joints))
+        if cfg.prior == "learned":  # starts as N(0, I)
+            self.prior_mu = nn.Parameter(torch.zeros(cfg.n_tasks, cfg.latent))
+            self.prior_logvar = nn.Parameter(torch.zeros(cfg.n_tasks, cfg.latent))
 
     @torch.no_grad()
     def fit_statistics(self, joint_mean: np.ndarray, joint_std: np.ndarray, task_mean: np.ndarray,
@@ -169,6 +172,18 @@ class CVAE(nn.Module):
         # flatten in memory order (step-major): a view, not a copy
         h = self.encoder_dense(h.permute(0, 2, 3, 1).reshape(len(h), -1))
         return self.mu(h), self.logvar(h)
+
+    def prior(self, y: Tensor) -> tuple[Tensor, Tensor] | None:
+        """p(z | y) as (mean, logvar) (B, k) for one-hot y; None for the standard N(0, I)."""
+        if self.cfg.prior != "learned":
+            return None
+        return y @ self.prior_mu, y @ self.prior_logvar
+
+    def sample_prior(self, y: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """z ~ p(z | y), (B, k)."""
+        eps = torch.randn((len(y), self.cfg.latent), generator=generator, device=y.device, dtype=y.dtype)
+        p = self.prior(y)
+        return eps if p is None else p[0] + torch.exp(0.5 * p[1]) * eps
 
     @staticmethod
     def reparameterize(mu: Tensor, logvar: Tensor, generator: torch.Generator | None = None) -> Tensor:

@@ -40,9 +40,14 @@ from trajectory_lib.model.config import LossConfig
 from trajectory_lib.model.torch_fk import TorchFK
 
 
-def kl_per_unit(mu: Tensor, logvar: Tensor) -> Tensor:
-    """Closed-form KL(N(mu, s^2) || N(0, I)) of each latent unit, averaged over the batch: (k,)."""
-    return (-0.5 * (1 + logvar - mu.square() - logvar.exp())).mean(dim=0)
+def kl_per_unit(mu: Tensor, logvar: Tensor, prior: tuple[Tensor, Tensor] | None = None) -> Tensor:
+    """Closed-form KL(N(mu, s^2) || p) of each latent unit, averaged over the batch: (k,). p is
+    N(0, I), or N(m, v) for ``prior`` = (m, log v) (a learned conditional prior):
+    1/2 (log v - log s^2 + (s^2 + (mu - m)^2) / v - 1)."""
+    if prior is None:
+        return (-0.5 * (1 + logvar - mu.square() - logvar.exp())).mean(dim=0)
+    m, log_v = prior
+    return (0.5 * (log_v - logvar + (logvar.exp() + (mu - m).square()) / log_v.exp() - 1)).mean(dim=0)
 
 
 def kl_divergence(mu: Tensor, logvar: Tensor) -> Tensor:
@@ -52,14 +57,14 @@ def kl_divergence(mu: Tensor, logvar: Tensor) -> Tensor:
 
 def cvae_loss(cfg: LossConfig, x_hat: Tensor, x: Tensor, mu: Tensor, logvar: Tensor,
               fk: TorchFK | None = None, with_task_space: bool | None = None, kl_scale: float = 1.0,
-              fit_scale: Tensor | None = None) -> dict[str, Tensor]:
+              fit_scale: Tensor | None = None, prior: tuple[Tensor, Tensor] | None = None) -> dict[str, Tensor]:
     """Loss parts {recon, mae, kl, task_space, total} (module docstring for the reductions).
 
     ``task_space`` is computed when the kind is "task-space" (then it enters ``total``), or
     when ``with_task_space`` asks for it as a metric (e.g. on validation); NaN otherwise."""
     abs_err = (x_hat - x).abs()
     recon = (abs_err if fit_scale is None else abs_err / fit_scale).sum(dim=(1, 2)).mean()
-    kl_k = kl_per_unit(mu, logvar)
+    kl_k = kl_per_unit(mu, logvar, prior)
     kl = kl_k.sum()
     kl_term = kl_k.clamp_min(cfg.free_bits).sum() if cfg.free_bits > 0 else kl
     total = recon + (cfg.kl_weight * kl_scale) * kl_term

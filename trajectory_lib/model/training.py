@@ -293,7 +293,8 @@ def _train_epoch(model: CVAE, opt: torch.optim.Optimizer, data: ShardBatches, lo
             group["lr"] = lr
         x, label = x.to(device, non_blocking=True), label.to(device, non_blocking=True)
         x_hat, mu, logvar = model(x, label, generator=gen)
-        parts = cvae_loss(loss_cfg, x_hat, x, mu, logvar, fk, kl_scale=kl_scale, fit_scale=scale)
+        parts = cvae_loss(loss_cfg, x_hat, x, mu, logvar, fk, kl_scale=kl_scale, fit_scale=scale,
+                          prior=model.prior(model.one_hot(label)))
         opt.zero_grad(set_to_none=True)
         parts["total"].backward()
         if train_cfg.grad_clip > 0:
@@ -342,7 +343,8 @@ def _evaluate(model: CVAE, data: ShardBatches, loss_cfg: LossConfig, fk: TorchFK
     for x, label in data.epoch(seed, 0, shuffle=False):
         x, label = x.to(device), label.to(device)
         x_hat, mu, logvar = model(x, label, generator=gen)
-        sums.add(cvae_loss(loss_cfg, x_hat, x, mu, logvar, fk, with_task_space=True, fit_scale=scale), len(x))
+        sums.add(cvae_loss(loss_cfg, x_hat, x, mu, logvar, fk, with_task_space=True, fit_scale=scale,
+                           prior=model.prior(model.one_hot(label))), len(x))
         d = fk.tip_distances(model.decode(mu, model.one_hot(label)), x)  # (B, L), m
         tip_max.append(d.amax(dim=1))
         tip_mean.append(d.mean(dim=1))
