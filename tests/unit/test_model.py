@@ -171,7 +171,7 @@ def test_kl_against_a_learned_conditional_prior_matches_torch_and_the_prior_samp
         learned.prior_mu[2] = 5.0
         learned.prior_logvar[2] = math.log(0.01)
     big = learned.one_hot(torch.full((4000,), 2))
-    z = learned.sample_prior(big, torch.Generator().manual_seed(0))
+    z = learned.sample_prior(big, torch.Generator().manual_seed(0)).detach()
     assert abs(float(z.mean()) - 5.0) < 0.01 and abs(float(z.std()) - 0.1) < 0.01
 
 
