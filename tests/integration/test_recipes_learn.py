@@ -134,3 +134,26 @@ def test_resampling_gives_the_pen_tip_one_speed_in_the_air_and_on_the_paper(over
     up, down = ~pen[:, 1:] & ~pen[:, :-1], pen[:, 1:] & pen[:, :-1]
     ratio = step[up].mean() / step[down].mean()
     assert 0.6 < ratio < 1.6, ratio
+
+
+def test_a_pca_residual_cvae_starts_as_the_pca_baseline_of_its_size(overfit_set):
+    """residual: pca (cvae.py): before any step, the mu-decode is the baseline's, in every fit space."""
+    from trajectory_lib.model.cvae import CVAE
+    from trajectory_lib.model.data import split_moments
+    from trajectory_lib.model.pca import fit_pca_on
+
+    with ShardBatches(overfit_set, "train", 64) as data:
+        baseline = fit_pca_on(data, 16)
+        moments = split_moments(data)
+        x, label = next(iter(data.epoch(0, 0, shuffle=False)))
+    base = _recipe("fit").model
+    for normalization in ("dataset", "limits"):
+        model = CVAE(replace(base, latent=16, n_tasks=2, residual="pca", normalization=normalization)).double()
+        model.fit_statistics(*moments, linear=(baseline.W.detach(), baseline.E.detach()))
+        xd, y = x.double(), model.one_hot(label)
+        mu, _ = model.encode(xd, y)
+        mu_pca, _ = baseline.double().encode(xd, y)
+        assert torch.allclose(mu, mu_pca, atol=1e-5), (mu - mu_pca).abs().max()  # float32 baseline
+        assert torch.allclose(model.decode(mu, y), baseline.decode(mu_pca, y), atol=1e-6)
+    # and the baseline is not the identity: it leaves an error for the network to learn
+    assert _mu_tip_max_cm(baseline.float(), overfit_set) > 0.5

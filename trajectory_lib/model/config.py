@@ -34,7 +34,7 @@ LossKind = Literal["paper", "task-space"]
 LOSS_KINDS = ("paper", "task-space")
 DEVICES = ("auto", "cpu", "cuda")
 NORMALIZATIONS = ("limits", "dataset")
-RESIDUALS = ("none", "task_mean")
+RESIDUALS = ("none", "task_mean", "pca")
 OUTPUTS = ("sigmoid", "linear")
 PRIORS = ("standard", "learned")
 OPTIMIZERS = ("rmsprop", "adamw")
@@ -61,8 +61,9 @@ class ModelConfig:
     # mean / std, stored in the weights and undone at decode
     normalization: Literal["limits", "dataset"] = "limits"
     # task_mean: the network codes the residual from the train split's mean trajectory of the
-    # task (stored in the weights); none: the whole trajectory (paper)
-    residual: Literal["none", "task_mean"] = "none"
+    # task (stored in the weights); pca: what the pca baseline of the same size misses, starting
+    # as that baseline (cvae.py); none: the whole trajectory (paper)
+    residual: Literal["none", "task_mean", "pca"] = "none"
     output: Literal["sigmoid", "linear"] = "sigmoid"  # the decoder's last activation (sigmoid: paper)
     # p(z | y): standard N(0, I) (paper); learned: N(m_y, diag s_y^2) per task, learnt with the
     # KL term (a conditional prior, Sohn et al. 2015), so sampling from the prior meets the codes

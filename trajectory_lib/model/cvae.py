@@ -24,6 +24,11 @@ generation) passes and receives the shards' [0, 1] joints whatever the model's s
   normalise by dataset statistics for the same reason;
 - ``residual: task_mean``: the encoder reads, and the decoder writes, u - task_mean[y], the
   residual from the train split's mean trajectory of the task (fit space);
+- ``residual: pca``: the model starts as the ``pca`` baseline of its size (pca.py) and learns
+  what a linear code misses. With the baseline's task means m_y, W and E (fitted on the train
+  split, taken into fit space), mu = (u - m_y) E + mu_net(x, y) and the decoder writes
+  m_y + z W^T + net(z, y). The networks' last layers (mu head, decoder output) start at zero,
+  so at step 0 the mu-decode is the baseline's; the encoder network reads u - m_y;
 - ``output: linear`` drops the sigmoid, which bounds [0, 1] only in the limits space.
 
 The statistics are buffers: they are saved in ``model.safetensors`` with the weights.
@@ -123,26 +128,43 @@ class CVAE(nn.Module):
         if cfg.normalization == "dataset":
             self.register_buffer("fit_offset", torch.zeros(cfg.n_joints))
             self.register_buffer("fit_scale", torch.ones(cfg.n_joints))
-        if cfg.residual == "task_mean":
-            self.register_buffer("task_mean", torch.zeros(cfg.n_tasks, cfg.n_steps * cfg.n_joints))
+        d = cfg.n_steps * cfg.n_joints
+        if cfg.residual in ("task_mean", "pca"):
+            self.register_buffer("task_mean", torch.zeros(cfg.n_tasks, d))
+        if cfg.residual == "pca":  # the linear code, fit space: decode z W^T, encode r E
+            self.register_buffer("linear_W", torch.zeros(d, cfg.latent))
+            self.register_buffer("linear_E", torch.zeros(d, cfg.latent))
+            for last in (self.mu, [m for m in self.decoder if hasattr(m, "weight")][-1]):
+                nn.init.zeros_(last.weight)
+                nn.init.zeros_(last.bias)
         if cfg.prior == "learned":  # starts as N(0, I)
             self.prior_mu = nn.Parameter(torch.zeros(cfg.n_tasks, cfg.latent))
             self.prior_logvar = nn.Parameter(torch.zeros(cfg.n_tasks, cfg.latent))
 
     @torch.no_grad()
     def fit_statistics(self, joint_mean: np.ndarray, joint_std: np.ndarray, task_mean: np.ndarray,
-                       min_scale: float = MIN_FIT_SCALE) -> None:
+                       min_scale: float = MIN_FIT_SCALE, linear: tuple[Tensor, Tensor] | None = None) -> None:
         """Set the fit-space buffers from the train split's moments in the shards' units
         (data.split_moments): per-joint mean and std (J,), each task's mean trajectory (T, L, J).
-        ``min_scale`` floors the std (joint 7 of the drawings is constant)."""
+        ``min_scale`` floors the std (joint 7 of the drawings is constant). ``residual: pca``
+        also needs ``linear`` = the baseline's (W, E), (D, k) each in the shards' units (pca.py)."""
         offset = torch.as_tensor(joint_mean, dtype=torch.float64)
         scale = torch.as_tensor(joint_std, dtype=torch.float64).clamp_min(min_scale)
         if self.cfg.normalization == "dataset":
             self.fit_offset.copy_(offset)
             self.fit_scale.copy_(scale)
-        if self.cfg.residual == "task_mean":
+        if self.cfg.residual in ("task_mean", "pca"):
             self.task_mean.copy_(self.to_fit(torch.as_tensor(task_mean, dtype=torch.float64))
                                  .reshape(self.cfg.n_tasks, -1))
+        if self.cfg.residual == "pca":
+            if linear is None:
+                raise ValueError("residual 'pca' needs the baseline's linear code (pca.fit_pca_on)")
+            # a residual in fit space is the shards' residual / scale, per joint (D is step-major)
+            per_value = (self.fit_scale.double() if self.cfg.normalization == "dataset"
+                         else torch.ones(self.cfg.n_joints, dtype=torch.float64)).repeat(self.cfg.n_steps)[:, None]
+            W, E = (torch.as_tensor(a, dtype=torch.float64) for a in linear)
+            self.linear_W.copy_(W / per_value)
+            self.linear_E.copy_(E * per_value)
 
     def to_fit(self, x: Tensor) -> Tensor:
         """Shard values -> the space the network fits (identity for the paper's limits)."""
@@ -165,12 +187,14 @@ class CVAE(nn.Module):
     def encode(self, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
         """x (B, n_steps, n_joints) as in the shards, y one-hot (B, T) -> mu, logvar (B, k)."""
         u = self.to_fit(x)
-        if self.cfg.residual == "task_mean":
+        if self.cfg.residual != "none":
             u = u - self._task_mean(y)
         h = torch.cat([u, y[:, None, :].expand(-1, x.shape[1], -1)], dim=2)  # (B, L, 7 + T)
         h = self.encoder(h[:, None].permute(0, 3, 1, 2))  # (B, C, 1, L) in channels-last: no copy
         # flatten in memory order (step-major): a view, not a copy
         h = self.encoder_dense(h.permute(0, 2, 3, 1).reshape(len(h), -1))
+        if self.cfg.residual == "pca":
+            return u.reshape(len(u), -1) @ self.linear_E + self.mu(h), self.logvar(h)
         return self.mu(h), self.logvar(h)
 
     def prior(self, y: Tensor) -> tuple[Tensor, Tensor] | None:
@@ -198,8 +222,10 @@ class CVAE(nn.Module):
         h = h.view(len(z), 1, self.cfg.bottleneck_steps, self.cfg.channels[-1]).permute(0, 3, 1, 2)
         h = self.decoder(h)  # (B, 7, 1, L) channels-last
         u = h[:, :, 0].transpose(1, 2)  # (B, L, 7), contiguous
-        if self.cfg.residual == "task_mean":
+        if self.cfg.residual != "none":
             u = u + self._task_mean(y)
+        if self.cfg.residual == "pca":
+            u = u + (z @ self.linear_W.t()).view_as(u)
         return self.from_fit(u)
 
     def forward(self, x: Tensor, label: Tensor, generator: torch.Generator | None = None

@@ -82,19 +82,24 @@ class PCAModel(nn.Module):
 
 
 def fit_pca(manifest_path: str | os.PathLike[str], latent: int, split: str = "train") -> PCAModel:
-    """Fit the baseline on a split: task means, then the residual covariance streamed in
-    float64 (any dataset size: D x D = 3584^2), then its eigen-decomposition."""
+    """Fit the baseline on a split of a shard manifest (``fit_pca_on``)."""
     with ShardBatches(manifest_path, split, 256) as data:
-        n_steps, n_joints = data.sample_shape
-        _, _, task_mean = split_moments(data)
-        mean_flat = task_mean.reshape(len(data.tasks), -1)
-        d = n_steps * n_joints
-        cov = np.zeros((d, d))
-        for x, label in data.epoch(0, 0, shuffle=False):
-            r = x.numpy().reshape(len(x), -1).astype(np.float64) - mean_flat[label.numpy()]
-            cov += r.T @ r
-        cov /= max(data.n_samples, 1)
-        tasks, version = data.tasks, data.dataset_version
+        return fit_pca_on(data, latent)
+
+
+def fit_pca_on(data: ShardBatches, latent: int) -> PCAModel:
+    """Fit the baseline on an open split: task means, then the residual covariance streamed in
+    float64 (any dataset size: D x D = 3584^2), then its eigen-decomposition."""
+    n_steps, n_joints = data.sample_shape
+    _, _, task_mean = split_moments(data)
+    mean_flat = task_mean.reshape(len(data.tasks), -1)
+    d = n_steps * n_joints
+    cov = np.zeros((d, d))
+    for x, label in data.epoch(0, 0, shuffle=False):
+        r = x.numpy().reshape(len(x), -1).astype(np.float64) - mean_flat[label.numpy()]
+        cov += r.T @ r
+    cov /= max(data.n_samples, 1)
+    tasks, version = data.tasks, data.dataset_version
     lam, U = np.linalg.eigh(cov)
     lam, U = lam[::-1].clip(min=0.0), U[:, ::-1]
     if latent >= d:

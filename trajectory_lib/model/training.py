@@ -44,6 +44,7 @@ from trajectory_lib.model.checkpoint import (CHECKPOINT, SIDECAR, WEIGHTS, confi
 from trajectory_lib.model.config import LossConfig, ModelConfig, TrainConfig
 from trajectory_lib.model.cvae import CVAE
 from trajectory_lib.model.data import ShardBatches, split_moments
+from trajectory_lib.model.pca import fit_pca_on
 from trajectory_lib.model.losses import cvae_loss
 from trajectory_lib.model.torch_fk import TorchFK
 
@@ -206,7 +207,11 @@ def _train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig,
     torch.manual_seed(train_cfg.seed)
     model = CVAE(model_cfg)
     if model_cfg.normalization != "limits" or model_cfg.residual != "none":
-        model.fit_statistics(*split_moments(train_data))
+        linear = None
+        if model_cfg.residual == "pca":
+            baseline = fit_pca_on(train_data, model_cfg.latent)
+            linear = (baseline.W.detach(), baseline.E.detach())
+        model.fit_statistics(*split_moments(train_data), linear=linear)
     model = model.to(device)
     opt = make_optimizer(model, train_cfg)
     fk = TorchFK().to(device)
