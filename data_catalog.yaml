@@ -175,6 +175,9 @@ train:
       loop: {optimizer: adamw, learning_rate: 0.002, weight_decay: 0.0001, lr_schedule: warmup_cosine,
              warmup_steps: 100, max_steps: 3000, grad_clip: 100.0, monitor: val_tip_max,
              patience: 1000000, patience_steps: 600}
+      # at 128 the linear code is strong: the CVAE starts as pca-latent128 and learns what it
+      # misses (3.09 vs fit's 3.69 and pca's 3.26 cm; at 16-64 it does not help: docs/experiments.md)
+      by_latent: {128: {model: {residual: pca}}}
   model:
     latent: 64                      # k, one of 16, 32, 64, 128 (the paper's Models 16..128)
     channels: [32, 64, 128, 256]    # encoder Conv1d widths (stride 2 each: 512 -> 32 steps); decoder mirrors

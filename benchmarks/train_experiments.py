@@ -58,16 +58,18 @@ def parse_sets(items: list[str]) -> dict[str, dict[str, dict[str, Any]]]:
     return out
 
 
-def recipe_sections(train_section: dict[str, Any], recipe: str, extra: dict[str, dict[str, Any]]) -> TrainSection:
-    """The recipe's configuration with the command line's overrides on top; a variant named
-    ``BASE+TAG`` starts from recipe BASE."""
+def recipe_sections(train_section: dict[str, Any], recipe: str, extra: dict[str, dict[str, Any]],
+                    latent: int) -> TrainSection:
+    """The recipe's configuration for ``latent`` (its ``by_latent`` overrides included) with the
+    command line's overrides on top; a variant named ``BASE+TAG`` starts from recipe BASE."""
     known = recipes(train_section)
     base = known.get(recipe.split("+", 1)[0])
     if base is None:
         raise SystemExit(f"recipe {recipe!r}: must be one of {sorted(known)} (or BASE+TAG)")
-    over = {s: {**(base.get(s) or {}), **(extra.get(s) or {})} for s in ("model", "loss", "loop")}
+    size = {int(k): v or {} for k, v in (base.get("by_latent") or {}).items()}.get(latent, {})
+    over = {s: {**(base.get(s) or {}), **(size.get(s) or {}), **(extra.get(s) or {})} for s in ("model", "loss", "loop")}
     return TrainSection.from_dict({**train_section, "recipes": {**(train_section.get("recipes") or {}), recipe: over}},
-                                  recipe=recipe)
+                                  recipe=recipe, latent=latent)
 
 
 @torch.no_grad()
@@ -189,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
         over = extra.get(recipe, {})
         if args.max_steps is not None:  # a recipe's own --set loop.max_steps wins
             over = {**over, "loop": {"max_steps": args.max_steps, **over.get("loop", {})}}
-        section = recipe_sections(catalog.train_defaults, recipe, over)
+        section = recipe_sections(catalog.train_defaults, recipe, over, args.latent)
         rows.append(run_recipe(recipe, section, args.manifest, args, catalog.evaluate_defaults))
         print_table(rows[-1:])
         sys.stdout.flush()

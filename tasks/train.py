@@ -43,10 +43,10 @@ def registry_uri(catalog: Catalog) -> str:
 def train_configs(train_section: dict[str, Any], latent: int, recipe: str, epochs: int | None = None):
     """(model, loss, loop) configs: the catalog's section with ``recipe``'s overrides and this
     run's latent size and epochs."""
-    section = TrainSection.from_dict(train_section, recipe=recipe)
+    section = TrainSection.from_dict(train_section, recipe=recipe, latent=latent)
     loop = section.loop if epochs is None else replace(section.loop, epochs=epochs)
     loop = replace(loop, progress=loop.progress and sys.stderr.isatty())  # no bars in worker logs
-    model_cfg = model_config_mod.model_from_dict({**section.to_dict()["model"], "latent": latent})
+    model_cfg = section.model
     model_config_mod.train_from_dict({k: v for k, v in loop.__dict__.items()})  # range checks of the override
     return model_cfg, section.loss, loop
 

@@ -136,8 +136,10 @@ def test_resampling_gives_the_pen_tip_one_speed_in_the_air_and_on_the_paper(over
     assert 0.6 < ratio < 1.6, ratio
 
 
-def test_a_pca_residual_cvae_starts_as_the_pca_baseline_of_its_size(overfit_set):
-    """residual: pca (cvae.py): before any step, the mu-decode is the baseline's, in every fit space."""
+def test_a_pca_residual_cvae_starts_as_the_pca_baseline_of_its_size(overfit_set, tmp_path):
+    """residual: pca (cvae.py): before any step, the mu-decode is the baseline's, in every fit
+    space, and the linear code travels with the weights."""
+    from trajectory_lib.model.checkpoint import config_dict, load_weights, save_weights
     from trajectory_lib.model.cvae import CVAE
     from trajectory_lib.model.data import split_moments
     from trajectory_lib.model.pca import fit_pca_on
@@ -155,5 +157,10 @@ def test_a_pca_residual_cvae_starts_as_the_pca_baseline_of_its_size(overfit_set)
         mu_pca, _ = baseline.double().encode(xd, y)
         assert torch.allclose(mu, mu_pca, atol=1e-5), (mu - mu_pca).abs().max()  # float32 baseline
         assert torch.allclose(model.decode(mu, y), baseline.decode(mu_pca, y), atol=1e-6)
+        weights, _ = save_weights(tmp_path / normalization, model.float().state_dict(),
+                                  {"model_config": config_dict(model.cfg)})
+        loaded, _ = load_weights(weights)
+        assert torch.allclose(loaded.decode(loaded.encode(x, y.float())[0], y.float()),
+                              model.decode(model.encode(x, y.float())[0], y.float()))
     # and the baseline is not the identity: it leaves an error for the network to learn
     assert _mu_tip_max_cm(baseline.float(), overfit_set) > 0.5

@@ -45,6 +45,20 @@ def test_recipes_override_the_paper_sections_and_unknown_ones_are_one_line_error
         assert "\n" not in str(exc.value)
 
 
+def test_a_recipe_overrides_by_latent_size_only_at_that_size():
+    train = _catalog_train()
+    by_size = {k: TrainSection.from_dict(train, recipe="fit", latent=k).model for k in (16, 32, 64, 128)}
+    assert {k: m.latent for k, m in by_size.items()} == {16: 16, 32: 32, 64: 64, 128: 128}
+    assert by_size[128].residual == "pca" and {by_size[k].residual for k in (16, 32, 64)} == {"none"}
+    assert TrainSection.from_dict(train, recipe="paper", latent=128).model.residual == "none"
+    for by_latent, message in (({100: {"model": {}}}, "by_latent key 100 must be one of"),
+                               ({128: {"model": {"residual": "x"}}}, "train.model.residual = 'x'"),
+                               ({128: {"optimiser": {}}}, "unknown sections of train recipe 'x' by_latent 128")):
+        with pytest.raises(ConfigError, match=message) as exc:
+            TrainSection.from_dict({**train, "recipes": {"x": {"by_latent": by_latent}}}, recipe="x", latent=128)
+        assert "\n" not in str(exc.value)
+
+
 def _fitted(cfg: ModelConfig, seed: int = 0) -> tuple[CVAE, np.ndarray, np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     mean, std = rng.uniform(0.2, 0.8, 7), rng.uniform(0.005, 0.07, 7)

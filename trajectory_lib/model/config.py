@@ -159,7 +159,8 @@ def check_train_section(data: dict[str, Any] | None) -> None:
                           "(catalog train.recipes)")
     for name in known:
         try:
-            TrainSection.from_dict(data, recipe=name)
+            for latent in LATENT_SIZES:
+                TrainSection.from_dict(data, recipe=name, latent=latent)
         except ConfigError as exc:
             raise ConfigError(f"train recipe {name!r}: {exc}") from None
 
@@ -173,8 +174,11 @@ class TrainSection:
     loop: TrainConfig = field(default_factory=TrainConfig)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any] | None, recipe: str | None = None) -> "TrainSection":
-        """The sections with ``recipe``'s overrides (default: the section's ``recipe``)."""
+    def from_dict(cls, data: dict[str, Any] | None, recipe: str | None = None,
+                  latent: int | None = None) -> "TrainSection":
+        """The sections with ``recipe``'s overrides (default: the section's ``recipe``), for
+        ``latent`` (default: the model section's) with the recipe's ``by_latent`` overrides of
+        that size on top: ``by_latent: {128: {model: {residual: pca}}}``."""
         data = data or {}
         reject_unknown(data, {"model", "loss", "loop", "recipe", "recipes"}, "train configuration sections")
         known = recipes(data)
@@ -182,8 +186,17 @@ class TrainSection:
         if name not in known:
             raise ConfigError(f"train recipe {name!r}: must be one of {sorted(known)} (catalog train.recipes)")
         over = known[name] or {}
-        reject_unknown(over, {"model", "loss", "loop"}, f"sections of train recipe {name!r}")
+        reject_unknown(over, {"model", "loss", "loop", "by_latent"}, f"sections of train recipe {name!r}")
+        by_latent = over.get("by_latent") or {}
+        for size, sections in by_latent.items():
+            if int(size) not in LATENT_SIZES:
+                raise ConfigError(f"train recipe {name!r}: by_latent key {size!r} must be one of {list(LATENT_SIZES)}")
+            reject_unknown(sections or {}, {"model", "loss", "loop"}, f"sections of train recipe {name!r} by_latent {size}")
         merged = {k: {**(data.get(k) or {}), **(over.get(k) or {})} for k in ("model", "loss", "loop")}
+        if latent is not None:
+            merged["model"]["latent"] = latent
+        size_over = {int(k): v or {} for k, v in by_latent.items()}.get(int(merged["model"].get("latent", 64)), {})
+        merged = {k: {**merged[k], **(size_over.get(k) or {})} for k in merged}
         return cls(model=model_from_dict(merged["model"]), loss=loss_from_dict(merged["loss"]),
                    loop=train_from_dict(merged["loop"]))
 
