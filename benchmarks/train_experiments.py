@@ -145,7 +145,7 @@ def pca_row(manifest: Path, args: argparse.Namespace, eval_section: dict) -> dic
     tip_max, tip_mean = mu_tip_errors(model, manifest, "test")
     return {"label": args.label, "recipe": "pca", "latent": args.latent, "steps": 0, "minutes": round(minutes, 2),
             "test_tip_max_cm": tip_max, "test_tip_mean_cm": tip_mean, **table2(model, manifest, eval_section),
-            "manifest": str(manifest)}
+            "manifest": str(manifest), "dataset_version": model.meta.get("dataset_version")}
 
 
 COLUMNS = [("label", "{}"), ("recipe", "{}"), ("latent", "{}"), ("steps", "{}"), ("minutes", "{:.1f}"), ("samples_per_s", "{:.0f}"),
