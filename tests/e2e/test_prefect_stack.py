@@ -120,7 +120,7 @@ def _retraining_on_the_server(prefect: str, env: dict[str, str], data_root: Path
                              text=True, timeout=60)
     assert "0 3 * * *" in inspect.stdout and "'active': True" in inspect.stdout, inspect.stdout[-3000:]
     assert "ENQUEUE" in inspect.stdout, inspect.stdout[-3000:]  # one run at a time: a second trigger waits
-    small = {"latents": [16], "recipes": ["paper"], "epochs": 2}
+    small = {"latents": [16], "recipes": ["paper"], "epochs": 1}
     _deployment_run(prefect, env, "retrain/scheduled", small)  # no champion yet: trains one
     client = MlflowClient(f"sqlite:///{data_root / '06_models' / 'mlflow.db'}")
     assert [int(v.version) for v in client.search_model_versions("name='cvae-latent16'")] == [1]
