@@ -74,9 +74,11 @@ def test_default_recipe_overfits_32_trajectories_and_the_paper_recipe_does_not(o
     assert fit_cm < 0.5 * paper_cm
 
 
-def test_step_budget_ends_mid_epoch_and_resume_is_bit_equal(overfit_set, tmp_path):
+@pytest.mark.parametrize("ema_decay", [0.0, 0.9])
+def test_step_budget_ends_mid_epoch_and_resume_is_bit_equal(overfit_set, tmp_path, ema_decay):
     s = _recipe("fit")
-    loop = replace(s.loop, batch_size=8, max_steps=10, epochs=100, warmup_steps=2, device="cpu", progress=False)
+    loop = replace(s.loop, batch_size=8, max_steps=10, epochs=100, warmup_steps=2, device="cpu", progress=False,
+                   ema_decay=ema_decay)
     model = replace(s.model, latent=16, channels=(8, 16, 32, 64))
     ref = train(model, s.loss, loop, overfit_set, tmp_path / "ref", recipe="fit")
     assert [h.step for h in ref.history] == [4, 8, 10] and ref.epochs_run == 3  # 4 batches an epoch
@@ -95,6 +97,10 @@ def test_step_budget_ends_mid_epoch_and_resume_is_bit_equal(overfit_set, tmp_pat
     a, b = load_file(ref.weights), load_file(resumed.weights)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert {"fit_offset", "fit_scale"} <= a.keys()  # the fit space travels with the weights
+    if ema_decay:  # the exported weights are the moving average, not the last step's weights
+        last = load_file(ref.checkpoint)
+        assert not torch.equal(a["mu.weight"], last["model.mu.weight"])
+        assert torch.equal(last["best.mu.weight"], a["mu.weight"]) and "ema.mu.weight" in last
 
 
 def test_pca_baseline_registers_loads_and_reconstructs_its_training_set(overfit_set, tmp_path):

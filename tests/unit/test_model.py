@@ -217,3 +217,22 @@ def test_weights_and_checkpoint_round_trip_without_pickle(tmp_path):
         assert a.keys() == restored[pid].keys() and all(torch.equal(a[n], restored[pid][n]) for n in a)
     for k, v in model.state_dict().items():
         assert torch.equal(v, model2.state_dict()[k])
+
+
+def test_ema_update_is_the_warmed_up_exponential_average_of_the_weights():
+    from trajectory_lib.model.training import ema_update
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(latent=4, channels=(4, 8), n_steps=32, n_tasks=2)
+    model, averaged = CVAE(cfg), CVAE(cfg)
+    averaged.load_state_dict(model.state_dict())
+    expected = [p.detach().clone() for p in model.parameters()]
+    for step in range(30):
+        with torch.no_grad():
+            for p in model.parameters():
+                p.add_(torch.randn_like(p))
+        ema_update(averaged, model, 0.9, step)
+        d = min(0.9, (1 + step) / (10 + step))  # 0.1 at step 0: the average starts near the weights
+        expected = [d * e + (1 - d) * p.detach() for e, p in zip(expected, model.parameters())]
+    for e, a, p in zip(expected, averaged.parameters(), model.parameters()):
+        assert torch.allclose(a, e, atol=1e-5) and not torch.allclose(a, p)

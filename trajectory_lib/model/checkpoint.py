@@ -5,6 +5,7 @@ name and renamed, so a kill leaves the previous one whole). Tensors::
 
     model.<name>                  model state_dict
     best.<name>                   the best weights so far (early stopping restores them)
+    ema.<name>                    the weights' moving average, when the loop keeps one (ema_decay)
     optim.state.<param>.<key>     optimiser state tensors (RMSprop: step, square_avg)
     rng.torch, rng.cuda.<i>       torch RNG states (uint8)
 
@@ -66,9 +67,13 @@ def set_rng_states(tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> No
 
 
 def save_checkpoint(path: str | os.PathLike[str], model: torch.nn.Module, optimizer: torch.optim.Optimizer,
-                    state: dict[str, Any], best: dict[str, torch.Tensor] | None = None) -> Path:
-    """Model, best weights, optimiser and RNG states plus the JSON ``state``, atomically."""
+                    state: dict[str, Any], best: dict[str, torch.Tensor] | None = None,
+                    averaged: torch.nn.Module | None = None) -> Path:
+    """Model, best weights, optimiser and RNG states plus the JSON ``state``, atomically;
+    ``averaged``: the moving average of the weights (training.py), when there is one."""
     tensors = {f"model.{k}": _cpu(v) for k, v in model.state_dict().items()}
+    if averaged is not None:
+        tensors.update({f"ema.{k}": _cpu(v) for k, v in averaged.state_dict().items()})
     for k, v in (best or {}).items():
         tensors[f"best.{k}"] = _cpu(v)
     opt = optimizer.state_dict()
@@ -115,14 +120,21 @@ def read_checkpoint_state(path: str | os.PathLike[str]) -> dict[str, Any]:
 
 
 def load_checkpoint(path: str | os.PathLike[str], model: torch.nn.Module, optimizer: torch.optim.Optimizer,
-                    restore_rng: bool = True) -> tuple[dict[str, Any], dict[str, torch.Tensor] | None]:
-    """Restore model, optimiser (and RNG) in place; returns (JSON state, best weights or None)."""
+                    restore_rng: bool = True, averaged: torch.nn.Module | None = None
+                    ) -> tuple[dict[str, Any], dict[str, torch.Tensor] | None]:
+    """Restore model, optimiser (and RNG), and ``averaged`` when given, in place; returns (JSON
+    state, best weights or None)."""
     path = require_safetensors(path)
     with safe_open(str(path), "pt") as f:
         meta = json.loads(f.metadata()["state"])
     tensors = load_file(str(path))
     model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
     best = {k[5:]: v for k, v in tensors.items() if k.startswith("best.")} or None
+    if averaged is not None:
+        ema = {k[4:]: v for k, v in tensors.items() if k.startswith("ema.")}
+        if not ema:
+            raise ValueError(f"{path}: no moving average of the weights to resume (saved without ema_decay)")
+        averaged.load_state_dict(ema)
     opt_state: dict[int, dict[str, Any]] = {}
     for k, v in tensors.items():
         if k.startswith("optim.state."):

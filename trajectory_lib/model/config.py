@@ -112,6 +112,10 @@ class TrainConfig:
     # schedules are functions of the step, so a resumed run is bit-equal (CPU)
     max_steps: int = 0
     grad_clip: float = 0.0  # max global gradient norm (0 = no clipping)
+    # > 0: keep an exponential moving average of the weights (Polyak averaging), decay
+    # min(ema_decay, (1 + step) / (10 + step)) per step; validation, early stopping and the
+    # exported weights use the average (training.py)
+    ema_decay: float = 0.0
     # early stopping watches val_loss (paper) or val_tip_max: the mean over the val split of the
     # max-over-path pen-tip error decoded from z = mu, the quantity Table 2's AP punishes
     monitor: Literal["val_loss", "val_tip_max"] = "val_loss"
@@ -256,7 +260,7 @@ _RANGES: dict[str, tuple[type, float | None, float | None, bool]] = {
     "loss.tip_weight": (float, 0, None, False), "loss.tip_temperature": (float, 0, None, True),
     "loop.weight_decay": (float, 0, None, False), "loop.warmup_steps": (int, 0, None, False),
     "loop.max_steps": (int, 0, None, False), "loop.grad_clip": (float, 0, None, False),
-    "loop.patience_steps": (int, 0, None, False),
+    "loop.patience_steps": (int, 0, None, False), "loop.ema_decay": (float, 0, 1, False),
     "loop.epochs": (int, 1, None, False), "loop.batch_size": (int, 1, None, False),
     "loop.learning_rate": (float, 0, None, True), "loop.rmsprop_alpha": (float, 0, 1, False),
     "loop.rmsprop_eps": (float, 0, None, True), "loop.patience": (int, 1, None, False),

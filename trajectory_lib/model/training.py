@@ -21,6 +21,7 @@ uninterrupted one. CUDA is used when available (``device: auto``), with the same
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import math
@@ -213,6 +214,9 @@ def _train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig,
             linear = (baseline.W.detach(), baseline.E.detach())
         model.fit_statistics(*split_moments(train_data), linear=linear)
     model = model.to(device)
+    # the moving average of the weights (ema_decay): what validation scores and what is exported
+    averaged = copy.deepcopy(model).eval() if train_cfg.ema_decay > 0 else None
+    scored = averaged if averaged is not None else model
     opt = make_optimizer(model, train_cfg)
     fk = TorchFK().to(device)
     fp = _fingerprint(model_cfg, loss_cfg, train_cfg, train_data.dataset_version)
@@ -226,7 +230,7 @@ def _train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig,
         if saved_fp != fp:
             raise ValueError(f"{ckpt} belongs to another configuration or dataset (fingerprint "
                              f"{saved_fp} != {fp}); use another out_dir or resume=False")
-        state, best = load_checkpoint(ckpt, model, opt)
+        state, best = load_checkpoint(ckpt, model, opt, averaged=averaged)
 
     meta = {"model_config": config_dict(model_cfg), "loss_config": config_dict(loss_cfg),
             "train_config": config_dict(train_cfg), "tasks": train_data.tasks,
@@ -242,20 +246,20 @@ def _train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig,
             t0 = time.perf_counter()
             bar.start_epoch(epoch, train_cfg.epochs)
             train_parts, lr, n_seen = _train_epoch(model, opt, train_data, loss_cfg, train_cfg, fk, device, epoch,
-                                                   step0, int(total_steps), bar)
+                                                   step0, int(total_steps), bar, averaged)
             t_train = time.perf_counter() - t0
             if not math.isfinite(train_parts["total"]):  # before the checkpoint: the last one stays sound
                 raise Diverged(f"{out.name}: the training diverged at epoch {epoch} (loss {train_parts['total']}); "
                                f"the checkpoint of epoch {epoch - 1} and the registry are as they were: lower the "
                                "learning rate or clip the gradients (train.loop)")
-            val = _evaluate(model, val_data, loss_cfg, fk, device, train_cfg.seed)
+            val = _evaluate(scored, val_data, loss_cfg, fk, device, train_cfg.seed)
             step = min(step0 + per_epoch, int(total_steps))
             score = val["tip_max"] if train_cfg.monitor == "val_tip_max" else val["total"]
             improved = score < state["best_score"] - train_cfg.min_delta
             if improved:
                 state.update(best_val_loss=val["total"], best_score=score, best_epoch=epoch, best_step=step,
                              bad_epochs=0)
-                best = {k: v.detach().clone() for k, v in model.state_dict().items()}
+                best = {k: v.detach().clone() for k, v in scored.state_dict().items()}
                 save_weights(out, best, {**meta, "epoch": epoch, "step": step, "val_loss": val["total"], "val": val})
             else:
                 state["bad_epochs"] += 1
@@ -265,7 +269,7 @@ def _train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig,
             patience_out = (step - state["best_step"] >= train_cfg.patience_steps if train_cfg.patience_steps
                             else state["bad_epochs"] >= train_cfg.patience)
             state.update(epoch=epoch, history=[asdict(h) for h in history], stopped_early=patience_out)
-            save_checkpoint(ckpt, model, opt, state, best)
+            save_checkpoint(ckpt, model, opt, state, best, averaged=averaged)
             bar.end_epoch(m)
             for c in cb:
                 c(m)
@@ -280,10 +284,10 @@ def _train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig,
 
 def _train_epoch(model: CVAE, opt: torch.optim.Optimizer, data: ShardBatches, loss_cfg: LossConfig,
                  train_cfg: TrainConfig, fk: TorchFK, device: torch.device, epoch: int, step0: int, total_steps: int,
-                 bar: "_progress") -> tuple[dict[str, float], float, int]:
+                 bar: "_progress", averaged: CVAE | None = None) -> tuple[dict[str, float], float, int]:
     """One pass over the training split (cut at the step budget); batch order and noise from
-    (seed, epoch) alone, learning rate and KL scale from the step. Returns (loss-part means,
-    last learning rate, samples seen)."""
+    (seed, epoch) alone, learning rate and KL scale from the step; ``averaged`` follows the
+    weights after every step (ema_update). Returns (loss-part means, last learning rate, samples seen)."""
     model.train()
     gen = torch.Generator(device).manual_seed(seed_int(train_cfg.seed, epoch))
     sums = _Sums()
@@ -305,9 +309,21 @@ def _train_epoch(model: CVAE, opt: torch.optim.Optimizer, data: ShardBatches, lo
         if train_cfg.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
         opt.step()
+        if averaged is not None:
+            ema_update(averaged, model, train_cfg.ema_decay, step)
         sums.add(parts, len(x))
         bar.advance(parts["total"])
     return sums.means(), lr, sums.n
+
+
+@torch.no_grad()
+def ema_update(averaged: torch.nn.Module, model: torch.nn.Module, decay: float, step: int) -> None:
+    """averaged <- d averaged + (1 - d) model, d = min(decay, (1 + step) / (10 + step)): the
+    warm-up of TensorFlow's ExponentialMovingAverage (num_updates), so that early averages are
+    not dominated by the initial weights. Buffers (fit statistics) are constants, not averaged."""
+    d = min(decay, (1 + step) / (10 + step))
+    for a, p in zip(averaged.parameters(), model.parameters()):
+        a.lerp_(p.detach(), 1 - d)
 
 
 class _Sums:
