@@ -107,7 +107,7 @@ def accuracy_bars(table2: pd.DataFrame, out: str | os.PathLike[str], split: str 
     plt = _plt()
     t = table2[(table2.split == split) & (table2.condition == "clean")]
     recipes = sorted(set(t.recipe), key=lambda s: (s != "paper", s))
-    fig, axes = plt.subplots(len(recipes), 2, figsize=(12, 3.2 * len(recipes)), squeeze=False)
+    fig, axes = plt.subplots(len(recipes), 2, figsize=(12, 3.2 * len(recipes)), squeeze=False, layout="constrained")
     for r, recipe in enumerate(recipes):
         tl = t[t.recipe == recipe]
         tasks = tl.sort_values("label").task.unique()
