@@ -89,9 +89,9 @@ def main() -> None:
         variants[("eager", b, max(threads))] = make_step(b, False)[0]
     for b in ints(args.compile):
         variants[("compile", b, max(threads))], compile_s[b] = make_step(b, True)
-    for t in threads:
-        if t != max(threads):
-            variants[("eager", 64, t)] = variants.get(("eager", 64, max(threads))) or make_step(64, False)[0]
+    # fewer threads: the same batch-64 step (one model), timed under another thread count
+    step64 = variants.get(("eager", 64, max(threads))) or make_step(64, False)[0]
+    variants.update({("eager", 64, t): step64 for t in threads if t != max(threads)})
     times: dict[tuple[str, int, int], list[float]] = {k: [] for k in variants}
     for _ in range(args.rounds):
         for key, step in variants.items():
