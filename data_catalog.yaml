@@ -147,6 +147,11 @@ run:
     # the paper (0.05, the first datasets: transits got ~6x fewer steps per tip metre, and 91 % of
     # a model's worst tip errors fell on them; docs/experiments.md)
     transit_metres_per_rad: 0.30
+    # m above the surface: with a number (e.g. 0.006) the pen's descent onto a stroke and rise off
+    # it get steps by length like the strokes, down to that floor; null: the whole 30 mm lift in
+    # one step. 0.006 moved the worst errors off the lift steps but gained only 0.10 cm on
+    # quickdraw-large (docs/experiments.md, point 15), so the default stays null
+    vertical_floor: null
   validation:
     max_tip_error: 0.001            # m, pen-down tip to the commanded stroke
     max_joint_step: 0.25            # rad per joint between consecutive steps

@@ -5,9 +5,11 @@
 On the test split's original drawings, the reconstruction from z = mu: the share of drawings
 whose max-over-path tip error falls on a pen-up step (against the share of pen-up steps), the
 mean error on pen-up and pen-down steps, the max over each kind of step, and the command's tip
-speed per step overall and at the worst step. Also, for the dataset itself: tip travel per
+speed per step overall and at the worst step, how far the worst step lies from a pen change
+(the pen's descent onto the paper or rise off it), how broad the worst error is, and the max
+error by the drawing's stroke count. Also, for the dataset itself: tip travel per
 joint radian in transits and tip travel per step in the air and on the paper (the resampling's
-``transit_metres_per_rad``, planning/resample.py). Numbers behind docs/experiments.md, finding 5.
+``transit_metres_per_rad``, planning/resample.py). Numbers behind docs/experiments.md, points 5, 14 and 15.
 """
 
 from __future__ import annotations
@@ -75,6 +77,27 @@ def main(argv: list[str] | None = None) -> int:
     speed = np.concatenate([dtip, dtip[:, -1:]], axis=1)
     print(f"command tip speed: median {100 * np.median(speed):.2f} cm/step, at the worst step "
           f"{100 * np.median(speed[rows, worst]):.2f} cm/step")
+    # steps from the worst step to the nearest pen change (0: the step before or after it)
+    change = np.zeros_like(down)
+    flips = down[:, 1:] != down[:, :-1]
+    change[:, 1:] |= flips
+    change[:, :-1] |= flips
+    steps = np.arange(d.shape[1])
+    away = np.array([np.abs(steps[w] - np.flatnonzero(c)).min() for w, c in zip(worst, change)])
+    bins = {"0": (0, 1), "1-2": (1, 3), "3-5": (3, 6), "6+": (6, 1 << 30)}
+    print("worst step's distance to a pen change (steps): " + ", ".join(
+        f"{name}: {100 * ((away >= lo) & (away < hi)).mean():.0f} %" for name, (lo, hi) in bins.items()))
+    print(f"mean error on pen-change steps {100 * d[change].mean():.2f} cm, elsewhere {100 * d[~change].mean():.2f} cm")
+    wide = np.median((d > 0.7 * d.max(1, keepdims=True)).sum(1))
+    print(f"steps within 70 % of a drawing's max error: median {wide:.0f}")
+    strokes = (down[:, 1:] & ~down[:, :-1]).sum(1)
+    parts = []
+    for lo, hi in ((1, 3), (3, 6), (6, 10), (10, 1 << 30)):
+        these = (strokes >= lo) & (strokes < hi)
+        if these.any():
+            name = f"{lo}+" if hi > 1000 else f"{lo}-{hi - 1}"
+            parts.append(f"{name}: {100 * d.max(1)[these].mean():.2f} cm ({these.sum()} drawings)")
+    print("max-over-path error by strokes: " + ", ".join(parts))
     return 0
 
 

@@ -93,6 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--batch-size", type=int, help="drawings per planning task (default 128)")
     b.add_argument("--dask-address", help="run the planning tasks on this Dask scheduler (tcp://host:8786)")
     b.add_argument("--force-ompl", action="store_true", default=None, help="plan every transit with OMPL")
+    b.add_argument("--vertical-floor", type=float, metavar="M",
+                   help="give the pen's descent and rise steps by length down to M metres above the paper "
+                        "(e.g. 0.006; default: the catalog's run.planning.vertical_floor, null: one step)")
 
     from flows.cli_train import add_train_options
 
@@ -249,7 +252,8 @@ def _check_build_args(args: argparse.Namespace) -> str | None:
 
 def _build_overrides(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
     return {"execution": {"workers": args.workers, "batch_size": args.batch_size, "dask_address": args.dask_address},
-            "planning": {"force_ompl": args.force_ompl}, "ingest": {"augment": args.augment}}
+            "planning": {"force_ompl": args.force_ompl, "vertical_floor": args.vertical_floor},
+            "ingest": {"augment": args.augment}}
 
 
 def _run_build_dataset(args: argparse.Namespace) -> int:

@@ -37,6 +37,7 @@ class _Worker:
         self.scene = SceneConfig.from_dict(canvas, asdict(cfg.scene))
         planning = asdict(cfg.planning)
         traj = TrajectoryConfig(transit_metres_per_rad=planning.pop("transit_metres_per_rad"),
+                                vertical_floor=planning.pop("vertical_floor"),
                                 planning=PlanningConfig(**planning), max_joint_step=cfg.validation.max_joint_step)
         self.builder = TrajectoryBuilder(self.robot, self.scene, cfg.pen, traj)
         validation = ValidationConfig(max_tip_error=cfg.validation.max_tip_error,

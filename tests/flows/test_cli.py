@@ -70,6 +70,7 @@ def test_cli_bad_arguments_get_one_line_and_exit_2_before_anything_starts(tmp_pa
     for args, words in ((["--per-class", "-1"], ("per_class", "-1", ">= 1")),
                         (["--workers", "0"], ("workers", "0", ">= 1")),
                         (["--batch-size", "0"], ("batch_size", "0", ">= 1")),
+                        (["--vertical-floor", "0.004"], ("vertical_floor", "0.004", "pen_up_clearance")),
                         (["--source", str(tmp_path / "nowhere")], ("--source", "no such file or folder"))):
         proc = subprocess.run([*FLOW, "run", "build-dataset", *args, "--data-root", str(tmp_path / "data")],
                               capture_output=True, text=True, env=_env(tmp_path), timeout=60)

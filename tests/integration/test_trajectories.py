@@ -35,10 +35,10 @@ def drawings(sample_dir, fixtures_dir, tmp_path_factory):
     return out
 
 
-def _plan(panda, drawings, scene=SceneConfig(), planning=PlanningConfig()):
+def _plan(panda, drawings, scene=SceneConfig(), planning=PlanningConfig(), vertical_floor: float | None = None):
     pen = PenConfig()
     ws = build_waypoint_set(drawings, 0, scene.canvas, pen)
-    builder = TrajectoryBuilder(panda, scene, pen, TrajectoryConfig(planning=planning))
+    builder = TrajectoryBuilder(panda, scene, pen, TrajectoryConfig(planning=planning, vertical_floor=vertical_floor))
     planned, rejections = builder.build(ws, list(range(len(ws))))
     return ws, builder, planned, rejections
 
@@ -114,6 +114,37 @@ def _two_strokes_either_side() -> Drawing:
     left = np.array([[0.0, 0.0], [0.0, 255.0]])
     right = np.array([[255.0, 255.0], [255.0, 0.0]])
     return Drawing(key_id="synthetic-wall", word="line", strokes=(left, right))
+
+
+@pytest.mark.parametrize("floor", [0.006, None])
+def test_the_pen_descends_and_rises_in_steps_down_to_the_floor_or_in_one(panda, drawings, floor):
+    """vertical_floor (resample.py): between each stroke's hover point and its start the tip falls
+    from the lift height to the floor in even steps (the floor last), and rises the same way after
+    the stroke; with None it drops the whole 30 mm in one step. Either way the validator accepts it."""
+    pen = PenConfig()
+    ws, _, planned, rejections = _plan(panda, drawings[:6], vertical_floor=floor)
+    assert rejections == []
+    surface = SceneConfig().canvas.center_xyz[2]
+    with validation_session(panda, SceneConfig(), ValidationConfig()) as sim:
+        for p in planned.values():
+            res = sim.validate(p.joints, p.pen, p.stroke, p.polylines)
+            assert res.valid, (res.reason, res.detail)
+            height = res.tip_xyz[:, 2] - surface
+            for k in range(len(p.polylines)):
+                on = np.nonzero(p.stroke == k)[0]
+                # hover .. start and end .. lift: pen-up steps between the lift height and the stroke
+                hover = on[0] - 1 - np.argmax(np.isclose(height[on[0] - 1::-1], pen.lift_height, atol=2e-4))
+                lift = on[-1] + 1 + np.argmax(np.isclose(height[on[-1] + 1:], pen.lift_height, atol=2e-4))
+                down, up = height[hover:on[0] + 1], height[on[-1]:lift + 1]
+                n = len(down) - 2  # approach samples
+                if floor is None:
+                    assert n == 0 and len(up) == 2
+                    continue
+                assert n > 0 and len(up) > 2
+                np.testing.assert_allclose(down[1:-1], pen.lift_height - (pen.lift_height - floor) * np.arange(1, n + 1) / n,
+                                           atol=3e-4)  # joint-linear: within 0.3 mm of the vertical line's heights
+                assert (np.diff(down) < 0).all() and (np.diff(up) > 0).all()
+                assert abs(down[-2] - floor) < 3e-4 and abs(up[1] - floor) < 3e-4  # the one step onto the paper
 
 
 def test_obstacle_across_the_canvas_makes_ompl_find_a_valid_path(panda):

@@ -34,3 +34,16 @@ def test_run_config_defaults_from_catalog_and_overrides():
         RunConfig.from_dict({"ingest": {"percls": 3}})
     with pytest.raises(ValueError, match="sum to 1"):
         RunConfig.from_dict({"split": {"train": 0.9, "val": 0.2, "test": 0.1}})
+
+
+def test_vertical_floor_is_null_or_between_the_pen_up_clearance_and_the_lift_height():
+    cfg = RunConfig.from_dict(Catalog.load().run_defaults)
+    assert cfg.planning.vertical_floor is None  # the one-step lift (docs/dataset.md)
+    spread = cfg.with_overrides(planning={"vertical_floor": 0.006})
+    assert spread.planning.vertical_floor == 0.006 and spread.fingerprint("planning") != cfg.fingerprint("planning")
+    with pytest.raises(ValueError, match=r"run.planning.vertical_floor = 0.004: must lie between"):
+        cfg.with_overrides(planning={"vertical_floor": 0.004})  # under the validator's 5 mm clearance
+    with pytest.raises(ValueError, match=r"run.planning.vertical_floor = 0.03: must lie between"):
+        cfg.with_overrides(planning={"vertical_floor": 0.03})
+    with pytest.raises(ValueError, match=r"run.planning.vertical_floor = -1: must be a number > 0"):
+        RunConfig.from_dict({"planning": {"vertical_floor": -1}})

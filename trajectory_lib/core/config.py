@@ -74,6 +74,10 @@ class PlanningSection:
     # joint radian in a transit, so 0.30 gives about one tip speed per step in the air and on
     # the paper; 0.05 (the first datasets) gave transits ~6x fewer steps per tip metre
     transit_metres_per_rad: float = 0.30
+    # m above the surface: the pen's descent onto a stroke and rise off it get steps by length
+    # like the strokes, between the lift height and this floor (> scene.pen_up_clearance, the
+    # validator's bound); None: the whole lift in one step (docs/experiments.md, point 15)
+    vertical_floor: float | None = None
 
 
 @dataclass(frozen=True)
@@ -128,6 +132,12 @@ class RunConfig:
             parts[f.name] = _build(sub_cls, data.get(f.name, {}), f.name)
         return cls(**parts)
 
+    def __post_init__(self) -> None:
+        floor = self.planning.vertical_floor
+        if floor is not None and not self.scene.pen_up_clearance < floor < self.pen.lift_height:
+            raise ConfigError(f"run.planning.vertical_floor = {floor}: must lie between run.scene.pen_up_clearance "
+                              f"({self.scene.pen_up_clearance}) and run.pen.lift_height ({self.pen.lift_height})")
+
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
@@ -180,7 +190,7 @@ _RANGES: dict[str, tuple[type, float | None, float | None, bool]] = {
     "pen.max_spacing": (float, 0, None, True),
     "scene.pen_up_clearance": (float, 0, None, False), "scene.planner_padding": (float, 0, None, False),
     "planning.time_budget": (float, 0, None, True), "planning.resolution": (float, 0, None, True),
-    "planning.transit_metres_per_rad": (float, 0, None, True),
+    "planning.transit_metres_per_rad": (float, 0, None, True), "planning.vertical_floor": (float, 0, None, True),
     "validation.max_tip_error": (float, 0, None, True), "validation.max_joint_step": (float, 0, None, True),
     "execution.batch_size": (int, 1, None, False), "execution.workers": (int, 1, None, False),
     "execution.piece_size": (int, 1, None, False),
@@ -218,8 +228,9 @@ def check_range(section: str, key: str, value: Any, ranges: dict[str, Range], nu
 
 def _check_range(section: str, name: str, value: Any) -> None:
     key = f"{section}.{name}"
-    check_range("run", key, value, _RANGES, nullable=("ingest.per_class",),
-                note=" (or null for no cap)" if key == "ingest.per_class" else "")
+    check_range("run", key, value, _RANGES, nullable=("ingest.per_class", "planning.vertical_floor"),
+                note={"ingest.per_class": " (or null for no cap)",
+                      "planning.vertical_floor": " (or null for a one-step lift)"}.get(key, ""))
 
 
 def _build(cls: type, values: dict[str, Any], section: str) -> Any:

@@ -19,7 +19,8 @@ import numpy as np
 from trajectory_lib.sketches.canvas import WaypointSet
 from trajectory_lib.core.config import PenConfig
 from trajectory_lib.planning.transits import PlanningConfig, PlanningError, TransitPlanner
-from trajectory_lib.planning.resample import N_MAX, ResampleError, allocate, largest_remainder, sample_path, sample_stroke
+from trajectory_lib.planning.resample import (N_MAX, ResampleError, allocate, largest_remainder, sample_path,
+                                              sample_stroke, vertical_fractions)
 from trajectory_lib.robot.panda import Q_READY, PandaModel
 from trajectory_lib.robot.kinematics import BatchKinematics, IKSettings, solve_ik, solve_ik_chains
 from trajectory_lib.planning.scene import SceneConfig, SphereCollisionModel
@@ -33,6 +34,9 @@ class TrajectoryConfig:
     max_joint_step: float = 0.25  # rad; the validator's bound between consecutive steps
     step_margin: float = 0.7  # transits are sampled to stay under margin * bound
     transit_metres_per_rad: float = 0.30  # weight of transit length (rad) vs pen-down length (m); RunConfig.planning
+    # height (m) above the surface down to which the pen's descent and rise get steps by length
+    # (resample.py); None: the whole lift height in one step
+    vertical_floor: float | None = None
     chain_iterations: int = 30  # IK iterations per stroke sample (warm-started)
 
 
@@ -55,7 +59,8 @@ class _Drawing:
     q_start: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))  # (S, 7) pen-down at stroke starts
     q_hover: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))  # (S, 7) lift height above them
     q_lift_estimate: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))  # (S, 7) provisional lifts
-    alloc: tuple[np.ndarray, np.ndarray] = (np.zeros(0, int), np.zeros(0, int))  # samples per stroke, transit
+    # samples per stroke (S,), transit interior (S + 1,), approach and retreat (S, 2)
+    alloc: tuple[np.ndarray, np.ndarray, np.ndarray] = (np.zeros(0, int), np.zeros(0, int), np.zeros((0, 2), int))
 
 
 @dataclass(frozen=True)
@@ -193,8 +198,17 @@ class TrajectoryBuilder:
     def _allocation(self, d: _Drawing, transit_lengths: np.ndarray, min_interior: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray]:
         cfg = self.config
+        floor = cfg.vertical_floor
         return allocate(np.array([_polyline_length(p) for p, _ in d.strokes]), transit_lengths, min_interior,
-                        cfg.n_max, cfg.transit_metres_per_rad)
+                        cfg.n_max, cfg.transit_metres_per_rad,
+                        None if floor is None else self.pen.lift_height - floor)
+
+    def _vertical(self, q_surface: np.ndarray, q_lifted: np.ndarray, n: int, descending: bool) -> np.ndarray:
+        """The n samples of a vertical move, (n, 7) (resample.vertical_fractions)."""
+        if n == 0 or self.config.vertical_floor is None:
+            return np.zeros((0, 7))
+        f = vertical_fractions(n, self.pen.lift_height, self.config.vertical_floor, descending)
+        return q_surface + f[:, None] * (q_lifted - q_surface)
 
     def _transit_lengths(self, q_h: np.ndarray, q_l: np.ndarray) -> np.ndarray:
         starts, goals = transit_ends(q_h, q_l)
@@ -254,7 +268,7 @@ class TrajectoryBuilder:
         stroke, lift, then the last transit and ready."""
         cfg = self.config
         i, q_h = d.index, d.q_hover
-        n_stroke, n_transit = d.alloc
+        n_stroke, n_transit, n_vertical = d.alloc
         for k, (_, _, ok) in enumerate(chains_i):
             if not ok:
                 return Rejection(i, "ik_failed", f"stroke {k}: a sample has no solution within "
@@ -283,10 +297,16 @@ class TrajectoryBuilder:
         joints, pen, stroke, target = [Q_READY[None]], [False], [-1], [np.full((1, 3), np.nan)]
         for k, (pts, Q, _) in enumerate(chains_i):
             interior = sample_path(paths[k], int(have[k]))
-            joints += [interior, q_h[k][None], Q, q_l[k][None]]
-            pen += [False] * len(interior) + [False] + [True] * len(Q) + [False]
-            stroke += [-1] * (len(interior) + 1) + [k] * len(Q) + [-1]
-            target += [np.full((len(interior) + 1, 3), np.nan), pts, np.full((1, 3), np.nan)]
+            # the vertical moves: joint-linear between the surface pose and the lift-height pose
+            # (over <= 30 mm the tip stays within a fraction of a mm of the vertical line)
+            approach, retreat = (self._vertical(a, b, int(n), down)
+                                 for a, b, n, down in ((Q[0], q_h[k], n_vertical[k, 0], True),
+                                                       (Q[-1], q_l[k], n_vertical[k, 1], False)))
+            up_before, up_after = len(interior) + 1 + len(approach), len(retreat) + 1
+            joints += [interior, q_h[k][None], approach, Q, retreat, q_l[k][None]]
+            pen += [False] * up_before + [True] * len(Q) + [False] * up_after
+            stroke += [-1] * up_before + [k] * len(Q) + [-1] * up_after
+            target += [np.full((up_before, 3), np.nan), pts, np.full((up_after, 3), np.nan)]
         interior = sample_path(paths[-1], int(have[-1]))
         joints += [interior, Q_READY[None]]
         pen += [False] * (len(interior) + 1)

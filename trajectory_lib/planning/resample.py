@@ -2,13 +2,19 @@
 
 Step layout of one drawing with S strokes::
 
-    ready | transit 0 interior | hover 0 | stroke 0 samples | lift 0 | transit 1 interior | ...
-          | lift S-1 | transit S interior | ready
+    ready | transit 0 interior | hover 0 | approach 0 | stroke 0 samples | retreat 0 | lift 0
+          | transit 1 interior | ... | lift S-1 | transit S interior | ready
 
 Every stroke keeps both end points and at least 2 pen-down samples (a dot: two identical
 ones); transits get at least as many interior samples as keep their joint steps under the
-bound. The rest of the budget goes to strokes and transits by length (strokes in metres,
-transits in radians times ``transit_metres_per_rad``), by largest remainder. Stroke samples lie
+bound. The rest of the budget goes to strokes, transits and the vertical pen moves by length
+(strokes and vertical moves in metres, transits in radians times ``transit_metres_per_rad``),
+by largest remainder. The vertical moves are the pen's descent from the hover point (the lift
+height above the stroke's start) to a floor height above the surface (*approach*), and its
+rise from that floor above the stroke's end to the lift point (*retreat*); the last step onto
+the surface and the first off it are floor-high. With ``vertical_floor`` None (the default)
+they get no samples: the pen drops the whole lift height in one step (docs/experiments.md,
+point 15, for what spreading them does to a model's errors). Stroke samples lie
 on the commanded polyline: the original vertices first (corners are not cut), then evenly
 spaced points along its edges; when there are more vertices than samples, the vertices that
 matter most (Ramer-Douglas-Peucker order) are kept.
@@ -40,8 +46,11 @@ def largest_remainder(weights: np.ndarray, total: int) -> np.ndarray:
 
 
 def allocate(stroke_lengths: np.ndarray, transit_lengths: np.ndarray, transit_min_interior: np.ndarray,
-             n_max: int = N_MAX, transit_metres_per_rad: float = 0.30) -> tuple[np.ndarray, np.ndarray]:
-    """Samples per stroke (>= 2) and interior samples per transit (>= its minimum)."""
+             n_max: int = N_MAX, transit_metres_per_rad: float = 0.30, vertical_length: float | None = None
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Samples per stroke (>= 2), interior samples per transit (>= its minimum) and samples per
+    vertical move, (S, 2): each stroke's approach and retreat, ``vertical_length`` metres each
+    (None: no vertical samples)."""
     S = len(stroke_lengths)
     assert len(transit_lengths) == S + 1 == len(transit_min_interior)
     fixed = 2 + 2 * S  # ready twice, hover and lift per stroke
@@ -50,13 +59,28 @@ def allocate(stroke_lengths: np.ndarray, transit_lengths: np.ndarray, transit_mi
     free = n_max - fixed - n_stroke.sum() - n_transit.sum()
     if free < 0:
         raise ResampleError(f"{S} strokes need {n_max - free} steps, more than {n_max}")
+    vertical = np.full(2 * S if vertical_length is not None else 0, vertical_length or 0.0)
     weights = np.concatenate([np.asarray(stroke_lengths, float),
-                              np.asarray(transit_lengths, float) * transit_metres_per_rad])
+                              np.asarray(transit_lengths, float) * transit_metres_per_rad, vertical])
     extra = largest_remainder(weights, free)
     n_stroke += extra[:S]
-    n_transit += extra[S:]
-    assert fixed + n_stroke.sum() + n_transit.sum() == n_max
-    return n_stroke, n_transit
+    n_transit += extra[S:2 * S + 1]
+    n_vertical = np.zeros((S, 2), int)
+    if len(vertical):
+        n_vertical += extra[2 * S + 1:].reshape(S, 2)
+    assert fixed + n_stroke.sum() + n_transit.sum() + n_vertical.sum() == n_max
+    return n_stroke, n_transit, n_vertical
+
+
+def vertical_fractions(n: int, lift_height: float, floor: float, descending: bool) -> np.ndarray:
+    """Where the n samples of a vertical move lie, as fractions of the way from the stroke's end
+    point on the surface (0) to its lift-height point (1): heights evenly spaced between the lift
+    height and the floor, the floor included, the lift height not (it is the hover or lift step).
+    Descending (approach): lift - (lift - floor) j / n, j = 1..n; rising (retreat): the reverse."""
+    if n <= 0:
+        return np.zeros(0)
+    heights = lift_height - (lift_height - floor) * np.arange(1, n + 1) / n
+    return (heights if descending else heights[::-1]) / lift_height
 
 
 def rdp_order(points: np.ndarray) -> np.ndarray:
