@@ -196,7 +196,7 @@ class TrajectoryBuilder:
         return planned
 
     def _allocation(self, d: _Drawing, transit_lengths: np.ndarray, min_interior: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray]:
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         cfg = self.config
         floor = cfg.vertical_floor
         return allocate(np.array([_polyline_length(p) for p, _ in d.strokes]), transit_lengths, min_interior,
@@ -265,7 +265,8 @@ class TrajectoryBuilder:
     def _assemble(self, d: _Drawing, chains_i: list, q_l: np.ndarray, ok_l: np.ndarray, straight: np.ndarray
                   ) -> "PlannedDrawing | Rejection | _TransitsTooLong":
         """One drawing's transits and its 512 steps: ready, then per stroke transit, hover,
-        stroke, lift, then the last transit and ready."""
+        approach, stroke, retreat, lift (approach and retreat empty without a vertical floor),
+        then the last transit and ready."""
         cfg = self.config
         i, q_h = d.index, d.q_hover
         n_stroke, n_transit, n_vertical = d.alloc
