@@ -149,8 +149,8 @@ run:
     transit_metres_per_rad: 0.30
     # m above the surface: with a number (e.g. 0.006) the pen's descent onto a stroke and rise off
     # it get steps by length like the strokes, down to that floor; null: the whole 30 mm lift in
-    # one step. 0.006 moved the worst errors off the lift steps but gained only 0.10 cm on
-    # quickdraw-large (docs/experiments.md, point 15), so the default stays null
+    # one step. 0.006 gained 0.10-0.13 cm on quickdraw-large (docs/experiments.md, point 15); null
+    # until the main job's figures are measured again with it
     vertical_floor: null
   validation:
     max_tip_error: 0.001            # m, pen-down tip to the commanded stroke
