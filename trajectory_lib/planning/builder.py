@@ -205,7 +205,7 @@ class TrajectoryBuilder:
 
     def _vertical(self, q_surface: np.ndarray, q_lifted: np.ndarray, n: int, descending: bool) -> np.ndarray:
         """The n samples of a vertical move, (n, 7) (resample.vertical_fractions)."""
-        if n == 0 or self.config.vertical_floor is None:
+        if n == 0:  # always so without a vertical floor (allocate gives none)
             return np.zeros((0, 7))
         f = vertical_fractions(n, self.pen.lift_height, self.config.vertical_floor, descending)
         return q_surface + f[:, None] * (q_lifted - q_surface)
@@ -300,9 +300,8 @@ class TrajectoryBuilder:
             interior = sample_path(paths[k], int(have[k]))
             # the vertical moves: joint-linear between the surface pose and the lift-height pose
             # (over <= 30 mm the tip stays within a fraction of a mm of the vertical line)
-            approach, retreat = (self._vertical(a, b, int(n), down)
-                                 for a, b, n, down in ((Q[0], q_h[k], n_vertical[k, 0], True),
-                                                       (Q[-1], q_l[k], n_vertical[k, 1], False)))
+            approach = self._vertical(Q[0], q_h[k], int(n_vertical[k, 0]), descending=True)
+            retreat = self._vertical(Q[-1], q_l[k], int(n_vertical[k, 1]), descending=False)
             up_before, up_after = len(interior) + 1 + len(approach), len(retreat) + 1
             joints += [interior, q_h[k][None], approach, Q, retreat, q_l[k][None]]
             pen += [False] * up_before + [True] * len(Q) + [False] * up_after

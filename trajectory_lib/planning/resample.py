@@ -59,15 +59,13 @@ def allocate(stroke_lengths: np.ndarray, transit_lengths: np.ndarray, transit_mi
     free = n_max - fixed - n_stroke.sum() - n_transit.sum()
     if free < 0:
         raise ResampleError(f"{S} strokes need {n_max - free} steps, more than {n_max}")
-    vertical = np.full(2 * S if vertical_length is not None else 0, vertical_length or 0.0)
+    vertical = np.zeros(0) if vertical_length is None else np.full(2 * S, vertical_length)
     weights = np.concatenate([np.asarray(stroke_lengths, float),
                               np.asarray(transit_lengths, float) * transit_metres_per_rad, vertical])
     extra = largest_remainder(weights, free)
     n_stroke += extra[:S]
     n_transit += extra[S:2 * S + 1]
-    n_vertical = np.zeros((S, 2), int)
-    if len(vertical):
-        n_vertical += extra[2 * S + 1:].reshape(S, 2)
+    n_vertical = extra[2 * S + 1:].reshape(S, 2) if len(vertical) else np.zeros((S, 2), int)
     assert fixed + n_stroke.sum() + n_transit.sum() + n_vertical.sum() == n_max
     return n_stroke, n_transit, n_vertical
 
