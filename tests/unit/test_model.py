@@ -236,3 +236,38 @@ def test_ema_update_is_the_warmed_up_exponential_average_of_the_weights():
         expected = [d * e + (1 - d) * p.detach() for e, p in zip(expected, model.parameters())]
     for e, a, p in zip(expected, averaged.parameters(), model.parameters()):
         assert torch.allclose(a, e, atol=1e-5) and not torch.allclose(a, p)
+
+
+def test_refined_posterior_lowers_each_datums_own_loss_and_leaves_the_weights():
+    from trajectory_lib.model.inference import Refinement, refine_posterior
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(latent=8, channels=(8, 16, 32, 64), n_tasks=2, normalization="dataset", output="linear",
+                      prior="learned")
+    model = CVAE(cfg).eval()
+    model.fit_statistics(np.full(7, 0.5), np.full(7, 0.05), np.full((2, 512, 7), 0.5))
+    t = torch.linspace(0, 1, 512)[None, :, None]
+    x = (0.5 + 0.05 * torch.sin(6 * t * torch.arange(1, 8) + torch.arange(4)[:, None, None])).float()
+    y = model.one_hot(torch.tensor([0, 1, 0, 1]))
+    loss = LossConfig(kl_weight=0.1, tip_weight=5000.0, free_bits=0.05)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    mu, logvar = model.encode(x, y)
+    same_mu, same_logvar = refine_posterior(model, x, y, loss, Refinement(steps=0))
+    assert torch.equal(same_mu, mu) and torch.equal(same_logvar, logvar)  # 0 steps: the encoder's posterior
+    mu_star, logvar_star = refine_posterior(model, x, y, loss, Refinement(steps=30, learning_rate=0.05))
+    assert torch.equal(logvar_star, logvar) and not torch.allclose(mu_star, mu)
+
+    fk = TorchFK()
+
+    def own_loss(z: torch.Tensor, i: int) -> float:  # datum i's training loss at z (no free bits)
+        with torch.no_grad():
+            return float(cvae_loss(replace(loss, free_bits=0.0), model.decode(z, y[i:i + 1]), x[i:i + 1], z,
+                                   logvar[i:i + 1], fk=fk, fit_scale=model.fit_scale, prior=model.prior(y[i:i + 1]))["total"])
+
+    for i in range(4):
+        assert own_loss(mu_star[i:i + 1], i) < own_loss(mu[i:i + 1], i) - 1.0  # an untrained decoder: small gains
+    # a datum's steps do not depend on the rest of its batch (Adam's moments are per element)
+    alone, _ = refine_posterior(model, x[2:3], y[2:3], loss, Refinement(steps=30, learning_rate=0.05))
+    torch.testing.assert_close(alone, mu_star[2:3], rtol=1e-4, atol=1e-5)
+    assert all(p.grad is None for p in model.parameters())
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
