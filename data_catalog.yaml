@@ -230,6 +230,10 @@ evaluate:
   interpolation_steps: 8            # alphas of the latent interpolation figure
   batch_size: 64                    # trajectories per decode batch (64 measured fastest on 2 cores)
   seed: 0                           # posterior noise; the same for every model (paired comparison)
+  # each CVAE also scored as "<family>+refined": its posterior means refined per command by this
+  # many Adam steps on the command's own training loss (trajectory_lib/model/inference.py); 0: off
+  refine_steps: 100
+  refine_learning_rate: 0.05        # Adam's step on the codes, latent units
 
 # Generation for a robot (SPEC 8; trajectory_lib/generation/config.py). `flow run generate` reads it.
 generate:

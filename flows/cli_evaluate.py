@@ -93,8 +93,13 @@ def print_evaluation(result: dict[str, Any]) -> None:
                              f"({split})" for k in sorted(set(c.latent)))
             console.print(f"path accuracy on {compare} vs {split} command paths, cm: {line}")
     console.print(table2.recipe_summary(t2, split, result["settings"].get("compare_split")))
-    budget = ", ".join(f"{m['model']} v{m['model_version']}: {_budget(m)}" for m in result["models"])
+    budget = ", ".join(f"{m['model']} v{m['model_version']}: {_budget(m)}" for m in result["models"]
+                       if "inference" not in m)
     console.print(f"training budget: {budget}")
+    refined = sorted({m["inference"] for m in result["models"] if "inference" in m})
+    if refined:
+        console.print(f"+refined families: the same models, posterior means {', '.join(refined)} on each command's "
+                      "own training loss (semi-amortized inference, trajectory_lib/model/inference.py)")
     console.print(table2.data_note(result["tasks"], result["train_per_task"], result["dataset_version"]))
     if result["missing"]:
         console.print(f"not evaluated (no champion): {', '.join(result['missing'])}")

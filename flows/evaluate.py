@@ -78,8 +78,8 @@ def evaluate(latents: list[int] | None = None, recipes: list[str] | None = None,
         kwargs = dict(model_uri=ref.model_uri, run_id=run_id, family=ref.family or ref.model_uri,
                       manifest_path=str(manifest), settings=settings, data_root=root, dump=bool(dump_samples))
         done = settle(evaluate_model, kwargs, evaluate_model.submit(**kwargs)).result()
-        parts.append(done["part"])
-        models.append(done["model"])
+        parts.extend(done["parts"])
+        models.extend(done["models"])
     published = publish_evaluation(parts, root, dump_samples)
     m = json.loads(manifest.read_text())
     artifacts.table2(published["tables"]["table2"], settings["split"], m["dataset_version"], data_format_of(manifest))

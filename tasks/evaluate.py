@@ -20,7 +20,10 @@ import trajectory_lib.metrics.iso9283 as iso_mod
 import trajectory_lib.dataset.shards as shards_mod
 import trajectory_lib.metrics.tables as tables_mod
 import trajectory_lib.model.checkpoint as checkpoint_mod
+import trajectory_lib.model.config as model_config_mod
 import trajectory_lib.model.cvae as cvae_mod
+import trajectory_lib.model.inference as inference_mod
+import trajectory_lib.model.losses as losses_mod
 import trajectory_lib.model.registry as registry_mod
 import trajectory_lib.model.torch_fk as torch_fk_mod
 import trajectory_lib.sketches.canvas as canvas_mod
@@ -30,7 +33,8 @@ from trajectory_lib.core.catalog import Catalog
 from trajectory_lib.evaluation.config import EvalConfig
 
 _MODULES = [commands_mod, eval_config_mod, dump_mod, run_mod, sampling_mod, study_mod, iso_mod, tables_mod, cvae_mod,
-            registry_mod, torch_fk_mod, shards_mod, checkpoint_mod, canvas_mod]
+            registry_mod, torch_fk_mod, shards_mod, checkpoint_mod, canvas_mod, inference_mod, losses_mod,
+            model_config_mod]
 
 
 def settings_key(settings: dict[str, Any]) -> str:
@@ -53,11 +57,14 @@ def evaluate_model(model_uri: str, run_id: str, family: str, manifest_path: str,
     version = json.loads(Path(manifest_path).read_text())["dataset_version"]
     part = catalog.path("evaluation_parts", dataset_version=version, run_id=run_id, settings_key=settings_key(settings))
     run_mod.evaluate_part(f"runs:/{run_id}", registry_uri(catalog), manifest_path, cfg, part, dump=dump)
-    info = json.loads((part / "model.json").read_text())
-    get_run_logger().info("%s v%s (run %s) scored on %s", family, info["model_version"], run_id, version)
-    outputs = [part / f"{n}.parquet" for n in run_mod.PART_TABLES] + [part / "figures.npz", part / "model.json"] \
-        + ([part / "samples.h5"] if dump else [])
-    return with_outputs({"part": str(part), "model": info}, *outputs)
+    parts = run_mod.parts_of(part)  # with refine_steps, the refined family's part too
+    infos = [json.loads((p / "model.json").read_text()) for p in parts]
+    get_run_logger().info("%s v%s (run %s) scored on %s%s", family, infos[0]["model_version"], run_id, version,
+                          f", also as {infos[1]['model']}" if len(infos) > 1 else "")
+    outputs = [p / name for p in parts for name in [f"{n}.parquet" for n in run_mod.PART_TABLES]
+               + ["figures.npz", "model.json"] + (["samples.h5"] if dump else [])]
+    return with_outputs({"part": str(part), "parts": [str(p) for p in parts], "model": infos[0], "models": infos},
+                        *outputs)
 
 
 @task(task_run_name="publish-evaluation", cache_policy=NO_CACHE)

@@ -140,4 +140,6 @@ def _retraining_on_the_server(prefect: str, env: dict[str, str], data_root: Path
     import pyarrow.parquet as pq
 
     table2 = pq.read_table(data_root / "07_model_output" / "metrics" / "table2.parquet").to_pydict()
-    assert set(table2["model"]) == {"cvae-latent16"} and set(table2["model_version"]) == {int(champion.version)}
+    # the champion, and the same model with refined codes (evaluate.refine_steps, docs/evaluation.md)
+    assert set(table2["model"]) == {"cvae-latent16", "cvae-latent16+refined"}
+    assert set(table2["model_version"]) == {int(champion.version)} and set(table2["run_id"]) == {champion.run_id}

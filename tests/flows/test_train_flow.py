@@ -86,6 +86,7 @@ def test_cli_evaluate_writes_every_table_and_figure_and_prints_table_2(built, tm
     out = capsys.readouterr().out
     assert "Table 2 (fit recipe, test command paths)" in out and "Model 16" in out and "Model 32" in out
     assert "Table 2 (pca recipe, test command paths)" in out and "Families side by side" in out
+    assert "Table 2 (fit+refined recipe, test command paths)" in out and "+refined families: the same models" in out
     assert "(4.84 ± 3.22)" in out  # the paper's Task 1, Model 16 beside ours
     assert "50,000 drawings" in out and "not evaluated (no champion): cvae-latent16, " in out
     assert "cvae-latent64-fit" in out.split("not evaluated (no champion):")[1]
@@ -94,17 +95,18 @@ def test_cli_evaluate_writes_every_table_and_figure_and_prints_table_2(built, tm
         path = catalog.path("metric_tables", table=name)
         table = pq.read_table(path)  # pyarrow alone
         assert table.schema.names == SCHEMAS[name].names
-        assert {m["model"] for m in read_metadata(path)["models"]} == {"cvae-latent16-fit", "cvae-latent32-fit",
-                                                                      "pca-latent16", "pca-latent32"}
+        assert {m["model"] for m in read_metadata(path)["models"]} == {
+            "cvae-latent16-fit", "cvae-latent32-fit", "cvae-latent16-fit+refined", "cvae-latent32-fit+refined",
+            "pca-latent16", "pca-latent32"}  # the linear code has no encoder to refine
     t2 = pd.read_parquet(catalog.path("metric_tables", table="table2"))  # pandas alone
-    assert set(t2.latent) == {16, 32} and set(t2.task) == set(CATS) and set(t2.recipe) == {"fit", "pca"}
+    assert set(t2.latent) == {16, 32} and set(t2.task) == set(CATS) and set(t2.recipe) == {"fit", "fit+refined", "pca"}
     for fig in ("eval_bars", "eval_paths_cvae-latent16-fit", "eval_joints_cvae-latent32-fit",
-                "eval_interpolation_cvae-latent16-fit", "eval_paths_pca-latent16"):
+                "eval_interpolation_cvae-latent16-fit", "eval_paths_pca-latent16", "eval_paths_cvae-latent16-fit+refined"):
         assert catalog.path("figures", name=fig).stat().st_size > 5_000
     assert dump.stat().st_size > 10_000
     champion_run = MlflowClient(_uri(root)).get_model_version_by_alias("cvae-latent16-fit", "champion").run_id
     metrics = MlflowClient(_uri(root)).get_run(champion_run).data.metrics
-    assert metrics["eval_test_clean_path_accuracy_cm"] > 0
+    assert metrics["eval_test_clean_path_accuracy_cm"] > 0 and metrics["eval_refined_test_clean_path_accuracy_cm"] > 0
     _the_evaluation_is_in_the_prefect_and_mlflow_uis(root, t2, champion_run, tmp_path)
 
 
@@ -134,7 +136,8 @@ def _the_evaluation_is_in_the_prefect_and_mlflow_uis(root: Path, t2, champion_ru
     version = json.loads(_manifest_of(root).read_text())["dataset_version"]
     names = {Path(a.path).name for a in client.list_artifacts(champion_run, f"evaluation/{version}")}
     assert {"table2.parquet", "paths.parquet", "pose_steps.parquet", "settings.json", "eval_bars.png",
-            "eval_paths_cvae-latent16-fit.png", "eval_joints_cvae-latent16-fit.png"} <= names, names
+            "eval_paths_cvae-latent16-fit.png", "eval_joints_cvae-latent16-fit.png",
+            "eval_paths_cvae-latent16-fit+refined.png"} <= names, names
     assert not any("latent32" in n for n in names)  # another model's figures stay on its own run
     local = client.download_artifacts(champion_run, f"evaluation/{version}/table2.parquet", str(tmp_path))
     mine = pd.read_parquet(local)
@@ -385,7 +388,7 @@ def test_family_names_carry_the_data_format(built):
     from flows.evaluate import evaluate
 
     scored = evaluate(latents=[16], recipes=["fit"], format="raw", data_root=str(root))
-    assert [m["model"] for m in scored["models"]] == ["cvae-latent16-fit-raw"]
+    assert [m["model"] for m in scored["models"]] == ["cvae-latent16-fit-raw", "cvae-latent16-fit-raw+refined"]
 
 
 def test_a_diverging_training_stops_in_one_line_and_keeps_the_checkpoint_and_the_champion(built, tmp_path, capsys,

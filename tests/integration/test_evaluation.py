@@ -130,7 +130,10 @@ def test_evaluating_one_family_keeps_the_others_rows(registered, tiny_dataset, t
     p16 = run.evaluate_part(f"runs:/{run_id}", uri, manifest, quick, tmp_path / "p16", log_to_run=False)
     p32 = run.evaluate_part(f"runs:/{run32}", uri, manifest, quick, tmp_path / "p32", log_to_run=False)
     run.publish([p16, p32], table, figure, figures=False)
-    run.publish([p32], table, figure, figures=False)  # only latent 32 again: latent 16 stays
+    again = run.publish([p32], table, figure)  # only latent 32 again: latent 16 stays
+    # the figures drawn are of the part published now, named by its own model
+    assert {k for k in again["figures"] if k.startswith(("eval_paths", "eval_joints"))} == {
+        "eval_paths_cvae-latent32", "eval_joints_cvae-latent32"}
     t2 = pd.read_parquet(table("table2"))
     assert set(t2.model) == {"cvae-latent16", "cvae-latent32"} and len(t2) == 2 * len(tasks)
     assert {m["model"] for m in tables.read_metadata(table("paths"))["models"]} == {"cvae-latent16", "cvae-latent32"}
@@ -139,3 +142,32 @@ def test_evaluating_one_family_keeps_the_others_rows(registered, tiny_dataset, t
     p32b = run.evaluate_part(f"runs:/{run32}", uri, manifest, other_cfg, tmp_path / "p32b", log_to_run=False)
     run.publish([p32b], table, figure, figures=False)
     assert set(pd.read_parquet(table("table2")).model) == {"cvae-latent32"}
+
+
+def test_a_refined_family_scores_the_same_model_with_refined_codes(registered, tmp_path):
+    manifest, tasks, uri, run_id = registered
+    quick = replace(CFG, conditions=("clean",), compare_split=None, interpolation_steps=2)
+    plain = run.evaluate_part(f"runs:/{run_id}", uri, manifest, quick, tmp_path / "plain", log_to_run=False)
+    part = run.evaluate_part(f"runs:/{run_id}", uri, manifest, replace(quick, refine_steps=40), tmp_path / "part")
+    assert run.parts_of(plain) == [plain]  # refine_steps 0: the encoder's posterior only
+    parts = run.parts_of(part)
+    assert parts == [part, part / "refined"]
+    # the model's own family is unchanged by the refinement beside it
+    pd.testing.assert_frame_equal(pd.read_parquet(part / "paths.parquet"), pd.read_parquet(plain / "paths.parquet"))
+    result = run.publish(parts, lambda n: tmp_path / "metrics" / f"{n}.parquet",
+                         lambda n: tmp_path / "figures" / f"{n}.png")
+    t2 = pd.read_parquet(result["tables"]["table2"])
+    assert set(t2.model) == {"cvae-latent16", "cvae-latent16+refined"} and set(t2.run_id) == {run_id}
+    assert set(t2.recipe) == {"paper", "paper+refined"}
+    rec = pd.read_parquet(result["tables"]["reconstruction"])
+    amortized, refined = (rec[rec.model == m] for m in ("cvae-latent16", "cvae-latent16+refined"))
+    assert list(amortized.key_id) == list(refined.key_id)  # the same commands, in the same order
+    # the paper recipe's loss is the joint MAE (+ KL): what the refinement lowers, command by command
+    assert (refined.joint_mae_normalised.to_numpy() < amortized.joint_mae_normalised.to_numpy()).all()
+    assert "eval_paths_cvae-latent16+refined" in result["figures"]
+    logged = run.log_evaluation(result, parts, uri)
+    assert list(logged) == [run_id]  # one run holds both families' rows and figures
+    assert f"evaluation/{result['dataset_version']}/eval_paths_cvae-latent16+refined.png" in logged[run_id]
+    metrics = registry.mlflow_client(uri).get_run(run_id).data.metrics
+    assert "eval_refined_test_clean_path_accuracy_cm" in metrics and "eval_test_clean_path_accuracy_cm" in metrics
+    assert registry.mlflow_client(uri).get_run(run_id).data.tags["eval.refine"] == "refined: 40 Adam steps at 0.05"

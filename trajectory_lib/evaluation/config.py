@@ -32,6 +32,11 @@ class EvalConfig:
     interpolation_steps: int = 8  # alpha values of the latent interpolation figure
     batch_size: int = 64  # trajectories per decode batch (2,400 decode in 0.34 s at 64, 0.50 s at 1024)
     seed: int = 0  # command choice is by key_id hash; the posterior noise is drawn from this seed
+    # > 0: each CVAE is also scored with its posterior means refined by this many Adam steps on
+    # the datum's own training loss (model/inference.py, semi-amortized inference), as a second
+    # family "<family>+refined" beside the encoder's own (the paper's protocol). 0: off
+    refine_steps: int = 0
+    refine_learning_rate: float = 0.05  # Adam's step on the codes, latent units
 
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None) -> "EvalConfig":
@@ -41,7 +46,8 @@ class EvalConfig:
                   "path_samples": (int, 2, None, False), "gaussian_variance": (float, 0.0, None, False),
                   "uniform_peak": (float, 0.0, None, False), "geometric_window": (int, 1, None, False),
                   "interpolation_steps": (int, 2, None, False), "batch_size": (int, 1, None, False),
-                  "seed": (int, 0, None, False)}
+                  "seed": (int, 0, None, False), "refine_steps": (int, 0, None, False),
+                  "refine_learning_rate": (float, 0.0, None, True)}
         for k, v in d.items():
             check_range("evaluate", k, v, ranges)
         if "conditions" in d:

@@ -9,6 +9,9 @@
     figures.npz            the first command of each task (commanded and generated), the
                            latent interpolation: what the figures draw
     samples.h5             with ``dump``: every sample (evaluation/dump.py)
+    refined/               with ``refine_steps`` > 0, a CVAE's second part: the same files for the
+                           family ``<family>+refined``, its posterior means refined per command
+                           (model/inference.py); same run id, its metrics logged as eval_refined_*
 
 ``publish`` concatenates the parts of every model into the tables (metrics/tables.py), keeping
 the published rows of other families scored on the same dataset with the same settings, draws
@@ -20,6 +23,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -34,6 +38,8 @@ from trajectory_lib.evaluation.study import ModelEvaluation, evaluate_model
 from trajectory_lib.metrics import tables
 
 PART_TABLES = ("pose_steps", "paths", "reconstruction")
+REFINED = "refined"  # the sub-folder of a part with the refined family's part
+REFINED_SUFFIX = "+refined"  # its family and recipe: the model's, with refined posterior means
 
 
 @dataclass(frozen=True)
@@ -117,7 +123,13 @@ def path_accuracy_score(model_uri: str, uri: str, manifest_path: str | os.PathLi
 
 def evaluate_part(model_uri: str, uri: str, manifest_path: str | os.PathLike[str], cfg: EvalConfig,
                   part_dir: str | os.PathLike[str], dump: bool = False, log_to_run: bool = True) -> Path:
-    """Score one registered model; write its part folder (module docstring)."""
+    """Score one registered model; write its part folder (module docstring). With
+    ``cfg.refine_steps`` > 0 a CVAE is scored a second time with refined posterior means
+    (model/inference.py), as the family ``<family>+refined`` in ``<part>/refined``
+    (``parts_of`` lists both)."""
+    from trajectory_lib.model.checkpoint import PCA_FORMAT
+    from trajectory_lib.model.config import loss_from_dict
+    from trajectory_lib.model.inference import Refinement
     from trajectory_lib.model.registry import load_model
 
     with pinned(manifest_path) as manifest_path:  # the version stays whole while it is read
@@ -125,24 +137,48 @@ def evaluate_part(model_uri: str, uri: str, manifest_path: str | os.PathLike[str
         model, meta = load_model(model_uri, uri, manifest_path=manifest_path)
         info = model_info(model_uri, uri, meta, manifest)
         sets = command_sets(manifest_path, cfg)
-        ev = evaluate_model(model, info, sets, cfg, keep_samples=dump)
         part = Path(part_dir)
-        part.mkdir(parents=True, exist_ok=True)
-        keys = {k: info[k] for k in ("model", "model_version", "run_id", "latent", "recipe")}
-        meta_tables = {"models": [info], "dataset_version": manifest["dataset_version"], "settings": cfg.to_dict()}
-        for name in PART_TABLES:
-            cols = getattr(ev, name)
-            df = pd.DataFrame({**{k: [v] * len(next(iter(cols.values()))) for k, v in keys.items()}, **cols})
-            tables.write_table(df, name, part / f"{name}.parquet", meta_tables)
-        _save_figure_data(ev, sets[cfg.split], cfg, part / "figures.npz")
-        if dump:
-            from trajectory_lib.evaluation.dump import write_samples
+        shutil.rmtree(part / REFINED, ignore_errors=True)  # a part is rewritten whole
+        runs = [(part, info, None)]
+        if cfg.refine_steps > 0 and meta["format"] != PCA_FORMAT:
+            refined = {**info, "model": f"{info['model']}{REFINED_SUFFIX}", "recipe": f"{info['recipe']}{REFINED_SUFFIX}",
+                       "inference": f"refined: {cfg.refine_steps} Adam steps at {cfg.refine_learning_rate}"}
+            runs.append((part / REFINED, refined,
+                         (loss_from_dict(meta["loss_config"]), Refinement(cfg.refine_steps, cfg.refine_learning_rate))))
+        for where, who, refinement in runs:
+            ev = evaluate_model(model, who, sets, cfg, keep_samples=dump, refinement=refinement)
+            _write_part(where, ev, who, sets[cfg.split], cfg, manifest["dataset_version"], dump)
+            if log_to_run:
+                log_metrics(who["run_id"], uri, ev, manifest["dataset_version"],
+                            prefix="eval_refined" if refinement else "eval")
+        if log_to_run:  # what the run's eval_refined_* metrics are, or that this evaluation had none
+            from trajectory_lib.model.registry import mlflow_client
 
-            write_samples(part / "samples.h5", info["model"], keys, ev.samples, manifest["dataset_version"], cfg.to_dict())
-        if log_to_run:
-            log_metrics(info["run_id"], uri, ev, manifest["dataset_version"])
-        (part / "model.json").write_text(json.dumps(info, indent=2))
+            mlflow_client(uri).set_tag(info["run_id"], "eval.refine", refined["inference"] if len(runs) > 1 else "off")
         return part
+
+
+def parts_of(part: str | os.PathLike[str]) -> list[Path]:
+    """A part folder and, when it has one, its refined family's (``evaluate_part``)."""
+    part = Path(part)
+    return [part] + ([part / REFINED] if (part / REFINED / "model.json").exists() else [])
+
+
+def _write_part(part: Path, ev: ModelEvaluation, info: dict[str, Any], cs: CommandSet, cfg: EvalConfig,
+                dataset_version: str, dump: bool) -> None:
+    part.mkdir(parents=True, exist_ok=True)
+    keys = {k: info[k] for k in ("model", "model_version", "run_id", "latent", "recipe")}
+    meta_tables = {"models": [info], "dataset_version": dataset_version, "settings": cfg.to_dict()}
+    for name in PART_TABLES:
+        cols = getattr(ev, name)
+        df = pd.DataFrame({**{k: [v] * len(next(iter(cols.values()))) for k, v in keys.items()}, **cols})
+        tables.write_table(df, name, part / f"{name}.parquet", meta_tables)
+    _save_figure_data(ev, cs, cfg, part / "figures.npz")
+    if dump:
+        from trajectory_lib.evaluation.dump import write_samples
+
+        write_samples(part / "samples.h5", info["model"], keys, ev.samples, dataset_version, cfg.to_dict())
+    (part / "model.json").write_text(json.dumps(info, indent=2))
 
 
 def _save_figure_data(ev: ModelEvaluation, cs: CommandSet, cfg: EvalConfig, out: Path) -> None:
@@ -157,8 +193,9 @@ def _save_figure_data(ev: ModelEvaluation, cs: CommandSet, cfg: EvalConfig, out:
              tasks=np.array(cs.tasks))
 
 
-def log_metrics(run_id: str, uri: str, ev: ModelEvaluation, dataset_version: str) -> None:
-    """Means over the command paths per split x condition, on the model's own MLflow run."""
+def log_metrics(run_id: str, uri: str, ev: ModelEvaluation, dataset_version: str, prefix: str = "eval") -> None:
+    """Means over the command paths per split x condition, on the model's own MLflow run, as
+    ``{prefix}_{split}_{condition}_{metric}``."""
     import time
 
     from mlflow.entities import Metric
@@ -173,7 +210,7 @@ def log_metrics(run_id: str, uri: str, ev: ModelEvaluation, dataset_version: str
                     "path_repeatability_geometric_cm"):
             v = float(g[col].mean())
             if np.isfinite(v):
-                metrics.append(Metric(f"eval_{split}_{condition}_{col}", v, now, 0))
+                metrics.append(Metric(f"{prefix}_{split}_{condition}_{col}", v, now, 0))
     client = mlflow_client(uri)
     client.log_batch(run_id, metrics=metrics)
     client.set_tag(run_id, "eval.dataset_version", dataset_version)
@@ -188,15 +225,17 @@ def publish(parts: list[str | os.PathLike[str]], table_path: Callable[[str], Pat
     meta0 = tables.read_metadata(parts[0] / "paths.parquet")
     meta = {"models": infos, "dataset_version": meta0["dataset_version"], "settings": meta0["settings"]}
     frames = {n: pd.concat([pd.read_parquet(p / f"{n}.parquet") for p in parts], ignore_index=True) for n in PART_TABLES}
+    own = infos  # the parts' own models, in the parts' order (the figures pair them)
     frames, infos = _keep_previous(frames, infos, meta, table_path)
     meta["models"] = infos
     budgets = pd.DataFrame([{k: i[k] for k in ("run_id", "best_epoch", "epochs_run", "epoch_budget", "stopped_early",
-                                               "train_trajectories", "best_val_loss")} for i in infos])
+                                               "train_trajectories", "best_val_loss")} for i in infos]
+                           ).drop_duplicates("run_id")  # a refined family shares its model's run
     t2 = tables.summarise(frames["paths"], budgets)
     frames.update(table2=t2, robustness=tables.robustness(t2), loss_comparison=tables.loss_comparison(t2),
                   train_vs_test=tables.train_vs_test(t2, meta["settings"]["split"], meta["settings"].get("compare_split")))
     written = {n: str(tables.write_table(df, n, table_path(n), meta)) for n, df in frames.items()}
-    drawn = _figures(parts, infos, t2, figure_path) if figures else {}
+    drawn = _figures(parts, own, t2, figure_path) if figures else {}
     if dump_path:
         from trajectory_lib.evaluation.dump import copy_models
 
@@ -222,9 +261,12 @@ def log_evaluation(published: dict[str, Any], parts: list[str | os.PathLike[str]
     client = mlflow_client(uri)
     version = published["dataset_version"]
     logged: dict[str, list[str]] = {}
+    by_run: dict[str, list[dict[str, Any]]] = {}  # a CVAE's run holds its refined family too
     for part in parts:
         info = json.loads((Path(part) / "model.json").read_text())
-        run_id, name = info["run_id"], info["model"]
+        by_run.setdefault(info["run_id"], []).append(info)
+    for run_id, infos in by_run.items():
+        names = [i["model"] for i in infos]
         with tempfile.TemporaryDirectory(prefix="evaluation-artifacts-") as tmp:
             out = Path(tmp)
             meta: dict[str, Any] = {}
@@ -234,12 +276,13 @@ def log_evaluation(published: dict[str, Any], parts: list[str | os.PathLike[str]
                     df = df[df.run_id == run_id]
                 meta = tables.read_metadata(path)
                 tables.write_table(df.reset_index(drop=True), table, out / f"{table}.parquet",
-                                   {**meta, "models": [info]})
+                                   {**meta, "models": infos})
             for key, fig in published["figures"].items():
-                if key == "eval_bars" or key.endswith(f"_{name}"):
+                if key == "eval_bars" or any(key.endswith(f"_{name}") for name in names):
                     (out / Path(fig).name).write_bytes(Path(fig).read_bytes())
-            (out / "settings.json").write_text(json.dumps({"dataset_version": version, "model": info,
-                                                           "settings": meta.get("settings")}, indent=2))
+            (out / "settings.json").write_text(json.dumps({"dataset_version": version, "model": infos[0],
+                                                           "families": names, "settings": meta.get("settings")},
+                                                          indent=2))
             client.log_artifacts(run_id, str(out), f"evaluation/{version}")
             logged[run_id] = sorted(f"evaluation/{version}/{p.name}" for p in out.iterdir())
     return logged
@@ -268,7 +311,7 @@ def _keep_previous(frames: dict[str, pd.DataFrame], infos: list[dict[str, Any]],
     out = {}
     for n, df in frames.items():
         old = pd.read_parquet(table_path(n))
-        out[n] = pd.concat([old[old.run_id.isin(runs)], df], ignore_index=True)
+        out[n] = pd.concat([old[old.run_id.isin(runs) & ~old.model.isin(now)], df], ignore_index=True)
     return out, kept + infos
 
 

@@ -3,16 +3,20 @@
 A command x (normalised joints) and its label go through the encoder; z = mu + sigma eps
 (eps from a seeded generator) is decoded, de-normalised and mapped by the torch FK (equal to
 Pinocchio's, tests/unit/test_model.py) to pen-tip positions and pen axes, ``batch_size``
-trajectories at a time.
+trajectories at a time. With a ``refinement`` (model/inference.py) the encoder's posterior
+means are refined per command before sampling (semi-amortized inference).
 """
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
+from trajectory_lib.model.config import LossConfig
+from trajectory_lib.model.inference import Refinement, refine_posterior
 from trajectory_lib.model.torch_fk import TorchFK
 
 # trajectories per FK call: 64 x 512 poses keep the ~40 temporaries in cache (measured on 2
@@ -30,18 +34,31 @@ class Poses:
 class Sampler:
     """Encode / sample / decode / FK for one model, in inference mode."""
 
-    def __init__(self, model: torch.nn.Module, canvas_R_world: np.ndarray, batch_size: int = 1024):
+    def __init__(self, model: torch.nn.Module, canvas_R_world: np.ndarray, batch_size: int = 1024,
+                 refinement: tuple[LossConfig, Refinement] | None = None):
         self.model = model.eval()
         self.device = next(model.parameters()).device
         self.fk = TorchFK().to(self.device)
         self.canvas_R_world = canvas_R_world
         self.batch_size = batch_size
+        self.refinement = refinement  # (the model's training loss, the steps): refine mu per command
+        # refined posteriors by input: the clean commands are sampled, then decoded from mu, with
+        # the same refinement (deterministic, same batches), so it runs once
+        self._refined: dict[bytes, tuple[torch.Tensor, torch.Tensor]] = {}
 
-    @torch.no_grad()
     def encode(self, x: np.ndarray, label: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """q(z | x, y) as (mu, logvar), in batches; mu refined when the sampler has a refinement."""
         xt = torch.as_tensor(x, dtype=torch.float32, device=self.device)
         y = self.model.one_hot(torch.as_tensor(label, device=self.device))
-        return self.model.encode(xt, y)
+        if self.refinement is None:
+            with torch.no_grad():
+                return self.model.encode(xt, y)
+        key = hashlib.sha256(np.ascontiguousarray(x, np.float32).tobytes() + np.asarray(label).tobytes()).digest()
+        if key not in self._refined:
+            out = [refine_posterior(self.model, xt[i:i + self.batch_size], y[i:i + self.batch_size], *self.refinement,
+                                    fk=self.fk) for i in range(0, len(xt), self.batch_size)]
+            self._refined[key] = torch.cat([m for m, _ in out]), torch.cat([v for _, v in out])
+        return self._refined[key]
 
     @torch.no_grad()
     def decode(self, z: torch.Tensor, label: np.ndarray) -> np.ndarray:

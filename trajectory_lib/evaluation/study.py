@@ -27,6 +27,8 @@ from trajectory_lib.evaluation.commands import CommandSet
 from trajectory_lib.evaluation.config import EvalConfig
 from trajectory_lib.evaluation.sampling import Poses, Sampler
 from trajectory_lib.metrics import iso9283
+from trajectory_lib.model.config import LossConfig
+from trajectory_lib.model.inference import Refinement
 from trajectory_lib.core.seeding import seed_int  # one seed derivation for training, evaluation, generation
 
 CM = 100.0  # m -> cm
@@ -66,11 +68,13 @@ def perturb(x: np.ndarray, condition: str, cfg: EvalConfig, rng: np.random.Gener
 
 
 def evaluate_model(model: torch.nn.Module, model_info: dict[str, Any], command_sets: dict[str, CommandSet],
-                   cfg: EvalConfig, keep_samples: bool = False, extras: bool = True) -> ModelEvaluation:
+                   cfg: EvalConfig, keep_samples: bool = False, extras: bool = True,
+                   refinement: tuple[LossConfig, Refinement] | None = None) -> ModelEvaluation:
     """Score one model on ``command_sets`` ({split: CommandSet}; the main split first).
-    ``extras=False``: no geometric pairing and no interpolation (a quick score)."""
+    ``extras=False``: no geometric pairing and no interpolation (a quick score). ``refinement``:
+    the posterior means are refined per command (model/inference.py) before sampling."""
     main = cfg.split
-    sampler = Sampler(model, command_sets[main].canvas_R_world, cfg.batch_size)
+    sampler = Sampler(model, command_sets[main].canvas_R_world, cfg.batch_size, refinement)
     steps: list[dict[str, np.ndarray]] = []
     paths: list[dict[str, np.ndarray]] = []
     recon: list[dict[str, np.ndarray]] = []

@@ -47,7 +47,7 @@ def _f(name: str, type_: pa.DataType, unit: str = "", description: str = "") -> 
 
 MODEL_KEYS = [_f("model", pa.string(), "", "registered model family"),
               _f("model_version", pa.int32(), "", "registry version"), _f("run_id", pa.string(), "", "MLflow run"),
-              _f("latent", pa.int16(), "", "latent size k"), _f("recipe", pa.string(), "", "training recipe: paper | task-space | fit | pca (the linear baseline) | ...")]
+              _f("latent", pa.int16(), "", "latent size k"), _f("recipe", pa.string(), "", "training recipe: paper | task-space | fit | pca (the linear baseline) | ...; <recipe>+refined: that model with refined posterior means (model/inference.py)")]
 COMMAND_KEYS = [_f("split", pa.string(), "", "where the command paths come from"),
                 _f("condition", pa.string(), "", "clean | gaussian | uniform input noise"),
                 _f("task", pa.string(), "", "category"), _f("label", pa.int16(), "", "index in the task list"),
