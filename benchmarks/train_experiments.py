@@ -14,7 +14,13 @@ given step budget (``max_steps``; the recipe's early stopping may end it sooner)
   averaged over the test trajectories (cm);
 - Table 2 path accuracy / repeatability (cm, time-step pairing, clean input) on the test and
   train command paths (evaluation/study.py with the catalog's evaluate settings: 10 commands
-  per task, 10 posterior samples each): the numbers the main job reports.
+  per task, 10 posterior samples each): the numbers the main job reports;
+- with the catalog's ``evaluate.refine_steps`` > 0, the mu-decode max error and Table 2 again with
+  each drawing's posterior mean refined (model/inference.py): the ``+refined`` family's numbers
+  (columns ``*_refined``).
+
+``--rescore DIR`` scores a model saved with ``--save`` (its ``model.safetensors``) without
+training it again, as a row of ``--label`` and the single ``--recipes`` name.
 
 ``--pca`` adds the linear baseline of the same latent size (model/pca.py) scored the same way.
 Each row is appended as one JSON line to ``--log`` and the table is printed. Run it alone on
@@ -42,7 +48,8 @@ from trajectory_lib.core.catalog import Catalog  # noqa: E402
 from trajectory_lib.evaluation.config import EvalConfig  # noqa: E402
 from trajectory_lib.evaluation.run import command_sets  # noqa: E402
 from trajectory_lib.evaluation.study import evaluate_model  # noqa: E402
-from trajectory_lib.model.config import TrainSection, recipes  # noqa: E402
+from trajectory_lib.model.config import LossConfig, TrainSection, recipes  # noqa: E402
+from trajectory_lib.model.inference import Refinement, refine_posterior  # noqa: E402
 from trajectory_lib.model.torch_fk import TorchFK  # noqa: E402
 from trajectory_lib.model.training import train  # noqa: E402
 
@@ -72,10 +79,14 @@ def recipe_sections(train_section: dict[str, Any], recipe: str, extra: dict[str,
                                   recipe=recipe, latent=latent)
 
 
+Refining = tuple[LossConfig, Refinement] | None
+
+
 @torch.no_grad()
-def mu_tip_errors(model: torch.nn.Module, manifest: Path, split: str) -> tuple[float, float]:
+def mu_tip_errors(model: torch.nn.Module, manifest: Path, split: str, refinement: Refining = None
+                  ) -> tuple[float, float]:
     """Mean over the split's original drawings (no augmented copies) of the (max, mean) over the
-    path of the z = mu tip error, cm."""
+    path of the z = mu tip error, cm (mu refined per drawing with a ``refinement``)."""
     import h5py
 
     from trajectory_lib.dataset.shards import SPLITS
@@ -93,23 +104,53 @@ def mu_tip_errors(model: torch.nn.Module, manifest: Path, split: str) -> tuple[f
         for i in range(0, len(keep), 256):
             x = torch.as_tensor(x_all[i:i + 256])
             y = model.one_hot(torch.as_tensor(lab_all[i:i + 256].astype(np.int64)))
-            mu, _ = model.encode(x, y)
+            mu, _ = refine_posterior(model, x, y, *refinement, fk=fk) if refinement else model.encode(x, y)
             d = fk.tip_distances(model.decode(mu, y), x)
             mx.append(d.amax(1))
             mn.append(d.mean(1))
     return 100 * float(torch.cat(mx).mean()), 100 * float(torch.cat(mn).mean())
 
 
-def table2(model: torch.nn.Module, manifest: Path, eval_section: dict[str, Any]) -> dict[str, float]:
+def table2(model: torch.nn.Module, manifest: Path, eval_section: dict[str, Any], refinement: Refining = None,
+           suffix: str = "") -> dict[str, float]:
     cfg = replace(EvalConfig.from_dict(eval_section), split="test", compare_split="train", conditions=("clean",))
-    ev = evaluate_model(model, {}, command_sets(manifest, cfg), cfg, extras=False)
+    ev = evaluate_model(model, {}, command_sets(manifest, cfg), cfg, extras=False, refinement=refinement)
     out = {}
     split = np.asarray(ev.paths["split"])
     for s in ("test", "train"):
         sel = split == s
-        out[f"ap_{s}_cm"] = float(np.mean(np.asarray(ev.paths["path_accuracy_cm"])[sel]))
-        out[f"rp_{s}_cm"] = float(np.mean(np.asarray(ev.paths["path_repeatability_cm"])[sel]))
+        out[f"ap_{s}{suffix}_cm"] = float(np.mean(np.asarray(ev.paths["path_accuracy_cm"])[sel]))
+        out[f"rp_{s}{suffix}_cm"] = float(np.mean(np.asarray(ev.paths["path_repeatability_cm"])[sel]))
     return out
+
+
+def scores(model: torch.nn.Module, loss: LossConfig, manifest: Path, eval_section: dict[str, Any]) -> dict[str, Any]:
+    """mu-decode errors and Table 2, amortized and (with ``refine_steps``) refined."""
+    tip_max, tip_mean = mu_tip_errors(model, manifest, "test")
+    out = {"test_tip_max_cm": tip_max, "test_tip_mean_cm": tip_mean, **table2(model, manifest, eval_section)}
+    cfg = EvalConfig.from_dict(eval_section)
+    if cfg.refine_steps:
+        refinement = (loss, Refinement(cfg.refine_steps, cfg.refine_learning_rate))
+        out["test_tip_max_refined_cm"] = mu_tip_errors(model, manifest, "test", refinement)[0]
+        out.update(table2(model, manifest, eval_section, refinement, "_refined"), refine_steps=cfg.refine_steps,
+                   refine_learning_rate=cfg.refine_learning_rate)
+    return out
+
+
+def rescore(path: Path, args: argparse.Namespace, eval_section: dict[str, Any]) -> dict[str, Any]:
+    from trajectory_lib.model.checkpoint import load_weights
+
+    from trajectory_lib.model.config import loss_from_dict
+
+    if "," in args.recipes or args.pca:
+        raise SystemExit("--rescore scores one saved model: give its recipe name alone in --recipes, without --pca")
+    model, meta = load_weights(path / "model.safetensors")
+    version = json.loads(args.manifest.read_text())["dataset_version"]
+    if meta.get("dataset_version") != version:
+        raise SystemExit(f"{path} was trained on dataset {meta.get('dataset_version')}, --manifest is {version}")
+    return {"label": args.label, "recipe": args.recipes, "latent": int(meta["model_config"]["latent"]),
+            "rescored": str(path), **scores(model, loss_from_dict(meta["loss_config"]), args.manifest, eval_section),
+            "manifest": str(args.manifest), "dataset_version": version}
 
 
 def run_recipe(recipe: str, section: TrainSection, manifest: Path, args: argparse.Namespace, eval_section: dict
@@ -124,13 +165,12 @@ def run_recipe(recipe: str, section: TrainSection, manifest: Path, args: argpars
     best = next(h for h in res.history if h.epoch == res.best_epoch)
     last = res.history[-1]
     model = res.model.cpu().eval()
-    tip_max, tip_mean = mu_tip_errors(model, manifest, "test")
     row = {"label": args.label, "recipe": recipe, "latent": args.latent, "steps": last.step,
            "best_step": best.step, "epochs": res.epochs_run, "stopped_early": res.stopped_early,
            "minutes": round(minutes, 2), "samples_per_s": round(float(np.median([h.samples_per_s for h in res.history])), 1),
            "val_mae": best.val["mae"], "val_kl": best.val["kl"], "active_units": best.val["active_units"],
-           "val_tip_max_cm": 100 * best.val["tip_max"], "test_tip_max_cm": tip_max, "test_tip_mean_cm": tip_mean,
-           **table2(model, manifest, eval_section), "manifest": str(manifest),
+           "val_tip_max_cm": 100 * best.val["tip_max"], **scores(model, section.loss, manifest, eval_section),
+           "manifest": str(manifest),
            "dataset_version": res.dataset_version,
            "config": {"model": model_cfg.__dict__, "loss": section.loss.__dict__, "loop": loop.__dict__}}
     return row
@@ -151,7 +191,8 @@ def pca_row(manifest: Path, args: argparse.Namespace, eval_section: dict) -> dic
 COLUMNS = [("label", "{}"), ("recipe", "{}"), ("latent", "{}"), ("steps", "{}"), ("minutes", "{:.1f}"), ("samples_per_s", "{:.0f}"),
            ("val_mae", "{:.4f}"), ("val_kl", "{:.1f}"), ("active_units", "{:.0f}"), ("test_tip_max_cm", "{:.2f}"),
            ("test_tip_mean_cm", "{:.2f}"), ("ap_test_cm", "{:.2f}"), ("rp_test_cm", "{:.2f}"),
-           ("ap_train_cm", "{:.2f}"), ("rp_train_cm", "{:.2f}")]
+           ("ap_train_cm", "{:.2f}"), ("rp_train_cm", "{:.2f}"), ("test_tip_max_refined_cm", "{:.2f}"),
+           ("ap_test_refined_cm", "{:.2f}"), ("rp_test_refined_cm", "{:.2f}"), ("ap_train_refined_cm", "{:.2f}")]
 
 
 def print_table(rows: list[dict[str, Any]]) -> None:
@@ -174,6 +215,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--label", default="")
     p.add_argument("--save", type=Path, help="keep each training's folder (weights, checkpoint) under this folder")
+    p.add_argument("--rescore", type=Path, help="score this --save folder's model instead of training "
+                   "(--recipes: its one recipe name, for the row)")
     p.add_argument("--log", type=Path, default=ROOT / "benchmarks" / "results" / "train_experiments.jsonl")
     args = p.parse_args(argv)
     if args.table:
@@ -185,9 +228,11 @@ def main(argv: list[str] | None = None) -> int:
     catalog = Catalog.load(None)
     extra = parse_sets(args.set)
     rows = []
-    if args.pca:
+    if args.rescore:
+        rows.append(rescore(args.rescore, args, catalog.evaluate_defaults))
+    elif args.pca:
         rows.append(pca_row(args.manifest, args, catalog.evaluate_defaults))
-    for recipe in [r for r in args.recipes.split(",") if r]:
+    for recipe in [r for r in args.recipes.split(",") if r and not args.rescore]:
         over = extra.get(recipe, {})
         if args.max_steps is not None:  # a recipe's own --set loop.max_steps wins
             over = {**over, "loop": {"max_steps": args.max_steps, **over.get("loop", {})}}
