@@ -139,7 +139,6 @@ def scores(model: torch.nn.Module, loss: LossConfig, manifest: Path, eval_sectio
 
 def rescore(path: Path, args: argparse.Namespace, eval_section: dict[str, Any]) -> dict[str, Any]:
     from trajectory_lib.model.checkpoint import load_weights
-
     from trajectory_lib.model.config import loss_from_dict
 
     if "," in args.recipes or args.pca:

@@ -63,8 +63,7 @@ def evaluate_model(model_uri: str, run_id: str, family: str, manifest_path: str,
                           f", also as {infos[1]['model']}" if len(infos) > 1 else "")
     outputs = [p / name for p in parts for name in [f"{n}.parquet" for n in run_mod.PART_TABLES]
                + ["figures.npz", "model.json"] + (["samples.h5"] if dump else [])]
-    return with_outputs({"part": str(part), "parts": [str(p) for p in parts], "model": infos[0], "models": infos},
-                        *outputs)
+    return with_outputs({"parts": [str(p) for p in parts], "models": infos}, *outputs)
 
 
 @task(task_run_name="publish-evaluation", cache_policy=NO_CACHE)

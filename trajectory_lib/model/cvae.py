@@ -177,6 +177,11 @@ class CVAE(nn.Module):
             return u * self.fit_scale.to(u.dtype) + self.fit_offset.to(u.dtype)
         return u
 
+    def loss_fit_scale(self) -> Tensor | None:
+        """What the loss weighs joint errors by (losses.cvae_loss ``fit_scale``): the per-joint
+        scale in dataset normalisation, None under the paper's limits."""
+        return self.fit_scale if self.cfg.normalization == "dataset" else None
+
     def _task_mean(self, y: Tensor) -> Tensor:
         """The one-hot's task mean trajectory (B, L, 7), fit space."""
         return (y @ self.task_mean.to(y.dtype)).view(len(y), self.cfg.n_steps, self.cfg.n_joints)

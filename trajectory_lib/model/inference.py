@@ -35,7 +35,9 @@ from trajectory_lib.model.torch_fk import TorchFK
 @dataclass(frozen=True)
 class Refinement:
     steps: int = 100  # Adam steps on each datum's code (0 = the encoder's mean as it is)
-    learning_rate: float = 0.05  # latent units per step, about; 0.005-0.05 measured, 0.05 best at 100 steps
+    # latent units per step, about; on val at 100 steps 0.02 / 0.05 / 0.1 give 2.54 / 2.52 / 2.51 cm
+    # (docs/experiments.md point 16): 0.05, the middle of a flat optimum
+    learning_rate: float = 0.05
 
 
 def refine_posterior(model: torch.nn.Module, x: Tensor, y: Tensor, loss_cfg: LossConfig, refinement: Refinement,
@@ -49,15 +51,14 @@ def refine_posterior(model: torch.nn.Module, x: Tensor, y: Tensor, loss_cfg: Los
         return mu, logvar
     cfg = replace(loss_cfg, free_bits=0.0)
     fk = fk or TorchFK().to(x.device)
-    fit_scale = model.fit_scale if model.cfg.normalization == "dataset" else None  # as training.py
     z = mu.clone().requires_grad_(True)
     opt = torch.optim.Adam([z], lr=refinement.learning_rate)
     with torch.enable_grad():
         for _ in range(refinement.steps):
-            parts = cvae_loss(cfg, model.decode(z, y), x, z, logvar, fk=fk, fit_scale=fit_scale, prior=prior)
-            # the batch mean times B: each datum's own objective, summed
-            (grad,) = torch.autograd.grad(parts["total"] * len(z), z)
-            opt.zero_grad(set_to_none=True)
-            z.grad = grad
+            parts = cvae_loss(cfg, model.decode(z, y), x, z, logvar, fk=fk, fit_scale=model.loss_fit_scale(),
+                              prior=prior)
+            # the batch mean times B: each datum's own objective, summed; autograd.grad, not
+            # backward, so that no weight gets a .grad
+            (z.grad,) = torch.autograd.grad(parts["total"] * len(z), z)
             opt.step()
     return z.detach(), logvar

@@ -291,7 +291,7 @@ def _train_epoch(model: CVAE, opt: torch.optim.Optimizer, data: ShardBatches, lo
     model.train()
     gen = torch.Generator(device).manual_seed(seed_int(train_cfg.seed, epoch))
     sums = _Sums()
-    scale = model.fit_scale if model.cfg.normalization == "dataset" else None
+    scale = model.loss_fit_scale()
     lr = float("nan")
     for i, (x, label) in enumerate(data.epoch(train_cfg.seed, epoch)):
         step = step0 + i
@@ -359,7 +359,7 @@ def _evaluate(model: CVAE, data: ShardBatches, loss_cfg: LossConfig, fk: TorchFK
     model.eval()
     gen = torch.Generator(device).manual_seed(seed_int(seed, "val"))
     sums = _Sums()
-    scale = model.fit_scale if model.cfg.normalization == "dataset" else None
+    scale = model.loss_fit_scale()
     tip_max, tip_mean, mus = [], [], []
     for x, label in data.epoch(seed, 0, shuffle=False):
         x, label = x.to(device), label.to(device)
