@@ -257,3 +257,9 @@ generate:
     velocity_limits: [2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61]   # rad/s, Franka Panda datasheet
     acceleration_limits: [15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0]    # rad/s^2, Franka Panda datasheet
     scale: 0.9                      # fraction of the limits used (margin between waypoints)
+  animation:                        # a GIF of the Panda drawing, trajectory_lib/export/animation.py (false: off)
+    enabled: true
+    per_task: 2                     # the first exported drawings of each task that get one
+    frames: 24                      # frames evenly spaced in the drawing's TOPP-RA time (~70 ms each to render)
+    width: 320                      # px
+    height: 240

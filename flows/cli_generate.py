@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 
 def add_generate_parsers(run: argparse._SubParsersAction, sub: argparse._SubParsersAction) -> None:
@@ -43,7 +44,8 @@ def add_generate_parsers(run: argparse._SubParsersAction, sub: argparse._SubPars
     g.add_argument("--recipe", "--loss", dest="recipe", help="model family's recipe (default: the catalog's train.recipe)")
     src = g.add_mutually_exclusive_group()
     src.add_argument("--from-test", type=int, metavar="K", help="from the posterior of the task's first K test drawings")
-    src.add_argument("--prior", action="store_true", help="from the prior N(0, I) (the default)")
+    src.add_argument("--prior", action="store_true", help="from the model's prior p(z | y) (the default): the learned per-task Gaussian of "
+                                                          "the fit recipe, N(0, I) for the paper's")
     g.add_argument("--seed", type=int, help="random seed (default 0)")
     g.add_argument("--out", help="output folder (default: the catalog's generation_run)")
     add_data_root(g)
@@ -108,7 +110,14 @@ def run_generate(args: argparse.Namespace) -> int:
         print(f"median duration at the Panda's limits: {s['median_duration_s']:.2f} s")
     print(f"bag: {result['bag']}\nsidecar: {result['sidecar']}\ntable: {result['table']} "
           f"(summary: {result['summary_table']})\nfigure: {result['figure']}")
+    _print_animations(result.get("animations", []))
     return 0
+
+
+def _print_animations(paths: list[str]) -> None:
+    if paths:
+        print(f"animation{'s' if len(paths) > 1 else ''} of the robot drawing: {paths[0]}"
+              + (f" (+{len(paths) - 1} more in {Path(paths[0]).parent})" if len(paths) > 1 else ""))
 
 
 def run_study(args: argparse.Namespace) -> int:
@@ -161,6 +170,7 @@ def print_study(result: dict) -> None:
     console.print(table)
     console.print(f"{result['n_exported']} feasible drawings in the bag: {result['bag']}\n"
                   f"figures: {', '.join(result['figures'].values())}\nsidecar: {result['sidecar']}")
+    _print_animations(result.get("animations", []))
 
 
 def run_export(args: argparse.Namespace) -> int:

@@ -253,17 +253,22 @@ def prefect_api() -> Iterator[str]:
 
 
 @contextmanager
-def no_console_traceback(expected: tuple[type[BaseException], ...]) -> Iterator[None]:
+def no_console_traceback(expected: tuple[type[BaseException], ...] | Callable[[BaseException], bool]
+                         ) -> Iterator[None]:
     """While inside: Prefect's console log of a failed task or flow run keeps its one-line
-    message but drops the traceback when the exception is ``expected`` (the CLI then says what
-    happened in one line). Unexpected errors keep theirs. The run still ends Failed."""
+    message but drops the traceback when the exception is ``expected`` (a tuple of types or a
+    predicate; the CLI then says what happened in one line). Unexpected errors keep theirs. The
+    run still ends Failed."""
     import logging
 
     from prefect.logging.handlers import PrefectConsoleHandler
 
+    is_expected = expected if callable(expected) and not isinstance(expected, tuple) else (
+        lambda exc: isinstance(exc, expected))
+
     class _Drop(logging.Filter):
         def filter(self, record: logging.LogRecord) -> bool:
-            if record.exc_info and isinstance(record.exc_info[1], expected):
+            if record.exc_info and record.exc_info[1] is not None and is_expected(record.exc_info[1]):
                 record.exc_info, record.exc_text = None, None
             return True
 
@@ -285,14 +290,18 @@ def run_cli_flow(call: Callable[[], Any], expected: tuple[type[BaseException], .
     """(result, 0) of ``call()`` on the local API; an ``expected`` error, or (with
     ``missing_hint``) a registry error meaning "no such model", is one line on stderr and exit 1
     (Prefect's console log of the failed run keeps its message line, without the traceback)."""
+    from trajectory_lib.model.registry import is_missing
+
+    def quiet(exc: BaseException) -> bool:  # an error the CLI explains in one line
+        return isinstance(exc, expected) or (missing_hint is not None and isinstance(exc, Exception)
+                                             and is_missing(exc))
+
     try:
-        with prefect_api(), no_console_traceback(expected):
+        with prefect_api(), no_console_traceback(quiet):
             return call(), 0
     except expected as exc:
         print(f"flow: {exc}", file=sys.stderr)
     except Exception as exc:
-        from trajectory_lib.model.registry import is_missing
-
         if missing_hint is None or not is_missing(exc):
             raise
         print(f"flow: {exc}{missing_hint}", file=sys.stderr)

@@ -95,18 +95,24 @@ def up(port: int = 4200, data_root: str | None = None, timeout: float = 90.0, ml
     state_file.write_text(json.dumps(state))
     try:
         print(f"starting Prefect server on {api_url} ...", flush=True)
+        # What needs no server starts beside it (each `prefect` command is a process that imports
+        # Prefect, seconds each): the profile's API URL and the MLflow UI.
+        config = _spawn(["config", "set", f"PREFECT_API_URL={api_url}"], env)
+        mlflow_ui = _spawn_mlflow_ui(Catalog.load(data_root), mlflow_port, logs / "mlflow.log", env)
+        state["mlflow_pid"] = mlflow_ui.pid
+        state_file.write_text(json.dumps(state))
         _wait_healthy(api_url, timeout, server, server_log)
         _run(["work-pool", "create", POOL_NAME, "--type", "process", "--overwrite"], env)
-        _run(["--no-prompt", "deploy", "--all", "--prefect-file", "deploy/prefect.yaml"], env)
+        deploy = _spawn(["--no-prompt", "deploy", "--all", "--prefect-file", "deploy/prefect.yaml"], env)
         worker_log = logs / "worker.log"
         worker = subprocess.Popen(_prefect_cmd("worker", "start", "--pool", POOL_NAME, "--limit", str(WORKER_SLOTS)),
                                   env=env, stdout=open(worker_log, "wb"), stderr=subprocess.STDOUT,
                                   start_new_session=True, cwd=PROJECT_ROOT)
         state["worker_pid"] = worker.pid
         state_file.write_text(json.dumps(state))
-        _run(["config", "set", f"PREFECT_API_URL={api_url}"], env)
-        state["mlflow_pid"] = _start_mlflow_ui(Catalog.load(data_root), mlflow_port, logs / "mlflow.log", env)
-        state_file.write_text(json.dumps(state))
+        _finish(deploy)
+        _finish(config)
+        _wait_mlflow_ui(mlflow_ui, mlflow_port, logs / "mlflow.log")
     except Exception as exc:
         print(f"stack up failed: {exc}", file=sys.stderr)
         down()
@@ -119,32 +125,46 @@ def up(port: int = 4200, data_root: str | None = None, timeout: float = 90.0, ml
     return 0
 
 
-def _start_mlflow_ui(catalog: Catalog, port: int, log: Path, env: dict[str, str]) -> int:
-    """``mlflow ui`` on the data root's tracking store (or $MLFLOW_TRACKING_URI); its PID."""
+def _spawn_mlflow_ui(catalog: Catalog, port: int, log: Path, env: dict[str, str]) -> subprocess.Popen:
+    """``mlflow ui`` on the data root's tracking store (or $MLFLOW_TRACKING_URI), started."""
     from trajectory_lib.model.registry import tracking_uri
 
     uri = tracking_uri(catalog.path("model_registry"))
     mlflow = Path(sys.executable).with_name("mlflow")
-    proc = subprocess.Popen([str(mlflow), "ui", "--backend-store-uri", uri, "--host", "127.0.0.1", "--port", str(port),
+    return subprocess.Popen([str(mlflow), "ui", "--backend-store-uri", uri, "--host", "127.0.0.1", "--port", str(port),
                              "--workers", "1"], env=env, stdout=open(log, "wb"), stderr=subprocess.STDOUT,
                             start_new_session=True, cwd=PROJECT_ROOT)
-    deadline = time.monotonic() + 60
+
+
+def _wait_mlflow_ui(proc: subprocess.Popen, port: int, log: Path, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         try:
             with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2) as r:
                 if r.status == 200:
-                    return proc.pid
+                    return
         except (urllib.error.URLError, OSError):
             if proc.poll() is not None:
                 raise RuntimeError(f"the MLflow UI exited ({proc.returncode}); see {log}") from None
         time.sleep(0.5)
-    raise RuntimeError(f"the MLflow UI did not answer on port {port} within 60 s; see {log}")
+    raise RuntimeError(f"the MLflow UI did not answer on port {port} within {timeout:.0f} s; see {log}")
+
+
+def _spawn(args: list[str], env: dict[str, str]) -> tuple[list[str], subprocess.Popen]:
+    """A `prefect` command started; :func:`_finish` waits for it."""
+    return args, subprocess.Popen(_prefect_cmd(*args), env=env, cwd=PROJECT_ROOT, stdout=subprocess.PIPE,
+                                  stderr=subprocess.PIPE, text=True)
+
+
+def _finish(started: tuple[list[str], subprocess.Popen]) -> None:
+    args, proc = started
+    out, err = proc.communicate()
+    if proc.returncode != 0:
+        raise RuntimeError(f"prefect {' '.join(args)} failed ({proc.returncode}):\n{out}\n{err}")
 
 
 def _run(args: list[str], env: dict[str, str]) -> None:
-    proc = subprocess.run(_prefect_cmd(*args), env=env, cwd=PROJECT_ROOT, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise RuntimeError(f"prefect {' '.join(args)} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
+    _finish(_spawn(args, env))
 
 
 def _stop_group(pid: int, grace: float = 20.0) -> None:

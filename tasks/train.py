@@ -117,22 +117,25 @@ def promote(name: str, version: int, data_root: str, decision: dict[str, Any]) -
       persist_result=True)
 def fit_pca_baseline(manifest_path: str, latent: int, data_root: str) -> dict[str, Any]:
     """Fit the linear baseline of ``latent`` components on the train split (seconds), log it as
-    an MLflow run and register it as a new version of ``pca-latent{k}`` (no alias)."""
+    an MLflow run and register it as a new version of ``pca-latent{k}`` (no alias); an identical
+    fit running elsewhere is waited for and its version reused (model/lifecycle.py)."""
+    logger = get_run_logger()
     catalog = Catalog.load(data_root)
     version = json.loads(Path(manifest_path).read_text())["dataset_version"]
-    model = pca_mod.fit_pca(manifest_path, latent)
     out_dir = catalog.path("model_dir", dataset_version=version, recipe=registry_mod.PCA, latent=latent,
                            run_key=pca_mod.PCA_FORMAT.rsplit("/", 1)[-1])
-    weights, sidecar = pca_mod.save(model, out_dir)
     uri = registry_uri(catalog)
-    fmt = registry_mod.data_format_of(manifest_path)
-    run_id = registry_mod.log_baseline(weights, sidecar, uri, artifact_root=_artifact_root(catalog, uri),
-                                       data_format=fmt)
-    name = registry_mod.model_name(latent, registry_mod.PCA, fmt)
-    model_version = registry_mod.register(run_id, name, uri, alias=None)
-    get_run_logger().info("%s v%d (run %s): %.1f %% of the residual variance in %d components", name, model_version,
-                          run_id, 100 * model.meta["explained"], latent)
+    done = lifecycle_mod.fit_and_register_baseline(
+        manifest_path, latent, out_dir, uri=uri, data_format=registry_mod.data_format_of(manifest_path),
+        artifact_root=_artifact_root(catalog, uri), on_wait=lambda: logger.info(
+            "an identical pca fit (same dataset) holds %s: waiting for it to finish", out_dir))
+    name, model_version, run_id, weights = done["name"], done["version"], done["run_id"], done["weights"]
+    if done["reused"]:
+        logger.info("reusing %s v%d (run %s): the identical fit registered it", name, model_version, run_id)
+    else:
+        logger.info("%s v%d (run %s): %.1f %% of the residual variance in %d components", name, model_version,
+                    run_id, 100 * done["explained"], latent)
     return with_outputs({"name": name, "version": model_version, "run_id": run_id, "latent": latent,
                          "recipe": registry_mod.PCA, "dataset_version": version, "best_val_loss": float("nan"),
                          "best_epoch": 0, "epochs_run": 0, "stopped_early": False, "weights": str(weights),
-                         "loss_curve": "", "samples_per_s": 0.0}, weights)
+                         "loss_curve": "", "samples_per_s": 0.0, "reused": done["reused"]}, weights)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 from pathlib import Path
 
 import pytest
@@ -13,18 +12,7 @@ from flows.build_dataset import build_dataset
 from flows.train import NoDataset, retrain, train
 from trajectory_lib.core.catalog import Catalog
 
-CATS = ["The Eiffel Tower", "teddy-bear", "alarm clock"]
-
-
-@pytest.fixture()
-def built(prefect_api, fixtures_dir, tmp_path, monkeypatch) -> Path:
-    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
-    source = tmp_path / "source"
-    shutil.copytree(fixtures_dir, source)
-    root = tmp_path / "data"
-    build_dataset(source=str(source), categories=CATS, data_root=str(root),
-                  overrides={"split": {"train": 0.6, "val": 0.2, "test": 0.2}})
-    return root
+from tests.flows.conftest import CATS, SPLIT
 
 
 def _uri(root: Path) -> str:
@@ -59,7 +47,7 @@ def test_train_registers_a_champion_and_retrain_acts_only_on_a_changed_dataset(b
 
     # a new dataset version: the retrain trains a challenger and records the decision
     build_dataset(source=str(fixtures_dir), categories=CATS, per_class=20, data_root=str(root),
-                  overrides={"split": {"train": 0.6, "val": 0.2, "test": 0.2}})
+                  overrides=SPLIT)
     changed = retrain(latents=[16], epochs=2, data_root=str(root))
     assert changed["trained"] == 2 and changed["dataset_version"] != first["dataset_version"]
     c, _ = changed["models"]
@@ -157,14 +145,13 @@ def test_train_without_a_dataset_says_so(prefect_api, tmp_path, monkeypatch):
         train(latents=[16], epochs=1, data_root=str(tmp_path / "empty"))
 
 
-def test_cli_generate_writes_bag_table_figure_and_prints_the_rate(built, capsys):
+def test_cli_generate_writes_bag_table_figure_and_prints_the_rate(trained, capsys):
     import pandas as pd
 
     from flows.cli import main
     from trajectory_lib.export.ros2 import read_bag
 
-    root = built
-    train(latents=[16], epochs=1, data_root=str(root))
+    root = trained  # cvae-latent16-fit v1, the champion
     capsys.readouterr()
     assert main(["run", "generate", "--task", CATS[0], "--n", "3", "--latent", "16", "--data-root", str(root)]) == 0
     out = capsys.readouterr().out
@@ -208,18 +195,19 @@ def test_cli_generate_writes_bag_table_figure_and_prints_the_rate(built, capsys)
     assert "2 test trajectories of dataset" in capsys.readouterr().out
 
 
-def test_a_deleted_weights_file_is_one_line_for_evaluate_and_generate_and_registry_check_names_it(built, capsys):
+def test_a_deleted_weights_file_is_one_line_for_evaluate_and_generate_and_registry_check_names_it(trained, capsys):
     from mlflow import MlflowClient
 
     from flows.cli import main
 
-    root = built
-    trained = train(latents=[16], recipes=["fit"], epochs=1, data_root=str(root))
+    from trajectory_lib.model.registry import get_champion
+
+    root = trained
     capsys.readouterr()
     assert main(["registry", "check", "--data-root", str(root)]) == 0
     out = capsys.readouterr().out
     assert "ok      cvae-latent16-fit v1 @champion" in out and "1 version(s), all whole" in out
-    run_id = trained["models"][0]["run_id"]
+    run_id = get_champion("cvae-latent16-fit", _uri(root))["run_id"]
     artifacts = MlflowClient(_uri(root)).get_run(run_id).info.artifact_uri.removeprefix("file://")
     (Path(artifacts) / "model" / "model.safetensors").unlink()
     for argv in (["run", "evaluate", "--models", "16", "--recipe", "fit"], ["run", "generate", "--task", CATS[0], "--latent", "16"]):
@@ -235,8 +223,9 @@ def test_a_deleted_weights_file_is_one_line_for_evaluate_and_generate_and_regist
 
 
 def test_two_identical_trainings_at_once_make_one_training_and_one_version(built):
-    """Two `flow run train` of the same family on one data root: the second waits for the first
-    (one line), then reuses the version it registered; no error, one registry version."""
+    """Two `flow run train` of the same families on one data root: the second waits for the first
+    (one line), then reuses the versions it registered; no error, one registry version of the
+    CVAE and one of the pca baseline."""
     import fcntl
     import subprocess
     import sys
@@ -245,8 +234,8 @@ def test_two_identical_trainings_at_once_make_one_training_and_one_version(built
     from mlflow import MlflowClient
 
     root = built
-    cmd = [sys.executable, "-m", "flows.cli", "run", "train", "--latent", "16", "--recipe", "fit", "--epochs", "150",
-           "--data-root", str(root)]
+    cmd = [sys.executable, "-m", "flows.cli", "run", "train", "--latent", "16", "--recipe", "fit,pca", "--epochs",
+           "90", "--data-root", str(root)]
     first = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
     def held() -> bool:  # the first training holds its folder's lock
@@ -268,12 +257,15 @@ def test_two_identical_trainings_at_once_make_one_training_and_one_version(built
     assert first.returncode == 0 and second.returncode == 0, out_first[-2000:] + second.stderr[-2000:]
     said = second.stdout + second.stderr
     assert "an identical training (same configuration and dataset) holds" in said and "waiting for it to finish" in said
-    assert "reusing cvae-latent16-fit v1" in said and "reusing" not in out_first
-    versions = MlflowClient(_uri(root)).search_model_versions("name='cvae-latent16-fit'")
-    assert len(versions) == 1
+    assert "reusing cvae-latent16-fit v1" in said and "reusing cvae-latent16-fit" not in out_first
+    client = MlflowClient(_uri(root))
+    assert len(client.search_model_versions("name='cvae-latent16-fit'")) == 1
+    # the baseline too: whichever fit it first, the other reuses its version (model/lifecycle.py)
+    assert len(client.search_model_versions("name='pca-latent16'")) == 1
+    assert "reusing pca-latent16 v1" in out_first + said
 
 
-def test_kill_9_mid_training_then_a_rerun_resumes_to_the_uninterrupted_weights(built, tmp_path):
+def test_kill_9_mid_training_then_a_rerun_resumes_to_the_uninterrupted_weights(trained, tmp_path):
     """`flow run train` killed (SIGKILL, the whole process group) mid-training: the registry keeps
     its one version and its champion; the rerun resumes from the last checkpoint and ends with
     weights bit-equal to an uninterrupted training, and registers exactly one more version."""
@@ -290,11 +282,10 @@ def test_kill_9_mid_training_then_a_rerun_resumes_to_the_uninterrupted_weights(b
     from trajectory_lib.model.checkpoint import CHECKPOINT, read_checkpoint_state
     from trajectory_lib.model.training import train as train_library
 
-    root = built
-    train(latents=[16], recipes=["fit"], epochs=1, data_root=str(root))  # v1, the champion
+    root = trained  # cvae-latent16-fit v1, the champion
     client = MlflowClient(_uri(root))
     assert int(client.get_model_version_by_alias("cvae-latent16-fit", "champion").version) == 1
-    cmd = [sys.executable, "-m", "flows.cli", "run", "train", "--latent", "16", "--recipe", "fit", "--epochs", "60",
+    cmd = [sys.executable, "-m", "flows.cli", "run", "train", "--latent", "16", "--recipe", "fit", "--epochs", "16",
            "--data-root", str(root)]
     before = set(root.glob("06_models/*/cvae_fit_latent16_*"))
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
@@ -309,7 +300,7 @@ def test_kill_9_mid_training_then_a_rerun_resumes_to_the_uninterrupted_weights(b
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait(timeout=30)
     killed_at = read_checkpoint_state(ckpt)["epoch"]
-    assert 3 <= killed_at < 60
+    assert 3 <= killed_at < 16
     assert [int(v.version) for v in client.search_model_versions("name='cvae-latent16-fit'")] == [1]
     assert int(client.get_model_version_by_alias("cvae-latent16-fit", "champion").version) == 1
     rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
@@ -318,7 +309,7 @@ def test_kill_9_mid_training_then_a_rerun_resumes_to_the_uninterrupted_weights(b
     assert epochs and epochs[0] > killed_at - 1, epochs[:5]  # resumed, not restarted
     assert sorted(int(v.version) for v in client.search_model_versions("name='cvae-latent16-fit'")) == [1, 2]
     # the uninterrupted reference: the same configuration on the same dataset, in one go
-    model_cfg, loss_cfg, loop = train_configs(Catalog.load(root).train_defaults, 16, "fit", 60)
+    model_cfg, loss_cfg, loop = train_configs(Catalog.load(root).train_defaults, 16, "fit", 16)
     ref = train_library(model_cfg, loss_cfg, loop, _manifest_of(root), tmp_path / "reference", recipe="fit")
     a, b = load_file(str(ckpt.parent / "model.safetensors")), load_file(str(ref.weights))
     assert a.keys() == b.keys() and all(torch_equal(a[k], b[k]) for k in a)
@@ -334,7 +325,7 @@ def torch_equal(x, y) -> bool:
     return bool(torch.equal(x, y))
 
 
-def test_kill_9_between_registering_and_promoting_leaves_a_consistent_registry(built, capsys):
+def test_kill_9_between_registering_and_promoting_leaves_a_consistent_registry(trained, capsys):
     """Killed after its version is registered and before the champion moves: the registry holds
     the new, whole version, the old champion, and `flow registry check` passes; the rerun
     (a cache hit on the finished training) promotes by the rule without a third version."""
@@ -347,8 +338,7 @@ def test_kill_9_between_registering_and_promoting_leaves_a_consistent_registry(b
 
     from flows.cli import main
 
-    root = built
-    train(latents=[16], recipes=["fit"], epochs=1, data_root=str(root))  # v1, the champion
+    root = trained  # cvae-latent16-fit v1, the champion
     client = MlflowClient(_uri(root))
     cmd = [sys.executable, "-m", "flows.cli", "run", "train", "--latent", "16", "--recipe", "fit", "--epochs", "3",
            "--data-root", str(root)]
@@ -370,15 +360,14 @@ def test_kill_9_between_registering_and_promoting_leaves_a_consistent_registry(b
     assert sorted(int(v.version) for v in client.search_model_versions("name='cvae-latent16-fit'")) == [1, 2]
 
 
-def test_family_names_carry_the_data_format(built):
+def test_family_names_carry_the_data_format(trained):
     """Models of the raw format register as their own families (`-raw`): a raw training never
     adds a version to, or moves the champion of, the simplified family."""
     from mlflow import MlflowClient
 
-    root = built
-    train(latents=[16], recipes=["fit"], epochs=1, data_root=str(root))  # simplified (the built dataset)
-    build_dataset(source=str(root.parent / "source"), format="raw", categories=CATS, data_root=str(root),
-                  overrides={"split": {"train": 0.6, "val": 0.2, "test": 0.2}})
+    root = trained  # cvae-latent16-fit v1 on the simplified dataset
+    build_dataset(source=str(root.parent / "source"), format="raw", categories=CATS, per_class=10, data_root=str(root),
+                  overrides=SPLIT)
     raw = train(latents=[16], recipes=["fit", "pca"], epochs=1, format="raw", data_root=str(root))
     assert sorted(m["name"] for m in raw["models"]) == ["cvae-latent16-fit-raw", "pca-latent16-raw"]
     client = MlflowClient(_uri(root))
@@ -391,7 +380,7 @@ def test_family_names_carry_the_data_format(built):
     assert [m["model"] for m in scored["models"]] == ["cvae-latent16-fit-raw", "cvae-latent16-fit-raw+refined"]
 
 
-def test_a_diverging_training_stops_in_one_line_and_keeps_the_checkpoint_and_the_champion(built, tmp_path, capsys,
+def test_a_diverging_training_stops_in_one_line_and_keeps_the_checkpoint_and_the_champion(trained, tmp_path, capsys,
                                                                                             monkeypatch):
     """A learning rate that blows the weights up: the loss turns non-finite in the first epoch
     that runs; `flow run train` says so in one line (exit 1, no traceback), the last good
@@ -403,8 +392,7 @@ def test_a_diverging_training_stops_in_one_line_and_keeps_the_checkpoint_and_the
     from trajectory_lib.core.catalog import default_catalog_path
     from trajectory_lib.model.checkpoint import CHECKPOINT, read_checkpoint_state
 
-    root = built
-    train(latents=[16], recipes=["fit"], epochs=1, data_root=str(root))  # v1, the champion
+    root = trained  # cvae-latent16-fit v1, the champion
     raw = yaml.safe_load(default_catalog_path().read_text())
     fit = raw["train"]["recipes"]["fit"]
     raw["train"]["recipes"]["fit"] = {**fit, "loop": {**fit.get("loop", {}), "learning_rate": 1e12, "grad_clip": 0,

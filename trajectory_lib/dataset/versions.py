@@ -91,6 +91,13 @@ def named_files(folder: str | os.PathLike[str]) -> set[str]:
     return {e["file"] for m in manifests(folder).values() for e in m["shards"]}
 
 
+def _manifest_of(folder: Path, version: str) -> Path:
+    """The version's own manifest; the current pointer for a version published before versions
+    had their own file (it can only be the current one)."""
+    path = version_manifest(folder, version)
+    return path if path.exists() else folder / CURRENT
+
+
 def resolve(folder: str | os.PathLike[str], version: str | None) -> Path:
     """The manifest of ``version`` (a prefix is enough), or of the current version (None)."""
     folder = Path(folder)
@@ -98,14 +105,12 @@ def resolve(folder: str | os.PathLike[str], version: str | None) -> Path:
         m = current_manifest(folder)
         if m is None:
             raise FileNotFoundError(f"no published dataset in {folder}")
-        return version_manifest(folder, m["dataset_version"]) if version_manifest(
-            folder, m["dataset_version"]).exists() else folder / CURRENT
+        return _manifest_of(folder, m["dataset_version"])
     hits = [v for v in manifests(folder) if v.startswith(version)]
     if len(hits) != 1:
         raise DatasetVersionGone(f"dataset version {version!r}: {'no' if not hits else 'more than one'} published "
                                  f"version in {folder} matches (published: {', '.join(sorted(manifests(folder)))})")
-    path = version_manifest(folder, hits[0])
-    return path if path.exists() else folder / CURRENT
+    return _manifest_of(folder, hits[0])
 
 
 @contextmanager
@@ -171,8 +176,7 @@ def list_versions(folder: str | os.PathLike[str]) -> list[VersionInfo]:
     cur = current_manifest(folder)
     rows = []
     for v, m in manifests(folder).items():
-        path = version_manifest(folder, v)
-        path = path if path.exists() else folder / CURRENT
+        path = _manifest_of(folder, v)
         rows.append(VersionInfo(v, path, int(m["n_trajectories"]), int(m["bytes"]), path.stat().st_mtime,
                                 cur is not None and cur["dataset_version"] == v, is_pinned(folder, v)))
     return sorted(rows, key=lambda r: (r.published, r.version))

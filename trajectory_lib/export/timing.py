@@ -59,6 +59,13 @@ class TimedTrajectory:
     def duration(self) -> float:
         return float(self.time_from_start[-1])
 
+    def step_times(self, n_steps: int) -> np.ndarray:
+        """(n_steps,) s from the start at which each input step is reached (a merged dwell step
+        takes the time of the step it repeats)."""
+        times = np.zeros(n_steps)
+        times[self.index] = self.time_from_start
+        return np.maximum.accumulate(times)
+
 
 class TimingFailed(RuntimeError):
     """TOPP-RA found no parameterisation (e.g. a non-finite waypoint)."""

@@ -6,6 +6,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 from trajectory_lib.core.config import ConfigError, check_range, reject_unknown
+from trajectory_lib.export.animation import AnimationConfig
 from trajectory_lib.export.timing import TimingConfig
 from trajectory_lib.generation.repair import RepairConfig
 from trajectory_lib.simulation.feasibility import FeasibilityConfig
@@ -18,11 +19,13 @@ class GenerateConfig:
     feasibility: FeasibilityConfig = FeasibilityConfig()
     timing: TimingConfig = TimingConfig()
     repair: RepairConfig = RepairConfig()  # `repair: false` or a mapping of RepairConfig's fields
+    animation: AnimationConfig = AnimationConfig()  # `animation: false` or a mapping of its fields
 
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None) -> "GenerateConfig":
         d = dict(d or {})
-        reject_unknown(d, {"n", "seed", "feasibility", "timing", "repair"}, "generate keys", show_allowed=True)
+        reject_unknown(d, {"n", "seed", "feasibility", "timing", "repair", "animation"}, "generate keys",
+                       show_allowed=True)
         for k in ("n", "seed"):
             if k in d:
                 check_range("generate", k, d[k], {"n": (int, 1, None, False), "seed": (int, 0, None, False)})
@@ -43,10 +46,31 @@ class GenerateConfig:
         if "scale" in tim:
             check_range("generate.timing", "scale", tim["scale"], {"scale": (float, 0.0, 1.0, True)})
         return cls(n=d.get("n", cls.n), seed=d.get("seed", cls.seed), feasibility=FeasibilityConfig(**feas),
-                   timing=TimingConfig(**tim), repair=repair)
+                   timing=TimingConfig(**tim), repair=repair, animation=_animation_config(d.get("animation", True)))
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+_ANIMATION_RANGES = {"per_task": (int, 0, None, False), "frames": (int, 2, None, False),
+                     "width": (int, 16, 4096, False), "height": (int, 16, 4096, False),
+                     "speed": (float, 0.0, None, True), "hold_s": (float, 0.0, None, False),
+                     "camera_distance": (float, 0.0, None, True), "camera_yaw": (float, None, None, False),
+                     "camera_pitch": (float, -90.0, 90.0, False)}
+
+
+def _animation_config(value: Any) -> AnimationConfig:
+    """``generate.animation``: true / false, or a mapping of AnimationConfig's fields (on unless it says)."""
+    if isinstance(value, bool):
+        return AnimationConfig(enabled=value)
+    if not isinstance(value, dict):
+        raise ConfigError(f"generate.animation = {value!r}: must be true, false or a mapping of settings")
+    reject_unknown(value, {f.name for f in fields(AnimationConfig)}, "generate.animation keys", show_allowed=True)
+    if not isinstance(value.get("enabled", True), bool):
+        raise ConfigError(f"generate.animation.enabled = {value['enabled']!r}: must be true or false")
+    for k, v in value.items():
+        check_range("generate.animation", k, v, _ANIMATION_RANGES)
+    return AnimationConfig(**value)
 
 
 def _repair_config(value: Any) -> RepairConfig:

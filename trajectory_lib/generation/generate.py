@@ -3,7 +3,8 @@
 ``generate_trajectories``: n trajectories of one task, decoded and de-normalised to radians, with
 z drawn from one of three sources:
 
-* ``prior``: z ~ N(0, I), the CVAE's prior (the paper's generation);
+* ``prior``: z ~ p(z | y), the model's prior: N(0, I) for the paper's recipe (its generation),
+  the learned per-task N(m_y, diag s_y^2) for a recipe with ``model.prior: learned`` (``fit``);
 * ``test:K``: the posterior of test drawings (``from_test = K``: the task's first K command
   paths of the evaluation, evaluation/commands.py, cycled; one z ~ q(z | x, y) each);
 * ``aggregate:K``: z ~ N(m_y, S_y), a Gaussian fitted to the posterior means of the task's first

@@ -8,7 +8,9 @@
     │                            step, detail, duration, its message index in the bag (or null),
     │                            the verdict as decoded and what repair changed
     ├── feasibility.parquet      the same per drawing, schema PER_DRAWING
-    └── generated.png            the drawings on the canvas: feasible vs rejected (with reasons)
+    ├── generated.png            the drawings on the canvas: feasible vs rejected (with reasons)
+    └── animations/<task>_<i>.gif  the Panda drawing the first ``generate.animation.per_task``
+                                 exported drawings (i: the drawing's index), export/animation.py
 
 and the summary table ``metric_tables/feasibility.parquet`` (schema SUMMARY): one row per model x
 task x source x seed x repair (off: the drawings as decoded; on: after repair, the bag's) x pen
@@ -30,8 +32,11 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from trajectory_lib.export.animation import AnimationConfig, animate
 from trajectory_lib.export.ros2 import TOPIC, write_bag
 from trajectory_lib.generation.generate import RobotReady
+from trajectory_lib.planning.scene import SceneConfig
+from trajectory_lib.robot.panda import PandaModel
 
 FORMAT = "trajectory_lib.generation/1"
 _KEYS = [pa.field("model", pa.string()), pa.field("model_version", pa.int32()), pa.field("run_id", pa.string()),
@@ -64,8 +69,9 @@ SUMMARY = pa.schema(_KEYS + [
 
 def write_outputs(ready: RobotReady, model: dict[str, Any], out_dir: str | os.PathLike[str], urdf: str | os.PathLike[str],
                   world_T_canvas: np.ndarray, dataset_version: str, settings: dict[str, Any],
-                  summary_path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
-    """Bag, URDF, sidecar, per-drawing table, figure; merges the summary row. Returns the summary."""
+                  summary_path: str | os.PathLike[str] | None = None, animations: list[str] = ()) -> dict[str, Any]:
+    """Bag, URDF, sidecar, per-drawing table, figure; merges the summary row. Returns the summary.
+    ``animations``: the GIFs written for this run (:func:`write_animations`), named in the sidecar."""
     from trajectory_lib.generation.plots import generated_on_canvas
 
     out = Path(out_dir)
@@ -85,6 +91,7 @@ def write_outputs(ready: RobotReady, model: dict[str, Any], out_dir: str | os.Pa
     sidecar = {"format": FORMAT, "topic": TOPIC, "bag": "bag", "urdf": "panda_pen.urdf", "model": model,
                "task": g.task, "source": g.source, "seed": g.seed, "dataset_version": dataset_version,
                "settings": settings, "summary": summary,
+               "animations": [os.path.relpath(a, out) for a in animations],
                "drawings": [{k: r[k] for k in ("index", "key_id", "valid", "reason", "step", "detail", "duration_s",
                                                "bag_index", "valid_as_decoded", "reason_as_decoded", "reverted")}
                             | {"repair": ready.repairs[i].to_dict() if ready.repairs and ready.repairs[i] else None}
@@ -95,7 +102,30 @@ def write_outputs(ready: RobotReady, model: dict[str, Any], out_dir: str | os.Pa
     if summary_path is not None:
         merge_summary(summaries, summary_path)
     return {"summary": summary, "summaries": summaries, "bag": str(bag), "sidecar": str(out / "generation.json"), "figure": str(figure),
-            "table": str(out / "feasibility.parquet"), "summary_table": str(summary_path) if summary_path else None}
+            "table": str(out / "feasibility.parquet"), "summary_table": str(summary_path) if summary_path else None,
+            "animations": list(animations)}
+
+
+def write_animations(drawings: list[tuple[str, RobotReady]], robot: PandaModel, scene: SceneConfig,
+                     out_dir: str | os.PathLike[str], cfg: AnimationConfig) -> list[str]:
+    """A GIF of the Panda drawing each of the first ``cfg.per_task`` exported drawings of every
+    (task, drawings) pair, in one pybullet world of the scene they were checked in; the paths
+    (none when ``cfg.enabled`` is off)."""
+    from trajectory_lib.simulation.world import PybulletWorld
+
+    if not cfg.enabled or cfg.per_task == 0:
+        return []
+    jobs = []
+    for task, ready in drawings:
+        exported = [i for i, t in enumerate(ready.timed) if t is not None][:cfg.per_task]
+        for i in exported:
+            check, joints = ready.feasibility[i], ready.final.joints[i]
+            jobs.append((joints, check.tips, check.pen_down, ready.timed[i].step_times(len(joints)),
+                         Path(out_dir) / f"{task.replace(' ', '_')}_{i:02d}.gif"))
+    if not jobs:
+        return []
+    with PybulletWorld(robot, scene) as world:
+        return [str(p) for p in animate(world, jobs, cfg)]
 
 
 def drawing_rows(ready: RobotReady, keys: dict[str, Any]) -> list[dict[str, Any]]:

@@ -14,7 +14,7 @@ from trajectory_lib.dataset.versions import pinned
 from trajectory_lib.evaluation.commands import dataset_scene
 from trajectory_lib.generation.config import GenerateConfig
 from trajectory_lib.generation.generate import generate_trajectories, make_robot_ready
-from trajectory_lib.generation.outputs import write_outputs
+from trajectory_lib.generation.outputs import write_animations, write_outputs
 from trajectory_lib.generation.study import StudySettings
 from trajectory_lib.robot.panda import PandaModel
 from trajectory_lib.sketches.canvas import world_T_canvas
@@ -34,8 +34,9 @@ def generate_for_robot(model_uri: str, uri: str, manifest_path: str | os.PathLik
         robot = PandaModel(tip_offset=tip_offset)
         gen = generate_trajectories(model, meta["tasks"], task, cfg.n, cfg.seed, from_test, manifest_path)
         ready = make_robot_ready(gen, robot, scene, cfg.feasibility, cfg.timing, cfg.repair)
+        animations = write_animations([(task, ready)], robot, scene, Path(out_dir) / "animations", cfg.animation)
         return write_outputs(ready, info, out_dir, robot.urdf_path, world_T_canvas(scene.canvas),
-                             manifest["dataset_version"], cfg.to_dict(), summary_path)
+                             manifest["dataset_version"], cfg.to_dict(), summary_path, animations)
 
 
 def study_for_robot(model_uri: str, uri: str, manifest_path: str | os.PathLike[str], cfg: GenerateConfig,

@@ -1,7 +1,7 @@
 """Feasibility study of one model: every task, from test posteriors and from the prior, repair off
 and on, at each pen compliance (SPEC 8; ``flow run generate --all-tasks``, the main job's last step).
 
-Sources (generate.py): ``test`` (posteriors of the task's test drawings), ``prior`` (N(0, I)) and
+Sources (generate.py): ``test`` (posteriors of the task's test drawings), ``prior`` (the model's p(z | y)) and
 ``aggregate`` (a Gaussian fitted to the task's train posteriors). For each task and source,
 ``n_per_task`` drawings are decoded once (generate.py, seeded per task
 and source); each compliance setting checks them as decoded and after repair
@@ -20,7 +20,9 @@ Output layout (this module owns it)::
     ├── panda_pen.urdf
     ├── study.json                 model, settings, rows, and per exported drawing: task, index, key_id
     ├── drawings.parquet           PER_DRAWING rows of every drawing at every setting (+ task order)
-    └── feasibility_<source>.png   the grid (after repair, at the catalog's compliance)
+    ├── feasibility_<source>.png   the grid (after repair, at the catalog's compliance)
+    └── animations/<task>_<i>.gif  the Panda drawing the first exported drawings of each task
+                                   (``generate.animation``, export/animation.py)
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ import pyarrow.parquet as pq
 from trajectory_lib.export.ros2 import TOPIC, write_bag
 from trajectory_lib.generation.config import GenerateConfig
 from trajectory_lib.generation.generate import RobotReady, generate_trajectories, make_robot_ready
-from trajectory_lib.generation.outputs import PER_DRAWING, drawing_rows, merge_summary, summary_rows
+from trajectory_lib.generation.outputs import PER_DRAWING, drawing_rows, merge_summary, summary_rows, write_animations
 from trajectory_lib.planning.scene import SceneConfig
 from trajectory_lib.robot.panda import PandaModel
 
@@ -53,7 +55,7 @@ AGGREGATE_FIT = 256  # train drawings per task the aggregate source is fitted to
 @dataclass(frozen=True)
 class StudySettings:
     n_per_task: int = 8
-    # "test": posteriors of the task's first n test drawings; "prior": N(0, I); "aggregate": the
+    # "test": posteriors of the task's first n test drawings; "prior": the model's p(z | y); "aggregate": the
     # Gaussian fitted to the task's train posteriors (generate.py)
     sources: tuple[str, ...] = SOURCES
     compliance_mm: tuple[float, ...] = (2.0, 8.0)  # the first is the exported setting
@@ -111,6 +113,7 @@ def run_study(model: Any, model_info: dict[str, Any], tasks: list[str], manifest
                 timed.append(t)
     bag = write_bag(out / "bag", timed)
     shutil.copyfile(robot.urdf_path, out / "panda_pen.urdf")
+    animations = write_animations(exported, robot, scene, out / "animations", cfg.animation)
     at = {(r["task"], r["index"]): r["bag_index"] for r in bag_rows}
     for r in drawings:
         if r.pop("_exported"):
@@ -129,12 +132,13 @@ def run_study(model: Any, model_info: dict[str, Any], tasks: list[str], manifest
                                              out / f"feasibility_{name}.png"))
     sidecar = {"format": FORMAT, "topic": TOPIC, "bag": "bag", "urdf": "panda_pen.urdf", "model": model_info,
                "dataset_version": dataset_version, "study": {**settings.__dict__},
-               "settings": cfg.to_dict(), "rows": summaries, "exported": bag_rows}
+               "settings": cfg.to_dict(), "rows": summaries, "exported": bag_rows,
+               "animations": [os.path.relpath(a, out) for a in animations]}
     (out / "study.json").write_text(json.dumps(sidecar, indent=2, default=str))
     if summary_path is not None:
         merge_summary(summaries, summary_path)
     return {"rows": summaries, "bag": str(bag), "n_exported": len(timed), "sidecar": str(out / "study.json"),
-            "drawings": str(out / "drawings.parquet"), "figures": figures,
+            "drawings": str(out / "drawings.parquet"), "figures": figures, "animations": animations,
             "summary_table": str(summary_path) if summary_path else None}
 
 

@@ -242,6 +242,9 @@ def train_from_dict(data: dict[str, Any] | None) -> TrainConfig:
     if cfg.device not in DEVICES:
         raise ConfigError(f"train.loop.device = {cfg.device!r}: must be one of {list(DEVICES)}")
     _one_of("loop", cfg, optimizer=OPTIMIZERS, lr_schedule=LR_SCHEDULES, monitor=MONITORS)
+    if cfg.ema_decay >= 1:  # the range check admits 1.0: an average that never leaves the initial weights
+        raise ConfigError(f"train.loop.ema_decay = {cfg.ema_decay!r}: must be a number in [0, 1) "
+                          "(0 turns the moving average off)")
     if not (isinstance(cfg.preload, bool) or cfg.preload == "auto"):
         raise ConfigError(f"train.loop.preload = {cfg.preload!r}: must be true, false or auto")
     for name in ("progress", "stream_copy"):

@@ -3,7 +3,8 @@ MLflow run, register a version (no alias: promotion is decided elsewhere), draw 
 
 The register lock in the training folder makes train + log + register one step: an identical
 training (same folder: same configuration, budget and dataset) running elsewhere is waited for,
-and then the version it registered is reused instead of training and registering again.
+and then the version it registered is reused instead of training and registering again. The pca
+baseline (model/pca.py) goes through the same lock in its own folder (:func:`fit_and_register_baseline`).
 """
 
 from __future__ import annotations
@@ -70,6 +71,42 @@ def train_and_register(model_cfg: ModelConfig, loss_cfg: LossConfig, loop: Train
     return RegisteredTraining(name, version, run_id, result.best_val_loss, result.best_epoch, result.epochs_run,
                               result.stopped_early, result.weights,
                               max((h.samples_per_s for h in result.history), default=0.0), figure, reused=False)
+
+
+def baseline_run_key(latent: int, dataset_version: str) -> str:
+    """Names one pca fit: the format, the latent size and the dataset (a fit has no other setting)."""
+    from trajectory_lib.model.formats import PCA_FORMAT
+
+    return f"{PCA_FORMAT}/latent{latent}/{dataset_version}"
+
+
+def fit_and_register_baseline(manifest_path: str | os.PathLike[str], latent: int, out_dir: str | os.PathLike[str], *,
+                              uri: str, data_format: str, artifact_root: str | os.PathLike[str] | None = None,
+                              on_wait: Callable[[], None] | None = None) -> dict[str, Any]:
+    """Fit the pca baseline of ``latent`` components, log and register it as a new version of
+    ``pca-latent{k}``; or reuse the version an identical fit (same dataset) registered. Returns
+    {name, version, run_id, weights, explained, reused}."""
+    import json
+
+    from trajectory_lib.model import pca
+
+    out = Path(out_dir)
+    name = registry.model_name(latent, registry.PCA, data_format)
+    version = json.loads(Path(manifest_path).read_text())["dataset_version"]
+    key = baseline_run_key(latent, version)
+    with exclusive_lock(out / REGISTER_LOCK, on_wait=on_wait):
+        done = registry.version_of_run_key(name, key, uri)
+        if done is not None:
+            sidecar = json.loads((out / pca.SIDECAR).read_text()) if (out / pca.SIDECAR).exists() else {}
+            return {"name": name, "version": done["version"], "run_id": done["run_id"], "weights": out / pca.WEIGHTS,
+                    "explained": float(sidecar.get("explained", float("nan"))), "reused": True}
+        model = pca.fit_pca(manifest_path, latent)
+        weights, sidecar_path = pca.save(model, out)
+        run_id = registry.log_baseline(weights, sidecar_path, uri, artifact_root=artifact_root, data_format=data_format,
+                                       extra_tags={"run_key": key})
+        model_version = registry.register(run_id, name, uri, alias=None)
+    return {"name": name, "version": model_version, "run_id": run_id, "weights": weights,
+            "explained": float(model.meta["explained"]), "reused": False}
 
 
 def _reused(done: dict[str, Any], out: Path) -> RegisteredTraining:

@@ -148,7 +148,7 @@ def log_training(result: Any, uri: str, *, artifact_root: str | os.PathLike[str]
 
 def log_baseline(weights: str | os.PathLike[str], sidecar: str | os.PathLike[str], uri: str, *,
                  artifact_root: str | os.PathLike[str] | None = None, experiment: str = EXPERIMENT,
-                 data_format: str = DEFAULT_FORMAT) -> str:
+                 data_format: str = DEFAULT_FORMAT, extra_tags: dict[str, str] | None = None) -> str:
     """Log a saved pca baseline (model/pca.py) as one MLflow run like a training's: the same
     ``model`` artifacts, tags and params, so it registers and evaluates like a CVAE."""
     from mlflow.entities import Metric, Param
@@ -162,7 +162,7 @@ def log_baseline(weights: str | os.PathLike[str], sidecar: str | os.PathLike[str
         "dataset_version": meta["dataset_version"], "data_format": data_format, "code_version": __version__,
         "model_family": name,
         "recipe": PCA, "stopped_early": "False", "early_stopping_epoch": "0", "device": "cpu",
-        "weights_sha256": sha256_file(weights)})
+        "weights_sha256": sha256_file(weights), **(extra_tags or {})})
     run_id = run.info.run_id
     client.log_batch(run_id, metrics=[Metric("explained_variance", float(meta["explained"]), int(time.time() * 1000), 0),
                                       Metric("noise_variance", float(meta["noise_var"]), int(time.time() * 1000), 0)],
@@ -268,13 +268,14 @@ def _download_model(client: Any, run_id: str, dst: Path, label: str) -> Path:
         local = Path(client.download_artifacts(run_id, "model", str(dst)))
     except Exception as exc:  # a local store raises OSError, a server MlflowException
         if isinstance(exc, OSError) or is_missing(exc):
-            raise ModelFilesMissing(f"{label} (run {run_id}): its artifacts {where} are gone; "
-                                    "`flow registry check` lists every such version") from None
+            raise ModelFilesMissing(f"{label} (run {run_id}): its artifacts {where} are gone, the model is missing; "
+                                    "train it again (`flow run train`); `flow registry check` lists every such "
+                                    "version") from None
         raise
     for name in (WEIGHTS, SIDECAR):
         if not (local / name).is_file():
-            raise ModelFilesMissing(f"{label} (run {run_id}): {name} is missing from {where}; "
-                                    "`flow registry check` lists every such version")
+            raise ModelFilesMissing(f"{label} (run {run_id}): {name} is missing from {where}; train it again "
+                                    "(`flow run train`); `flow registry check` lists every such version")
     return local
 
 

@@ -187,51 +187,15 @@ def _train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig,
     torch.set_num_threads(train_cfg.threads)
     device = resolve_device(train_cfg.device)
     cb = [getattr(c, "on_epoch_end", c) for c in callbacks]
-    bs, rows = train_cfg.batch_size, train_cfg.block_rows
-    copy_dir = stream_copy_dir if train_cfg.stream_copy else None
-    train_data = ShardBatches(manifest_path, train_cfg.train_split, bs, block_rows=rows, preload=train_cfg.preload,
-                              tasks=tasks, stream_copy=copy_dir)
-    val_data = ShardBatches(manifest_path, train_cfg.val_split, bs, block_rows=rows, preload=train_cfg.preload,
-                            tasks=train_data.tasks, stream_copy=copy_dir)
-    if not train_data.n_samples or not val_data.n_samples:
-        raise ValueError(f"{manifest_path}: {train_cfg.train_split} has {train_data.n_samples} and "
-                         f"{train_cfg.val_split} {val_data.n_samples} trajectories; both need some")
-    model_cfg = replace(model_cfg, n_tasks=model_cfg.n_tasks or len(train_data.tasks))
-    if model_cfg.n_tasks != len(train_data.tasks):
-        raise ValueError(f"model n_tasks {model_cfg.n_tasks} != the dataset's {len(train_data.tasks)} tasks")
-    if train_data.sample_shape != (model_cfg.n_steps, model_cfg.n_joints):
-        raise ValueError(f"dataset samples are {train_data.sample_shape}, the model expects "
-                         f"{(model_cfg.n_steps, model_cfg.n_joints)}")
-
-    random.seed(train_cfg.seed)
-    np.random.seed(train_cfg.seed % 2**32)
-    torch.manual_seed(train_cfg.seed)
-    model = CVAE(model_cfg)
-    if model_cfg.normalization != "limits" or model_cfg.residual != "none":
-        linear = None
-        if model_cfg.residual == "pca":
-            baseline = fit_pca_on(train_data, model_cfg.latent)
-            linear = (baseline.W.detach(), baseline.E.detach())
-        model.fit_statistics(*split_moments(train_data), linear=linear)
-    model = model.to(device)
-    # the moving average of the weights (ema_decay): what validation scores and what is exported
-    averaged = copy.deepcopy(model).eval() if train_cfg.ema_decay > 0 else None
-    scored = averaged if averaged is not None else model
+    train_data, val_data = _open_splits(manifest_path, train_cfg, tasks, stream_copy_dir)
+    model_cfg = _checked_model_config(model_cfg, train_data, manifest_path)
+    model, averaged = _initial_model(model_cfg, train_cfg, train_data, device)
+    scored = averaged if averaged is not None else model  # what validation scores and what is exported
     opt = make_optimizer(model, train_cfg)
     fk = TorchFK().to(device)
     fp = _fingerprint(model_cfg, loss_cfg, train_cfg, train_data.dataset_version)
-    state: dict[str, Any] = {"fingerprint": fp, "epoch": 0, "best_val_loss": float("inf"), "best_epoch": 0,
-                             "best_score": float("inf"), "best_step": 0, "bad_epochs": 0, "stopped_early": False,
-                             "history": []}
-    best: dict[str, torch.Tensor] | None = None
     ckpt = out / CHECKPOINT
-    if resume and ckpt.exists():
-        saved_fp = read_checkpoint_state(ckpt)["fingerprint"]
-        if saved_fp != fp:
-            raise ValueError(f"{ckpt} belongs to another configuration or dataset (fingerprint "
-                             f"{saved_fp} != {fp}); use another out_dir or resume=False")
-        state, best = load_checkpoint(ckpt, model, opt, averaged=averaged)
-
+    state, best = _restore(ckpt, fp, model, opt, averaged) if resume and ckpt.exists() else (_fresh_state(fp), None)
     meta = {"model_config": config_dict(model_cfg), "loss_config": config_dict(loss_cfg),
             "train_config": config_dict(train_cfg), "tasks": train_data.tasks,
             "dataset_version": train_data.dataset_version, "code_version": __version__, "recipe": recipe}
@@ -254,17 +218,9 @@ def _train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig,
                                "learning rate or clip the gradients (train.loop)")
             val = _evaluate(scored, val_data, loss_cfg, fk, device, train_cfg.seed)
             step = min(step0 + per_epoch, int(total_steps))
-            score = val["tip_max"] if train_cfg.monitor == "val_tip_max" else val["total"]
-            improved = score < state["best_score"] - train_cfg.min_delta
-            if improved:
-                state.update(best_val_loss=val["total"], best_score=score, best_epoch=epoch, best_step=step,
-                             bad_epochs=0)
-                best = {k: v.detach().clone() for k, v in scored.state_dict().items()}
-                save_weights(out, best, {**meta, "epoch": epoch, "step": step, "val_loss": val["total"], "val": val})
-            else:
-                state["bad_epochs"] += 1
+            improved, best = _track_best(state, best, scored, val, train_cfg, epoch, step, out, meta)
             m = EpochMetrics(epoch, train_parts, val, n_seen / t_train, time.perf_counter() - t0,
-                             state["best_epoch"], state["best_val_loss"], bool(improved), step, lr)
+                             state["best_epoch"], state["best_val_loss"], improved, step, lr)
             history.append(m)
             patience_out = (step - state["best_step"] >= train_cfg.patience_steps if train_cfg.patience_steps
                             else state["bad_epochs"] >= train_cfg.patience)
@@ -280,6 +236,81 @@ def _train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig,
     return TrainResult(out, out / WEIGHTS, out / SIDECAR, ckpt, state["best_epoch"], state["best_val_loss"],
                        state["epoch"], state["stopped_early"], history, model_cfg, loss_cfg, train_cfg,
                        train_data.tasks, train_data.dataset_version, str(device), model, recipe)
+
+
+def _open_splits(manifest_path: str | os.PathLike[str], train_cfg: TrainConfig, tasks: Sequence[str] | None,
+                 stream_copy_dir: str | os.PathLike[str] | None) -> tuple[ShardBatches, ShardBatches]:
+    """The training and validation splits as the loop reads them; ValueError when one is empty."""
+    bs, rows = train_cfg.batch_size, train_cfg.block_rows
+    copy_dir = stream_copy_dir if train_cfg.stream_copy else None
+    train_data = ShardBatches(manifest_path, train_cfg.train_split, bs, block_rows=rows, preload=train_cfg.preload,
+                              tasks=tasks, stream_copy=copy_dir)
+    val_data = ShardBatches(manifest_path, train_cfg.val_split, bs, block_rows=rows, preload=train_cfg.preload,
+                            tasks=train_data.tasks, stream_copy=copy_dir)
+    if not train_data.n_samples or not val_data.n_samples:
+        raise ValueError(f"{manifest_path}: {train_cfg.train_split} has {train_data.n_samples} and "
+                         f"{train_cfg.val_split} {val_data.n_samples} trajectories; both need some")
+    return train_data, val_data
+
+
+def _checked_model_config(model_cfg: ModelConfig, data: ShardBatches, manifest_path: str | os.PathLike[str]
+                          ) -> ModelConfig:
+    """The model configuration with the dataset's task count; ValueError when it cannot fit the data."""
+    model_cfg = replace(model_cfg, n_tasks=model_cfg.n_tasks or len(data.tasks))
+    if model_cfg.n_tasks != len(data.tasks):
+        raise ValueError(f"model n_tasks {model_cfg.n_tasks} != the dataset's {len(data.tasks)} tasks")
+    if data.sample_shape != (model_cfg.n_steps, model_cfg.n_joints):
+        raise ValueError(f"{manifest_path}: dataset samples are {data.sample_shape}, the model expects "
+                         f"{(model_cfg.n_steps, model_cfg.n_joints)}")
+    return model_cfg
+
+
+def _initial_model(model_cfg: ModelConfig, train_cfg: TrainConfig, train_data: ShardBatches, device: torch.device
+                   ) -> tuple[CVAE, CVAE | None]:
+    """The seeded model with its fit statistics (and pca residual), and its moving average
+    (``ema_decay`` > 0) or None."""
+    random.seed(train_cfg.seed)
+    np.random.seed(train_cfg.seed % 2**32)
+    torch.manual_seed(train_cfg.seed)
+    model = CVAE(model_cfg)
+    if model_cfg.normalization != "limits" or model_cfg.residual != "none":
+        linear = None
+        if model_cfg.residual == "pca":
+            baseline = fit_pca_on(train_data, model_cfg.latent)
+            linear = (baseline.W.detach(), baseline.E.detach())
+        model.fit_statistics(*split_moments(train_data), linear=linear)
+    model = model.to(device)
+    return model, (copy.deepcopy(model).eval() if train_cfg.ema_decay > 0 else None)
+
+
+def _fresh_state(fingerprint: str) -> dict[str, Any]:
+    return {"fingerprint": fingerprint, "epoch": 0, "best_val_loss": float("inf"), "best_epoch": 0,
+            "best_score": float("inf"), "best_step": 0, "bad_epochs": 0, "stopped_early": False, "history": []}
+
+
+def _restore(ckpt: Path, fingerprint: str, model: CVAE, opt: torch.optim.Optimizer, averaged: CVAE | None
+             ) -> tuple[dict[str, Any], dict[str, torch.Tensor] | None]:
+    """(loop state, best weights) of the checkpoint, loaded into the model, optimiser and average;
+    ValueError when it belongs to another configuration or dataset."""
+    saved = read_checkpoint_state(ckpt)["fingerprint"]
+    if saved != fingerprint:
+        raise ValueError(f"{ckpt} belongs to another configuration or dataset (fingerprint "
+                         f"{saved} != {fingerprint}); use another out_dir or resume=False")
+    return load_checkpoint(ckpt, model, opt, averaged=averaged)
+
+
+def _track_best(state: dict[str, Any], best: dict[str, torch.Tensor] | None, scored: CVAE, val: dict[str, float],
+                train_cfg: TrainConfig, epoch: int, step: int, out: Path, meta: dict[str, Any]
+                ) -> tuple[bool, dict[str, torch.Tensor] | None]:
+    """Early stopping's bookkeeping: on a better monitored score the weights are kept and saved."""
+    score = val["tip_max"] if train_cfg.monitor == "val_tip_max" else val["total"]
+    if not score < state["best_score"] - train_cfg.min_delta:
+        state["bad_epochs"] += 1
+        return False, best
+    state.update(best_val_loss=val["total"], best_score=score, best_epoch=epoch, best_step=step, bad_epochs=0)
+    best = {k: v.detach().clone() for k, v in scored.state_dict().items()}
+    save_weights(out, best, {**meta, "epoch": epoch, "step": step, "val_loss": val["total"], "val": val})
+    return True, best
 
 
 def _train_epoch(model: CVAE, opt: torch.optim.Optimizer, data: ShardBatches, loss_cfg: LossConfig,

@@ -1,0 +1,67 @@
+"""Shared real fixtures of the flow tests: one build and one trained model per test session,
+read-only; every test gets its own copy (tests/shared_roots.py), so what one test writes or
+deletes never reaches another. The flows run with a catalog of small evaluation counts
+(``small_catalog``), which no test here measures."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+from tests.shared_roots import copy_data_root, small_catalog
+
+CATS = ["The Eiffel Tower", "teddy-bear", "alarm clock"]
+SPLIT = {"split": {"train": 0.6, "val": 0.2, "test": 0.2}}
+
+
+@pytest.fixture(scope="session")
+def flow_catalog(tmp_path_factory) -> Path:
+    return small_catalog(tmp_path_factory.mktemp("catalog") / "catalog.yaml")
+
+
+@pytest.fixture(scope="session")
+def built_once(prefect_api, fixtures_dir, flow_catalog, tmp_path_factory) -> Path:
+    """``<base>/source`` (the fixture drawings) and ``<base>/data``: the three categories built."""
+    from flows.build_dataset import build_dataset
+
+    base = tmp_path_factory.mktemp("built-once")
+    shutil.copytree(fixtures_dir, base / "source")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("TRAJECTORY_CATALOG", str(flow_catalog))
+        mp.delenv("MLFLOW_TRACKING_URI", raising=False)
+        build_dataset(source=str(base / "source"), categories=CATS, data_root=str(base / "data"), overrides=SPLIT)
+    return base
+
+
+@pytest.fixture(scope="session")
+def trained_once(built_once, flow_catalog, tmp_path_factory) -> Path:
+    """A copy of ``built_once`` with ``cvae-latent16-fit`` v1, the champion (one epoch)."""
+    from flows.train import train
+
+    base = copy_data_root(built_once, tmp_path_factory.mktemp("trained-once") / "base")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("TRAJECTORY_CATALOG", str(flow_catalog))
+        mp.delenv("MLFLOW_TRACKING_URI", raising=False)
+        train(latents=[16], recipes=["fit"], epochs=1, data_root=str(base / "data"))
+    return base
+
+
+def _own_copy(base: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, flow_catalog: Path) -> Path:
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    monkeypatch.setenv("TRAJECTORY_CATALOG", str(flow_catalog))
+    copy_data_root(base, tmp_path / "base")
+    return tmp_path / "base" / "data"
+
+
+@pytest.fixture()
+def built(built_once, tmp_path, monkeypatch, flow_catalog) -> Path:
+    """This test's data root: the three categories built (``root.parent / "source"``: their drawings)."""
+    return _own_copy(built_once, tmp_path, monkeypatch, flow_catalog)
+
+
+@pytest.fixture()
+def trained(trained_once, tmp_path, monkeypatch, flow_catalog) -> Path:
+    """This test's data root: built, with ``cvae-latent16-fit`` v1 as the champion."""
+    return _own_copy(trained_once, tmp_path, monkeypatch, flow_catalog)
