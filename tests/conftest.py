@@ -44,3 +44,12 @@ def prefect_api():
             yield
         finally:
             os.environ.pop("PREFECT_API_URL", None)
+
+
+def pytest_collection_modifyitems(config, items):
+    """The quick tier (`-m "not slow and not e2e"`, README) leaves out every flow test: each runs
+    flows on a real Prefect server, builds or trains (seconds to minutes)."""
+    flows = TESTS / "flows"
+    for item in items:
+        if flows in Path(str(item.fspath)).parents:
+            item.add_marker(pytest.mark.slow)

@@ -65,3 +65,13 @@ def built(built_once, tmp_path, monkeypatch, flow_catalog) -> Path:
 def trained(trained_once, tmp_path, monkeypatch, flow_catalog) -> Path:
     """This test's data root: built, with ``cvae-latent16-fit`` v1 as the champion."""
     return _own_copy(trained_once, tmp_path, monkeypatch, flow_catalog)
+
+
+@pytest.fixture(autouse=True)
+def _prefect_console_here(capsys):
+    """Prefect's console log writes into this test's captured stderr (tests/shared_roots.py), so
+    a test that reads stderr sees what a user would, and no closed stream of an earlier test."""
+    from tests.shared_roots import prefect_console_to_current_stderr
+
+    prefect_console_to_current_stderr()
+    yield

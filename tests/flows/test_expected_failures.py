@@ -9,7 +9,6 @@ from pathlib import Path
 import pytest
 
 from tests.flows.conftest import CATS
-from tests.shared_roots import prefect_console_to_current_stderr
 
 NO_DATASET = "flow run build-dataset"
 NO_MODEL = "flow run train"
@@ -22,7 +21,6 @@ def _one_line_exit_1(argv: list[str], root: Path, capsys, *words: str) -> str:
     from flows.cli import main
 
     capsys.readouterr()
-    prefect_console_to_current_stderr()  # so that a traceback Prefect logs would be seen here
     status = main([*argv, "--data-root", str(root)])
     out, err = capsys.readouterr()
     said = [line for line in err.splitlines() if line.startswith("flow: ")]

@@ -161,6 +161,10 @@ def test_cli_generate_writes_bag_table_figure_and_prints_the_rate(trained, capsy
     run_dir = catalog.path("generation_run", model="cvae-latent16-fit", task=CATS[0].replace(" ", "_"), source="prior", seed=0)
     side = json.loads((run_dir / "generation.json").read_text())
     assert len(side["drawings"]) == 3 and (run_dir / "generated.png").exists() and (run_dir / "panda_pen.urdf").exists()
+    # the robot drawing: a GIF for the first exported drawing (the test catalog's animation.per_task: 1)
+    assert len(side["animations"]) == min(1, side["summary"]["feasible"]), side["animations"]
+    assert all((run_dir / a).read_bytes()[:6] == b"GIF89a" for a in side["animations"])
+    assert ("animation of the robot drawing: " in out) == bool(side["animations"])
     assert len(list(read_bag(run_dir / "bag"))) == side["summary"]["feasible"]
     summary = pd.read_parquet(catalog.path("metric_tables", table="feasibility"))
     assert list(summary.task) == [CATS[0]] * 2 and list(summary.n) == [3, 3] and sorted(summary.repair) == [False, True]
@@ -178,6 +182,9 @@ def test_cli_generate_writes_bag_table_figure_and_prints_the_rate(trained, capsy
     exported = study[(study.source == "test:2") & study.repair & (study.pen_compliance_mm == 2.0)].feasible.sum()
     assert len(side["exported"]) == exported == len(list(read_bag(study_dir / "bag")))
     assert all((study_dir / f"feasibility_{s}.png").exists() for s in ("test", "prior", "aggregate"))
+    drawn = {t for t in CATS if study[(study.task == t) & (study.source == "test:2") & study.repair
+                                      & (study.pen_compliance_mm == 2.0)].feasible.sum() > 0}
+    assert len(side["animations"]) == len(drawn)  # one per task with an exported drawing
     per = pd.read_parquet(study_dir / "drawings.parquet")
     assert len(per) == len(CATS) * 3 * 2 * 2 and per.bag_index.notna().sum() == exported
     from tests.prefect_artifacts import latest_artifact

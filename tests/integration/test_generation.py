@@ -190,3 +190,65 @@ def test_durations_carry_into_the_seconds():
     ts = _typestore()
     assert [(d.sec, d.nanosec) for d in (_duration(ts, 1.9999999999), _duration(ts, 0.25), _duration(ts, 3.0))] == \
         [(2, 0), (0, 250_000_000), (3, 0)]
+
+
+def test_the_robot_drawing_animation_shows_the_arm_and_the_trace_growing_on_the_board(tiny_dataset, checker,
+                                                                                      tmp_path):
+    """A dataset trajectory rendered offscreen (TinyRenderer) in the scene it was checked in: a
+    GIF of the asked size and frame count, its frames timed by TOPP-RA; the camera's projection
+    lands the canvas centre on board-coloured pixels of the render; the ink grows frame by frame
+    and lies on the board where the pen went down."""
+    from PIL import Image
+
+    from trajectory_lib.export.animation import BOARD_RGBA, TRACE_RGB, AnimationConfig, DrawingAnimator
+
+    q = _dataset_joints(tiny_dataset[0], 1)[0]
+    check = checker.check(q)
+    timed = time_parameterise(q, TimingConfig())
+    times = timed.step_times(len(q))
+    assert times[0] == 0 and np.all(np.diff(times) >= 0) and times[-1] == pytest.approx(timed.duration)
+    cfg = AnimationConfig(frames=8, width=160, height=120)
+    animator = DrawingAnimator(checker.world, cfg)
+    path = animator.render(q, check.tips, check.pen_down, times, tmp_path / "drawing.gif")
+    gif = Image.open(path)
+    assert gif.n_frames == 8 and gif.size == (160, 120)
+    # frames evenly spaced in the robot's time; the last one held
+    durations = []
+    ink = []
+    for k in range(gif.n_frames):
+        gif.seek(k)
+        durations.append(gif.info["duration"])
+        rgb = np.asarray(gif.convert("RGB")).astype(int)
+        ink.append(int((np.abs(rgb - np.array(TRACE_RGB)).sum(axis=2) < 40).sum()))
+    assert durations[-1] > durations[0] and abs(sum(durations[:-1]) - 1000 * timed.duration) < 30 * len(durations)
+    assert ink[0] < ink[-1] and ink == sorted(ink) and ink[-1] > 50, ink
+    # the camera model against the renderer: the canvas centre projects onto the board
+    rgb, depth = animator.frame(q[0])
+    centre = np.asarray(checker.world.scene.canvas.center_xyz, float)[None]
+    col, row, dist = animator.camera.project(centre)
+    c, r = int(col[0]), int(row[0])
+    board = np.array(BOARD_RGBA[:3]) * 255
+    assert np.abs(rgb[r - 1:r + 2, c - 1:c + 2].astype(float) - board).max() < 40, rgb[r, c]
+    assert depth[r, c] == pytest.approx(dist[0], abs=0.01)  # the depth test compares like with like
+
+
+def test_write_animations_draws_the_first_exported_drawings_of_each_task(tiny_dataset, tmp_path):
+    """The generation's wiring: real (feasible) trajectories made robot-ready, then one GIF per
+    task for its first `per_task` exported drawings, named by task and index; none when off."""
+    from trajectory_lib.export.animation import AnimationConfig
+    from trajectory_lib.generation.generate import Generated, make_robot_ready
+    from trajectory_lib.generation.outputs import write_animations
+
+    manifest, tasks = tiny_dataset
+    scene, tip = dataset_scene(manifest)
+    robot = PandaModel(tip_offset=tip)
+    joints = np.stack(_dataset_joints(manifest, 3))
+    gen = Generated(tasks[0], 0, "test:3", 0, joints, ["a", "b", "c"])
+    ready = make_robot_ready(gen, robot, scene, FeasibilityConfig(), TimingConfig())
+    assert ready.n_feasible == 3
+    small = AnimationConfig(per_task=2, frames=3, width=64, height=48)
+    paths = write_animations([(tasks[0], ready)], robot, scene, tmp_path / "animations", small)
+    assert [p.rsplit("/", 1)[1] for p in paths] == [f"{tasks[0].replace(' ', '_')}_00.gif",
+                                                    f"{tasks[0].replace(' ', '_')}_01.gif"]
+    assert write_animations([(tasks[0], ready)], robot, scene, tmp_path / "off",
+                            AnimationConfig(enabled=False)) == [] and not (tmp_path / "off").exists()

@@ -46,9 +46,19 @@ def test_the_library_imports_from_the_temp_folder_after_making_its_urdf(tmp_path
 @pytest.mark.slow
 def test_a_non_editable_install_finds_its_catalog_and_sample(tmp_path):
     wheels = tmp_path / "wheels"
-    built = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
+    built = subprocess.run([sys.executable, "-m", "pip", "wheel", "-v", "--no-deps", "--no-build-isolation",
                             "-w", str(wheels), str(ROOT)], capture_output=True, text=True, timeout=600)
     assert built.returncode == 0, built.stderr[-2000:]
+    # the metadata is current: an SPDX license expression and license-files (PEP 639); the
+    # `license = {text = ...}` table it replaced made setuptools warn on every install
+    assert "Deprecat" not in built.stdout + built.stderr, [line for line in (built.stdout + built.stderr).splitlines()
+                                                           if "Deprecat" in line]
+    import zipfile
+
+    with zipfile.ZipFile(next(wheels.glob("trajectory_lib-*.whl"))) as whl:
+        meta = whl.read(next(n for n in whl.namelist() if n.endswith(".dist-info/METADATA"))).decode()
+        assert "License-Expression: Apache-2.0 AND CC-BY-4.0" in meta
+        assert any(n.endswith("licenses/LICENSE") for n in whl.namelist())
     target = tmp_path / "site"
     wheel = next(wheels.glob("trajectory_lib-*.whl"))
     inst = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(target),

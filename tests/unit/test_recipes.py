@@ -165,3 +165,23 @@ def test_ppca_posterior_mean_is_the_shrunk_projection():
     assert np.allclose(got.numpy(), expected, atol=1e-4)
     assert torch.allclose(logvar[0].double(), torch.as_tensor(np.log(s2 / lam)), atol=1e-6)
     assert math.isclose(float(mu.norm()), float(np.linalg.norm((np.sqrt(lam - s2) / lam) * (U.T @ r[0]))), rel_tol=1e-4)
+
+
+def test_an_ema_decay_of_1_is_refused_at_load_in_one_line(tmp_path, capsys, monkeypatch):
+    """ema_decay 1 keeps the initial weights forever: the catalog is refused when loaded (exit 2),
+    before any command works; a value below 1 loads."""
+    from flows.cli import main
+
+    for bad in (1.0, 1):
+        raw = yaml.safe_load((ROOT / "data_catalog.yaml").read_text())
+        fit = raw["train"]["recipes"]["fit"]
+        raw["train"]["recipes"]["fit"] = {**fit, "loop": {**fit.get("loop", {}), "ema_decay": bad}}
+        path = tmp_path / "catalog.yaml"
+        path.write_text(yaml.safe_dump(raw))
+        monkeypatch.setenv("TRAJECTORY_CATALOG", str(path))
+        assert main(["run", "train", "--latent", "16", "--data-root", str(tmp_path / "data")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"train.loop.ema_decay = {bad!r}: must be a number in [0, 1)" in err[0], err
+    assert not (tmp_path / "data").exists()
+    assert TrainSection.from_dict({**_catalog_train(), "loop": {**_catalog_train()["loop"], "ema_decay": 0.999}},
+                                  recipe="paper").loop.ema_decay == 0.999
