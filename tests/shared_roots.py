@@ -67,8 +67,9 @@ def prefect_console_to_current_stderr() -> None:
 
     from prefect.logging.handlers import PrefectConsoleHandler
 
-    loggers = [logging.getLogger(), *(logging.getLogger(n) for n in logging.root.manager.loggerDict
-                                      if n.startswith("prefect"))]
-    for handler in {h for lg in loggers for h in getattr(lg, "handlers", []) if isinstance(h, PrefectConsoleHandler)}:
-        handler.stream = sys.stderr  # not setStream: it flushes the old, closed stream
-        handler.console.file = sys.stderr
+    # every handler alive (logging's own weak list): also those no logger lists any more
+    for ref in list(logging._handlerList):  # noqa: SLF001
+        handler = ref()
+        if isinstance(handler, PrefectConsoleHandler):
+            handler.stream = sys.stderr  # not setStream: it flushes the old, closed stream
+            handler.console.file = sys.stderr

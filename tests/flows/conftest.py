@@ -67,11 +67,11 @@ def trained(trained_once, tmp_path, monkeypatch, flow_catalog) -> Path:
     return _own_copy(trained_once, tmp_path, monkeypatch, flow_catalog)
 
 
-@pytest.fixture(autouse=True)
-def _prefect_console_here(capsys):
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_call(item):
     """Prefect's console log writes into this test's captured stderr (tests/shared_roots.py), so
-    a test that reads stderr sees what a user would, and no closed stream of an earlier test."""
+    a test that reads stderr sees what a user would, and no closed stream of an earlier test.
+    Here, not in a fixture: capsys swaps sys.stderr in only for the call."""
     from tests.shared_roots import prefect_console_to_current_stderr
 
     prefect_console_to_current_stderr()
-    yield
