@@ -44,7 +44,7 @@ def test_every_bad_record_class_is_quarantined_with_its_reason(sample_dir, tmp_p
 @pytest.mark.parametrize("content, message", [
     (None, "file not found"),
     (b"", "empty"),
-    (gzip.compress(b'{"word": "apple"}\n'), "gzip"),
+    (gzip.compress(b'{"word": "apple"}\n', mtime=0), "gzip"),
     (b"\x00\x01\x02binary", "binary"),
     (b"<html><body>Not found</body></html>\n", "HTML"),
     (b"word,key_id\napple,1\n", "not ndjson"),
