@@ -260,6 +260,6 @@ generate:
   animation:                        # a GIF of the Panda drawing, trajectory_lib/export/animation.py (false: off)
     enabled: true
     per_task: 2                     # the first exported drawings of each task that get one
-    frames: 24                      # frames evenly spaced in the drawing's TOPP-RA time (~70 ms each to render)
+    frames: 20                      # frames evenly spaced in the drawing's TOPP-RA time (~70-90 ms each to render)
     width: 320                      # px
     height: 240

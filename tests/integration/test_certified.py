@@ -20,6 +20,8 @@ from trajectory_lib.simulation.world import PybulletWorld
 from trajectory_lib.sketches.canvas import build_waypoint_set
 from trajectory_lib.sketches.quickdraw import ingest_file, read_drawings
 
+pytestmark = pytest.mark.slow  # plans and checks 2,048 real trajectories: not in the quick tier
+
 PER_CATEGORY = 256  # x 8 categories of the embedded sample: >= 2,000 real trajectories
 
 

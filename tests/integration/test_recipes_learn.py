@@ -19,6 +19,8 @@ from trajectory_lib.model.torch_fk import TorchFK
 from trajectory_lib.model.training import train
 from tests.planned import planned_batches
 
+pytestmark = pytest.mark.slow  # real trainings of hundreds of steps: not in the quick tier
+
 ROOT = Path(__file__).resolve().parents[2]
 OVERFIT_STEPS = 300
 

@@ -15,6 +15,8 @@ from trajectory_lib.robot.kinematics import BatchKinematics
 from trajectory_lib.robot.panda import FEASIBLE_LOWER, FEASIBLE_UPPER, PandaModel
 from trajectory_lib.simulation.feasibility import FeasibilityConfig, feasibility_session
 
+pytestmark = pytest.mark.slow  # plans real drawings and checks every repair in pybullet: not in the quick tier
+
 TASKS = ["ant", "apple", "cactus", "face"]
 PER_TASK = 52  # 208 trajectories
 

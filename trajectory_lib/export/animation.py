@@ -33,7 +33,7 @@ _NEAR, _FAR = 0.05, 5.0  # m, the camera's clipping planes
 class AnimationConfig:
     enabled: bool = True
     per_task: int = 2  # the first few exported drawings of each task get one
-    frames: int = 24  # drawing frames, evenly spaced in time (the last one is held for `hold_s`)
+    frames: int = 20  # drawing frames, evenly spaced in time (the last one is held for `hold_s`)
     width: int = 320  # px
     height: int = 240  # px
     speed: float = 1.0  # playback speed against the robot's (TOPP-RA) timing
