@@ -234,6 +234,12 @@ evaluate:
   # many Adam steps on the command's own training loss (trajectory_lib/model/inference.py); 0: off
   refine_steps: 100
   refine_learning_rate: 0.05        # Adam's step on the codes, latent units
+  # the noise sweep (beyond the paper): both noise kinds at these levels (variance, peak) on the
+  # main split, path characteristics only: table noise_sweep, figure eval_noise_sweep; []: off
+  noise_sweep: [0.0001, 0.001, 0.003, 0.01]
+  # the noise sweep (beyond the paper): both noise kinds at these levels (variance, peak) on the
+  # main split, path characteristics only: table noise_sweep, figure eval_noise_sweep; []: off
+  noise_sweep: [0.0001, 0.001, 0.003, 0.01]
 
 # Generation for a robot (SPEC 8; trajectory_lib/generation/config.py). `flow run generate` reads it.
 generate:

@@ -84,6 +84,8 @@ def print_evaluation(result: dict[str, Any]) -> None:
     t2 = pd.read_parquet(result["tables"]["table2"])
     split = result["settings"]["split"]
     for recipe in sorted(set(t2.recipe), key=lambda r: (r == "pca", r != "paper", r)):
+        if not set(t2[t2.recipe == recipe].latent) & set(table2.LATENTS):
+            continue  # task-mean: no latent, a row of the families' table
         console.print(table2.render(t2, recipe=recipe, split=split))
         compare = result["settings"].get("compare_split")
         if compare and compare in set(t2.split):
@@ -93,10 +95,14 @@ def print_evaluation(result: dict[str, Any]) -> None:
                              f"({split})" for k in sorted(set(c.latent)))
             console.print(f"path accuracy on {compare} vs {split} command paths, cm: {line}")
     console.print(table2.recipe_summary(t2, split, result["settings"].get("compare_split")))
+    if "noise_sweep" in result["tables"]:
+        sweep = pd.read_parquet(result["tables"]["noise_sweep"])
+        if len(sweep):
+            console.print(table2.noise_sweep_table(sweep))
     budget = ", ".join(f"{m['model']} v{m['model_version']}: {_budget(m)}" for m in result["models"]
                        if "inference" not in m)
     console.print(f"training budget: {budget}")
-    refined = sorted({m["inference"] for m in result["models"] if "inference" in m})
+    refined = sorted({m["inference"] for m in result["models"] if str(m.get("recipe", "")).endswith("+refined")})
     if refined:
         console.print(f"+refined families: the same models, posterior means {', '.join(refined)} on each command's "
                       "own training loss (semi-amortized inference, trajectory_lib/model/inference.py)")

@@ -24,6 +24,7 @@ import trajectory_lib.model.config as model_config_mod
 import trajectory_lib.model.cvae as cvae_mod
 import trajectory_lib.model.inference as inference_mod
 import trajectory_lib.model.losses as losses_mod
+import trajectory_lib.model.pca as pca_mod
 import trajectory_lib.model.registry as registry_mod
 import trajectory_lib.model.torch_fk as torch_fk_mod
 import trajectory_lib.sketches.canvas as canvas_mod
@@ -34,7 +35,7 @@ from trajectory_lib.evaluation.config import EvalConfig
 
 _MODULES = [commands_mod, eval_config_mod, dump_mod, run_mod, sampling_mod, study_mod, iso_mod, tables_mod, cvae_mod,
             registry_mod, torch_fk_mod, shards_mod, checkpoint_mod, canvas_mod, inference_mod, losses_mod,
-            model_config_mod]
+            model_config_mod, pca_mod]
 
 
 def settings_key(settings: dict[str, Any]) -> str:
@@ -57,7 +58,7 @@ def evaluate_model(model_uri: str, run_id: str, family: str, manifest_path: str,
     version = json.loads(Path(manifest_path).read_text())["dataset_version"]
     part = catalog.path("evaluation_parts", dataset_version=version, run_id=run_id, settings_key=settings_key(settings))
     run_mod.evaluate_part(f"runs:/{run_id}", registry_uri(catalog), manifest_path, cfg, part, dump=dump)
-    parts = run_mod.parts_of(part)  # with refine_steps, the refined family's part too
+    parts = run_mod.parts_of(part)  # with refine_steps, the refined family's part too; pca: task-mean
     infos = [json.loads((p / "model.json").read_text()) for p in parts]
     get_run_logger().info("%s v%s (run %s) scored on %s%s", family, infos[0]["model_version"], run_id, version,
                           f", also as {infos[1]['model']}" if len(infos) > 1 else "")

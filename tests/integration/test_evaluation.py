@@ -25,7 +25,8 @@ from trajectory_lib.robot.panda import PandaModel
 
 TINY = ModelConfig(latent=16, channels=(8, 16, 32, 64), kernel=5)
 LOOP = TrainConfig(epochs=2, batch_size=8, block_rows=4, seed=1, threads=2, device="cpu", progress=False)
-CFG = EvalConfig(commands_per_task=3, pose_samples=6, path_samples=4, geometric_window=16, interpolation_steps=3)
+CFG = EvalConfig(commands_per_task=3, pose_samples=6, path_samples=4, geometric_window=16, interpolation_steps=3,
+                 noise_sweep=(1e-3, 1e-2))  # 0.01 is the paper's level: its conditions, not new ones
 
 
 @pytest.fixture(scope="module")
@@ -86,8 +87,18 @@ def test_every_table_written_read_back_and_the_dump_round_trips(registered, tmp_
     paths = pd.read_parquet(result["tables"]["paths"])
     steps = pd.read_parquet(result["tables"]["pose_steps"])
     n_cmd = {s: len(choose_commands(manifest, s, 3)) for s in ("test", "train")}
-    assert len(paths) == 3 * n_cmd["test"] + n_cmd["train"]  # 3 conditions on test, clean on train
-    assert len(steps) == 512 * len(paths)
+    # 3 conditions on test, clean on train; the sweep's 2 new ones on test (path rows only)
+    assert len(paths) == 5 * n_cmd["test"] + n_cmd["train"]
+    assert len(steps) == 512 * (3 * n_cmd["test"] + n_cmd["train"])
+    sweep = pd.read_parquet(result["tables"]["noise_sweep"])
+    assert set(sweep.noise) == {"gaussian", "uniform"} and (sweep.split == "test").all()
+    for kind, paper in (("gaussian", "gaussian"), ("uniform", "uniform")):
+        curve = sweep[sweep.noise == kind].sort_values("level")
+        assert list(curve.level) == [0.0, 1e-3, 1e-2] and list(curve.condition) == ["clean", f"{kind}_0.001", paper]
+        assert (curve.n_commands == n_cmd["test"]).all()
+        want = paths[(paths.split == "test") & (paths.condition == paper)].path_accuracy_cm.mean()
+        assert curve.path_accuracy_cm_mean.iloc[-1] == pytest.approx(want)
+    assert "eval_noise_sweep" in result["figures"]
     t2 = pd.read_parquet(result["tables"]["table2"])
     assert set(t2.task) == set(tasks) and (t2.n_commands >= 1).all()
     assert (t2.best_epoch >= 1).all() and (t2.epochs_run == 2).all()
@@ -124,7 +135,7 @@ def test_evaluating_one_family_keeps_the_others_rows(registered, tiny_dataset, t
     other = train(replace(TINY, latent=32), LossConfig(), replace(LOOP, epochs=1), manifest, tmp_path / "m32")
     run32 = registry.log_training(other, uri, artifact_root=tmp_path / "artifacts")
     registry.register(run32, "cvae-latent32", uri)
-    quick = replace(CFG, conditions=("clean",), compare_split=None)
+    quick = replace(CFG, conditions=("clean",), compare_split=None, noise_sweep=())
     table = lambda n: tmp_path / "metrics" / f"{n}.parquet"  # noqa: E731
     figure = lambda n: tmp_path / "figures" / f"{n}.png"  # noqa: E731
     p16 = run.evaluate_part(f"runs:/{run_id}", uri, manifest, quick, tmp_path / "p16", log_to_run=False)
@@ -146,7 +157,7 @@ def test_evaluating_one_family_keeps_the_others_rows(registered, tiny_dataset, t
 
 def test_a_refined_family_scores_the_same_model_with_refined_codes(registered, tmp_path):
     manifest, tasks, uri, run_id = registered
-    quick = replace(CFG, conditions=("clean",), compare_split=None, interpolation_steps=2)
+    quick = replace(CFG, conditions=("clean",), compare_split=None, interpolation_steps=2, noise_sweep=())
     plain = run.evaluate_part(f"runs:/{run_id}", uri, manifest, quick, tmp_path / "plain", log_to_run=False)
     part = run.evaluate_part(f"runs:/{run_id}", uri, manifest, replace(quick, refine_steps=40), tmp_path / "part")
     assert run.parts_of(plain) == [plain]  # refine_steps 0: the encoder's posterior only
@@ -171,3 +182,32 @@ def test_a_refined_family_scores_the_same_model_with_refined_codes(registered, t
     metrics = registry.mlflow_client(uri).get_run(run_id).data.metrics
     assert "eval_refined_test_clean_path_accuracy_cm" in metrics and "eval_test_clean_path_accuracy_cm" in metrics
     assert registry.mlflow_client(uri).get_run(run_id).data.tags["eval.refine"] == "refined: 40 Adam steps at 0.05"
+
+
+def test_a_pca_baseline_brings_the_task_mean_family_which_ignores_its_input(registered, tmp_path):
+    """The per-task mean trajectory (knowing only the task) is scored beside the pca baseline it
+    comes from: the same path accuracy whatever the noise, zero repeatability, its own family."""
+    from trajectory_lib.model.pca import fit_pca, save
+
+    manifest, tasks, uri, _ = registered
+    weights, sidecar = save(fit_pca(manifest, 4), tmp_path / "pca")
+    pca_run = registry.log_baseline(weights, sidecar, uri, artifact_root=tmp_path / "artifacts")
+    registry.register(pca_run, "pca-latent4", uri)
+    cfg = replace(CFG, compare_split=None, noise_sweep=(1e-3,))
+    part = run.evaluate_part(f"runs:/{pca_run}", uri, manifest, cfg, tmp_path / "part")
+    assert run.parts_of(part) == [part, part / run.TASK_MEAN]
+    result = run.publish(run.parts_of(part), lambda n: tmp_path / "metrics" / f"{n}.parquet",
+                         lambda n: tmp_path / "figures" / f"{n}.png")
+    paths = pd.read_parquet(result["tables"]["paths"])
+    mean = paths[paths.model == run.TASK_MEAN]
+    assert set(mean.recipe) == {run.TASK_MEAN} and set(mean.latent) == {0} and set(mean.run_id) == {pca_run}
+    by_condition = mean.groupby("condition").path_accuracy_cm.apply(list)
+    assert len(by_condition) == 5  # clean, the paper's two, the sweep's two
+    assert all(v == by_condition["clean"] for v in by_condition)  # the input never reaches it
+    assert (mean.path_repeatability_cm < 1e-6).all()
+    pca = paths[(paths.model == "pca-latent4") & (paths.condition == "clean")]
+    assert pca.path_accuracy_cm.mean() < mean[mean.condition == "clean"].path_accuracy_cm.mean()
+    sweep = pd.read_parquet(result["tables"]["noise_sweep"])
+    assert set(sweep.model) == {"pca-latent4", run.TASK_MEAN}
+    metrics = registry.mlflow_client(uri).get_run(pca_run).data.metrics
+    assert "eval_task_mean_test_clean_path_accuracy_cm" in metrics

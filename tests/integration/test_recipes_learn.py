@@ -55,13 +55,16 @@ def _overfit(name: str, manifest: Path, out: Path):
 
 
 @torch.no_grad()
-def _mu_tip_max_cm(model: torch.nn.Module, manifest: Path) -> float:
+def _mu_tip_max_cm(model: torch.nn.Module, manifest: Path, noise_variance: float = 0.0) -> float:
+    """Mean over the train split of the max-over-path tip error decoded from z = mu, the encoder
+    given the command + N(0, noise_variance) (the evaluation's Gaussian condition)."""
     model = model.cpu().eval()
     fk = TorchFK()
     with ShardBatches(manifest, "train", 64) as data:
         x, label = next(iter(data.epoch(0, 0, shuffle=False)))
     y = model.one_hot(label)
-    mu, _ = model.encode(x, y)
+    noise = torch.randn(x.shape, generator=torch.Generator().manual_seed(7)) * noise_variance ** 0.5
+    mu, _ = model.encode(x + noise, y)
     return 100 * float(fk.tip_distances(model.decode(mu, y), x).amax(1).mean())
 
 
@@ -74,6 +77,25 @@ def test_default_recipe_overfits_32_trajectories_and_the_paper_recipe_does_not(o
     assert paper_cm > 10.0, paper_cm  # the paper's: the class-shaped blur (posterior collapse)
     assert fit.history[-1].val["active_units"] >= 8 and paper.history[-1].val["kl"] < 1.0
     assert fit_cm < 0.5 * paper_cm
+
+
+def test_a_denoising_trained_model_beats_the_same_model_trained_clean_on_noisy_input(overfit_set, tmp_path):
+    """The denoising criterion (loop.input_noise): the encoder sees noisy commands, the decoder
+    draws the clean ones. Under the paper's Gaussian noise (variance 0.01) the clean-trained
+    encoder is lost; the same model trained with noise is not, and stays close on clean input."""
+    s = _recipe("fit")
+    loop = replace(s.loop, batch_size=32, max_steps=150, epochs=10_000, warmup_steps=20, patience=10_000,
+                   patience_steps=0, val_split="train", device="cpu", progress=False)
+    model = replace(s.model, latent=16, channels=(8, 16, 32, 64))
+    loss = replace(s.loss, kl_warmup_steps=50)
+    clean = train(model, loss, loop, overfit_set, tmp_path / "clean", resume=False, recipe="fit").model
+    denoising = train(model, loss, replace(loop, input_noise=1.0, input_noise_min=1e-3), overfit_set,
+                      tmp_path / "denoising", resume=False, recipe="fit").model
+    scores = {name: (_mu_tip_max_cm(m, overfit_set), _mu_tip_max_cm(m, overfit_set, 0.01))
+              for name, m in (("clean", clean), ("denoising", denoising))}
+    assert scores["clean"][1] > 2 * scores["clean"][0], scores  # the noise breaks the clean-trained encoder
+    assert scores["denoising"][1] < 0.5 * scores["clean"][1], scores
+    assert scores["denoising"][0] < 2 * scores["clean"][0], scores
 
 
 @pytest.mark.parametrize("ema_decay", [0.0, 0.9])

@@ -271,3 +271,64 @@ def test_refined_posterior_lowers_each_datums_own_loss_and_leaves_the_weights():
     torch.testing.assert_close(alone, mu_star[2:3], rtol=1e-4, atol=1e-5)
     assert all(p.grad is None for p in model.parameters())
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+
+
+def _refinement_case():
+    torch.manual_seed(0)
+    cfg = ModelConfig(latent=8, channels=(8, 16, 32, 64), n_tasks=2, normalization="dataset", output="linear",
+                      prior="learned")
+    model = CVAE(cfg).eval()
+    model.fit_statistics(np.full(7, 0.5), np.full(7, 0.05), np.full((2, 512, 7), 0.5))
+    t = torch.linspace(0, 1, 512)[None, :, None]
+    x = (0.5 + 0.05 * torch.sin(6 * t * torch.arange(1, 8) + torch.arange(4)[:, None, None])).float()
+    return model, x, model.one_hot(torch.tensor([0, 1, 0, 1]))
+
+
+def test_the_per_datum_objective_is_the_batch_total_without_free_bits():
+    model, x, y = _refinement_case()
+    loss = LossConfig(kl_weight=0.1, tip_weight=5000.0, kind="task-space")
+    mu, logvar = model.encode(x, y)
+    with torch.no_grad():
+        parts = cvae_loss(loss, model.decode(mu, y), x, mu, logvar, fk=TorchFK(), fit_scale=model.fit_scale,
+                          prior=model.prior(y))
+        singles = [cvae_loss(loss, model.decode(mu[i:i + 1], y[i:i + 1]), x[i:i + 1], mu[i:i + 1],
+                             logvar[i:i + 1], fk=TorchFK(), fit_scale=model.fit_scale,
+                             prior=model.prior(y[i:i + 1]))["total"] for i in range(4)]
+    assert parts["total_each"].shape == (4,)
+    torch.testing.assert_close(parts["total_each"].mean(), parts["total"])
+    torch.testing.assert_close(parts["total_each"], torch.stack(singles))
+
+
+def test_refinement_returns_each_datums_best_step_not_its_last():
+    """A step size far too large makes Adam overshoot: the last step's code is worse than the
+    encoder's, and the refinement hands back the best one it passed (the encoder's at worst)."""
+    from trajectory_lib.model.inference import Refinement, refine_posterior
+
+    model, x, y = _refinement_case()
+    loss = LossConfig(kl_weight=0.1, tip_weight=5000.0)
+    with torch.no_grad():
+        mu, logvar = model.encode(x, y)
+    fk = TorchFK()
+
+    def objective(z: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return cvae_loss(loss, model.decode(z, y), x, z, logvar, fk=fk, fit_scale=model.fit_scale,
+                             prior=model.prior(y))["total_each"]
+
+    start = objective(mu)
+    wild = Refinement(steps=5, learning_rate=50.0)
+    best, _ = refine_posterior(model, x, y, loss, wild)
+    # the same steps by hand: the last step's code
+    z = mu.clone().requires_grad_(True)
+    opt = torch.optim.Adam([z], lr=wild.learning_rate)
+    for _ in range(wild.steps):
+        parts = cvae_loss(loss, model.decode(z, y), x, z, logvar, fk=fk, fit_scale=model.fit_scale,
+                          prior=model.prior(y))
+        (z.grad,) = torch.autograd.grad(parts["total"] * len(z), z)
+        opt.step()
+    last = objective(z.detach())
+    assert bool((last > start).all()), (last, start)  # the overshoot this test needs
+    assert bool((objective(best) <= start).all())
+    assert bool((objective(best) < last).all())
+    good, _ = refine_posterior(model, x, y, loss, Refinement(steps=30, learning_rate=0.05))
+    assert bool((objective(good) < start).all())

@@ -4,7 +4,9 @@ The defaults are the paper's protocol: 10 command paths per task from the test s
 posterior samples per command for the pose characteristics and 10 attained paths for the path
 characteristics; input noise as the paper's robustness study (Gaussian with variance 0.01, so
 sigma 0.1; uniform with peak 0.01), added to the normalised command and not clipped (the
-encoder sees exactly the perturbed input).
+encoder sees exactly the perturbed input). Beyond the paper, the noise sweep scores both noise
+kinds at each of ``noise_sweep``'s levels (path characteristics only), conditions named
+``<kind>_<level>`` (``gaussian_0.001``); a level equal to the paper's is its condition.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from typing import Any
 from trajectory_lib.core.config import ConfigError, check_range, reject_unknown
 
 CONDITIONS = ("clean", "gaussian", "uniform")  # input perturbations of the command path
+NOISE_KINDS = ("gaussian", "uniform")  # a Gaussian's level is its variance, a uniform's its peak
 SPLIT_NAMES = ("train", "val", "test")
 
 
@@ -37,6 +40,28 @@ class EvalConfig:
     # family "<family>+refined" beside the encoder's own (the paper's protocol). 0: off
     refine_steps: int = 0
     refine_learning_rate: float = 0.05  # Adam's step on the codes, latent units
+    # the noise sweep's levels (variance / peak) on the main split, both kinds; () = off
+    noise_sweep: tuple[float, ...] = (1e-4, 1e-3, 3e-3, 1e-2)
+
+    def noise_of(self, condition: str) -> tuple[str, float]:
+        """(kind, level) of a condition: ("none", 0) for clean, the paper's levels for
+        "gaussian" / "uniform", the named level for a sweep condition."""
+        if condition == "clean":
+            return "none", 0.0
+        if condition == "gaussian":
+            return "gaussian", self.gaussian_variance
+        if condition == "uniform":
+            return "uniform", self.uniform_peak
+        kind, _, level = condition.partition("_")
+        if kind not in NOISE_KINDS or not level:
+            raise ValueError(f"condition {condition!r}")
+        return kind, float(level)
+
+    def sweep_conditions(self) -> list[str]:
+        """The sweep's conditions not already scored as one of ``conditions``."""
+        have = {self.noise_of(c) for c in self.conditions}
+        return [f"{kind}_{level:g}" for kind in NOISE_KINDS for level in self.noise_sweep
+                if (kind, float(level)) not in have]
 
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None) -> "EvalConfig":
@@ -50,6 +75,10 @@ class EvalConfig:
                   "refine_learning_rate": (float, 0.0, None, True)}
         for k, v in d.items():
             check_range("evaluate", k, v, ranges)
+        if "noise_sweep" in d:
+            d["noise_sweep"] = tuple(d["noise_sweep"] or ())
+            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in d["noise_sweep"]):
+                raise ConfigError(f"evaluate.noise_sweep = {list(d['noise_sweep'])}: positive numbers (variance, peak)")
         if "conditions" in d:
             d["conditions"] = tuple(d["conditions"])
             bad = [c for c in d["conditions"] if c not in CONDITIONS]

@@ -126,6 +126,32 @@ def accuracy_bars(table2: pd.DataFrame, out: str | os.PathLike[str], split: str 
     return _save(fig, out)
 
 
+def noise_sweep(sweep: pd.DataFrame, out: str | os.PathLike[str]) -> Path:
+    """Path accuracy against the input noise's level, one panel per kind, one line per family
+    (metrics/tables.py noise_sweep); the clean input is drawn at the left edge."""
+    plt = _plt()
+    kinds = sorted(sweep.noise.unique())
+    fig, axes = plt.subplots(1, len(kinds), figsize=(5.5 * len(kinds), 4), squeeze=False)
+    levels = sweep.level[sweep.level > 0]
+    clean_x = float(levels.min()) / 10 if len(levels) else 1e-5
+    for ax, kind in zip(axes[0], kinds):
+        for model, g in sweep[sweep.noise == kind].groupby("model", sort=True):
+            g = g.sort_values("level")
+            x = np.where(g.level > 0, g.level, clean_x)
+            ax.plot(x, g.path_accuracy_cm_mean, marker="o", label=model)
+        ax.set_xscale("log")
+        ticks = [clean_x] + sorted(levels.unique())
+        ax.set_xticks(ticks, ["clean"] + [f"{v:g}" for v in ticks[1:]], fontsize=8)
+        ax.minorticks_off()
+        ax.set_xlabel("variance" if kind == "gaussian" else "peak")
+        ax.set_ylabel("path accuracy AP (cm)")
+        ax.set_title(f"{kind} noise on the command")
+        ax.grid(alpha=0.3)
+    axes[0][-1].legend(fontsize=8)
+    fig.tight_layout()
+    return _save(fig, out)
+
+
 def _limits(pts: np.ndarray) -> tuple[tuple[float, float], tuple[float, float]]:
     """Common (horizontal, vertical) plot limits of canvas-frame points, seen from above."""
     p = pts.reshape(-1, 3)

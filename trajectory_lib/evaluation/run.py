@@ -12,6 +12,9 @@
     refined/               with ``refine_steps`` > 0, a CVAE's second part: the same files for the
                            family ``<family>+refined``, its posterior means refined per command
                            (model/inference.py); same run id, its metrics logged as eval_refined_*
+    task-mean/             a pca baseline's second part: the family ``task-mean``, the train
+                           split's mean trajectory of the task whatever the input (latent 0;
+                           model/pca.py TaskMeanModel); the pca run's, logged as eval_task_mean_*
 
 ``publish`` concatenates the parts of every model into the tables (metrics/tables.py), keeping
 the published rows of other families scored on the same dataset with the same settings, draws
@@ -40,6 +43,7 @@ from trajectory_lib.metrics import tables
 PART_TABLES = ("pose_steps", "paths", "reconstruction")
 REFINED = "refined"  # the sub-folder of a part with the refined family's part
 REFINED_SUFFIX = "+refined"  # its family and recipe: the model's, with refined posterior means
+TASK_MEAN = "task-mean"  # a pca baseline's second part: the per-task mean trajectory (no code), its family and recipe
 
 
 @dataclass(frozen=True)
@@ -138,30 +142,39 @@ def evaluate_part(model_uri: str, uri: str, manifest_path: str | os.PathLike[str
         info = model_info(model_uri, uri, meta, manifest)
         sets = command_sets(manifest_path, cfg)
         part = Path(part_dir)
-        shutil.rmtree(part / REFINED, ignore_errors=True)  # a part is rewritten whole
-        runs = [(part, info, None)]
+        for sub in (REFINED, TASK_MEAN):  # a part is rewritten whole
+            shutil.rmtree(part / sub, ignore_errors=True)
+        runs = [(part, info, None, model)]
         if cfg.refine_steps > 0 and meta["format"] != PCA_FORMAT:
             refined = {**info, "model": f"{info['model']}{REFINED_SUFFIX}", "recipe": f"{info['recipe']}{REFINED_SUFFIX}",
                        "inference": f"refined: {cfg.refine_steps} Adam steps at {cfg.refine_learning_rate}"}
             runs.append((part / REFINED, refined,
-                         (loss_from_dict(meta["loss_config"]), Refinement(cfg.refine_steps, cfg.refine_learning_rate))))
-        for where, who, refinement in runs:
-            ev = evaluate_model(model, who, sets, cfg, keep_samples=dump, refinement=refinement)
+                         (loss_from_dict(meta["loss_config"]), Refinement(cfg.refine_steps, cfg.refine_learning_rate)),
+                         model))
+        if meta["format"] == PCA_FORMAT:
+            from trajectory_lib.model.pca import TaskMeanModel
+
+            mean = {**info, "model": TASK_MEAN, "recipe": TASK_MEAN, "latent": 0,
+                    "inference": "the train split's mean trajectory of the task (no code)"}
+            runs.append((part / TASK_MEAN, mean, None, TaskMeanModel(model)))
+        for where, who, refinement, scored in runs:
+            ev = evaluate_model(scored, who, sets, cfg, keep_samples=dump, refinement=refinement)
             _write_part(where, ev, who, sets[cfg.split], cfg, manifest["dataset_version"], dump)
             if log_to_run:
-                log_metrics(who["run_id"], uri, ev, manifest["dataset_version"],
-                            prefix="eval_refined" if refinement else "eval")
+                prefix = "eval_refined" if refinement else "eval_task_mean" if who["model"] == TASK_MEAN else "eval"
+                log_metrics(who["run_id"], uri, ev, manifest["dataset_version"], prefix=prefix)
         if log_to_run:  # what the run's eval_refined_* metrics are, or that this evaluation had none
             from trajectory_lib.model.registry import mlflow_client
 
-            mlflow_client(uri).set_tag(info["run_id"], "eval.refine", refined["inference"] if len(runs) > 1 else "off")
+            mlflow_client(uri).set_tag(info["run_id"], "eval.refine",
+                                       refined["inference"] if any(r[2] for r in runs) else "off")
         return part
 
 
 def parts_of(part: str | os.PathLike[str]) -> list[Path]:
-    """A part folder and, when it has one, its refined family's (``evaluate_part``)."""
+    """A part folder and, where it has them, its refined and task-mean families' (``evaluate_part``)."""
     part = Path(part)
-    return [part] + ([part / REFINED] if (part / REFINED / "model.json").exists() else [])
+    return [part] + [part / sub for sub in (REFINED, TASK_MEAN) if (part / sub / "model.json").exists()]
 
 
 def _write_part(part: Path, ev: ModelEvaluation, info: dict[str, Any], cs: CommandSet, cfg: EvalConfig,
@@ -222,6 +235,8 @@ def publish(parts: list[str | os.PathLike[str]], table_path: Callable[[str], Pat
     {tables, figures, dataset_version, dump}."""
     parts = [Path(p) for p in parts]
     infos = [json.loads((p / "model.json").read_text()) for p in parts]
+    firsts = [i for i, info in enumerate(infos) if info["model"] not in {j["model"] for j in infos[:i]}]
+    parts, infos = [parts[i] for i in firsts], [infos[i] for i in firsts]  # task-mean: once, from the first pca
     meta0 = tables.read_metadata(parts[0] / "paths.parquet")
     meta = {"models": infos, "dataset_version": meta0["dataset_version"], "settings": meta0["settings"]}
     frames = {n: pd.concat([pd.read_parquet(p / f"{n}.parquet") for p in parts], ignore_index=True) for n in PART_TABLES}
@@ -232,10 +247,12 @@ def publish(parts: list[str | os.PathLike[str]], table_path: Callable[[str], Pat
                                                "train_trajectories", "best_val_loss")} for i in infos]
                            ).drop_duplicates("run_id")  # a refined family shares its model's run
     t2 = tables.summarise(frames["paths"], budgets)
+    settings = EvalConfig.from_dict(meta["settings"])
     frames.update(table2=t2, robustness=tables.robustness(t2), loss_comparison=tables.loss_comparison(t2),
-                  train_vs_test=tables.train_vs_test(t2, meta["settings"]["split"], meta["settings"].get("compare_split")))
+                  train_vs_test=tables.train_vs_test(t2, settings.split, settings.compare_split),
+                  noise_sweep=tables.noise_sweep(frames["paths"], settings.split, settings.noise_of))
     written = {n: str(tables.write_table(df, n, table_path(n), meta)) for n, df in frames.items()}
-    drawn = _figures(parts, own, t2, figure_path) if figures else {}
+    drawn = _figures(parts, own, t2, frames["noise_sweep"], figure_path) if figures else {}
     if dump_path:
         from trajectory_lib.evaluation.dump import copy_models
 
@@ -315,11 +332,13 @@ def _keep_previous(frames: dict[str, pd.DataFrame], infos: list[dict[str, Any]],
     return out, kept + infos
 
 
-def _figures(parts: list[Path], infos: list[dict[str, Any]], t2: pd.DataFrame, figure_path: Callable[[str], Path]
-             ) -> dict[str, str]:
+def _figures(parts: list[Path], infos: list[dict[str, Any]], t2: pd.DataFrame, sweep: pd.DataFrame,
+             figure_path: Callable[[str], Path]) -> dict[str, str]:
     from trajectory_lib.evaluation import plots
 
     out = {"eval_bars": str(plots.accuracy_bars(t2, figure_path("eval_bars")))}
+    if len(sweep):
+        out["eval_noise_sweep"] = str(plots.noise_sweep(sweep, figure_path("eval_noise_sweep")))
     for p, info in zip(parts, infos):
         d = dict(np.load(p / "figures.npz"))
         tasks = [str(t) for t in d["tasks"]]

@@ -1,7 +1,8 @@
 """One model scored by the paper's protocol (SPEC 7) on command paths: the numbers behind every table.
 
 For each split's command set and each input condition (clean, Gaussian, uniform noise; the
-noise only on the main split):
+noise only on the main split; the noise sweep's levels, evaluation/config.py, path
+characteristics only):
 
 - pose characteristics at every step from ``pose_samples`` posterior samples per command
   (AP_p, RP_l, AP_beta, AP_gamma, RP_beta, RP_gamma; metrics/iso9283.py);
@@ -57,14 +58,14 @@ class ModelEvaluation:
 
 
 def perturb(x: np.ndarray, condition: str, cfg: EvalConfig, rng: np.random.Generator) -> np.ndarray:
-    """The command as the encoder sees it: clean, + N(0, variance), or + U(-peak, peak) (SPEC 7)."""
-    if condition == "clean":
+    """The command as the encoder sees it: clean, + N(0, variance), or + U(-peak, peak) (SPEC 7),
+    at the condition's level (EvalConfig.noise_of)."""
+    kind, level = cfg.noise_of(condition)
+    if kind == "none":
         return x
-    if condition == "gaussian":
-        return (x + rng.normal(0.0, np.sqrt(cfg.gaussian_variance), x.shape)).astype(np.float32)
-    if condition == "uniform":
-        return (x + rng.uniform(-cfg.uniform_peak, cfg.uniform_peak, x.shape)).astype(np.float32)
-    raise ValueError(f"condition {condition!r}")
+    if kind == "gaussian":
+        return (x + rng.normal(0.0, np.sqrt(level), x.shape)).astype(np.float32)
+    return (x + rng.uniform(-level, level, x.shape)).astype(np.float32)
 
 
 def evaluate_model(model: torch.nn.Module, model_info: dict[str, Any], command_sets: dict[str, CommandSet],
@@ -101,6 +102,11 @@ def evaluate_model(model: torch.nn.Module, model_info: dict[str, Any], command_s
                                           "command_joints": command.joints, "path_joints": path.joints}
             if keep_samples:
                 out.samples[(split, condition)] = SampleSet(command, pose, path, cs.label, cs.key_id, cs.pen)
+        for condition in (cfg.sweep_conditions() if split == main else ()):  # path characteristics only
+            rng = np.random.default_rng(seed_int(cfg.seed, split, condition, "noise"))
+            gen = torch.Generator(sampler.device).manual_seed(seed_int(cfg.seed, split, condition, "samples"))
+            path = sampler.poses(sampler.posterior(perturb(cs.x, condition, cfg, rng), cs.label, cfg.path_samples, gen))
+            paths.append(_path_rows(cs, split, condition, command, path, None))
     out.pose_steps, out.paths, out.reconstruction = _concat(steps), _concat(paths), _concat(recon)
     if extras:
         out.interpolation = latent_interpolation(sampler, command_sets[main], cfg.interpolation_steps)

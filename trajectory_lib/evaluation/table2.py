@@ -149,6 +149,8 @@ def markdown(table2: pd.DataFrame, split: str = "test", dataset_version: str = "
     for recipe in sorted(set(t.recipe), key=lambda r: (r == "pca", r != "paper", r)):
         g = t[t.recipe == recipe]
         latents = [k for k in LATENTS if k in set(g.latent)]
+        if not latents:  # task-mean: no latent size, no Table 2 of its own
+            continue
         models = ", ".join(f"{m} v{v}" for m, v in sorted(set(zip(g.model, g.model_version))))
         lines += [f"## recipe `{recipe}` ({models})", "", "| task | " + " | ".join(f"Model {k}" for k in latents) + " |",
                   "|---|" + "---:|" * len(latents)]
@@ -157,3 +159,22 @@ def markdown(table2: pd.DataFrame, split: str = "test", dataset_version: str = "
                          f"| {name} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)
+
+
+def noise_sweep_table(sweep: pd.DataFrame) -> Any:
+    """A rich Table of the noise sweep (metrics/tables.py noise_sweep): one row per family and
+    noise kind, the mean path accuracy at each level (0 = clean), cm."""
+    from rich.table import Table
+
+    split = sweep.split.iloc[0]
+    levels = sorted(sweep.level.unique())
+    table = Table(title=f"Noise sweep: path accuracy AP, cm, mean over the {split} command paths, against the "
+                        "input noise's level (Gaussian: variance, uniform: peak; the paper's: 0.01)")
+    table.add_column("model")
+    table.add_column("noise")
+    for v in levels:
+        table.add_column("clean" if v == 0 else f"{v:g}", justify="right")
+    for (model, noise), g in sweep.groupby(["model", "noise"], sort=True):
+        by = dict(zip(g.level, g.path_accuracy_cm_mean))
+        table.add_row(model, noise, *[f"{by[v]:.2f}" if v in by else "-" for v in levels])
+    return table

@@ -17,6 +17,8 @@ Tables::
                       task x model x split x condition, with the model's training budget
     reconstruction    one row per model x split x command: decoded from z = mu and from sampled z
     robustness        table2's rows for the noisy inputs beside the clean ones (deltas)
+    noise_sweep       per model x noise kind x level: path characteristics over every command
+                      path of the main split (level 0 = the clean input, in each kind's curve)
     loss_comparison   per task x latent: the paper recipe vs task-space (where both exist)
     train_vs_test     per task x model: the summary on the compare split's (train) vs the main
                       split's (test) command paths
@@ -131,9 +133,20 @@ TRAIN_VS_TEST = pa.schema(
     + [_f(f"{s}_{m}_mean", pa.float64(), _CM, f"{m} mean on the {s} split's command paths")
        for s in ("compare", "main") for m in ("path_accuracy_cm", "path_repeatability_cm")])
 
+NOISE_SWEEP = pa.schema(
+    MODEL_KEYS + [_f("split", pa.string(), "", "where the command paths come from"),
+                  _f("noise", pa.string(), "", "gaussian | uniform, added to the normalised command"),
+                  _f("level", pa.float64(), "", "the Gaussian's variance or the uniform's peak, normalised joint units; 0 = clean"),
+                  _f("condition", pa.string(), "", "the rows' condition in paths / table2"),
+                  _f("n_commands", pa.int32(), "", "command paths (every task)")]
+    + _cols(("path_accuracy_cm_mean", _CM, "mean over the command paths of the path accuracy (time-step pairing)"),
+            ("path_accuracy_cm_std", _CM, "sample std over the command paths"),
+            ("path_repeatability_cm_mean", _CM, "mean over the command paths of the path repeatability")))
+
 SCHEMAS: dict[str, pa.Schema] = {"pose_steps": POSE_STEPS, "paths": PATHS, "table2": TABLE2,
                                  "reconstruction": RECONSTRUCTION, "robustness": ROBUSTNESS,
-                                 "loss_comparison": LOSS_COMPARISON, "train_vs_test": TRAIN_VS_TEST}
+                                 "loss_comparison": LOSS_COMPARISON, "train_vs_test": TRAIN_VS_TEST,
+                                 "noise_sweep": NOISE_SWEEP}
 
 
 def summarise(paths: pd.DataFrame, budgets: pd.DataFrame) -> pd.DataFrame:
@@ -155,6 +168,29 @@ def robustness(table2: pd.DataFrame) -> pd.DataFrame:
     out["delta_path_accuracy_cm"] = out.path_accuracy_cm_mean - out.clean_path_accuracy_cm_mean
     out["delta_path_repeatability_cm"] = out.path_repeatability_cm_mean - out.clean_path_repeatability_cm_mean
     return out
+
+
+def noise_sweep(paths: pd.DataFrame, split: str, noise_of: Any) -> pd.DataFrame:
+    """The noise sweep from the per-command path rows of ``split``: ``noise_of(condition)`` ->
+    (kind, level) (evaluation/config.py EvalConfig.noise_of); the clean rows open both kinds'
+    curves at level 0."""
+    keys = ["model", "model_version", "run_id", "latent", "recipe"]
+    p = paths[paths.split == split]
+    kinds = {c: noise_of(c) for c in p.condition.unique()}
+    rows = []
+    for kind in sorted({k for k, _ in kinds.values() if k != "none"}):
+        for c, (k, level) in kinds.items():
+            if k not in ("none", kind):
+                continue
+            g = p[p.condition == c].groupby(keys, sort=False, dropna=False)
+            df = pd.concat([g.size().rename("n_commands"),
+                            g.path_accuracy_cm.mean().rename("path_accuracy_cm_mean"),
+                            g.path_accuracy_cm.std(ddof=1).rename("path_accuracy_cm_std"),
+                            g.path_repeatability_cm.mean().rename("path_repeatability_cm_mean")], axis=1).reset_index()
+            rows.append(df.assign(split=split, noise=kind, level=float(level), condition=c))
+    if not rows:
+        return pd.DataFrame({f.name: pd.Series(dtype=object) for f in NOISE_SWEEP})
+    return pd.concat(rows, ignore_index=True).sort_values(["model", "noise", "level"], ignore_index=True)
 
 
 def loss_comparison(table2: pd.DataFrame) -> pd.DataFrame:

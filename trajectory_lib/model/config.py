@@ -134,6 +134,14 @@ class TrainConfig:
     stream_copy: bool = True
     block_rows: int = 8  # contiguous shard rows read with one h5py slice (data.py)
     progress: bool = True  # rich progress bar on stderr
+    # the denoising criterion (Im et al. 2017): this fraction of the training trajectories reach
+    # the encoder with noise added, the decoder's target staying the clean path; half Gaussian,
+    # half uniform, at a level log-uniform in [input_noise_min, input_noise_max] (a Gaussian's
+    # variance, a uniform's peak; the evaluation's noise, in the shards' units; training.py).
+    # 0 = off (the paper)
+    input_noise: float = 0.0
+    input_noise_min: float = 1e-4
+    input_noise_max: float = 0.01
 
 
 # Recipes: named overrides of the model / loss / loop sections (catalog ``train.recipes``). A
@@ -245,6 +253,9 @@ def train_from_dict(data: dict[str, Any] | None) -> TrainConfig:
     if cfg.ema_decay >= 1:  # the range check admits 1.0: an average that never leaves the initial weights
         raise ConfigError(f"train.loop.ema_decay = {cfg.ema_decay!r}: must be a number in [0, 1) "
                           "(0 turns the moving average off)")
+    if cfg.input_noise_min > cfg.input_noise_max:
+        raise ConfigError(f"train.loop.input_noise_min = {cfg.input_noise_min!r} exceeds input_noise_max = "
+                          f"{cfg.input_noise_max!r}")
     if not (isinstance(cfg.preload, bool) or cfg.preload == "auto"):
         raise ConfigError(f"train.loop.preload = {cfg.preload!r}: must be true, false or auto")
     for name in ("progress", "stream_copy"):
@@ -269,6 +280,8 @@ _RANGES: dict[str, tuple[type, float | None, float | None, bool]] = {
     "loop.rmsprop_eps": (float, 0, None, True), "loop.patience": (int, 1, None, False),
     "loop.min_delta": (float, 0, None, False), "loop.seed": (int, 0, 2**63 - 1, False),
     "loop.threads": (int, 1, None, False), "loop.block_rows": (int, 1, None, False),
+    "loop.input_noise": (float, 0, 1, False), "loop.input_noise_min": (float, 0, None, True),
+    "loop.input_noise_max": (float, 0, None, True),
 }
 
 

@@ -40,14 +40,19 @@ from trajectory_lib.model.config import LossConfig
 from trajectory_lib.model.torch_fk import TorchFK
 
 
-def kl_per_unit(mu: Tensor, logvar: Tensor, prior: tuple[Tensor, Tensor] | None = None) -> Tensor:
-    """Closed-form KL(N(mu, s^2) || p) of each latent unit, averaged over the batch: (k,). p is
-    N(0, I), or N(m, v) for ``prior`` = (m, log v) (a learned conditional prior):
+def kl_elements(mu: Tensor, logvar: Tensor, prior: tuple[Tensor, Tensor] | None = None) -> Tensor:
+    """Closed-form KL(N(mu, s^2) || p) of each datum and latent unit: (B, k). p is N(0, I), or
+    N(m, v) for ``prior`` = (m, log v) (a learned conditional prior):
     1/2 (log v - log s^2 + (s^2 + (mu - m)^2) / v - 1)."""
     if prior is None:
-        return (-0.5 * (1 + logvar - mu.square() - logvar.exp())).mean(dim=0)
+        return -0.5 * (1 + logvar - mu.square() - logvar.exp())
     m, log_v = prior
-    return (0.5 * (log_v - logvar + (logvar.exp() + (mu - m).square()) / log_v.exp() - 1)).mean(dim=0)
+    return 0.5 * (log_v - logvar + (logvar.exp() + (mu - m).square()) / log_v.exp() - 1)
+
+
+def kl_per_unit(mu: Tensor, logvar: Tensor, prior: tuple[Tensor, Tensor] | None = None) -> Tensor:
+    """The KL of each latent unit averaged over the batch: (k,) (kl_elements)."""
+    return kl_elements(mu, logvar, prior).mean(dim=0)
 
 
 def kl_divergence(mu: Tensor, logvar: Tensor) -> Tensor:
@@ -58,16 +63,21 @@ def kl_divergence(mu: Tensor, logvar: Tensor) -> Tensor:
 def cvae_loss(cfg: LossConfig, x_hat: Tensor, x: Tensor, mu: Tensor, logvar: Tensor,
               fk: TorchFK | None = None, with_task_space: bool | None = None, kl_scale: float = 1.0,
               fit_scale: Tensor | None = None, prior: tuple[Tensor, Tensor] | None = None) -> dict[str, Tensor]:
-    """Loss parts {recon, mae, kl, task_space, total} (module docstring for the reductions).
+    """Loss parts {recon, mae, kl, task_space, tip_smax, total, total_each} (module docstring for
+    the reductions). ``total_each`` (B,) is each datum's own objective with the plain KL (free bits
+    act on batch means, so without them ``total`` is its mean): what a per-datum search minimises.
 
     ``task_space`` is computed when the kind is "task-space" (then it enters ``total``), or
     when ``with_task_space`` asks for it as a metric (e.g. on validation); NaN otherwise."""
     abs_err = (x_hat - x).abs()
-    recon = (abs_err if fit_scale is None else abs_err / fit_scale).sum(dim=(1, 2)).mean()
-    kl_k = kl_per_unit(mu, logvar, prior)
+    recon_each = (abs_err if fit_scale is None else abs_err / fit_scale).sum(dim=(1, 2))
+    kl_each_unit = kl_elements(mu, logvar, prior)
+    kl_k = kl_each_unit.mean(dim=0)
     kl = kl_k.sum()
     kl_term = kl_k.clamp_min(cfg.free_bits).sum() if cfg.free_bits > 0 else kl
-    total = recon + (cfg.kl_weight * kl_scale) * kl_term
+    weight = cfg.kl_weight * kl_scale
+    total = recon_each.mean() + weight * kl_term
+    total_each = recon_each + weight * kl_each_unit.sum(dim=1)
     use_ts = cfg.kind == "task-space"
     nan = torch.full((), float("nan"), device=x.device)
     ts, smax = nan, nan
@@ -78,9 +88,12 @@ def cvae_loss(cfg: LossConfig, x_hat: Tensor, x: Tensor, mu: Tensor, logvar: Ten
         ts = d.mean()
         if use_ts:
             total = total + cfg.task_space_weight * ts
+            total_each = total_each + cfg.task_space_weight * d.mean(dim=1)
         if cfg.tip_weight > 0:
             t = cfg.tip_temperature
-            smax = (t * (torch.logsumexp(d / t, dim=1) - math.log(d.shape[1]))).mean()
+            smax_each = t * (torch.logsumexp(d / t, dim=1) - math.log(d.shape[1]))
+            smax = smax_each.mean()
             total = total + cfg.tip_weight * smax
-    return {"recon": recon, "mae": abs_err.mean().detach(), "kl": kl, "task_space": ts, "tip_smax": smax,
-            "total": total}
+            total_each = total_each + cfg.tip_weight * smax_each
+    return {"recon": recon_each.mean(), "mae": abs_err.mean().detach(), "kl": kl, "task_space": ts,
+            "tip_smax": smax, "total": total, "total_each": total_each}

@@ -81,6 +81,26 @@ class PCAModel(nn.Module):
         return self.decode(mu + torch.exp(0.5 * logvar) * eps, y), mu, logvar
 
 
+class TaskMeanModel(nn.Module):
+    """The per-task mean trajectory as a model, from a fitted baseline: every code decodes to m_y
+    and the posterior is a point at 0. It scores what knowing only the task gives, whatever the
+    input (noise included): the floor an encoder must beat."""
+
+    def __init__(self, pca: PCAModel):
+        super().__init__()
+        self.pca = pca
+
+    def one_hot(self, label: Tensor) -> Tensor:
+        return self.pca.one_hot(label)
+
+    def encode(self, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+        mu = torch.zeros((len(x), self.pca.cfg.latent), dtype=y.dtype, device=y.device)
+        return mu, torch.full_like(mu, -80.0)  # sigma e^-40: sampled codes are the point 0
+
+    def decode(self, z: Tensor, y: Tensor) -> Tensor:
+        return self.pca.decode(torch.zeros_like(z), y)
+
+
 def fit_pca(manifest_path: str | os.PathLike[str], latent: int, split: str = "train") -> PCAModel:
     """Fit the baseline on a split of a shard manifest (``fit_pca_on``)."""
     with ShardBatches(manifest_path, split, 256) as data:

@@ -332,7 +332,8 @@ def _train_epoch(model: CVAE, opt: torch.optim.Optimizer, data: ShardBatches, lo
         for group in opt.param_groups:
             group["lr"] = lr
         x, label = x.to(device, non_blocking=True), label.to(device, non_blocking=True)
-        x_hat, mu, logvar = model(x, label, generator=gen)
+        x_in = corrupt(x, train_cfg, gen) if train_cfg.input_noise > 0 else x
+        x_hat, mu, logvar = model(x_in, label, generator=gen)  # the target stays the clean x
         parts = cvae_loss(loss_cfg, x_hat, x, mu, logvar, fk, kl_scale=kl_scale, fit_scale=scale,
                           prior=model.prior(model.one_hot(label)))
         opt.zero_grad(set_to_none=True)
@@ -348,6 +349,22 @@ def _train_epoch(model: CVAE, opt: torch.optim.Optimizer, data: ShardBatches, lo
 
 
 @torch.no_grad()
+def corrupt(x: torch.Tensor, cfg: TrainConfig, gen: torch.Generator) -> torch.Tensor:
+    """The denoising criterion's encoder input (Im et al. 2017; config.TrainConfig.input_noise):
+    a fraction of the trajectories get Gaussian or uniform noise, half each, at a level
+    log-uniform in [input_noise_min, input_noise_max] (variance, peak), as the evaluation
+    perturbs a command (evaluation/study.py ``perturb``); the rest stay clean."""
+    b = len(x)
+    u = torch.rand((b, 3), generator=gen, device=x.device, dtype=x.dtype)
+    lo, hi = math.log(cfg.input_noise_min), math.log(cfg.input_noise_max)
+    level = torch.exp(lo + (hi - lo) * u[:, 1])
+    gaussian = u[:, 2] < 0.5
+    scale = torch.where(gaussian, level.sqrt(), level) * (u[:, 0] < cfg.input_noise)
+    normal = torch.randn(x.shape, generator=gen, device=x.device, dtype=x.dtype)
+    flat = 2 * torch.rand(x.shape, generator=gen, device=x.device, dtype=x.dtype) - 1
+    return x + scale[:, None, None] * torch.where(gaussian[:, None, None], normal, flat)
+
+
 def ema_update(averaged: torch.nn.Module, model: torch.nn.Module, decay: float, step: int) -> None:
     """averaged <- d averaged + (1 - d) model, d = min(decay, (1 + step) / (10 + step)): the
     warm-up of TensorFlow's ExponentialMovingAverage (num_updates), so that early averages are
