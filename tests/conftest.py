@@ -48,8 +48,13 @@ def prefect_api():
 
 def pytest_collection_modifyitems(config, items):
     """The quick tier (`-m "not slow and not e2e"`, README) leaves out every flow test: each runs
-    flows on a real Prefect server, builds or trains (seconds to minutes)."""
+    flows on a real Prefect server, builds or trains (seconds to minutes).
+
+    Then the longest first (e2e, then slow, each module's tests kept together): xdist hands
+    tests out in this order, so the two workers end together instead of one waiting on a long
+    test started last (longest-processing-time-first scheduling)."""
     flows = TESTS / "flows"
     for item in items:
         if flows in Path(str(item.fspath)).parents:
             item.add_marker(pytest.mark.slow)
+    items.sort(key=lambda it: (it.get_closest_marker("e2e") is None, it.get_closest_marker("slow") is None))

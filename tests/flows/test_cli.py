@@ -125,7 +125,11 @@ def test_cli_runs_share_one_migrated_server_database_and_record_their_runs(fixtu
     import sqlite3
     from importlib.metadata import version
 
-    env = {**_env(tmp_path), "TRAJECTORY_CACHE_DIR": str(tmp_path / "cache")}
+    from trajectory_lib.core import kernel_cache
+
+    # a new cache folder for the server's database; the session's compiled kernels (not a recompile per run)
+    env = {**_env(tmp_path), "TRAJECTORY_CACHE_DIR": str(tmp_path / "cache"),
+           "NUMBA_CACHE_DIR": str(kernel_cache.cache_folder())}
     db = tmp_path / "cache" / "prefect" / f"server-{version('prefect')}.db"
 
     def cmd(name: str) -> list[str]:

@@ -85,11 +85,14 @@ def test_cli_evaluate_writes_every_table_and_figure_and_prints_table_2(built, tm
         assert table.schema.names == SCHEMAS[name].names
         assert {m["model"] for m in read_metadata(path)["models"]} == {
             "cvae-latent16-fit", "cvae-latent32-fit", "cvae-latent16-fit+refined", "cvae-latent32-fit+refined",
-            "pca-latent16", "pca-latent32"}  # the linear code has no encoder to refine
+            "pca-latent16", "pca-latent32", "task-mean"}  # the linear code has no encoder to refine
     t2 = pd.read_parquet(catalog.path("metric_tables", table="table2"))  # pandas alone
-    assert set(t2.latent) == {16, 32} and set(t2.task) == set(CATS) and set(t2.recipe) == {"fit", "fit+refined", "pca"}
+    assert set(t2.latent) == {0, 16, 32} and set(t2.task) == set(CATS)
+    assert set(t2.recipe) == {"fit", "fit+refined", "pca", "task-mean"}  # task-mean: once, not per pca size
+    assert "Noise sweep: path accuracy AP" in out and "Table 2 (task-mean" not in out
     for fig in ("eval_bars", "eval_paths_cvae-latent16-fit", "eval_joints_cvae-latent32-fit",
-                "eval_interpolation_cvae-latent16-fit", "eval_paths_pca-latent16", "eval_paths_cvae-latent16-fit+refined"):
+                "eval_interpolation_cvae-latent16-fit", "eval_paths_pca-latent16", "eval_paths_cvae-latent16-fit+refined",
+                "eval_noise_sweep"):
         assert catalog.path("figures", name=fig).stat().st_size > 5_000
     assert dump.stat().st_size > 10_000
     champion_run = MlflowClient(_uri(root)).get_model_version_by_alias("cvae-latent16-fit", "champion").run_id
@@ -425,6 +428,7 @@ def test_a_build_publishing_while_a_streaming_training_reads_loses_no_file(built
     """`flow run train` streaming from the shards (no preload, no stream copy) while
     `flow run build-dataset` publishes a new version on the same data root: the training ends
     on the version it started with, and both versions verify afterwards."""
+    import signal
     import subprocess
     import sys
     import time
@@ -446,7 +450,7 @@ def test_a_build_publishing_while_a_streaming_training_reads_loses_no_file(built
     pointer = _manifest_of(root)
     old = json.loads(pointer.read_text())["dataset_version"]
     trainer = subprocess.Popen([sys.executable, "-m", "flows.cli", "run", "train", "--latent", "16", "--recipe", "fit",
-                                "--epochs", "300", "--data-root", str(root)], env=env, stdout=subprocess.PIPE,
+                                "--epochs", "6", "--data-root", str(root)], env=env, stdout=subprocess.PIPE,
                                stderr=subprocess.STDOUT, text=True)
     deadline, ckpt = time.time() + 180, None
     while ckpt is None and time.time() < deadline and trainer.poll() is None:
@@ -455,15 +459,21 @@ def test_a_build_publishing_while_a_streaming_training_reads_loses_no_file(built
         time.sleep(0.1)
     assert ckpt is not None, "the training never reached its first checkpoint"
     assert versions.is_pinned(pointer.parent, old)  # it holds the version it reads
-    build = subprocess.run([sys.executable, "-m", "flows.cli", "run", "build-dataset", "--source", str(fixtures_dir),
-                            "--categories", ",".join(CATS), "--per-class", "20", "--data-root", str(root)],
-                           env=env, capture_output=True, text=True, timeout=600)
+    # the trainer is paused mid-training (its open shards, its pin) while the build publishes, so
+    # the overlap is certain whatever the machine's speed; then it reads its remaining epochs
+    os.kill(trainer.pid, signal.SIGSTOP)
+    try:
+        build = subprocess.run([sys.executable, "-m", "flows.cli", "run", "build-dataset", "--source", str(fixtures_dir),
+                                "--categories", ",".join(CATS), "--per-class", "20", "--data-root", str(root)],
+                               env=env, capture_output=True, text=True, timeout=600)
+    finally:
+        os.kill(trainer.pid, signal.SIGCONT)
     assert build.returncode == 0, build.stderr[-3000:]
     new = json.loads(pointer.read_text())["dataset_version"]
-    still_reading = trainer.poll() is None
+    assert new != old and read_checkpoint_state(ckpt)["epoch"] < 6, "the training had ended: no overlap tested"
     out = trainer.communicate(timeout=600)[0]
     assert trainer.returncode == 0, out[-3000:]
-    assert new != old and still_reading, "the build published after the training had ended: no overlap tested"
+    assert read_checkpoint_state(ckpt)["epoch"] == 6  # it went on reading the old version's shards
     sidecar = json.loads((ckpt.parent / "model.json").read_text())
     assert sidecar["dataset_version"] == old
     assert verify(versions.version_manifest(pointer.parent, old)) == [] and verify(pointer) == []

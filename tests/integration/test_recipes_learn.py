@@ -50,7 +50,10 @@ def _overfit(name: str, manifest: Path, out: Path):
     loop = replace(s.loop, batch_size=32, max_steps=OVERFIT_STEPS, epochs=10_000, warmup_steps=20,
                    patience=10_000, patience_steps=0, val_split="train", device="cpu", progress=False)
     loss = replace(s.loss, kl_warmup_steps=min(s.loss.kl_warmup_steps, 100))
-    result = train(replace(s.model, latent=16), loss, loop, manifest, out, resume=False, recipe=name)
+    # half the default widths: the same verdicts in 0.6x the time (measured 2026-12-23, alone on the
+    # 2-core host: fit 3.54 cm in 44 s, paper 25.1 cm; at the default widths fit 3.22 cm in 71 s)
+    result = train(replace(s.model, latent=16, channels=(16, 32, 64, 128)), loss, loop, manifest, out, resume=False,
+                   recipe=name)
     return result, _mu_tip_max_cm(result.model, manifest)
 
 
