@@ -14,7 +14,9 @@ given step budget (``max_steps``; the recipe's early stopping may end it sooner)
   averaged over the test trajectories (cm);
 - Table 2 path accuracy / repeatability (cm, time-step pairing, clean input) on the test and
   train command paths (evaluation/study.py with the catalog's evaluate settings: 10 commands
-  per task, 10 posterior samples each): the numbers the main job reports;
+  per task, 10 posterior samples each): the numbers the main job reports; and the accuracy on
+  the val and test command paths under the paper's Gaussian (variance 0.01) and uniform (peak
+  0.01) noise (``*_gauss``, ``*_unif``; val chooses, test reports);
 - with the catalog's ``evaluate.refine_steps`` > 0, the mu-decode max error and Table 2 again with
   each drawing's posterior mean refined (model/inference.py): the ``+refined`` family's numbers
   (columns ``*_refined``).
@@ -113,14 +115,22 @@ def mu_tip_errors(model: torch.nn.Module, manifest: Path, split: str, refinement
 
 def table2(model: torch.nn.Module, manifest: Path, eval_section: dict[str, Any], refinement: Refining = None,
            suffix: str = "") -> dict[str, float]:
-    cfg = replace(EvalConfig.from_dict(eval_section), split="test", compare_split="train", conditions=("clean",))
-    ev = evaluate_model(model, {}, command_sets(manifest, cfg), cfg, extras=False, refinement=refinement)
+    """Table 2's means on the test and train command paths, and on test and val under the
+    paper's two noises (``_gauss``, ``_unif``): val to choose settings by, test to report."""
+    base = replace(EvalConfig.from_dict(eval_section), noise_sweep=(), conditions=("clean", "gaussian", "uniform"))
     out = {}
-    split = np.asarray(ev.paths["split"])
-    for s in ("test", "train"):
-        sel = split == s
-        out[f"ap_{s}{suffix}_cm"] = float(np.mean(np.asarray(ev.paths["path_accuracy_cm"])[sel]))
-        out[f"rp_{s}{suffix}_cm"] = float(np.mean(np.asarray(ev.paths["path_repeatability_cm"])[sel]))
+    for main, compare in (("test", "train"), ("val", None)):
+        cfg = replace(base, split=main, compare_split=compare)
+        ev = evaluate_model(model, {}, command_sets(manifest, cfg), cfg, extras=False, refinement=refinement)
+        split, condition = np.asarray(ev.paths["split"]), np.asarray(ev.paths["condition"])
+        for s in (main, compare) if compare else (main,):
+            for c, tag in (("clean", ""), ("gaussian", "_gauss"), ("uniform", "_unif")):
+                sel = (split == s) & (condition == c)
+                if not sel.any():
+                    continue
+                out[f"ap_{s}{tag}{suffix}_cm"] = float(np.mean(np.asarray(ev.paths["path_accuracy_cm"])[sel]))
+                if not tag:
+                    out[f"rp_{s}{suffix}_cm"] = float(np.mean(np.asarray(ev.paths["path_repeatability_cm"])[sel]))
     return out
 
 
@@ -191,7 +201,9 @@ COLUMNS = [("label", "{}"), ("recipe", "{}"), ("latent", "{}"), ("steps", "{}"),
            ("val_mae", "{:.4f}"), ("val_kl", "{:.1f}"), ("active_units", "{:.0f}"), ("test_tip_max_cm", "{:.2f}"),
            ("test_tip_mean_cm", "{:.2f}"), ("ap_test_cm", "{:.2f}"), ("rp_test_cm", "{:.2f}"),
            ("ap_train_cm", "{:.2f}"), ("rp_train_cm", "{:.2f}"), ("test_tip_max_refined_cm", "{:.2f}"),
-           ("ap_test_refined_cm", "{:.2f}"), ("rp_test_refined_cm", "{:.2f}"), ("ap_train_refined_cm", "{:.2f}")]
+           ("ap_test_refined_cm", "{:.2f}"), ("rp_test_refined_cm", "{:.2f}"), ("ap_train_refined_cm", "{:.2f}"),
+           ("ap_val_cm", "{:.2f}"), ("ap_val_gauss_cm", "{:.2f}"), ("ap_val_unif_cm", "{:.2f}"),
+           ("ap_test_gauss_cm", "{:.2f}"), ("ap_test_unif_cm", "{:.2f}")]
 
 
 def print_table(rows: list[dict[str, Any]]) -> None:
