@@ -348,7 +348,6 @@ def _train_epoch(model: CVAE, opt: torch.optim.Optimizer, data: ShardBatches, lo
     return sums.means(), lr, sums.n
 
 
-@torch.no_grad()
 def corrupt(x: torch.Tensor, cfg: TrainConfig, gen: torch.Generator) -> torch.Tensor:
     """The denoising criterion's encoder input (Im et al. 2017; config.TrainConfig.input_noise):
     a fraction of the trajectories get Gaussian or uniform noise, half each, at a level
@@ -365,6 +364,7 @@ def corrupt(x: torch.Tensor, cfg: TrainConfig, gen: torch.Generator) -> torch.Te
     return x + scale[:, None, None] * torch.where(gaussian[:, None, None], normal, flat)
 
 
+@torch.no_grad()
 def ema_update(averaged: torch.nn.Module, model: torch.nn.Module, decay: float, step: int) -> None:
     """averaged <- d averaged + (1 - d) model, d = min(decay, (1 + step) / (10 + step)): the
     warm-up of TensorFlow's ExponentialMovingAverage (num_updates), so that early averages are
