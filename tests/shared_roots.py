@@ -19,7 +19,7 @@ import yaml
 from trajectory_lib.core.catalog import default_catalog_path
 
 SMALL_EVALUATION = {"commands_per_task": 3, "pose_samples": 6, "path_samples": 4, "refine_steps": 5,
-                    "interpolation_steps": 3}
+                    "interpolation_steps": 3, "noise_sweep": [0.001]}
 SMALL_ANIMATION = {"per_task": 1, "frames": 6, "width": 96, "height": 72}
 
 

@@ -21,18 +21,39 @@ def flow_catalog(tmp_path_factory) -> Path:
     return small_catalog(tmp_path_factory.mktemp("catalog") / "catalog.yaml")
 
 
+def _made_once(tmp_path_factory, name: str, make) -> Path:
+    """``<shared>/<name>``, made by ``make(folder)`` once per test session: under pytest-xdist
+    the first worker to ask makes it (a file lock) and the other waits for it, instead of
+    making its own (one build and one training fewer on 2 cores)."""
+    import os
+
+    from filelock import FileLock
+
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base  # the workers' common folder
+    folder, done = shared / name, shared / f"{name}.done"
+    with FileLock(str(shared / f"{name}.lock")):
+        if not done.exists():
+            shutil.rmtree(folder, ignore_errors=True)  # a worker that failed half-way
+            folder.mkdir(parents=True)
+            make(folder)
+            done.touch()
+    return folder
+
+
 @pytest.fixture(scope="session")
 def built_once(prefect_api, fixtures_dir, flow_catalog, tmp_path_factory) -> Path:
     """``<base>/source`` (the fixture drawings) and ``<base>/data``: the three categories built."""
     from flows.build_dataset import build_dataset
 
-    base = tmp_path_factory.mktemp("built-once")
-    shutil.copytree(fixtures_dir, base / "source")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("TRAJECTORY_CATALOG", str(flow_catalog))
-        mp.delenv("MLFLOW_TRACKING_URI", raising=False)
-        build_dataset(source=str(base / "source"), categories=CATS, data_root=str(base / "data"), overrides=SPLIT)
-    return base
+    def make(base: Path) -> None:
+        shutil.copytree(fixtures_dir, base / "source")
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setenv("TRAJECTORY_CATALOG", str(flow_catalog))
+            mp.delenv("MLFLOW_TRACKING_URI", raising=False)
+            build_dataset(source=str(base / "source"), categories=CATS, data_root=str(base / "data"), overrides=SPLIT)
+
+    return _made_once(tmp_path_factory, "built-once", make)
 
 
 @pytest.fixture(scope="session")
@@ -40,12 +61,14 @@ def trained_once(built_once, flow_catalog, tmp_path_factory) -> Path:
     """A copy of ``built_once`` with ``cvae-latent16-fit`` v1, the champion (one epoch)."""
     from flows.train import train
 
-    base = copy_data_root(built_once, tmp_path_factory.mktemp("trained-once") / "base")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("TRAJECTORY_CATALOG", str(flow_catalog))
-        mp.delenv("MLFLOW_TRACKING_URI", raising=False)
-        train(latents=[16], recipes=["fit"], epochs=1, data_root=str(base / "data"))
-    return base
+    def make(folder: Path) -> None:
+        base = copy_data_root(built_once, folder / "base")
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setenv("TRAJECTORY_CATALOG", str(flow_catalog))
+            mp.delenv("MLFLOW_TRACKING_URI", raising=False)
+            train(latents=[16], recipes=["fit"], epochs=1, data_root=str(base / "data"))
+
+    return _made_once(tmp_path_factory, "trained-once", make) / "base"
 
 
 def _own_copy(base: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, flow_catalog: Path) -> Path:
