@@ -238,9 +238,8 @@ def test_ema_update_is_the_warmed_up_exponential_average_of_the_weights():
         assert torch.allclose(a, e, atol=1e-5) and not torch.allclose(a, p)
 
 
-def test_refined_posterior_lowers_each_datums_own_loss_and_leaves_the_weights():
-    from trajectory_lib.model.inference import Refinement, refine_posterior
-
+def _refinement_case():
+    """An untrained CVAE of the fit recipe's kind and four smooth trajectories of two tasks."""
     torch.manual_seed(0)
     cfg = ModelConfig(latent=8, channels=(8, 16, 32, 64), n_tasks=2, normalization="dataset", output="linear",
                       prior="learned")
@@ -248,7 +247,13 @@ def test_refined_posterior_lowers_each_datums_own_loss_and_leaves_the_weights():
     model.fit_statistics(np.full(7, 0.5), np.full(7, 0.05), np.full((2, 512, 7), 0.5))
     t = torch.linspace(0, 1, 512)[None, :, None]
     x = (0.5 + 0.05 * torch.sin(6 * t * torch.arange(1, 8) + torch.arange(4)[:, None, None])).float()
-    y = model.one_hot(torch.tensor([0, 1, 0, 1]))
+    return model, x, model.one_hot(torch.tensor([0, 1, 0, 1]))
+
+
+def test_refined_posterior_lowers_each_datums_own_loss_and_leaves_the_weights():
+    from trajectory_lib.model.inference import Refinement, refine_posterior
+
+    model, x, y = _refinement_case()
     loss = LossConfig(kl_weight=0.1, tip_weight=5000.0, free_bits=0.05)
     before = {k: v.clone() for k, v in model.state_dict().items()}
     mu, logvar = model.encode(x, y)
@@ -271,17 +276,6 @@ def test_refined_posterior_lowers_each_datums_own_loss_and_leaves_the_weights():
     torch.testing.assert_close(alone, mu_star[2:3], rtol=1e-4, atol=1e-5)
     assert all(p.grad is None for p in model.parameters())
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
-
-
-def _refinement_case():
-    torch.manual_seed(0)
-    cfg = ModelConfig(latent=8, channels=(8, 16, 32, 64), n_tasks=2, normalization="dataset", output="linear",
-                      prior="learned")
-    model = CVAE(cfg).eval()
-    model.fit_statistics(np.full(7, 0.5), np.full(7, 0.05), np.full((2, 512, 7), 0.5))
-    t = torch.linspace(0, 1, 512)[None, :, None]
-    x = (0.5 + 0.05 * torch.sin(6 * t * torch.arange(1, 8) + torch.arange(4)[:, None, None])).float()
-    return model, x, model.one_hot(torch.tensor([0, 1, 0, 1]))
 
 
 def test_the_per_datum_objective_is_the_batch_total_without_free_bits():
