@@ -14,6 +14,16 @@ if "TRAJECTORY_CACHE_DIR" not in os.environ:
 
     os.environ["TRAJECTORY_CACHE_DIR"] = tempfile.mkdtemp(prefix="trajectory-lib-tests-")
 
+# Two xdist workers on two cores: each process (and every CLI run it starts) computes on one
+# thread. Two trainings of two OpenMP threads each on two cores ran 3-7x slower than alone
+# (oversubscribed pools spin); loop.threads yields to TRAJECTORY_TORCH_THREADS (model/training.py).
+if int(os.environ.get("PYTEST_XDIST_WORKER_COUNT") or 1) > 1:
+    os.environ.setdefault("TRAJECTORY_TORCH_THREADS", "1")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import torch
+
+    torch.set_num_threads(1)
+
 TESTS = Path(__file__).parent
 FIXTURES = TESTS / "data" / "quickdraw"
 

@@ -47,8 +47,11 @@ def _recipe(name: str) -> TrainSection:
 def _overfit(name: str, manifest: Path, out: Path):
     """The recipe on the 32 trajectories for OVERFIT_STEPS steps, scored on them (train = val)."""
     s = _recipe(name)
+    # without the recipe's denoising criterion: an overfit measures what the code can hold, and
+    # input noise is a regulariser (test_a_denoising_trained_model_... covers it)
     loop = replace(s.loop, batch_size=32, max_steps=OVERFIT_STEPS, epochs=10_000, warmup_steps=20,
-                   patience=10_000, patience_steps=0, val_split="train", device="cpu", progress=False)
+                   patience=10_000, patience_steps=0, val_split="train", device="cpu", progress=False,
+                   input_noise=0.0)
     loss = replace(s.loss, kl_warmup_steps=min(s.loss.kl_warmup_steps, 100))
     # half the default widths: the same verdicts in 0.6x the time (measured 2026-12-23, alone on the
     # 2-core host: fit 3.54 cm in 44 s, paper 25.1 cm; at the default widths fit 3.22 cm in 71 s)
@@ -88,7 +91,7 @@ def test_a_denoising_trained_model_beats_the_same_model_trained_clean_on_noisy_i
     encoder is lost; the same model trained with noise is not, and stays close on clean input."""
     s = _recipe("fit")
     loop = replace(s.loop, batch_size=32, max_steps=150, epochs=10_000, warmup_steps=20, patience=10_000,
-                   patience_steps=0, val_split="train", device="cpu", progress=False)
+                   patience_steps=0, val_split="train", device="cpu", progress=False, input_noise=0.0)
     model = replace(s.model, latent=16, channels=(8, 16, 32, 64))
     loss = replace(s.loss, kl_warmup_steps=50)
     clean = train(model, loss, loop, overfit_set, tmp_path / "clean", resume=False, recipe="fit").model

@@ -123,7 +123,7 @@ class TrainConfig:
     patience_steps: int = 0  # > 0: patience in optimiser steps instead of epochs
     min_delta: float = 0.0  # an improvement must beat the best validation loss by more than this
     seed: int = 0  # model init, data order and reparameterisation noise are functions of it
-    threads: int = 2  # torch.set_num_threads (the workers have 2 cores)
+    threads: int = 2  # torch.set_num_threads (the workers have 2 cores); $TRAJECTORY_TORCH_THREADS overrides it
     train_split: Literal["train", "val", "test"] = "train"
     val_split: Literal["train", "val", "test"] = "val"  # early stopping watches this split
     device: Literal["auto", "cpu", "cuda"] = "auto"  # auto: CUDA when available

@@ -102,6 +102,11 @@ class TrainResult:
 Callback = Callable[[EpochMetrics], Any]
 
 
+# overrides loop.threads: processes that share the cores (two trainings, a test suite's
+# workers) each take fewer, since an oversubscribed OpenMP pool slows every step several times
+THREADS_ENV = "TRAJECTORY_TORCH_THREADS"
+
+
 def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -184,7 +189,7 @@ def _train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig,
            out: Path, callbacks: Iterable[Callback], resume: bool, tasks: Sequence[str] | None,
            stream_copy_dir: str | os.PathLike[str] | None, recipe: str) -> TrainResult:
     out.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(train_cfg.threads)
+    torch.set_num_threads(int(os.environ.get(THREADS_ENV) or train_cfg.threads))
     device = resolve_device(train_cfg.device)
     cb = [getattr(c, "on_epoch_end", c) for c in callbacks]
     train_data, val_data = _open_splits(manifest_path, train_cfg, tasks, stream_copy_dir)
