@@ -235,8 +235,8 @@ def publish(parts: list[str | os.PathLike[str]], table_path: Callable[[str], Pat
     {tables, figures, dataset_version, dump}."""
     parts = [Path(p) for p in parts]
     infos = [json.loads((p / "model.json").read_text()) for p in parts]
-    firsts = [i for i, info in enumerate(infos) if info["model"] not in {j["model"] for j in infos[:i]}]
-    parts, infos = [parts[i] for i in firsts], [infos[i] for i in firsts]  # task-mean: once, from the first pca
+    firsts = {info["model"]: i for i, info in reversed(list(enumerate(infos)))}  # task-mean: once, the first pca's
+    parts, infos = [parts[i] for i in sorted(firsts.values())], [infos[i] for i in sorted(firsts.values())]
     meta0 = tables.read_metadata(parts[0] / "paths.parquet")
     meta = {"models": infos, "dataset_version": meta0["dataset_version"], "settings": meta0["settings"]}
     frames = {n: pd.concat([pd.read_parquet(p / f"{n}.parquet") for p in parts], ignore_index=True) for n in PART_TABLES}

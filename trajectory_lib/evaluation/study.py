@@ -83,12 +83,9 @@ def evaluate_model(model: torch.nn.Module, model_info: dict[str, Any], command_s
     for split, cs in command_sets.items():
         command = sampler.poses(cs.x)
         for condition in (cfg.conditions if split == main else ("clean",)):
-            rng = np.random.default_rng(seed_int(cfg.seed, split, condition, "noise"))
-            x_in = perturb(cs.x, condition, cfg, rng)
-            gen = torch.Generator(sampler.device).manual_seed(seed_int(cfg.seed, split, condition, "samples"))
             # one draw: all of it for the pose characteristics, its first path_samples as the
             # attained paths (independent draws either way; a quarter less decoding and FK)
-            drawn = sampler.poses(sampler.posterior(x_in, cs.label, max(cfg.pose_samples, cfg.path_samples), gen))
+            drawn = _draw(sampler, cs, split, condition, cfg, max(cfg.pose_samples, cfg.path_samples))
             pose = _first(drawn, cfg.pose_samples)
             path = _first(drawn, cfg.path_samples)
             steps.append(_pose_step_rows(cs, split, condition, command, pose))
@@ -103,14 +100,21 @@ def evaluate_model(model: torch.nn.Module, model_info: dict[str, Any], command_s
             if keep_samples:
                 out.samples[(split, condition)] = SampleSet(command, pose, path, cs.label, cs.key_id, cs.pen)
         for condition in (cfg.sweep_conditions() if split == main else ()):  # path characteristics only
-            rng = np.random.default_rng(seed_int(cfg.seed, split, condition, "noise"))
-            gen = torch.Generator(sampler.device).manual_seed(seed_int(cfg.seed, split, condition, "samples"))
-            path = sampler.poses(sampler.posterior(perturb(cs.x, condition, cfg, rng), cs.label, cfg.path_samples, gen))
+            path = _draw(sampler, cs, split, condition, cfg, cfg.path_samples)
             paths.append(_path_rows(cs, split, condition, command, path, None))
     out.pose_steps, out.paths, out.reconstruction = _concat(steps), _concat(paths), _concat(recon)
     if extras:
         out.interpolation = latent_interpolation(sampler, command_sets[main], cfg.interpolation_steps)
     return out
+
+
+def _draw(sampler: Sampler, cs: CommandSet, split: str, condition: str, cfg: EvalConfig, n: int) -> Poses:
+    """n posterior samples per command of the condition's perturbed input, as poses; the noise
+    and the samples from generators seeded by (seed, split, condition): every model gets the same."""
+    rng = np.random.default_rng(seed_int(cfg.seed, split, condition, "noise"))
+    x_in = perturb(cs.x, condition, cfg, rng)
+    gen = torch.Generator(sampler.device).manual_seed(seed_int(cfg.seed, split, condition, "samples"))
+    return sampler.poses(sampler.posterior(x_in, cs.label, n, gen))
 
 
 def _first(p: Poses, n: int) -> Poses:
