@@ -67,6 +67,11 @@ datasets:
     path: 06_models/mlflow-artifacts
     format: mlflow-artifacts
     description: Artifacts of the MLflow runs logged to the default store (weights, config, loss curve).
+  recogniser:
+    layer: 06_models
+    path: 06_models/{dataset_version}/recogniser_{settings_key}
+    format: safetensors
+    description: The scorer of generated drawings (a small CNN on pen-down rasters), trained on the dataset version's train split; weights, sidecar and its rasters; schema in trajectory_lib/evaluation/recogniser.py.
   metric_tables:
     layer: 07_model_output
     path: 07_model_output/metrics/{table}.parquet
@@ -237,9 +242,6 @@ evaluate:
   # many Adam steps on the command's own training loss (trajectory_lib/model/inference.py); 0: off
   refine_steps: 100
   refine_learning_rate: 0.05        # Adam's step on the codes, latent units
-  # the noise sweep (beyond the paper): both noise kinds at these levels (variance, peak) on the
-  # main split, path characteristics only: table noise_sweep, figure eval_noise_sweep; []: off
-  noise_sweep: [0.0001, 0.001, 0.003, 0.01]
   # the noise sweep (beyond the paper): both noise kinds at these levels (variance, peak) on the
   # main split, path characteristics only: table noise_sweep, figure eval_noise_sweep; []: off
   noise_sweep: [0.0001, 0.001, 0.003, 0.01]

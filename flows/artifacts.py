@@ -8,6 +8,7 @@ Keys (one artifact history per key; ``<format>`` is the dataset's, simplified or
     table2-<format>-report      markdown: Table 2 in the paper's layout, one table per recipe
     feasibility-<format>        table: a generation run's summary (rate, reasons, timing)
     feasibility-study-<format>  table: a feasibility study's rate per task x source x setting
+    generation-quality-<format> table: a study's generation-quality rows (all tasks, per source)
 
 Artifacts are made in the flow, never in cached tasks, so a run whose steps were all cached
 still shows its results. Outside a flow run (a plain function call) nothing is created.
@@ -92,3 +93,13 @@ def feasibility_study(result: dict[str, Any], data_format: str) -> str | None:
     return _table(f"feasibility-study-{data_format}", wide.to_dict("records"),
                   f"feasibility study of {m['model']} v{m.get('model_version')}: rate per task and source, as "
                   f"decoded / repaired at each pen compliance (mm); {result.get('n_exported', 0)} drawings exported")
+
+
+def generation_quality(result: dict[str, Any], data_format: str) -> str | None:
+    from trajectory_lib.evaluation.generation_quality import summary
+
+    m = result["model"]
+    return _table(f"generation-quality-{data_format}", summary(result["quality"]).to_dict("records"),
+                  f"generation quality of {m['model']} v{m.get('model_version')} (all tasks; per task in "
+                  f"{result['quality_table']}): recognised by the dataset's recogniser, diversity and memorisation "
+                  f"against real test drawings, Fréchet distance in the recogniser's features, feasible after repair")

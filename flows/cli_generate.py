@@ -38,6 +38,9 @@ def add_generate_parsers(run: argparse._SubParsersAction, sub: argparse._SubPars
     g.add_argument("--sources", type=_names, help="with --all-tasks: some of test,prior,aggregate (default all three)")
     g.add_argument("--compliance", type=_numbers, metavar="MM,MM",
                    help="with --all-tasks: pen compliances in mm (default: the catalog's, 2, and 8)")
+    g.add_argument("--quality-n", type=int, metavar="N",
+                   help="with --all-tasks: drawings per task and source of the generation-quality table "
+                        "(default 64; 0: no table)")
     which = g.add_mutually_exclusive_group()
     which.add_argument("--latent", type=int, help="use cvae-latent<k>@champion (default 64)")
     which.add_argument("--model-uri", help="models:/name@alias, models:/name/N or runs:/ID")
@@ -134,14 +137,14 @@ def run_study(args: argparse.Namespace) -> int:
         return 2
     try:
         model_settings(None, args.latent, args.recipe, args.seed, Catalog.load(args.data_root))
-        check_study_args(args.n, args.sources, args.compliance)
+        check_study_args(args.n, args.sources, args.compliance, args.quality_n)
     except ConfigError as exc:
         print(f"flow: {exc}", file=sys.stderr)
         return 2
     result, status = run_cli_flow(
         lambda: feasibility(n=args.n, latent=args.latent, recipe=args.recipe, model_uri=args.model_uri,
                             sources=args.sources, compliance=args.compliance, seed=args.seed, out=args.out,
-                            format=args.format, data_root=args.data_root),
+                            format=args.format, data_root=args.data_root, quality_n=args.quality_n),
         (NoDataset, ValueError, ModelFilesMissing), missing_hint="; train it first (`flow run train`)")
     if status:
         return status
@@ -157,10 +160,11 @@ def print_study(result: dict) -> None:
     from trajectory_lib.generation.study import rate_table
 
     m = result["model"]
-    wide = rate_table(result["rows"])
+    wide = rate_table(result["rows"], result.get("quality"))
     table = Table(title=f"feasibility of {m['model']} v{m.get('model_version')} ({m['recipe']}): rate per task",
                   caption="decoded / repaired: as the model decodes it / after repair, at a pen compliance of N mm; "
-                          "median s: TOPP-RA duration; repair mm: repair's median pen-tip move (median over drawings)")
+                          "median s: TOPP-RA duration; repair mm: repair's median pen-tip move (median over drawings); "
+                          "recognised: by the dataset's recogniser, of the source's generation-quality drawings")
     for col in wide.columns:
         table.add_column(str(col), justify="left" if col in ("source", "task") else "right")
     for _, row in wide.iterrows():
@@ -171,6 +175,33 @@ def print_study(result: dict) -> None:
     console.print(f"{result['n_exported']} feasible drawings in the bag: {result['bag']}\n"
                   f"figures: {', '.join(result['figures'].values())}\nsidecar: {result['sidecar']}")
     _print_animations(result.get("animations", []))
+    if result.get("quality"):
+        print_quality(result, console)
+
+
+def print_quality(result: dict, console) -> None:
+    """The generation-quality table, one line per source (all tasks), and where the rest is."""
+    from rich.table import Table
+
+    from trajectory_lib.evaluation.generation_quality import MEMORISATION_RATIO, summary
+
+    m = result["model"]
+    rows = result["quality"]
+    df = summary(rows)
+    acc = rows[0]["recogniser_val_accuracy"]
+    table = Table(title=f"generation quality of {m['model']} v{m.get('model_version')}: what each source draws",
+                  caption=f"recognised: by the dataset's recogniser ({acc:.0%} on real val drawings; chance "
+                          f"{1 / len({r['task'] for r in rows if r['task'] != 'all'}):.0%}), worst: its worst task; "
+                          "diversity: within-task raster distance / real test's; Fréchet: in the recogniser's "
+                          f"features, vs real test; memorisation: nearest-train distance / real test's (< "
+                          f"{MEMORISATION_RATIO:g}: copies its training data); feasible: after repair")
+    for col in ("source", "n", "recognised", "worst", "diversity", "Fréchet", "memorisation", "feasible"):
+        table.add_column(col, justify="left" if col == "source" else "right")
+    for _, r in df.iterrows():
+        table.add_row(r.source, str(int(r.n)), f"{r.recognised:.0%}", f"{r['worst task']:.0%}", f"{r.diversity:.2f}",
+                      f"{r.frechet:.0f}", f"{r.memorisation_ratio:.2f}", f"{r.feasible_after_repair:.0%}")
+    console.print(table)
+    console.print(f"per task: {result['quality_table']}; figure: {result['figures'].get('samples')}")
 
 
 def run_export(args: argparse.Namespace) -> int:

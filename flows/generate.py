@@ -23,7 +23,7 @@ from prefect import flow
 
 from flows import artifacts
 from flows.train import published_manifest
-from tasks.generate import export_ros, feasibility_study, generate_drawings
+from tasks.generate import export_ros, feasibility_study, generate_drawings, recogniser
 from trajectory_lib.core.catalog import Catalog
 from trajectory_lib.core.config import ConfigError
 from trajectory_lib.generation.config import GenerateConfig
@@ -77,10 +77,12 @@ def generate(task: str = "apple", n: int | None = None, latent: int | None = Non
     return result
 
 
-def check_study_args(n: int | None, sources: list[str] | None, compliance: list[float] | None) -> dict[str, Any]:
+def check_study_args(n: int | None, sources: list[str] | None, compliance: list[float] | None,
+                     quality_n: int | None = None) -> dict[str, Any]:
     """The study's settings (StudySettings fields); ConfigError (one line) on a bad value."""
     study = {k: v for k, v in (("n_per_task", n), ("sources", tuple(sources) if sources else None),
-                               ("compliance_mm", tuple(float(c) for c in compliance) if compliance else None))
+                               ("compliance_mm", tuple(float(c) for c in compliance) if compliance else None),
+                               ("quality_n", quality_n))
              if v is not None}
     try:
         StudySettings(**study)
@@ -93,22 +95,27 @@ def check_study_args(n: int | None, sources: list[str] | None, compliance: list[
 def feasibility(n: int | None = None, latent: int | None = None, recipe: str | None = None,
                 model_uri: str | None = None, sources: list[str] | None = None, compliance: list[float] | None = None,
                 seed: int | None = None, out: str | None = None, format: str | None = None,
-                data_root: str | None = None) -> dict[str, Any]:
+                data_root: str | None = None, quality_n: int | None = None) -> dict[str, Any]:
     """The feasibility study of ``cvae-latent{latent}`` x ``recipe`` (champion) or ``model_uri``: n drawings per task
     from each of ``sources`` (test posteriors, prior), as decoded and repaired, at each pen ``compliance`` (mm; the
-    first is the catalog's and the exported one, then 8)."""
+    first is the catalog's and the exported one, then 8); and the generation-quality table of ``quality_n``
+    drawings per task and source (default 64; 0: none), scored by the dataset version's recogniser."""
     catalog = Catalog.load(data_root)
     settings = model_settings(None, latent, recipe, seed, catalog)
     base = float(GenerateConfig.from_dict(settings).feasibility.pen_compliance_mm)
-    study = check_study_args(n, sources or list(SOURCES), compliance or sorted({base, 8.0}, key=lambda c: c != base))
+    study = check_study_args(n, sources or list(SOURCES), compliance or sorted({base, 8.0}, key=lambda c: c != base),
+                             quality_n)
     recipe = recipe or default_recipe(catalog.train_defaults)
     manifest = published_manifest(catalog, format)
     name = model_name(latent or 64, recipe, data_format_of(manifest))
     family = name if not model_uri else model_uri.split("/")[1].split("@")[0]
     uri = model_uri or f"models:/{family}@champion"
     out_dir = out or str(catalog.path("feasibility_study", model=family, seed=settings.get("seed", 0)))
-    result = feasibility_study(uri, str(manifest), settings, study, str(catalog.data_root), out_dir)
+    scorer = recogniser(str(manifest), str(catalog.data_root)) if StudySettings(**study).quality_n else None
+    result = feasibility_study(uri, str(manifest), settings, study, str(catalog.data_root), out_dir, scorer)
     artifacts.feasibility_study(result, data_format_of(manifest))
+    if result["quality"]:
+        artifacts.generation_quality(result, data_format_of(manifest))
     return result
 
 

@@ -28,18 +28,50 @@ def generate_drawings(model_uri: str, manifest_path: str, task_name: str, settin
     return result
 
 
-@task(task_run_name="feasibility-study[{model_uri}]", cache_policy=NO_CACHE)
-def feasibility_study(model_uri: str, manifest_path: str, settings: dict[str, Any], study: dict[str, Any],
-                      data_root: str, out_dir: str) -> dict[str, Any]:
-    """Every task from test posteriors and the prior, repair off and on, at each pen compliance;
-    logs the rate per task and source, writes the bag of the feasible ones (generation/study.py)."""
+@task(task_run_name="recogniser[{manifest_path}]", cache_policy=NO_CACHE, retries=0)
+def recogniser(manifest_path: str, data_root: str) -> str:
+    """The dataset version's recogniser folder: trained once (rendered train split, logged in
+    MLflow), then found on disk (evaluation/recogniser.py; its folder is its cache)."""
+    import json
+
+    from trajectory_lib.evaluation.recogniser import RecogniserConfig, fit_or_load
+
     logger = get_run_logger()
     catalog = Catalog.load(data_root)
-    result = study_for_robot(model_uri, registry_uri(catalog), manifest_path, GenerateConfig.from_dict(settings),
+    cfg = RecogniserConfig()
+    version = json.loads(open(manifest_path).read())["dataset_version"]
+    folder = catalog.path("recogniser", dataset_version=version, settings_key=cfg.key())
+    found = (folder / "recogniser.json").exists()
+    rec, folder = fit_or_load(manifest_path, folder, cfg, registry_uri(catalog), progress=logger.info)
+    logger.info("recogniser of dataset %s %s: val accuracy %.1f %% on %d val drawings (chance %.1f %%), %s",
+                version, "found" if found else "trained", 100 * rec.info["val_accuracy"], rec.info["val_n"],
+                100 / len(rec.tasks), folder)
+    return str(folder)
+
+
+@task(task_run_name="feasibility-study[{model_uri}]", cache_policy=NO_CACHE)
+def feasibility_study(model_uri: str, manifest_path: str, settings: dict[str, Any], study: dict[str, Any],
+                      data_root: str, out_dir: str, recogniser_dir: str | None = None) -> dict[str, Any]:
+    """Every task from test posteriors and the prior, repair off and on, at each pen compliance;
+    logs the rate per task and source, writes the bag of the feasible ones (generation/study.py);
+    with a recogniser, the generation-quality table too, logged in the model's MLflow run."""
+    from trajectory_lib.evaluation.generation_quality import summary
+    from trajectory_lib.generation.quality import log_quality
+
+    logger = get_run_logger()
+    catalog = Catalog.load(data_root)
+    uri = registry_uri(catalog)
+    result = study_for_robot(model_uri, uri, manifest_path, GenerateConfig.from_dict(settings),
                              StudySettings(**study), out_dir, catalog.path("metric_tables", table="feasibility"),
-                             progress=lambda k, n, what: logger.info("feasibility study: %d/%d %s", k, n, what))
+                             progress=lambda k, n, what: logger.info("feasibility study: %d/%d %s", k, n, what),
+                             recogniser_dir=recogniser_dir,
+                             quality_path=catalog.path("metric_tables", table="generation_quality"))
     logger.info("feasibility (rate per task and source):\n%s", rate_table(result["rows"]).to_string(index=False))
     logger.info("%d feasible drawings exported to %s", result["n_exported"], result["bag"])
+    if result["quality"]:
+        logger.info("generation quality (all tasks):\n%s", summary(result["quality"]).to_string(index=False))
+        log_quality(uri, result["model"]["run_id"], result["quality"][0]["dataset_version"], result["quality"],
+                    [result["quality_table"], result["figures"]["samples"]])
     return result
 
 

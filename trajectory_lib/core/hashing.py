@@ -23,3 +23,10 @@ def key_hash64(domain: str, key_id: str) -> int:
 def key_unit(domain: str, key_id: str) -> float:
     """key_hash64 mapped to [0, 1)."""
     return key_hash64(domain, key_id) / 2.0 ** 64
+
+
+def settings_key(settings: dict) -> str:
+    """A short stable digest of JSON-able settings (folder names of cached results)."""
+    import json
+
+    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:10]

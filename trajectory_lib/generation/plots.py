@@ -88,3 +88,39 @@ def _save(fig, out: str | os.PathLike[str], dpi: int) -> Path:
     fig.savefig(out, dpi=dpi, bbox_inches="tight")
     plt.close(fig)
     return out
+
+
+def samples_beside_real(drawings: dict, tasks: list[str], sources: list[str], rows: list[dict], title: str,
+                        out: str | os.PathLike[str], per_source: int = 6) -> Path:
+    """One row per task; for each source a block of its first ``per_source`` drawings as the
+    recogniser sees them (pen-down rasters), headed by the source and, per row, the task's
+    recognised rate. ``drawings``: source -> evaluation/generation_quality.py Drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rate = {(r["source"], r["task"]): r["recognised"] for r in rows}
+    sources = [s for s in sources if s in drawings]
+    block = per_source + 1  # a narrow first column per block holds the task's rate
+    cols = len(sources) * block
+    fig, axes = plt.subplots(len(tasks), cols, figsize=(0.62 * cols + 0.9, 0.7 * len(tasks) + 0.5), squeeze=False,
+                             gridspec_kw={"width_ratios": ([0.5] + [1] * per_source) * len(sources)})
+    for ax in axes.ravel():
+        ax.set_axis_off()
+    for b, source in enumerate(sources):
+        d = drawings[source]
+        for k, task in enumerate(tasks):
+            mine = d.rasters[d.label == k][:per_source]
+            for i, img in enumerate(mine):
+                axes[k, b * block + 1 + i].imshow(img, cmap="gray_r", vmin=0, vmax=1, interpolation="nearest")
+            r = rate.get((source, task))
+            if r is not None:
+                axes[k, b * block].text(0.9, 0.5, f"{100 * r:.0f}%", transform=axes[k, b * block].transAxes,
+                                        ha="right", va="center", fontsize=6, color="tab:blue")
+        axes[0, b * block + 1].set_title(f"{source} ({100 * rate.get((source, 'all'), float('nan')):.0f}% recognised)",
+                                         fontsize=7, loc="left")
+    for k, task in enumerate(tasks):
+        axes[k, 0].text(-0.2, 0.5, task, transform=axes[k, 0].transAxes, ha="right", va="center", fontsize=8)
+    fig.suptitle(title, fontsize=9)
+    return _save(fig, out, dpi=110)

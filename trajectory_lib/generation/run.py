@@ -41,8 +41,11 @@ def generate_for_robot(model_uri: str, uri: str, manifest_path: str | os.PathLik
 
 def study_for_robot(model_uri: str, uri: str, manifest_path: str | os.PathLike[str], cfg: GenerateConfig,
                     settings: StudySettings, out_dir: str | os.PathLike[str],
-                    summary_path: str | os.PathLike[str] | None = None, progress: Any = None) -> dict[str, Any]:
-    """The feasibility study (generation/study.py) of one registered model on every dataset task."""
+                    summary_path: str | os.PathLike[str] | None = None, progress: Any = None,
+                    recogniser_dir: str | os.PathLike[str] | None = None,
+                    quality_path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+    """The feasibility study (generation/study.py) of one registered model on every dataset task;
+    with ``recogniser_dir``, its generation-quality table too."""
     from trajectory_lib.evaluation.run import model_info
     from trajectory_lib.generation.study import run_study
     from trajectory_lib.model.registry import load_model
@@ -54,7 +57,7 @@ def study_for_robot(model_uri: str, uri: str, manifest_path: str | os.PathLike[s
         scene, tip_offset = dataset_scene(manifest_path)
         result = run_study(model, info, list(meta["tasks"]), manifest_path, PandaModel(tip_offset=tip_offset), scene,
                            world_T_canvas(scene.canvas), manifest["dataset_version"], cfg, settings, out_dir,
-                           summary_path, progress)
+                           summary_path, progress, recogniser_dir, quality_path)
         return {**result, "model": info}
 
 
