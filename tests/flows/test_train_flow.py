@@ -172,9 +172,11 @@ def test_cli_generate_writes_bag_table_figure_and_prints_the_rate(trained, capsy
     summary = pd.read_parquet(catalog.path("metric_tables", table="feasibility"))
     assert list(summary.task) == [CATS[0]] * 2 and list(summary.n) == [3, 3] and sorted(summary.repair) == [False, True]
     # the feasibility study: every task x source x repair x compliance, one bag of the feasible ones
-    assert main(["run", "generate", "--all-tasks", "--n", "2", "--latent", "16", "--data-root", str(root)]) == 0
+    assert main(["run", "generate", "--all-tasks", "--n", "2", "--quality-n", "6", "--latent", "16",
+                 "--data-root", str(root)]) == 0
     out = capsys.readouterr().out
     assert "feasibility of cvae-latent16-fit v1 (fit): rate per task" in out and "repaired 8 mm" in out
+    assert "generation quality of cvae-latent16-fit v1: what each source draws" in out and "recognised" in out
     summary = pd.read_parquet(catalog.path("metric_tables", table="feasibility"))
     study = summary[summary.source.isin(["test:2", "prior", "aggregate:256"])]
     # the generate run's two rows (same run, task, source, seed, repair, compliance) are replaced by the study's
@@ -197,6 +199,29 @@ def test_cli_generate_writes_bag_table_figure_and_prints_the_rate(trained, capsy
     assert {r["source"] for r in rows} == {"test:2", "prior", "aggregate:256"} and "repaired 8 mm" in rows[0]
     art, flow_name, rows = latest_artifact("feasibility-simplified")
     assert flow_name == "generate" and {r["task"] for r in rows} == {CATS[0]} and {r["n"] for r in rows} == {3}
+    # the generation-quality table: every source x task (+ all), scored by the dataset's recogniser
+    quality = pd.read_parquet(catalog.path("metric_tables", table="generation_quality"))
+    sources = {"real-test", "real-train", "reconstruction", "prior", "aggregate", "task-mean", "pca-gaussian"}
+    assert set(quality.source) == sources and len(quality) == len(sources) * (len(CATS) + 1)
+    mine = quality[quality.task != "all"]
+    assert (mine[mine.source != "real-test"].n == 6).all() and (mine.n_checked == 2).all()
+    assert (quality[quality.source == "task-mean"].diversity == 0).all()
+    assert quality[quality.source == "real-train"].memorising.all()
+    assert quality.feasible_after_repair.between(0, 1).all() and quality.recognised.between(0, 1).all()
+    assert (study_dir / "generation_quality.parquet").exists() and (study_dir / "samples.png").exists()
+    art, flow_name, rows = latest_artifact("generation-quality-simplified")
+    assert flow_name == "feasibility" and {r["source"] for r in rows} == sources
+    from trajectory_lib.model.registry import get_champion, mlflow_client, tracking_uri
+
+    client = mlflow_client(tracking_uri(catalog.path("model_registry")))
+    run = client.get_run(get_champion("cvae-latent16-fit", tracking_uri(catalog.path("model_registry")))["run_id"])
+    assert 0 <= run.data.metrics["gen_prior_recognised"] <= 1
+    version = quality.dataset_version.iloc[0]
+    assert {a.path for a in client.list_artifacts(run.info.run_id, f"generation_quality/{version}")} == {
+        f"generation_quality/{version}/generation_quality.parquet", f"generation_quality/{version}/samples.png"}
+    scorer = client.search_runs([client.get_experiment_by_name("recogniser").experiment_id])
+    assert len(scorer) == 1 and scorer[0].data.tags["dataset_version"] == version
+    assert 0 < scorer[0].data.metrics["val_accuracy"] <= 1
     assert main(["run", "generate", "--all-tasks", "--sources", "tests", "--data-root", str(root)]) == 2
     assert "sources ['tests']: must be some of" in capsys.readouterr().err
     assert main(["run", "generate", "--task", "not a task", "--latent", "16", "--data-root", str(root)]) == 1

@@ -1,0 +1,185 @@
+"""Samplers of a trained CVAE side by side: what each draws, scored by the dataset's recogniser.
+
+    python benchmarks/generation_experiments.py --data-root DIR [--model-uri models:/cvae-latent64-fit@champion]
+        [--samplers prior,standard,aggregate,posterior,diffusion] [--guidance 0,1,2] [--n 64]
+        [--reference val] [--check 0] [--label NAME] [--log benchmarks/results/generation_experiments.jsonl]
+
+Every sampler draws ``n`` codes per task for the same decoder; the drawings are repaired and
+rendered as the robot would draw them (generation/quality.py) and scored against the real
+drawings of ``--reference`` (val chooses, test reports; the train split is the memorisation
+reference) with the columns of evaluation/generation_quality.py: recognised (and its worst
+task), diversity, Fréchet distance, memorisation ratio. ``--check K`` also runs the first K
+drawings per task through the robot checks (feasible after repair). Samplers:
+
+* ``prior``: the model's p(z | y) (the learned diagonal Gaussian per task of recipe fit);
+* ``standard``: N(0, I), the paper's prior;
+* ``aggregate``: a full-covariance Gaussian fitted to the posterior means of 256 train drawings
+  per task (generation/generate.py);
+* ``posterior``: the aggregate posterior itself, z ~ q(z | x, y) of a random train drawing of the
+  task (a VampPrior whose pseudo-inputs are the train set: it redraws train drawings);
+* ``posterior-t<tau>``: the same with the posterior's spread times tau (further from the drawing);
+* ``mix<a>``: between the posterior means of two random train drawings of the task, at alpha
+  uniform in [a, 1 - a] (latent interpolation, the paper's Fig. 5, as a sampler);
+* ``diffusion``: a conditional latent diffusion model fitted to train codes
+  (model/latent_prior.py), at each ``--guidance`` weight.
+
+Each row is appended to ``--log`` as one JSON line (sampler, settings, model, reference, seconds,
+metrics); the table is printed. Run it alone on the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from trajectory_lib.core.catalog import Catalog  # noqa: E402
+from trajectory_lib.core.seeding import seed_int  # noqa: E402
+from trajectory_lib.evaluation import generation_quality as gq  # noqa: E402
+from trajectory_lib.evaluation.commands import dataset_scene  # noqa: E402
+from trajectory_lib.evaluation.recogniser import RecogniserConfig, fit_or_load, load_rasters, split_drawings  # noqa: E402
+from trajectory_lib.generation.config import GenerateConfig  # noqa: E402
+from trajectory_lib.generation.generate import aggregate_posterior  # noqa: E402
+from trajectory_lib.generation.quality import SourceJoints, checked, drawn, real_joints  # noqa: E402
+from trajectory_lib.model.latent_prior import DiffusionConfig, LatentDiffusion, train_codes  # noqa: E402
+from trajectory_lib.model.registry import load_model, tracking_uri  # noqa: E402
+from trajectory_lib.robot.panda import PandaModel, denormalise_joints  # noqa: E402
+
+
+def codes_for(sampler: str, model, label: int, n: int, gen: torch.Generator, ctx: dict) -> torch.Tensor:
+    y = model.one_hot(torch.full((n,), label))
+    k = model.cfg.latent
+    if sampler == "prior":
+        return model.sample_prior(y, gen) if hasattr(model, "sample_prior") else torch.randn((n, k), generator=gen)
+    if sampler == "standard":
+        return torch.randn((n, k), generator=gen)
+    if sampler == "aggregate":
+        mean, chol = aggregate_posterior(model, ctx["manifest"], label, 256)
+        return (mean + torch.randn((n, k), generator=gen, dtype=torch.float64) @ chol.T).float()
+    if sampler.startswith("posterior"):  # posterior-t<tau>: the posterior's spread times tau
+        tau = float(sampler.split("-t")[1]) if "-t" in sampler else 1.0
+        mine = np.nonzero(ctx["train_y"] == label)[0]
+        pick = mine[torch.randint(0, len(mine), (n,), generator=gen).numpy()]
+        mu, logvar = model.encode(torch.as_tensor(ctx["train_x"][pick]), y)
+        return mu + tau * torch.exp(0.5 * logvar) * torch.randn(mu.shape, generator=gen)
+    if sampler.startswith("mix"):  # mix<a>: between the posterior means of two train drawings, alpha ~ U(a, 1 - a)
+        a = float(sampler[3:] or 0.25)
+        mine = np.nonzero(ctx["train_y"] == label)[0]
+        i, j = (mine[torch.randint(0, len(mine), (n,), generator=gen).numpy()] for _ in range(2))
+        mi = model.encode(torch.as_tensor(ctx["train_x"][i]), y)[0]
+        mj = model.encode(torch.as_tensor(ctx["train_x"][j]), y)[0]
+        alpha = a + (1 - 2 * a) * torch.rand((n, 1), generator=gen)
+        return (1 - alpha) * mi + alpha * mj
+    if sampler.startswith("diffusion"):
+        return ctx["diffusion"].sample(torch.full((n,), label), gen, guidance=ctx["guidance"])
+    raise ValueError(f"sampler {sampler!r}")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data-root", required=True)
+    ap.add_argument("--model-uri", default="models:/cvae-latent64-fit@champion")
+    ap.add_argument("--model-dir", type=Path, help="a folder with model.safetensors (train_experiments.py --save) "
+                                                   "instead of a registered model")
+    ap.add_argument("--samplers", default="prior,standard,aggregate,posterior,diffusion")
+    ap.add_argument("--guidance", default="0")
+    ap.add_argument("--n", type=int, default=64)
+    ap.add_argument("--reference", default="val", choices=("val", "test"))
+    ap.add_argument("--check", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--diffusion", default="{}", help="DiffusionConfig overrides as JSON")
+    ap.add_argument("--label", default="")
+    ap.add_argument("--log", default=str(ROOT / "benchmarks" / "results" / "generation_experiments.jsonl"))
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    catalog = Catalog.load(args.data_root)
+    manifest = catalog.path("shard_manifest", format="simplified")
+    uri = tracking_uri(catalog.path("model_registry"))
+    version = json.loads(Path(manifest).read_text())["dataset_version"]
+    rcfg = RecogniserConfig()
+    rec, rdir = fit_or_load(manifest, catalog.path("recogniser", dataset_version=version, settings_key=rcfg.key()),
+                            rcfg, uri, progress=print)
+    data = load_rasters(rdir)
+    if args.model_dir:
+        from trajectory_lib.model.checkpoint import load_weights
+
+        found = sorted(args.model_dir.rglob("model.safetensors"))
+        if len(found) != 1:
+            raise SystemExit(f"{args.model_dir}: expected one model.safetensors, found {len(found)}")
+        model, meta = load_weights(found[0])
+        meta.setdefault("run_id", str(found[0].parent))
+        meta.setdefault("tasks", json.loads(Path(manifest).read_text())["tasks"])
+        args.model_uri = str(found[0].parent)
+    else:
+        model, meta = load_model(args.model_uri, uri, manifest_path=manifest)
+    model.eval()
+    tasks = list(meta["tasks"])
+    scene, tip = dataset_scene(manifest)
+    robot = PandaModel(tip_offset=tip)
+    cfg = GenerateConfig.from_dict(catalog.generate_defaults)
+    real = real_joints(manifest, args.reference, args.n)
+    ref_drawn = drawn(real.source, real.joints, {}, robot, scene, cfg)
+    ref = gq.reference(rec, ref_drawn, data["train_y"], data["train_x"])
+    train_x, train_y, _ = split_drawings(manifest, "train")
+    ctx = {"manifest": manifest, "train_x": train_x, "train_y": train_y}
+    rows = [("real-" + args.reference, {}, 0.0, gq.quality_rows(ref_drawn, ref, rec, {}))]
+    runs = []
+    for sampler in args.samplers.split(","):
+        extra: dict = {}
+        fit_s = 0.0
+        if sampler == "diffusion":
+            dcfg = DiffusionConfig(**json.loads(args.diffusion))
+            t0 = time.perf_counter()
+            z, lab = train_codes(model, train_x, train_y, dcfg.samples_per_drawing, args.seed)
+            diff = LatentDiffusion(model.cfg.latent, len(tasks), dcfg).fit(
+                z, lab, progress=lambda s, n, loss: print(f"  diffusion {s}/{n}: loss {loss:.3f}", flush=True))
+            fit_s = time.perf_counter() - t0
+            ctx["diffusion"] = diff
+            for w in [float(g) for g in args.guidance.split(",")]:
+                runs.append((f"diffusion-w{w:g}", {**json.loads(args.diffusion), "guidance": w}, fit_s))
+        else:
+            runs.append((sampler, extra, fit_s))
+    for name, settings, fit_s in runs:
+        t0 = time.perf_counter()
+        ctx["guidance"] = settings.get("guidance", 0.0)
+        joints = {}
+        with torch.no_grad():
+            for k, task in enumerate(tasks):
+                gen = torch.Generator().manual_seed(seed_int(args.seed, task, name))
+                z = codes_for(name, model, k, args.n, gen, ctx)
+                joints[k] = denormalise_joints(model.decode(z, model.one_hot(torch.full((args.n,), k))).numpy()
+                                               .astype(np.float64))
+        src = SourceJoints(name, tasks, joints, {k: [""] * args.n for k in joints})
+        readies = checked(src, args.check, args.seed, robot, scene, cfg, cfg.feasibility.pen_compliance_mm) \
+            if args.check else {}
+        d = drawn(name, joints, readies, robot, scene, cfg)
+        rows.append((name, settings, fit_s + time.perf_counter() - t0, gq.quality_rows(d, ref, rec, {})))
+    print(f"\nmodel {args.model_uri} (run {meta['run_id'][:8]}), dataset {version}, reference: real {args.reference} "
+          f"drawings; recogniser val accuracy {rec.info['val_accuracy']:.1%}\n")
+    print(f"{'source':<18}{'n':>5}{'recog':>8}{'worst':>8}{'divers':>8}{'Fréchet':>9}{'memo':>7}{'feas':>7}{'s':>7}")
+    with open(args.log, "a") as log:
+        for name, settings, secs, rs in rows:
+            a = rs[-1]
+            worst = min(r["recognised"] for r in rs[:-1])
+            print(f"{name:<18}{a['n']:>5}{a['recognised']:>8.1%}{worst:>8.1%}{a['diversity']:>8.2f}{a['frechet']:>9.0f}"
+                  f"{a['memorisation_ratio']:>7.2f}{a['feasible_after_repair']:>7.0%}{secs:>7.0f}")
+            log.write(json.dumps({"label": args.label, "date": time.strftime("%Y-%m-%d %H:%M"), "sampler": name,
+                                  "settings": settings, "model_uri": args.model_uri, "run_id": meta["run_id"],
+                                  "dataset_version": version, "reference": args.reference, "n_per_task": args.n,
+                                  "seconds": round(secs, 1), "worst_task": worst,
+                                  **{k: a[k] for k in ("recognised", "diversity", "frechet", "nearest_train",
+                                                       "memorisation_ratio", "feasible_after_repair", "n_checked")},
+                                  "per_task": {r["task"]: r["recognised"] for r in rs[:-1]}}) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
