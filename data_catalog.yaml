@@ -72,6 +72,11 @@ datasets:
     path: 06_models/{dataset_version}/recogniser_{settings_key}
     format: safetensors
     description: The scorer of generated drawings (a small CNN on pen-down rasters), trained on the dataset version's train split; weights, sidecar and its rasters; schema in trajectory_lib/evaluation/recogniser.py.
+  latent_prior:
+    layer: 06_models
+    path: 06_models/{dataset_version}/latent_prior_{run_id}_{settings_key}
+    format: safetensors
+    description: A latent diffusion prior fitted to one trained CVAE's train codes (the source `diffusion` of generation); schema in trajectory_lib/model/latent_prior.py.
   metric_tables:
     layer: 07_model_output
     path: 07_model_output/metrics/{table}.parquet

@@ -23,11 +23,11 @@ from prefect import flow
 
 from flows import artifacts
 from flows.train import published_manifest
-from tasks.generate import export_ros, feasibility_study, generate_drawings, recogniser
+from tasks.generate import export_ros, feasibility_study, generate_drawings, latent_prior, recogniser
 from trajectory_lib.core.catalog import Catalog
 from trajectory_lib.core.config import ConfigError
 from trajectory_lib.generation.config import GenerateConfig
-from trajectory_lib.generation.study import SOURCES, StudySettings
+from trajectory_lib.generation.study import StudySettings
 from trajectory_lib.model.config import LATENT_SIZES, default_recipe
 from trajectory_lib.model.registry import data_format_of, model_name
 
@@ -103,7 +103,7 @@ def feasibility(n: int | None = None, latent: int | None = None, recipe: str | N
     catalog = Catalog.load(data_root)
     settings = model_settings(None, latent, recipe, seed, catalog)
     base = float(GenerateConfig.from_dict(settings).feasibility.pen_compliance_mm)
-    study = check_study_args(n, sources or list(SOURCES), compliance or sorted({base, 8.0}, key=lambda c: c != base),
+    study = check_study_args(n, sources or list(StudySettings().sources), compliance or sorted({base, 8.0}, key=lambda c: c != base),
                              quality_n)
     recipe = recipe or default_recipe(catalog.train_defaults)
     manifest = published_manifest(catalog, format)
@@ -112,7 +112,8 @@ def feasibility(n: int | None = None, latent: int | None = None, recipe: str | N
     uri = model_uri or f"models:/{family}@champion"
     out_dir = out or str(catalog.path("feasibility_study", model=family, seed=settings.get("seed", 0)))
     scorer = recogniser(str(manifest), str(catalog.data_root)) if StudySettings(**study).quality_n else None
-    result = feasibility_study(uri, str(manifest), settings, study, str(catalog.data_root), out_dir, scorer)
+    prior = latent_prior(uri, str(manifest), str(catalog.data_root)) if "diffusion" in study.get("sources", ()) else None
+    result = feasibility_study(uri, str(manifest), settings, study, str(catalog.data_root), out_dir, scorer, prior)
     artifacts.feasibility_study(result, data_format_of(manifest))
     if result["quality"]:
         artifacts.generation_quality(result, data_format_of(manifest))

@@ -157,3 +157,55 @@ def test_a_recogniser_is_made_once_per_folder_and_read_back_equal(tiny_dataset, 
     x = np.random.default_rng(0).random((5, cfg.size, cfg.size)).astype(np.float32)
     assert np.array_equal(rec.scores(x)[0], load(folder).scores(x)[0])
     assert not list(tmp_path.glob(".rec*"))  # no temporary left
+
+
+@pytest.mark.slow
+def test_a_study_with_the_latent_prior_writes_the_quality_table_of_every_source(tiny_dataset, tmp_path):
+    """A really trained tiny CVAE, its latent diffusion prior fitted, saved and read back, and the
+    feasibility study from test posteriors and the prior with the generation-quality table."""
+    import pandas as pd
+
+    from trajectory_lib.core.catalog import Catalog
+    from trajectory_lib.evaluation.commands import dataset_scene
+    from trajectory_lib.generation.config import GenerateConfig
+    from trajectory_lib.generation.study import StudySettings, rate_table, run_study
+    from trajectory_lib.model import latent_prior
+    from trajectory_lib.model.config import LossConfig, ModelConfig, TrainConfig
+    from trajectory_lib.model.training import train
+    from trajectory_lib.robot.panda import PandaModel
+
+    manifest, tasks = tiny_dataset
+    result = train(ModelConfig(latent=16, channels=(8, 16, 32, 64), kernel=5, prior="learned"), LossConfig(),
+                   TrainConfig(epochs=2, batch_size=8, block_rows=4, seed=1, threads=1, device="cpu", progress=False),
+                   manifest, tmp_path / "model")
+    from trajectory_lib.model.checkpoint import load_weights
+
+    model, _ = load_weights(result.weights)
+    prior = latent_prior.fit_for(model, str(manifest), latent_prior.DiffusionConfig(width=32, train_steps=60,
+                                                                                    sample_steps=10))
+    folder = latent_prior.save(prior, tmp_path / "prior", {"run_id": "r"})
+    back = latent_prior.load(folder)
+    import torch
+
+    label = torch.full((3,), 1, dtype=torch.long)
+    a = prior.sample(label, torch.Generator().manual_seed(0))
+    b = back.sample(label, torch.Generator().manual_seed(0))
+    assert torch.equal(a, b) and a.shape == (3, 16) and back.info["run_id"] == "r"
+    fit_or_load(manifest, tmp_path / "rec", RecogniserConfig(epochs=1))
+    scene, tip = dataset_scene(manifest)
+    cfg = GenerateConfig.from_dict({**Catalog.load(None).generate_defaults, "animation": False})
+    info = {"model": "tiny", "model_version": 1, "run_id": "r", "latent": 16, "recipe": "fit"}
+    out = run_study(model, info, tasks, manifest, PandaModel(tip_offset=tip), scene, world_T_canvas(scene.canvas),
+                    "v", cfg, StudySettings(n_per_task=2, sources=("test", "diffusion"), compliance_mm=(2.0,),
+                                            quality_n=4), tmp_path / "study", recogniser_dir=tmp_path / "rec",
+                    latent_prior=back)
+    quality = pd.read_parquet(out["quality_table"])
+    assert set(quality.source) == {"real-test", "real-train", "reconstruction", "diffusion", "task-mean", "pca-gaussian"}
+    diffusion = quality[(quality.source == "diffusion") & (quality.task != "all")]
+    assert len(quality) == 6 * (len(tasks) + 1) and (diffusion.n_checked == 2).all() and (diffusion.n == 4).all()
+    wide = rate_table(out["rows"], out["quality"])
+    assert set(wide.source) == {"test:2", "diffusion"} and wide.recognised.between(0, 1).all()
+    assert (tmp_path / "study" / "samples.png").exists()
+    with pytest.raises(ValueError, match="needs the model's latent prior"):
+        run_study(model, info, tasks, manifest, PandaModel(tip_offset=tip), scene, world_T_canvas(scene.canvas), "v",
+                  cfg, StudySettings(n_per_task=1, sources=("diffusion",), quality_n=0), tmp_path / "study2")

@@ -267,10 +267,10 @@ def log_recogniser(rec: Recogniser, folder: str | os.PathLike[str], uri: str,
                    artifact_root: str | os.PathLike[str] | None = None) -> str:
     """One MLflow run in the ``recogniser`` experiment: the dataset version (tag), the settings
     (params), the val accuracy (metrics), the folder (artifacts). Returns the run id."""
-    from trajectory_lib.model.registry import _default_artifacts, _experiment_id, mlflow_client
+    from trajectory_lib.model.registry import default_artifacts, experiment_id, mlflow_client
 
     client = mlflow_client(uri)
-    exp = _experiment_id(client, EXPERIMENT, Path(artifact_root) if artifact_root else _default_artifacts(uri))
+    exp = experiment_id(client, EXPERIMENT, Path(artifact_root) if artifact_root else default_artifacts(uri))
     run = client.create_run(exp, run_name=f"recogniser-{rec.info['dataset_version']}",
                             tags={"dataset_version": rec.info["dataset_version"], "role": "scorer"})
     rid = run.info.run_id

@@ -43,7 +43,8 @@ def study_for_robot(model_uri: str, uri: str, manifest_path: str | os.PathLike[s
                     settings: StudySettings, out_dir: str | os.PathLike[str],
                     summary_path: str | os.PathLike[str] | None = None, progress: Any = None,
                     recogniser_dir: str | os.PathLike[str] | None = None,
-                    quality_path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+                    quality_path: str | os.PathLike[str] | None = None,
+                    latent_prior_dir: str | os.PathLike[str] | None = None) -> dict[str, Any]:
     """The feasibility study (generation/study.py) of one registered model on every dataset task;
     with ``recogniser_dir``, its generation-quality table too."""
     from trajectory_lib.evaluation.run import model_info
@@ -57,8 +58,37 @@ def study_for_robot(model_uri: str, uri: str, manifest_path: str | os.PathLike[s
         scene, tip_offset = dataset_scene(manifest_path)
         result = run_study(model, info, list(meta["tasks"]), manifest_path, PandaModel(tip_offset=tip_offset), scene,
                            world_T_canvas(scene.canvas), manifest["dataset_version"], cfg, settings, out_dir,
-                           summary_path, progress, recogniser_dir, quality_path)
+                           summary_path, progress, recogniser_dir, quality_path,
+                           _latent_prior(latent_prior_dir, meta))
         return {**result, "model": info}
+
+
+def _latent_prior(folder: str | os.PathLike[str] | None, meta: dict[str, Any]) -> Any:
+    """The model's latent prior from its folder (None without one); refused if it is another model's."""
+    if folder is None:
+        return None
+    from trajectory_lib.model import latent_prior
+
+    prior = latent_prior.load(folder)
+    if prior.info.get("run_id") != meta["run_id"]:
+        raise ValueError(f"{folder}: the latent prior of run {prior.info.get('run_id')}, not of {meta['run_id']}")
+    return prior
+
+
+def fit_latent_prior(model_uri: str, uri: str, manifest_path: str | os.PathLike[str], folder: str | os.PathLike[str],
+                     progress: Any = None) -> Path:
+    """The latent prior of a registered model: found in ``folder``, or fitted and saved there."""
+    from trajectory_lib.model import latent_prior
+    from trajectory_lib.model.registry import load_model
+
+    folder = Path(folder)
+    if (folder / latent_prior.SIDECAR).exists():
+        return folder
+    with pinned(manifest_path) as manifest_path:
+        model, meta = load_model(model_uri, uri, manifest_path=manifest_path)
+        prior = latent_prior.fit_for(model, str(manifest_path), progress=progress)
+        return latent_prior.save(prior, folder, {"run_id": meta["run_id"], "model_uri": model_uri,
+                                                 "dataset_version": meta["dataset_version"]})
 
 
 def export_dataset(manifest_path: str | os.PathLike[str], split: str, out_dir: str | os.PathLike[str],

@@ -23,9 +23,11 @@ Saved as ``latent_prior.safetensors`` (the MLP's state_dict, ``code_mean``, ``co
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -161,3 +163,63 @@ def train_codes(model: nn.Module, x: np.ndarray, label: np.ndarray, per_drawing:
             zs.append(mu + torch.exp(0.5 * logvar) * torch.randn(mu.shape, generator=gen))
             ys.append(lb)
     return torch.cat(zs).float(), torch.cat(ys).long()
+
+
+WEIGHTS, SIDECAR = "latent_prior.safetensors", "latent_prior.json"
+
+
+def fit_for(model: nn.Module, manifest_path: str, cfg: DiffusionConfig = DiffusionConfig(),
+            progress: Callable[[str], None] | None = None) -> LatentDiffusion:
+    """The prior of one trained CVAE: codes of its train split (``samples_per_drawing`` from each
+    posterior), the diffusion model fitted to them, the CVAE untouched."""
+    from trajectory_lib.model.data import ShardBatches
+
+    xs, ys = [], []
+    with ShardBatches(manifest_path, "train", 256) as data:
+        tasks = list(data.tasks)
+        for x, label in data.epoch(0, 0, shuffle=False):
+            xs.append(x.numpy())
+            ys.append(label.numpy())
+    if not xs:
+        raise ValueError(f"{manifest_path}: the train split is empty; a latent prior needs train codes")
+    codes, labels = train_codes(model, np.concatenate(xs), np.concatenate(ys), cfg.samples_per_drawing, cfg.seed)
+    say = (lambda s, n, loss: progress(f"latent diffusion prior: step {s}/{n}, loss {loss:.3f}")) if progress else None
+    prior = LatentDiffusion(codes.shape[1], len(tasks), cfg).fit(codes, labels, say)
+    prior.info["tasks"] = tasks
+    return prior
+
+
+def save(prior: LatentDiffusion, folder: str | os.PathLike[str], extra: dict | None = None) -> Path:
+    """``latent_prior.safetensors`` + ``latent_prior.json`` (module docstring), whole or absent."""
+    import json
+    import shutil
+
+    from safetensors.torch import save_file
+
+    out = Path(folder)
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    save_file({k: v.contiguous() for k, v in prior.state_dict().items()}, tmp / WEIGHTS)
+    (tmp / SIDECAR).write_text(json.dumps({**prior.info, "latent": prior.latent,
+                                           "n_tasks": prior.eps.n_tasks, **(extra or {})}, indent=2))
+    if out.exists():  # made meanwhile by another process from the same inputs
+        shutil.rmtree(tmp)
+        return out
+    os.replace(tmp, out)
+    return out
+
+
+def load(folder: str | os.PathLike[str]) -> LatentDiffusion:
+    import json
+
+    from safetensors.torch import load_file
+
+    folder = Path(folder)
+    info = json.loads((folder / SIDECAR).read_text())
+    if info.get("format") != FORMAT:
+        raise ValueError(f"{folder}: not a latent prior of format {FORMAT} ({info.get('format')!r})")
+    prior = LatentDiffusion(info["latent"], info["n_tasks"], DiffusionConfig(**info["config"]))
+    prior.load_state_dict(load_file(folder / WEIGHTS))
+    prior.info = info
+    return prior.eval()

@@ -82,13 +82,13 @@ def mlflow_client(uri: str) -> Any:
     return MlflowClient(tracking_uri=uri, registry_uri=uri)
 
 
-def _default_artifacts(uri: str) -> Path:
+def default_artifacts(uri: str) -> Path:
     if uri.startswith("sqlite:///"):
         return Path(uri[len("sqlite:///"):]).parent / "mlartifacts"
     return Path(tempfile.gettempdir()) / "trajectory_lib-mlartifacts"
 
 
-def _experiment_id(client: Any, name: str, artifact_root: Path) -> str:
+def experiment_id(client: Any, name: str, artifact_root: Path) -> str:
     exp = client.get_experiment_by_name(name)
     if exp is not None:
         return exp.experiment_id
@@ -109,7 +109,7 @@ def log_training(result: Any, uri: str, *, artifact_root: str | os.PathLike[str]
     from trajectory_lib.model.plots import loss_curve
 
     client = mlflow_client(uri)
-    exp_id = _experiment_id(client, experiment, Path(artifact_root) if artifact_root else _default_artifacts(uri))
+    exp_id = experiment_id(client, experiment, Path(artifact_root) if artifact_root else default_artifacts(uri))
     name = model_name(result.model_config.latent, result.recipe, data_format)
     tags = {"dataset_version": result.dataset_version, "data_format": data_format, "code_version": __version__,
             "early_stopping_epoch": str(result.best_epoch), "stopped_early": str(result.stopped_early),
@@ -157,7 +157,7 @@ def log_baseline(weights: str | os.PathLike[str], sidecar: str | os.PathLike[str
     latent = int(meta["model_config"]["latent"])
     name = model_name(latent, PCA, data_format)
     client = mlflow_client(uri)
-    exp_id = _experiment_id(client, experiment, Path(artifact_root) if artifact_root else _default_artifacts(uri))
+    exp_id = experiment_id(client, experiment, Path(artifact_root) if artifact_root else default_artifacts(uri))
     run = client.create_run(exp_id, run_name=name, tags={
         "dataset_version": meta["dataset_version"], "data_format": data_format, "code_version": __version__,
         "model_family": name,
