@@ -18,6 +18,9 @@ drawings per task through the robot checks (feasible after repair). Samplers:
 * ``posterior``: the aggregate posterior itself, z ~ q(z | x, y) of a random train drawing of the
   task (a VampPrior whose pseudo-inputs are the train set: it redraws train drawings);
 * ``posterior-t<tau>``: the same with the posterior's spread times tau (further from the drawing);
+* ``kde<r>``: a Parzen-window density on the task's train posterior means, bandwidth r
+  (latent units): a train drawing's code plus N(0, r^2 I), the trade-off between redrawing a
+  train drawing (small r) and the holes between them (large r);
 * ``mix<a>``: between the posterior means of two random train drawings of the task, at alpha
   uniform in [a, 1 - a] (latent interpolation, the paper's Fig. 5, as a sampler);
 * ``diffusion``: a conditional latent diffusion model fitted to train codes
@@ -70,6 +73,12 @@ def codes_for(sampler: str, model, label: int, n: int, gen: torch.Generator, ctx
         pick = mine[torch.randint(0, len(mine), (n,), generator=gen).numpy()]
         mu, logvar = model.encode(torch.as_tensor(ctx["train_x"][pick]), y)
         return mu + tau * torch.exp(0.5 * logvar) * torch.randn(mu.shape, generator=gen)
+    if sampler.startswith("kde"):  # kde<r>: a Parzen window on the train posterior means, bandwidth r
+        r = float(sampler[3:])
+        mine = np.nonzero(ctx["train_y"] == label)[0]
+        pick = mine[torch.randint(0, len(mine), (n,), generator=gen).numpy()]
+        mu = model.encode(torch.as_tensor(ctx["train_x"][pick]), y)[0]
+        return mu + r * torch.randn(mu.shape, generator=gen)
     if sampler.startswith("mix"):  # mix<a>: between the posterior means of two train drawings, alpha ~ U(a, 1 - a)
         a = float(sampler[3:] or 0.25)
         mine = np.nonzero(ctx["train_y"] == label)[0]

@@ -35,7 +35,7 @@ def add_generate_parsers(run: argparse._SubParsersAction, sub: argparse._SubPars
     what.add_argument("--all-tasks", action="store_true",
                       help="the feasibility study: every task, test posteriors and prior, repair off and on")
     g.add_argument("--n", type=int, help="how many drawings (default 16; per task and source with --all-tasks: 8)")
-    g.add_argument("--sources", type=_names, help="with --all-tasks: some of test,prior,aggregate,diffusion (default test,prior,aggregate)")
+    g.add_argument("--sources", type=_names, help="with --all-tasks: some of test,prior,aggregate,parzen,diffusion (default test,prior,aggregate)")
     g.add_argument("--compliance", type=_numbers, metavar="MM,MM",
                    help="with --all-tasks: pen compliances in mm (default: the catalog's, 2, and 8)")
     g.add_argument("--quality-n", type=int, metavar="N",

@@ -27,7 +27,7 @@ from tasks.generate import export_ros, feasibility_study, generate_drawings, lat
 from trajectory_lib.core.catalog import Catalog
 from trajectory_lib.core.config import ConfigError
 from trajectory_lib.generation.config import GenerateConfig
-from trajectory_lib.generation.study import StudySettings
+from trajectory_lib.generation.study import LATENT_PRIORS, StudySettings
 from trajectory_lib.model.config import LATENT_SIZES, default_recipe
 from trajectory_lib.model.registry import data_format_of, model_name
 
@@ -112,8 +112,9 @@ def feasibility(n: int | None = None, latent: int | None = None, recipe: str | N
     uri = model_uri or f"models:/{family}@champion"
     out_dir = out or str(catalog.path("feasibility_study", model=family, seed=settings.get("seed", 0)))
     scorer = recogniser(str(manifest), str(catalog.data_root)) if StudySettings(**study).quality_n else None
-    prior = latent_prior(uri, str(manifest), str(catalog.data_root)) if "diffusion" in study.get("sources", ()) else None
-    result = feasibility_study(uri, str(manifest), settings, study, str(catalog.data_root), out_dir, scorer, prior)
+    priors = {k: latent_prior(uri, str(manifest), str(catalog.data_root), k)
+              for k in LATENT_PRIORS if k in study.get("sources", ())}
+    result = feasibility_study(uri, str(manifest), settings, study, str(catalog.data_root), out_dir, scorer, priors)
     artifacts.feasibility_study(result, data_format_of(manifest))
     if result["quality"]:
         artifacts.generation_quality(result, data_format_of(manifest))

@@ -37,7 +37,9 @@ MAIN_JOB_LATENTS = [64]
 # (`flow run build-dataset`) takes the catalog's run.ingest.augment (0) unless --augment says
 MAIN_JOB_AUGMENT = 3
 MAIN_JOB_STUDY_N = 8  # drawings per task of the closing feasibility study
-MAIN_JOB_STUDY_SOURCES = ("test", "prior")  # reconstructions of test drawings, and new drawings from the model's prior
+# reconstructions of test drawings; new drawings from the model's own prior p(z | y) and from the Parzen
+# prior on its train codes (model/latent_prior.py), which draws its task (docs/experiments.md point 18)
+MAIN_JOB_STUDY_SOURCES = ("test", "prior", "parzen")
 
 
 @flow(name="pipeline")

@@ -49,16 +49,16 @@ def recogniser(manifest_path: str, data_root: str) -> str:
     return str(folder)
 
 
-@task(task_run_name="latent-prior[{model_uri}]", cache_policy=NO_CACHE, retries=0)
-def latent_prior(model_uri: str, manifest_path: str, data_root: str) -> str:
-    """The model's latent diffusion prior (model/latent_prior.py): fitted once per model run and
-    dataset version, then found on disk (its folder is its cache)."""
+@task(task_run_name="latent-prior[{kind}, {model_uri}]", cache_policy=NO_CACHE, retries=0)
+def latent_prior(model_uri: str, manifest_path: str, data_root: str, kind: str = "parzen") -> str:
+    """The model's latent prior of ``kind`` (model/latent_prior.py): fitted once per model run,
+    dataset version and settings, then found on disk (its folder is its cache)."""
     import json
     from dataclasses import asdict
 
     from trajectory_lib.core.hashing import settings_key
     from trajectory_lib.generation.run import fit_latent_prior
-    from trajectory_lib.model.latent_prior import DiffusionConfig
+    from trajectory_lib.model.latent_prior import PARZEN_BANDWIDTH, DiffusionConfig
     from trajectory_lib.model.registry import mlflow_client, run_id_of
 
     logger = get_run_logger()
@@ -66,18 +66,19 @@ def latent_prior(model_uri: str, manifest_path: str, data_root: str) -> str:
     uri = registry_uri(catalog)
     run_id = run_id_of(model_uri, mlflow_client(uri))
     version = json.loads(open(manifest_path).read())["dataset_version"]
-    folder = catalog.path("latent_prior", dataset_version=version, run_id=run_id,
-                          settings_key=settings_key(asdict(DiffusionConfig())))
+    settings = {"kind": kind, **({"bandwidth": PARZEN_BANDWIDTH} if kind == "parzen" else asdict(DiffusionConfig()))}
+    folder = catalog.path("latent_prior", dataset_version=version, run_id=run_id, settings_key=settings_key(settings))
     found = (folder / "latent_prior.json").exists()
-    folder = fit_latent_prior(model_uri, uri, manifest_path, folder, progress=logger.info)
-    logger.info("latent prior of %s (run %s) %s: %s", model_uri, run_id, "found" if found else "fitted", folder)
+    folder = fit_latent_prior(model_uri, uri, manifest_path, folder, progress=logger.info, kind=kind)
+    logger.info("%s latent prior of %s (run %s) %s: %s", kind, model_uri, run_id, "found" if found else "fitted",
+                folder)
     return str(folder)
 
 
 @task(task_run_name="feasibility-study[{model_uri}]", cache_policy=NO_CACHE)
 def feasibility_study(model_uri: str, manifest_path: str, settings: dict[str, Any], study: dict[str, Any],
                       data_root: str, out_dir: str, recogniser_dir: str | None = None,
-                      latent_prior_dir: str | None = None) -> dict[str, Any]:
+                      latent_prior_dirs: dict[str, str] | None = None) -> dict[str, Any]:
     """Every task from test posteriors and the prior, repair off and on, at each pen compliance;
     logs the rate per task and source, writes the bag of the feasible ones (generation/study.py);
     with a recogniser, the generation-quality table too, logged in the model's MLflow run."""
@@ -92,7 +93,7 @@ def feasibility_study(model_uri: str, manifest_path: str, settings: dict[str, An
                              progress=lambda k, n, what: logger.info("feasibility study: %d/%d %s", k, n, what),
                              recogniser_dir=recogniser_dir,
                              quality_path=catalog.path("metric_tables", table="generation_quality"),
-                             latent_prior_dir=latent_prior_dir)
+                             latent_prior_dirs=latent_prior_dirs)
     logger.info("feasibility (rate per task and source):\n%s", rate_table(result["rows"]).to_string(index=False))
     logger.info("%d feasible drawings exported to %s", result["n_exported"], result["bag"])
     if result["quality"]:

@@ -198,7 +198,7 @@ def test_a_study_with_the_latent_prior_writes_the_quality_table_of_every_source(
     out = run_study(model, info, tasks, manifest, PandaModel(tip_offset=tip), scene, world_T_canvas(scene.canvas),
                     "v", cfg, StudySettings(n_per_task=2, sources=("test", "diffusion"), compliance_mm=(2.0,),
                                             quality_n=4), tmp_path / "study", recogniser_dir=tmp_path / "rec",
-                    latent_prior=back)
+                    latent_priors={"diffusion": back})
     quality = pd.read_parquet(out["quality_table"])
     assert set(quality.source) == {"real-test", "real-train", "reconstruction", "diffusion", "task-mean", "pca-gaussian"}
     diffusion = quality[(quality.source == "diffusion") & (quality.task != "all")]

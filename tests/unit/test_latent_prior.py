@@ -32,3 +32,20 @@ def test_samples_land_on_their_tasks_clusters_and_not_between():
     assert 0.3 < (z0[:, 0] > 0).float().mean() < 0.7  # both clusters
     assert ((z1 - torch.tensor([0.0, 3.0])).norm(dim=1) < 1).float().mean() > 0.85
     assert (z0.norm(dim=1) < 1.5).float().mean() < 0.05  # the hole between task 0's clusters stays empty
+
+
+def test_the_parzen_prior_draws_around_its_tasks_codes_at_its_bandwidth_and_reads_back(tmp_path):
+    from trajectory_lib.model import latent_prior
+
+    means = torch.tensor([[0.0, 0.0], [10.0, 0.0], [0.0, 50.0]])
+    labels = torch.tensor([0, 0, 1])
+    prior = latent_prior.ParzenPrior(means, labels, bandwidth=0.5)
+    prior.info = {"format": latent_prior.FORMAT, "kind": "parzen", "config": {"bandwidth": 0.5}, "tasks": ["a", "b"]}
+    z = prior.sample(torch.tensor([0] * 2000 + [1] * 500), torch.Generator().manual_seed(0))
+    z0, z1 = z[:2000], z[2000:]
+    nearest = torch.cdist(z0, means[:2]).min(1).values
+    assert (nearest < 2.5).all() and 0.4 < (z0[:, 0] > 5).float().mean() < 0.6  # both codes of task 0
+    assert (z1 - means[2]).std(0).sub(0.5).abs().max() < 0.05  # N(mu, r^2 I) around task 1's one code
+    back = latent_prior.load(latent_prior.save(prior, tmp_path / "p"))
+    g = torch.Generator().manual_seed(3)
+    assert torch.equal(back.sample(torch.tensor([1, 0]), g), prior.sample(torch.tensor([1, 0]), torch.Generator().manual_seed(3)))

@@ -1,14 +1,15 @@
 """Generate drawings with a trained CVAE and make them robot-ready (SPEC 8).
 
 ``generate_trajectories``: n trajectories of one task, decoded and de-normalised to radians, with
-z drawn from one of four sources:
+z drawn from one of five sources:
 
 * ``prior``: z ~ p(z | y), the model's prior: N(0, I) for the paper's recipe (its generation),
   the learned per-task N(m_y, diag s_y^2) for a recipe with ``model.prior: learned`` (``fit``);
 * ``test:K``: the posterior of test drawings (``from_test = K``: the task's first K command
   paths of the evaluation, evaluation/commands.py, cycled; one z ~ q(z | x, y) each);
-* ``diffusion``: z from a latent diffusion prior fitted to the model's train codes after
-  training (model/latent_prior.py), where the decoder was trained;
+* ``parzen`` / ``diffusion``: z from a prior fitted to the model's train codes after training
+  (model/latent_prior.py: a Parzen window on the posterior means, or a latent diffusion model),
+  where the decoder was trained;
 * ``aggregate:K``: z ~ N(m_y, S_y), a Gaussian fitted to the posterior means of the task's first
   K train drawings (``from_aggregate = K``): ex-post density estimation (Ghosh et al. 2020, "From
   Variational to Deterministic Autoencoders", sec. 4). It samples where the decoder was trained
@@ -98,8 +99,8 @@ def generate_trajectories(model: torch.nn.Module, tasks: list[str], task: str, n
                           from_test: int | None = None, manifest_path: str | os.PathLike[str] | None = None,
                           from_aggregate: int | None = None, latent_prior: torch.nn.Module | None = None) -> Generated:
     """n trajectories of ``task`` (module docstring); ``from_test`` and ``from_aggregate`` need the
-    dataset's manifest; with ``latent_prior`` (model/latent_prior.py) z comes from it (source
-    ``diffusion``)."""
+    dataset's manifest; with ``latent_prior`` (model/latent_prior.py) z comes from it (the source is
+    its kind, ``parzen`` or ``diffusion``)."""
     if task not in tasks:
         raise ValueError(f"task {task!r} is not one of the model's tasks {tasks}")
     if from_test and from_aggregate:
@@ -109,8 +110,8 @@ def generate_trajectories(model: torch.nn.Module, tasks: list[str], task: str, n
     label = tasks.index(task)
     model = model.eval()
     device = next(model.parameters()).device
-    salt = from_test or (f"aggregate{from_aggregate}" if from_aggregate else "diffusion" if latent_prior is not None
-                         else "prior")
+    kind = latent_prior.info.get("kind", "diffusion") if latent_prior is not None else None
+    salt = from_test or (f"aggregate{from_aggregate}" if from_aggregate else kind or "prior")
     gen = torch.Generator(device).manual_seed(seed_int(seed, task, salt))
     y = model.one_hot(torch.full((n,), label, device=device))
     k = model.cfg.latent
@@ -132,7 +133,7 @@ def generate_trajectories(model: torch.nn.Module, tasks: list[str], task: str, n
         source = f"aggregate:{from_aggregate}"
     elif latent_prior is not None:
         z = latent_prior.sample(torch.full((n,), label), gen).to(device)
-        source = "diffusion"
+        source = str(kind)
     else:
         # the model's prior p(z | y): N(0, I), or the learned conditional prior
         z = model.sample_prior(y, gen) if hasattr(model, "sample_prior") else torch.randn((n, k), generator=gen,

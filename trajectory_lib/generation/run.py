@@ -44,7 +44,7 @@ def study_for_robot(model_uri: str, uri: str, manifest_path: str | os.PathLike[s
                     summary_path: str | os.PathLike[str] | None = None, progress: Any = None,
                     recogniser_dir: str | os.PathLike[str] | None = None,
                     quality_path: str | os.PathLike[str] | None = None,
-                    latent_prior_dir: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+                    latent_prior_dirs: dict[str, str] | None = None) -> dict[str, Any]:
     """The feasibility study (generation/study.py) of one registered model on every dataset task;
     with ``recogniser_dir``, its generation-quality table too."""
     from trajectory_lib.evaluation.run import model_info
@@ -59,14 +59,12 @@ def study_for_robot(model_uri: str, uri: str, manifest_path: str | os.PathLike[s
         result = run_study(model, info, list(meta["tasks"]), manifest_path, PandaModel(tip_offset=tip_offset), scene,
                            world_T_canvas(scene.canvas), manifest["dataset_version"], cfg, settings, out_dir,
                            summary_path, progress, recogniser_dir, quality_path,
-                           _latent_prior(latent_prior_dir, meta))
+                           {k: _latent_prior(d, meta) for k, d in (latent_prior_dirs or {}).items()})
         return {**result, "model": info}
 
 
-def _latent_prior(folder: str | os.PathLike[str] | None, meta: dict[str, Any]) -> Any:
-    """The model's latent prior from its folder (None without one); refused if it is another model's."""
-    if folder is None:
-        return None
+def _latent_prior(folder: str | os.PathLike[str], meta: dict[str, Any]) -> Any:
+    """The model's latent prior from its folder; refused if it is another model's."""
     from trajectory_lib.model import latent_prior
 
     prior = latent_prior.load(folder)
@@ -76,7 +74,7 @@ def _latent_prior(folder: str | os.PathLike[str] | None, meta: dict[str, Any]) -
 
 
 def fit_latent_prior(model_uri: str, uri: str, manifest_path: str | os.PathLike[str], folder: str | os.PathLike[str],
-                     progress: Any = None) -> Path:
+                     progress: Any = None, kind: str = "parzen") -> Path:
     """The latent prior of a registered model: found in ``folder``, or fitted and saved there."""
     from trajectory_lib.model import latent_prior
     from trajectory_lib.model.registry import load_model
@@ -86,7 +84,7 @@ def fit_latent_prior(model_uri: str, uri: str, manifest_path: str | os.PathLike[
         return folder
     with pinned(manifest_path) as manifest_path:
         model, meta = load_model(model_uri, uri, manifest_path=manifest_path)
-        prior = latent_prior.fit_for(model, str(manifest_path), progress=progress)
+        prior = latent_prior.fit_for(model, str(manifest_path), progress=progress, kind=kind)
         return latent_prior.save(prior, folder, {"run_id": meta["run_id"], "model_uri": model_uri,
                                                  "dataset_version": meta["dataset_version"]})
 

@@ -56,7 +56,8 @@ from trajectory_lib.planning.scene import SceneConfig
 from trajectory_lib.robot.panda import PandaModel
 
 FORMAT = "trajectory_lib.feasibility_study/1"
-SOURCES = ("test", "prior", "aggregate", "diffusion")
+SOURCES = ("test", "prior", "aggregate", "parzen", "diffusion")
+LATENT_PRIORS = ("parzen", "diffusion")  # sources drawn from a prior fitted after training (model/latent_prior.py)
 AGGREGATE_FIT = 256  # train drawings per task the aggregate source is fitted to (generate.py)
 QUALITY_NAMES = {"test": "reconstruction"}  # a study source's name in the generation-quality table
 
@@ -65,7 +66,7 @@ QUALITY_NAMES = {"test": "reconstruction"}  # a study source's name in the gener
 class StudySettings:
     n_per_task: int = 8
     # "test": posteriors of the task's first n test drawings; "prior": the model's p(z | y); "aggregate": the
-    # Gaussian fitted to the task's train posteriors; "diffusion": the latent diffusion prior (generate.py)
+    # Gaussian fitted to the task's train posteriors; "parzen", "diffusion": the latent priors (generate.py)
     sources: tuple[str, ...] = ("test", "prior", "aggregate")
     compliance_mm: tuple[float, ...] = (2.0, 8.0)  # the first is the exported setting
     repair_off_too: bool = True  # also report the rate as decoded
@@ -90,14 +91,15 @@ def run_study(model: Any, model_info: dict[str, Any], tasks: list[str], manifest
               summary_path: str | os.PathLike[str] | None = None,
               progress: Callable[[int, int, str], None] | None = None,
               recogniser_dir: str | os.PathLike[str] | None = None,
-              quality_path: str | os.PathLike[str] | None = None, latent_prior: Any = None) -> dict[str, Any]:
+              quality_path: str | os.PathLike[str] | None = None,
+              latent_priors: dict[str, Any] | None = None) -> dict[str, Any]:
     """The study of the module docstring; returns rows, paths and the per-task table of the export.
     With ``recogniser_dir`` (evaluation/recogniser.py) and ``settings.quality_n`` also the
     generation-quality table (``generation_quality.parquet``, merged into ``quality_path``)."""
     from trajectory_lib.generation.quality import SourceJoints
 
-    if "diffusion" in settings.sources and latent_prior is None:
-        raise ValueError("source 'diffusion' needs the model's latent prior (model/latent_prior.py)")
+    for kind in set(settings.sources) & set(LATENT_PRIORS) - set(latent_priors or {}):
+        raise ValueError(f"source {kind!r} needs the model's latent prior of that kind (model/latent_prior.py)")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     n = settings.n_per_task
@@ -113,7 +115,7 @@ def run_study(model: Any, model_info: dict[str, Any], tasks: list[str], manifest
         for task in tasks:
             every = generate_trajectories(model, tasks, task, n_all, cfg.seed, n_all if source == "test" else None,
                                           manifest_path, AGGREGATE_FIT if source == "aggregate" else None,
-                                          latent_prior if source == "diffusion" else None)
+                                          (latent_priors or {}).get(source))
             gen = replace(every, joints=every.joints[:n], key_ids=every.key_ids[:n],  # the ones checked
                           source=f"test:{n}" if source == "test" else every.source)
             name = QUALITY_NAMES.get(source, source)

@@ -16,8 +16,16 @@ train split:
   training codes; ``guidance`` w mixes (1 + w) eps(z, y) - w eps(z)). The codes are
   standardised per dimension before, and back after.
 
-Saved as ``latent_prior.safetensors`` (the MLP's state_dict, ``code_mean``, ``code_std``) with a
-``latent_prior.json`` sidecar (format, config, the model's run id, train codes, seconds).
+* :class:`ParzenPrior`: a Parzen-window (kernel) density on the posterior means of the task's
+  train drawings, bandwidth r: z = mu(x_i, y) + r eps for a random train drawing i of the task
+  (Parzen 1962; an ex-post density as in Ghosh et al. 2020, "From variational to deterministic
+  autoencoders", sec. 4; a VampPrior whose pseudo-inputs are the train drawings, Tomczak &
+  Welling 2018, with a fixed width). Small r redraws train drawings, large r falls into the
+  holes between them; r = 0.3 was chosen on val (docs/experiments.md point 18).
+
+Saved as ``latent_prior.safetensors`` (the diffusion MLP's state_dict, ``code_mean``,
+``code_std``; or the Parzen prior's ``means`` and ``labels``) with a ``latent_prior.json``
+sidecar (format, kind, config, the model's run id, train codes, seconds).
 """
 
 from __future__ import annotations
@@ -114,7 +122,7 @@ class LatentDiffusion(nn.Module):
             if progress and (step + 1) % 500 == 0:
                 progress(step + 1, cfg.train_steps, float(loss.detach()))
         self.eval()
-        self.info = {"format": FORMAT, "config": asdict(cfg), "train_codes": int(len(codes)),
+        self.info = {"format": FORMAT, "kind": "diffusion", "config": asdict(cfg), "train_codes": int(len(codes)),
                      "seconds": round(time.perf_counter() - start, 2)}
         return self
 
@@ -166,12 +174,42 @@ def train_codes(model: nn.Module, x: np.ndarray, label: np.ndarray, per_drawing:
 
 
 WEIGHTS, SIDECAR = "latent_prior.safetensors", "latent_prior.json"
+KINDS = ("parzen", "diffusion")
+PARZEN_BANDWIDTH = 0.3  # latent units, chosen on val (docs/experiments.md point 18)
+
+
+class ParzenPrior(nn.Module):
+    """z = mu_i + r eps, i a random train drawing of the task (module docstring)."""
+
+    def __init__(self, means: Tensor, labels: Tensor, bandwidth: float = PARZEN_BANDWIDTH):
+        super().__init__()
+        self.register_buffer("means", means.float())
+        self.register_buffer("labels", labels.long())
+        self.bandwidth, self.latent = float(bandwidth), int(means.shape[1])
+        self.info: dict = {}
+
+    @torch.no_grad()
+    def sample(self, label: Tensor, generator: torch.Generator, bandwidth: float | None = None) -> Tensor:
+        r = self.bandwidth if bandwidth is None else bandwidth
+        out = torch.empty((len(label), self.latent))
+        for k in label.unique():
+            where = torch.nonzero(label == k)[:, 0]
+            mine = torch.nonzero(self.labels == k)[:, 0]
+            if not len(mine):
+                raise ValueError(f"task {int(k)} has no train codes in this prior")
+            pick = mine[torch.randint(0, len(mine), (len(where),), generator=generator)]
+            out[where] = self.means[pick] + r * torch.randn((len(where), self.latent), generator=generator)
+        return out
 
 
 def fit_for(model: nn.Module, manifest_path: str, cfg: DiffusionConfig = DiffusionConfig(),
-            progress: Callable[[str], None] | None = None) -> LatentDiffusion:
-    """The prior of one trained CVAE: codes of its train split (``samples_per_drawing`` from each
-    posterior), the diffusion model fitted to them, the CVAE untouched."""
+            progress: Callable[[str], None] | None = None, kind: str = "diffusion",
+            bandwidth: float = PARZEN_BANDWIDTH) -> nn.Module:
+    """The prior of one trained CVAE from the codes of its train split, the CVAE untouched:
+    ``diffusion`` (``samples_per_drawing`` codes from each posterior, the model fitted to them) or
+    ``parzen`` (the posterior means, bandwidth ``bandwidth``)."""
+    if kind not in KINDS:
+        raise ValueError(f"latent prior kind {kind!r}: must be one of {list(KINDS)}")
     from trajectory_lib.model.data import ShardBatches
 
     xs, ys = [], []
@@ -182,14 +220,23 @@ def fit_for(model: nn.Module, manifest_path: str, cfg: DiffusionConfig = Diffusi
             ys.append(label.numpy())
     if not xs:
         raise ValueError(f"{manifest_path}: the train split is empty; a latent prior needs train codes")
+    if kind == "parzen":
+        with torch.no_grad():
+            x, y = np.concatenate(xs), np.concatenate(ys)
+            means = torch.cat([model.encode(torch.as_tensor(x[s:s + 256]), model.one_hot(torch.as_tensor(y[s:s + 256])))[0]
+                               for s in range(0, len(x), 256)])
+        parzen = ParzenPrior(means, torch.as_tensor(y), bandwidth)
+        parzen.info = {"format": FORMAT, "kind": kind, "config": {"bandwidth": bandwidth}, "train_codes": len(y),
+                       "tasks": tasks}
+        return parzen
     codes, labels = train_codes(model, np.concatenate(xs), np.concatenate(ys), cfg.samples_per_drawing, cfg.seed)
     say = (lambda s, n, loss: progress(f"latent diffusion prior: step {s}/{n}, loss {loss:.3f}")) if progress else None
     prior = LatentDiffusion(codes.shape[1], len(tasks), cfg).fit(codes, labels, say)
-    prior.info["tasks"] = tasks
+    prior.info.update(kind=kind, tasks=tasks)
     return prior
 
 
-def save(prior: LatentDiffusion, folder: str | os.PathLike[str], extra: dict | None = None) -> Path:
+def save(prior: nn.Module, folder: str | os.PathLike[str], extra: dict | None = None) -> Path:
     """``latent_prior.safetensors`` + ``latent_prior.json`` (module docstring), whole or absent."""
     import json
     import shutil
@@ -201,8 +248,9 @@ def save(prior: LatentDiffusion, folder: str | os.PathLike[str], extra: dict | N
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     save_file({k: v.contiguous() for k, v in prior.state_dict().items()}, tmp / WEIGHTS)
-    (tmp / SIDECAR).write_text(json.dumps({**prior.info, "latent": prior.latent,
-                                           "n_tasks": prior.eps.n_tasks, **(extra or {})}, indent=2))
+    n_tasks = prior.eps.n_tasks if isinstance(prior, LatentDiffusion) else len(prior.info["tasks"])
+    (tmp / SIDECAR).write_text(json.dumps({**prior.info, "latent": prior.latent, "n_tasks": n_tasks,
+                                           **(extra or {})}, indent=2))
     if out.exists():  # made meanwhile by another process from the same inputs
         shutil.rmtree(tmp)
         return out
@@ -210,7 +258,7 @@ def save(prior: LatentDiffusion, folder: str | os.PathLike[str], extra: dict | N
     return out
 
 
-def load(folder: str | os.PathLike[str]) -> LatentDiffusion:
+def load(folder: str | os.PathLike[str]) -> nn.Module:
     import json
 
     from safetensors.torch import load_file
@@ -219,7 +267,11 @@ def load(folder: str | os.PathLike[str]) -> LatentDiffusion:
     info = json.loads((folder / SIDECAR).read_text())
     if info.get("format") != FORMAT:
         raise ValueError(f"{folder}: not a latent prior of format {FORMAT} ({info.get('format')!r})")
-    prior = LatentDiffusion(info["latent"], info["n_tasks"], DiffusionConfig(**info["config"]))
-    prior.load_state_dict(load_file(folder / WEIGHTS))
+    state = load_file(folder / WEIGHTS)
+    if info.get("kind", "diffusion") == "parzen":
+        prior = ParzenPrior(state["means"], state["labels"], info["config"]["bandwidth"])
+    else:
+        prior = LatentDiffusion(info["latent"], info["n_tasks"], DiffusionConfig(**info["config"]))
+        prior.load_state_dict(state)
     prior.info = info
     return prior.eval()
