@@ -152,7 +152,7 @@ def quality_rows(drawn: Drawn, ref: Reference, rec: Recogniser, keys: dict) -> l
                          frechet(feats[mine], ref.test_features[theirs]), near[mine], near_test[theirs], checked,
                          rec))
     checked = [v for k in sorted(drawn.feasible) for v in drawn.feasible[k]]
-    rows.append(_row(keys, drawn.source, ALL, len(hit), float(hit.mean()), float(np.nanmean(diversities)),
+    rows.append(_row(keys, drawn.source, ALL, len(hit), float(hit.mean()), float(np.nanmean(diversities)) if np.isfinite(diversities).any() else float("nan"),
                      frechet(feats, ref.test_features), near, near_test, checked, rec))
     return rows
 

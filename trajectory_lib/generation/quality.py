@@ -152,5 +152,10 @@ def log_quality(uri: str, run_id: str, dataset_version: str, rows: list[dict], f
     client = mlflow_client(uri)
     client.log_batch(run_id, metrics=metrics)
     client.set_tag(run_id, "generation_quality.dataset_version", dataset_version)
+    # the repository the run's record names, not the client's per-run-id cache of it (a copied
+    # store with the same run ids, as the tests make, would write into the original's folder)
+    from mlflow.store.artifact.artifact_repository_registry import get_artifact_repository
+
+    repo = get_artifact_repository(client.get_run(run_id).info.artifact_uri)
     for f in files:
-        client.log_artifact(run_id, f, f"generation_quality/{dataset_version}")
+        repo.log_artifact(f, f"generation_quality/{dataset_version}")
