@@ -121,6 +121,7 @@ class Reference:
     test_features: np.ndarray
     train_label: np.ndarray
     train_blur: np.ndarray
+    test_nearest_train: np.ndarray  # each real test drawing's distance to its nearest train drawing
 
     def nearest_train(self, blurred: np.ndarray, label: np.ndarray) -> np.ndarray:
         out = np.empty(len(blurred))
@@ -130,8 +131,10 @@ class Reference:
 
 
 def reference(rec: Recogniser, test: Drawn, train_label: np.ndarray, train_rasters: np.ndarray) -> Reference:
-    return Reference(list(rec.tasks), test.label, blur(test.rasters), rec.scores(test.rasters)[1], train_label,
-                     blur(train_rasters))
+    ref = Reference(list(rec.tasks), test.label, blur(test.rasters), rec.scores(test.rasters)[1], train_label,
+                    blur(train_rasters), np.zeros(0))
+    object.__setattr__(ref, "test_nearest_train", ref.nearest_train(ref.test_blur, ref.test_label))  # once, not per source
+    return ref
 
 
 def quality_rows(drawn: Drawn, ref: Reference, rec: Recogniser, keys: dict) -> list[dict]:
@@ -140,7 +143,7 @@ def quality_rows(drawn: Drawn, ref: Reference, rec: Recogniser, keys: dict) -> l
     hit = logits.argmax(1) == drawn.label
     blurred = blur(drawn.rasters)
     near = ref.nearest_train(blurred, drawn.label)
-    near_test = ref.nearest_train(ref.test_blur, ref.test_label)
+    near_test = ref.test_nearest_train
     rows, diversities = [], []
     for k in np.unique(drawn.label):
         mine, theirs = drawn.label == k, ref.test_label == k
