@@ -255,6 +255,10 @@ evaluate:
 generate:
   n: 16                             # drawings per run
   seed: 0
+  # where `flow run generate --prior` draws its codes: parzen (a Parzen window on the model's train
+  # codes, the prior that draws its task: docs/experiments.md point 18), model (the recipe's own
+  # p(z | y): fit's learned diagonal Gaussian, N(0, I) for the paper's) or diffusion
+  prior: parzen
   feasibility:                      # trajectory_lib/simulation/feasibility.py
     max_joint_step: 0.25            # rad between consecutive steps (the build's bound)
     pen_down_height: 0.002          # m: tip at most this above the surface (over the canvas) = pen down

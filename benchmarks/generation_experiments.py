@@ -23,6 +23,16 @@ drawings per task through the robot checks (feasible after repair). Samplers:
   train drawing (small r) and the holes between them (large r);
 * ``mix<a>``: between the posterior means of two random train drawings of the task, at alpha
   uniform in [a, 1 - a] (latent interpolation, the paper's Fig. 5, as a sampler);
+* ``kdecov<r>``: a train drawing's code plus r times a draw of N(0, Sigma_y), the task's code
+  covariance (a kernel shaped like the data, Silverman 1986 sec. 4.2.1, instead of isotropic);
+* ``kderef<r>``: the Parzen window on refined codes (100 Adam steps on each drawing's own loss,
+  model/inference.py) of 128 train drawings per task: centres that decode closer to their drawing;
+* ``smote<m>[n<r>]``: a train drawing's code moved a uniform fraction of the way toward one of
+  its m nearest codes of the task (Chawla et al. 2002, SMOTE, in latent space), plus N(0, r^2 I);
+* ``<base>+mc<k>``: k steps of the decode-encode Markov chain z <- z' ~ q(z | decode(z), y) from
+  the base sampler's codes (Rezende et al. 2014, app. F; Arulkumaran et al. 2016, "Improving
+  sampling from generative autoencoders with Markov chains"): pulls codes out of the holes
+  toward where the encoder puts drawings;
 * ``diffusion``: a conditional latent diffusion model fitted to train codes
   (model/latent_prior.py), at each ``--guidance`` weight.
 
@@ -57,8 +67,43 @@ from trajectory_lib.model.registry import load_model, tracking_uri  # noqa: E402
 from trajectory_lib.robot.panda import PandaModel, denormalise_joints  # noqa: E402
 
 
+def _task_codes(model, label: int, ctx: dict) -> torch.Tensor:
+    """The posterior means of the task's train drawings, once per task."""
+    cache = ctx.setdefault("task_codes", {})
+    if label not in cache:
+        mine = np.nonzero(ctx["train_y"] == label)[0]
+        cache[label] = model.encode(torch.as_tensor(ctx["train_x"][mine]),
+                                    model.one_hot(torch.full((len(mine),), label)))[0]
+    return cache[label]
+
+
+def _refined_codes(model, label: int, ctx: dict, per_task: int = 128) -> torch.Tensor:
+    """Refined posterior means (model/inference.py) of up to ``per_task`` train drawings of the task."""
+    from trajectory_lib.model.inference import Refinement, refine_posterior
+    from trajectory_lib.model.config import loss_from_dict
+
+    cache = ctx.setdefault("refined_codes", {})
+    if label not in cache:
+        mine = np.nonzero(ctx["train_y"] == label)[0]
+        mine = np.random.default_rng(label).permutation(mine)[:per_task]
+        x = torch.as_tensor(ctx["train_x"][mine])
+        y = model.one_hot(torch.full((len(mine),), label))
+        t0 = time.perf_counter()
+        cache[label] = torch.cat([refine_posterior(model, x[s:s + 64], y[s:s + 64], loss_from_dict(ctx["meta"]["loss_config"]),
+                                                   Refinement(100, 0.05))[0] for s in range(0, len(x), 64)])
+        print(f"  refined {len(x)} train codes of task {label} in {time.perf_counter() - t0:.0f} s", flush=True)
+    return cache[label]
+
+
 def codes_for(sampler: str, model, label: int, n: int, gen: torch.Generator, ctx: dict) -> torch.Tensor:
     y = model.one_hot(torch.full((n,), label))
+    if "+mc" in sampler:  # <base>+mc<k>: k steps of the decode-encode chain from the base sampler's codes
+        base, steps = sampler.split("+mc")
+        z = codes_for(base, model, label, n, gen, ctx)
+        for _ in range(int(steps)):
+            mu, logvar = model.encode(model.decode(z, y), y)
+            z = mu + torch.exp(0.5 * logvar) * torch.randn(mu.shape, generator=gen)
+        return z
     k = model.cfg.latent
     if sampler == "prior":
         return model.sample_prior(y, gen) if hasattr(model, "sample_prior") else torch.randn((n, k), generator=gen)
@@ -73,6 +118,27 @@ def codes_for(sampler: str, model, label: int, n: int, gen: torch.Generator, ctx
         pick = mine[torch.randint(0, len(mine), (n,), generator=gen).numpy()]
         mu, logvar = model.encode(torch.as_tensor(ctx["train_x"][pick]), y)
         return mu + tau * torch.exp(0.5 * logvar) * torch.randn(mu.shape, generator=gen)
+    if sampler.startswith("kdecov"):  # kdecov<r>: the kernel shaped like the task's codes, r times their covariance
+        r = float(sampler[6:])
+        mu = _task_codes(model, label, ctx)
+        chol = torch.linalg.cholesky(torch.cov(mu.T.double()) + 1e-6 * torch.eye(k, dtype=torch.float64)).float()
+        pick = torch.randint(0, len(mu), (n,), generator=gen)
+        return mu[pick] + r * torch.randn((n, k), generator=gen) @ chol.T
+    if sampler.startswith("smote"):  # smote<m>[n<r>]: toward one of the m nearest codes of the task, plus N(0, r^2 I)
+        m, _, r = sampler[5:].partition("n")
+        mu = _task_codes(model, label, ctx)
+        d = torch.cdist(mu, mu)
+        d.fill_diagonal_(float("inf"))
+        nn_idx = d.topk(int(m), largest=False).indices  # (N, m)
+        i = torch.randint(0, len(mu), (n,), generator=gen)
+        j = nn_idx[i, torch.randint(0, int(m), (n,), generator=gen)]
+        u = torch.rand((n, 1), generator=gen)
+        return mu[i] + u * (mu[j] - mu[i]) + float(r or 0) * torch.randn((n, k), generator=gen)
+    if sampler.startswith("kderef"):  # kderef<r>: the Parzen window on refined codes of train drawings
+        r = float(sampler[6:])
+        mu = _refined_codes(model, label, ctx)
+        pick = torch.randint(0, len(mu), (n,), generator=gen)
+        return mu[pick] + r * torch.randn((n, k), generator=gen)
     if sampler.startswith("kde"):  # kde<r>: a Parzen window on the train posterior means, bandwidth r
         r = float(sampler[3:])
         mine = np.nonzero(ctx["train_y"] == label)[0]
@@ -138,7 +204,7 @@ def main() -> int:
     ref_drawn = drawn(real.source, real.joints, {}, robot, scene, cfg)
     ref = gq.reference(rec, ref_drawn, data["train_y"], data["train_x"])
     train_x, train_y, _ = split_drawings(manifest, "train")
-    ctx = {"manifest": manifest, "train_x": train_x, "train_y": train_y}
+    ctx = {"manifest": manifest, "train_x": train_x, "train_y": train_y, "meta": meta}
     rows = [("real-" + args.reference, {}, 0.0, gq.quality_rows(ref_drawn, ref, rec, {}))]
     runs = []
     for sampler in args.samplers.split(","):

@@ -9,7 +9,7 @@ Usage::
     flow run retrain [same options]                     # only where the dataset changed
     flow run evaluate [--models 16,32,64,128 | --model-uri URI] [--recipe fit,pca] [--split test]
                       [--data-root DIR] [--dump-samples PATH]   # ISO 9283 tables (Parquet), Table 2
-    flow run generate --task NAME [--n 16] [--latent 64 | --model-uri URI] [--from-test K | --prior]
+    flow run generate --task NAME [--n 16] [--latent 64 | --model-uri URI] [--from-test K | --prior [KIND]]
                       [--seed S] [--out DIR]            # drawings checked, timed, as a ROS 2 bag
     flow export ros [--split test] [--limit N] [--data-root DIR]   # dataset trajectories as a bag
     flow dataset info [--data-root DIR] [--format simplified|raw]     # counts, version, per-class table

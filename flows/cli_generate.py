@@ -3,12 +3,13 @@
 Usage::
 
     flow run generate --task NAME [--n 16] [--latent 64 | --model-uri URI] [--recipe fit|paper|task-space]
-                      [--from-test K | --prior] [--seed S] [--out DIR] [--data-root DIR]
-    flow run generate --all-tasks [--n 8] [--sources test,prior,aggregate] [--compliance 2,8] [--latent 64 | --model-uri URI]
+                      [--from-test K | --prior [parzen|model|diffusion]] [--seed S] [--out DIR] [--data-root DIR]
+    flow run generate --all-tasks [--n 8] [--sources test,prior,parzen] [--compliance 2,8] [--latent 64 | --model-uri URI]
     flow export ros [--split test] [--limit N] [--out DIR] [--data-root DIR]
 
-``generate`` decodes n drawings of a task (from the prior, or from the posterior of the task's
-first K test drawings), checks each in pybullet (simulation/feasibility.py), time-parameterises
+``generate`` decodes n drawings of a task (from a prior, by default the catalog's
+``generate.prior``: the Parzen window on the model's train codes; or from the posterior of the
+task's first K test drawings), checks each in pybullet (simulation/feasibility.py), time-parameterises
 the feasible ones under the Panda's limits (export/timing.py) and writes an MCAP bag with one
 ``trajectory_msgs/JointTrajectory`` each, the URDF, a JSON sidecar, a table and a figure; it
 prints the feasibility rate as decoded and after repair (generation/repair.py), and the rejection
@@ -35,7 +36,7 @@ def add_generate_parsers(run: argparse._SubParsersAction, sub: argparse._SubPars
     what.add_argument("--all-tasks", action="store_true",
                       help="the feasibility study: every task, test posteriors and prior, repair off and on")
     g.add_argument("--n", type=int, help="how many drawings (default 16; per task and source with --all-tasks: 8)")
-    g.add_argument("--sources", type=_names, help="with --all-tasks: some of test,prior,aggregate,parzen,diffusion (default test,prior,aggregate)")
+    g.add_argument("--sources", type=_names, help="with --all-tasks: some of test,prior,aggregate,parzen,diffusion (default test,prior,parzen)")
     g.add_argument("--compliance", type=_numbers, metavar="MM,MM",
                    help="with --all-tasks: pen compliances in mm (default: the catalog's, 2, and 8)")
     g.add_argument("--quality-n", type=int, metavar="N",
@@ -47,8 +48,10 @@ def add_generate_parsers(run: argparse._SubParsersAction, sub: argparse._SubPars
     g.add_argument("--recipe", "--loss", dest="recipe", help="model family's recipe (default: the catalog's train.recipe)")
     src = g.add_mutually_exclusive_group()
     src.add_argument("--from-test", type=int, metavar="K", help="from the posterior of the task's first K test drawings")
-    src.add_argument("--prior", action="store_true", help="from the model's prior p(z | y) (the default): the learned per-task Gaussian of "
-                                                          "the fit recipe, N(0, I) for the paper's")
+    src.add_argument("--prior", nargs="?", const="", default=None, metavar="KIND",
+                     help="from a prior (the default): parzen (the catalog's generate.prior: a Parzen window on the "
+                          "model's train codes, which draws its task), model (the recipe's own p(z | y): the learned "
+                          "per-task Gaussian of fit, N(0, I) for the paper's) or diffusion")
     g.add_argument("--seed", type=int, help="random seed (default 0)")
     g.add_argument("--out", help="output folder (default: the catalog's generation_run)")
     add_data_root(g)
@@ -87,7 +90,7 @@ def run_generate(args: argparse.Namespace) -> int:
 
     try:
         check_generate_args(args.task, args.n, args.latent, args.recipe, args.from_test, args.seed,
-                            Catalog.load(args.data_root))
+                            Catalog.load(args.data_root), args.prior or None)
     except ConfigError as exc:
         print(f"flow: {exc}", file=sys.stderr)
         return 2
@@ -100,7 +103,7 @@ def run_generate(args: argparse.Namespace) -> int:
     result, status = run_cli_flow(
         lambda: generate(task=args.task, n=args.n, latent=args.latent, recipe=args.recipe, model_uri=args.model_uri,
                          from_test=args.from_test, seed=args.seed, out=args.out, format=args.format,
-                         data_root=args.data_root),
+                         data_root=args.data_root, prior=args.prior or None),
         (NoDataset, ValueError, ModelFilesMissing), missing_hint="; train it first (`flow run train`)")
     if status:
         return status
@@ -131,7 +134,7 @@ def run_study(args: argparse.Namespace) -> int:
     from trajectory_lib.core.catalog import Catalog
     from trajectory_lib.core.config import ConfigError
 
-    if args.from_test or args.prior:
+    if args.from_test or args.prior is not None:
         print("flow: with --all-tasks give --sources test,prior,aggregate (test: the posteriors of n test drawings per task)",
               file=sys.stderr)
         return 2

@@ -33,17 +33,24 @@ from trajectory_lib.model.registry import data_format_of, model_name
 
 
 def check_generate_args(task: str, n: int | None, latent: int | None, recipe: str | None, from_test: int | None,
-                        seed: int | None, catalog: Catalog) -> tuple[dict[str, Any], str]:
+                        seed: int | None, catalog: Catalog, prior: str | None = None) -> tuple[dict[str, Any], str]:
     """(settings, source label); ConfigError (one line) on a bad value."""
     if not task:
         raise ConfigError("task: give the category to draw (one of the dataset's tasks)")
     if from_test is not None and (not isinstance(from_test, int) or from_test < 1):
         raise ConfigError(f"from_test = {from_test!r}: must be an integer >= 1")
-    return model_settings(n, latent, recipe, seed, catalog), f"test{from_test}" if from_test else "prior"
+    settings = model_settings(n, latent, recipe, seed, catalog, prior)
+    return settings, f"test{from_test}" if from_test else _prior_source(settings)
 
 
-def model_settings(n: int | None, latent: int | None, recipe: str | None, seed: int | None, catalog: Catalog
-                   ) -> dict[str, Any]:
+def _prior_source(settings: dict[str, Any]) -> str:
+    """The source label of a --prior run: the latent prior's kind, or ``prior`` (the model's own)."""
+    kind = GenerateConfig.from_dict(settings).prior
+    return "prior" if kind == "model" else kind
+
+
+def model_settings(n: int | None, latent: int | None, recipe: str | None, seed: int | None, catalog: Catalog,
+                   prior: str | None = None) -> dict[str, Any]:
     """The catalog's generate settings with n and seed given; ConfigError on a bad latent or recipe."""
     if latent is not None and latent not in LATENT_SIZES:
         raise ConfigError(f"latent = {latent!r}: must be one of {list(LATENT_SIZES)}")
@@ -52,7 +59,7 @@ def model_settings(n: int | None, latent: int | None, recipe: str | None, seed: 
     if recipe is not None and recipe not in recipe_names(catalog.train_defaults):
         raise ConfigError(f"recipe = {recipe!r}: must be one of {recipe_names(catalog.train_defaults)}")
     settings = {**catalog.generate_defaults, **({"n": n} if n is not None else {}),
-                **({"seed": seed} if seed is not None else {})}
+                **({"seed": seed} if seed is not None else {}), **({"prior": prior} if prior is not None else {})}
     GenerateConfig.from_dict(settings)
     return settings
 
@@ -60,11 +67,13 @@ def model_settings(n: int | None, latent: int | None, recipe: str | None, seed: 
 @flow(name="generate")
 def generate(task: str = "apple", n: int | None = None, latent: int | None = None, recipe: str | None = None,
              model_uri: str | None = None, from_test: int | None = None, seed: int | None = None,
-             out: str | None = None, format: str | None = None, data_root: str | None = None) -> dict[str, Any]:
+             out: str | None = None, format: str | None = None, data_root: str | None = None,
+             prior: str | None = None) -> dict[str, Any]:
     """n drawings of ``task`` from the champion of ``latent`` x ``recipe`` (default 64, the catalog's recipe) or
-    ``model_uri``, checked, timed and exported; returns the paths and the feasibility summary."""
+    ``model_uri``, checked, timed and exported; returns the paths and the feasibility summary. Without
+    ``from_test`` the codes come from ``prior`` (default: the catalog's ``generate.prior``, GenerateConfig)."""
     catalog = Catalog.load(data_root)
-    settings, source = check_generate_args(task, n, latent, recipe, from_test, seed, catalog)
+    settings, source = check_generate_args(task, n, latent, recipe, from_test, seed, catalog, prior)
     recipe = recipe or default_recipe(catalog.train_defaults)
     manifest = published_manifest(catalog, format)
     name = model_name(latent or 64, recipe, data_format_of(manifest))
@@ -72,7 +81,11 @@ def generate(task: str = "apple", n: int | None = None, latent: int | None = Non
     family = name if not model_uri else model_uri.split("/")[1].split("@")[0]
     out_dir = out or str(catalog.path("generation_run", model=family, task=task.replace(" ", "_"), source=source,
                                       seed=settings.get("seed", 0)))
-    result = generate_drawings(uri, str(manifest), task, settings, str(catalog.data_root), out_dir, from_test)
+    kind = GenerateConfig.from_dict(settings).prior
+    prior_dir = latent_prior(uri, str(manifest), str(catalog.data_root), kind) \
+        if not from_test and kind != "model" else None
+    result = generate_drawings(uri, str(manifest), task, settings, str(catalog.data_root), out_dir, from_test,
+                               prior_dir)
     artifacts.generation(result["summaries"], data_format_of(manifest))
     return result
 

@@ -16,11 +16,13 @@ from trajectory_lib.generation.study import StudySettings, rate_table
 
 @task(task_run_name="generate[{task_name}]", cache_policy=NO_CACHE)
 def generate_drawings(model_uri: str, manifest_path: str, task_name: str, settings: dict[str, Any], data_root: str,
-                      out_dir: str, from_test: int | None = None) -> dict[str, Any]:
+                      out_dir: str, from_test: int | None = None, latent_prior_dir: str | None = None
+                      ) -> dict[str, Any]:
     catalog = Catalog.load(data_root)
     result = generate_for_robot(model_uri, registry_uri(catalog), manifest_path, task_name,
                                 GenerateConfig.from_dict(settings), out_dir, from_test,
-                                summary_path=catalog.path("metric_tables", table="feasibility"))
+                                summary_path=catalog.path("metric_tables", table="feasibility"),
+                                latent_prior_dir=latent_prior_dir)
     for s in result["summaries"]:
         get_run_logger().info("%s v%s, %s (%s, %s): %d of %d feasible (%.0f%%), rejected: %s", s["model"],
                               s["model_version"], task_name, s["source"], "after repair" if s["repair"] else "as decoded",

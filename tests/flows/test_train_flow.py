@@ -158,10 +158,11 @@ def test_cli_generate_writes_bag_table_figure_and_prints_the_rate(trained, capsy
     capsys.readouterr()
     assert main(["run", "generate", "--task", CATS[0], "--n", "3", "--latent", "16", "--data-root", str(root)]) == 0
     out = capsys.readouterr().out
-    assert f"cvae-latent16-fit v1: {CATS[0]} (prior, seed 0, as decoded): " in out and " of 3 feasible (" in out
-    assert f"cvae-latent16-fit v1: {CATS[0]} (prior, seed 0, after repair): " in out
+    # the default prior is the catalog's generate.prior: the Parzen window on the model's train codes
+    assert f"cvae-latent16-fit v1: {CATS[0]} (parzen, seed 0, as decoded): " in out and " of 3 feasible (" in out
+    assert f"cvae-latent16-fit v1: {CATS[0]} (parzen, seed 0, after repair): " in out
     catalog = Catalog.load(root)
-    run_dir = catalog.path("generation_run", model="cvae-latent16-fit", task=CATS[0].replace(" ", "_"), source="prior", seed=0)
+    run_dir = catalog.path("generation_run", model="cvae-latent16-fit", task=CATS[0].replace(" ", "_"), source="parzen", seed=0)
     side = json.loads((run_dir / "generation.json").read_text())
     assert len(side["drawings"]) == 3 and (run_dir / "generated.png").exists() and (run_dir / "panda_pen.urdf").exists()
     # the robot drawing: a GIF for the first exported drawing (the test catalog's animation.per_task: 1)
@@ -169,8 +170,13 @@ def test_cli_generate_writes_bag_table_figure_and_prints_the_rate(trained, capsy
     assert all((run_dir / a).read_bytes()[:6] == b"GIF89a" for a in side["animations"])
     assert ("animation of the robot drawing: " in out) == bool(side["animations"])
     assert len(list(read_bag(run_dir / "bag"))) == side["summary"]["feasible"]
+    # the model's own p(z | y) stays selectable
+    assert main(["run", "generate", "--task", CATS[0], "--n", "3", "--latent", "16", "--prior", "model",
+                 "--data-root", str(root)]) == 0
+    assert f"cvae-latent16-fit v1: {CATS[0]} (prior, seed 0, after repair): " in capsys.readouterr().out
     summary = pd.read_parquet(catalog.path("metric_tables", table="feasibility"))
-    assert list(summary.task) == [CATS[0]] * 2 and list(summary.n) == [3, 3] and sorted(summary.repair) == [False, True]
+    assert list(summary.task) == [CATS[0]] * 4 and list(summary.n) == [3] * 4 and sorted(summary.repair) == [False, False, True, True]
+    assert sorted(set(summary.source)) == ["parzen", "prior"]
     # the feasibility study: every task x source x repair x compliance, one bag of the feasible ones
     assert main(["run", "generate", "--all-tasks", "--n", "2", "--quality-n", "6", "--latent", "16",
                  "--data-root", str(root)]) == 0
@@ -178,7 +184,7 @@ def test_cli_generate_writes_bag_table_figure_and_prints_the_rate(trained, capsy
     assert "feasibility of cvae-latent16-fit v1 (fit): rate per task" in out and "repaired 8 mm" in out
     assert "generation quality of cvae-latent16-fit v1: what each source draws" in out and "recognised" in out
     summary = pd.read_parquet(catalog.path("metric_tables", table="feasibility"))
-    study = summary[summary.source.isin(["test:2", "prior", "aggregate:256"])]
+    study = summary[summary.source.isin(["test:2", "prior", "parzen"])]
     # the generate run's two rows (same run, task, source, seed, repair, compliance) are replaced by the study's
     assert len(study) == len(CATS) * 3 * 2 * 2 and len(summary) == len(study)
     assert set(study.pen_compliance_mm) == {2.0, 8.0} and (study.n == 2).all()
@@ -186,7 +192,7 @@ def test_cli_generate_writes_bag_table_figure_and_prints_the_rate(trained, capsy
     side = json.loads((study_dir / "study.json").read_text())
     exported = study[(study.source == "test:2") & study.repair & (study.pen_compliance_mm == 2.0)].feasible.sum()
     assert len(side["exported"]) == exported == len(list(read_bag(study_dir / "bag")))
-    assert all((study_dir / f"feasibility_{s}.png").exists() for s in ("test", "prior", "aggregate"))
+    assert all((study_dir / f"feasibility_{s}.png").exists() for s in ("test", "prior", "parzen"))
     drawn = {t for t in CATS if study[(study.task == t) & (study.source == "test:2") & study.repair
                                       & (study.pen_compliance_mm == 2.0)].feasible.sum() > 0}
     assert len(side["animations"]) == len(drawn)  # one per task with an exported drawing
@@ -196,12 +202,12 @@ def test_cli_generate_writes_bag_table_figure_and_prints_the_rate(trained, capsy
 
     art, flow_name, rows = latest_artifact("feasibility-study-simplified")
     assert flow_name == "feasibility" and {r["task"] for r in rows} == set(CATS)
-    assert {r["source"] for r in rows} == {"test:2", "prior", "aggregate:256"} and "repaired 8 mm" in rows[0]
+    assert {r["source"] for r in rows} == {"test:2", "prior", "parzen"} and "repaired 8 mm" in rows[0]
     art, flow_name, rows = latest_artifact("feasibility-simplified")
     assert flow_name == "generate" and {r["task"] for r in rows} == {CATS[0]} and {r["n"] for r in rows} == {3}
     # the generation-quality table: every source x task (+ all), scored by the dataset's recogniser
     quality = pd.read_parquet(catalog.path("metric_tables", table="generation_quality"))
-    sources = {"real-test", "real-train", "reconstruction", "prior", "aggregate", "task-mean", "pca-gaussian"}
+    sources = {"real-test", "real-train", "reconstruction", "prior", "parzen", "task-mean", "pca-gaussian"}
     assert set(quality.source) == sources and len(quality) == len(sources) * (len(CATS) + 1)
     mine = quality[quality.task != "all"]
     assert (mine[mine.source != "real-test"].n == 6).all() and (mine.n_checked == 2).all()

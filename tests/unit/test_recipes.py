@@ -185,3 +185,52 @@ def test_an_ema_decay_of_1_is_refused_at_load_in_one_line(tmp_path, capsys, monk
     assert not (tmp_path / "data").exists()
     assert TrainSection.from_dict({**_catalog_train(), "loop": {**_catalog_train()["loop"], "ema_decay": 0.999}},
                                   recipe="paper").loop.ema_decay == 0.999
+
+
+def test_stroke_term_counts_the_pen_down_steps_only():
+    """stroke = mean tip distance over the target's steps within stroke_height of its lowest tip:
+    an error on the other steps (the transits) costs nothing, one on them costs its mean."""
+    from trajectory_lib.model.torch_fk import TorchFK
+
+    fk = TorchFK()
+    torch.manual_seed(2)
+    x = 0.5 + 0.02 * torch.randn(2, 512, 7)
+    _, height, _ = fk.tip_distances_and_heights(x, x)
+    down = height <= height.amin(dim=1, keepdim=True) + 0.005
+    assert 0 < int(down.sum()) < down.numel()
+    mu, logvar = torch.zeros(2, 4), torch.zeros(2, 4)
+    cfg = LossConfig(stroke_weight=10.0)
+    transits_off = x + 0.01 * torch.randn(2, 512, 7) * (~down)[..., None]
+    parts = cvae_loss(cfg, transits_off, x, mu, logvar, fk)
+    assert float(parts["stroke"]) < 1e-6 < float(fk.tip_distances(transits_off, x).mean())
+    strokes_off = x + 0.01 * torch.randn(2, 512, 7)
+    parts = cvae_loss(cfg, strokes_off, x, mu, logvar, fk)
+    d = fk.tip_distances(strokes_off, x)
+    want = torch.stack([d[b][down[b]].mean() for b in range(2)]).mean()
+    assert float(parts["stroke"]) == pytest.approx(float(want), rel=1e-5)
+    plain = cvae_loss(LossConfig(), strokes_off, x, mu, logvar, fk)
+    assert float(parts["total"] - plain["total"]) == pytest.approx(10.0 * float(want), rel=1e-4)
+
+
+def test_pen_hinge_costs_a_hovering_stroke_and_a_sunken_transit_only():
+    """pen = mean over steps of (h_hat - surface - below)+ on pen-down steps and (surface + above -
+    h_hat)+ on pen-up ones: zero for the target itself (down on the surface, up 30 mm over it)."""
+    from trajectory_lib.model.torch_fk import TorchFK
+
+    fk = TorchFK()
+    torch.manual_seed(3)
+    x = 0.5 + 0.05 * torch.randn(2, 512, 7)
+    _, height, _ = fk.tip_distances_and_heights(x, x)
+    surface = height.amin(dim=1, keepdim=True)
+    cfg = LossConfig(pen_weight=1.0, stroke_height=0.005, pen_down_below=0.004, pen_up_from=0.025, pen_up_above=0.024)
+    mu, logvar = torch.zeros(2, 4), torch.zeros(2, 4)
+    x_hat = x + 0.01 * torch.randn(2, 512, 7)
+    _, _, h_hat = fk.tip_distances_and_heights(x_hat, x)
+    down = height <= surface + 0.005
+    up = height >= surface + 0.025
+    assert down.any() and up.any()
+    want = (((h_hat - surface - 0.004).clamp_min(0) * down + (surface + 0.024 - h_hat).clamp_min(0) * up).mean())
+    parts = cvae_loss(cfg, x_hat, x, mu, logvar, fk)
+    assert float(parts["pen"]) == pytest.approx(float(want), rel=1e-5) and float(want) > 0
+    exact = cvae_loss(LossConfig(pen_weight=1.0, pen_up_above=0.0), x, x, mu, logvar, fk)
+    assert float(exact["pen"]) == 0.0  # on the surface where down (below 4 mm), above 0 where up

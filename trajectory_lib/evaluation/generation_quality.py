@@ -178,25 +178,13 @@ FORMAT = "trajectory_lib.generation_quality/1"
 def write_quality(rows: list[dict], path: str | os.PathLike[str], merge: bool = True) -> Path:
     """The rows as Parquet (GENERATION_QUALITY); with ``merge``, an existing table keeps its rows
     of other (model, run, dataset version, source) keys. Atomic (temporary file, rename)."""
-    import json
-
     import pandas as pd
-    import pyarrow.parquet as pq
 
-    path = Path(path)
-    new = pd.DataFrame(rows, columns=GENERATION_QUALITY.names)
-    if merge and path.exists():
-        old = pd.read_parquet(path)
-        if set(QUALITY_KEY) <= set(old.columns):
-            same = old[QUALITY_KEY].apply(tuple, axis=1).isin(set(new[QUALITY_KEY].apply(tuple, axis=1)))
-            new = pd.concat([old[~same], new], ignore_index=True)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    meta = {b"trajectory_lib": json.dumps({"format": FORMAT, "table": "generation_quality"}).encode()}
-    table = pa.Table.from_pandas(new[GENERATION_QUALITY.names], schema=GENERATION_QUALITY, preserve_index=False)
-    pq.write_table(table.replace_schema_metadata(meta), tmp)
-    os.replace(tmp, path)
-    return path
+    from trajectory_lib.core.tables import merge_rows
+
+    return merge_rows(pd.DataFrame(rows, columns=GENERATION_QUALITY.names), path, QUALITY_KEY if merge else None,
+                      GENERATION_QUALITY,
+                      {"format": FORMAT, "table": "generation_quality"})
 
 
 def summary(rows: list[dict]) -> "pd.DataFrame":

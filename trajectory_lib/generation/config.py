@@ -12,10 +12,17 @@ from trajectory_lib.generation.repair import RepairConfig
 from trajectory_lib.simulation.feasibility import FeasibilityConfig
 
 
+PRIORS = ("parzen", "model", "diffusion")  # generate.prior; parzen and diffusion: model/latent_prior.py KINDS
+
+
 @dataclass(frozen=True)
 class GenerateConfig:
     n: int = 16  # drawings per run
     seed: int = 0
+    # where --prior draws z: "parzen" (a Parzen window on the train codes: draws its task,
+    # docs/experiments.md point 18), "model" (the recipe's own p(z | y): the learned diagonal
+    # Gaussian of fit, N(0, I) of the paper's) or "diffusion" (model/latent_prior.py)
+    prior: str = "parzen"
     feasibility: FeasibilityConfig = FeasibilityConfig()
     timing: TimingConfig = TimingConfig()
     repair: RepairConfig = RepairConfig()  # `repair: false` or a mapping of RepairConfig's fields
@@ -24,8 +31,10 @@ class GenerateConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None) -> "GenerateConfig":
         d = dict(d or {})
-        reject_unknown(d, {"n", "seed", "feasibility", "timing", "repair", "animation"}, "generate keys",
+        reject_unknown(d, {"n", "seed", "prior", "feasibility", "timing", "repair", "animation"}, "generate keys",
                        show_allowed=True)
+        if d.get("prior", cls.prior) not in PRIORS:
+            raise ConfigError(f"generate.prior = {d['prior']!r}: must be one of {list(PRIORS)}")
         for k in ("n", "seed"):
             if k in d:
                 check_range("generate", k, d[k], {"n": (int, 1, None, False), "seed": (int, 0, None, False)})
@@ -45,7 +54,7 @@ class GenerateConfig:
                 tim[k] = tuple(float(x) for x in v)
         if "scale" in tim:
             check_range("generate.timing", "scale", tim["scale"], {"scale": (float, 0.0, 1.0, True)})
-        return cls(n=d.get("n", cls.n), seed=d.get("seed", cls.seed), feasibility=FeasibilityConfig(**feas),
+        return cls(n=d.get("n", cls.n), seed=d.get("seed", cls.seed), prior=d.get("prior", cls.prior), feasibility=FeasibilityConfig(**feas),
                    timing=TimingConfig(**tim), repair=repair, animation=_animation_config(d.get("animation", True)))
 
     def to_dict(self) -> dict[str, Any]:

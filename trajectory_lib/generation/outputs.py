@@ -177,20 +177,10 @@ SUMMARY_KEY = ["run_id", "task", "source", "seed", "repair", "pen_compliance_mm"
 
 def merge_summary(rows: list[dict[str, Any]], path: str | os.PathLike[str]) -> Path:
     """Replace these rows (same SUMMARY_KEY) of the summary table, keep the others; atomic."""
-    path = Path(path)
-    new = pd.DataFrame(rows)
-    if path.exists():
-        old = pd.read_parquet(path)
-        if set(SUMMARY_KEY) <= set(old.columns):
-            same = old[SUMMARY_KEY].apply(tuple, axis=1).isin(set(new[SUMMARY_KEY].apply(tuple, axis=1)))
-            new = pd.concat([old[~same], new], ignore_index=True)
-        # else: a table of the format before repair: its rows cannot be keyed, the new ones replace it
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    meta = {b"trajectory_lib": json.dumps({"format": FORMAT, "table": "feasibility"}).encode()}
-    pq.write_table(pa.Table.from_pandas(new, schema=SUMMARY, preserve_index=False).replace_schema_metadata(meta), tmp)
-    os.replace(tmp, path)
-    return path
+    from trajectory_lib.core.tables import merge_rows
+
+    # a table of the format before repair has no key columns: the new rows replace it
+    return merge_rows(pd.DataFrame(rows), path, SUMMARY_KEY, SUMMARY, {"format": FORMAT, "table": "feasibility"})
 
 
 def _plain(v: Any) -> Any:

@@ -22,7 +22,11 @@ from trajectory_lib.sketches.canvas import world_T_canvas
 
 def generate_for_robot(model_uri: str, uri: str, manifest_path: str | os.PathLike[str], task: str,
                        cfg: GenerateConfig, out_dir: str | os.PathLike[str], from_test: int | None = None,
-                       summary_path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+                       summary_path: str | os.PathLike[str] | None = None,
+                       latent_prior_dir: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+    """``cfg.n`` drawings of ``task`` (from the first ``from_test`` test drawings' posteriors, or
+    from the latent prior in ``latent_prior_dir``, or from the model's own p(z | y)), repaired,
+    checked, timed and written (bag, sidecar, table, figure, animations)."""
     from trajectory_lib.evaluation.run import model_info
     from trajectory_lib.model.registry import load_model
 
@@ -32,7 +36,9 @@ def generate_for_robot(model_uri: str, uri: str, manifest_path: str | os.PathLik
         info = model_info(model_uri, uri, meta, manifest)
         scene, tip_offset = dataset_scene(manifest_path)
         robot = PandaModel(tip_offset=tip_offset)
-        gen = generate_trajectories(model, meta["tasks"], task, cfg.n, cfg.seed, from_test, manifest_path)
+        prior = _latent_prior(latent_prior_dir, meta) if latent_prior_dir and not from_test else None
+        gen = generate_trajectories(model, meta["tasks"], task, cfg.n, cfg.seed, from_test, manifest_path,
+                                    latent_prior=prior)
         ready = make_robot_ready(gen, robot, scene, cfg.feasibility, cfg.timing, cfg.repair)
         animations = write_animations([(task, ready)], robot, scene, Path(out_dir) / "animations", cfg.animation)
         return write_outputs(ready, info, out_dir, robot.urdf_path, world_T_canvas(scene.canvas),

@@ -67,7 +67,7 @@ class StudySettings:
     n_per_task: int = 8
     # "test": posteriors of the task's first n test drawings; "prior": the model's p(z | y); "aggregate": the
     # Gaussian fitted to the task's train posteriors; "parzen", "diffusion": the latent priors (generate.py)
-    sources: tuple[str, ...] = ("test", "prior", "aggregate")
+    sources: tuple[str, ...] = ("test", "prior", "parzen")  # the posteriors, the model's p(z | y), the chosen prior
     compliance_mm: tuple[float, ...] = (2.0, 8.0)  # the first is the exported setting
     repair_off_too: bool = True  # also report the rate as decoded
     # drawings per task and source of the generation-quality table (evaluation/generation_quality.py;

@@ -92,6 +92,18 @@ class LossConfig:
     # Table 2's max-over-path accuracy; 0 = off. Temperature in metres (smaller: closer to the max)
     tip_weight: float = 0.0
     tip_temperature: float = 0.005
+    # weight per metre of the mean pen-tip distance over the target's pen-down steps (the strokes
+    # a drawing is recognised by; losses.py); 0 = off. A step is pen-down when the target tip lies
+    # within stroke_height of the trajectory's lowest tip (a horizontal canvas: the surface)
+    stroke_weight: float = 0.0
+    stroke_height: float = 0.005
+    # weight per metre of the pen-state hinge (losses.py): a pen-down step of the target whose tip
+    # rises above pen_down_below, or a pen-up one (pen_up_from above the surface) whose tip sinks
+    # below pen_up_above, costs the excess; 0 = off. Between generation's repair thresholds (12/18 mm)
+    pen_weight: float = 0.0
+    pen_down_below: float = 0.004
+    pen_up_from: float = 0.025
+    pen_up_above: float = 0.024
     # reduction (losses.py): MAE summed over the 512 x 7 elements of a trajectory and KL summed over
     # the latent, both averaged over the batch (eq. 1's 1/N over data pairs); tip distance: mean, m
 
@@ -272,6 +284,9 @@ _RANGES: dict[str, tuple[type, float | None, float | None, bool]] = {
     "loss.kl_weight": (float, 0, None, False), "loss.task_space_weight": (float, 0, None, False),
     "loss.kl_warmup_steps": (int, 0, None, False), "loss.free_bits": (float, 0, None, False),
     "loss.tip_weight": (float, 0, None, False), "loss.tip_temperature": (float, 0, None, True),
+    "loss.stroke_weight": (float, 0, None, False), "loss.stroke_height": (float, 0, None, True),
+    "loss.pen_weight": (float, 0, None, False), "loss.pen_down_below": (float, 0, None, False),
+    "loss.pen_up_from": (float, 0, None, True), "loss.pen_up_above": (float, 0, None, True),
     "loop.weight_decay": (float, 0, None, False), "loop.warmup_steps": (int, 0, None, False),
     "loop.max_steps": (int, 0, None, False), "loop.grad_clip": (float, 0, None, False),
     "loop.patience_steps": (int, 0, None, False), "loop.ema_decay": (float, 0, 1, False),

@@ -27,6 +27,17 @@ Aimed at the max-over-path metric (Table 2's path accuracy): with ``tip_weight``
 ``tip_smax`` = mean over the batch of t log(mean_steps exp(d / t)), the smooth maximum over the
 path of the pen-tip distance d (m) at temperature t = ``tip_temperature`` (the mean as t grows,
 the max as t -> 0), enters ``total`` with that weight (per metre).
+
+Aimed at what a drawing is recognised by (issue 32): with ``stroke_weight`` > 0, ``stroke`` =
+mean over the batch of the mean pen-tip distance over the target's pen-down steps (its tip
+within ``stroke_height`` of its lowest tip: on a horizontal canvas, the surface), so the strokes
+count by their length, not the transits that dominate the max, enters ``total`` with that weight.
+With ``pen_weight`` > 0, ``pen`` = mean over batch and steps of a hinge on the decoded tip height:
+on the target's pen-down steps the height above ``pen_down_below``, on its pen-up steps (at least
+``pen_up_from`` above the surface) the depth below ``pen_up_above``. The pen's height is
+two-valued (on the board, or 30 mm over it) and an L1 fit blurs short strokes into hovering:
+generation's repair reads the pen state from the height (12 / 18 mm), so a blurred leg of an
+ant is never drawn, and a sunken transit draws a line (docs/experiments.md point 19).
 """
 
 from __future__ import annotations
@@ -63,7 +74,7 @@ def kl_divergence(mu: Tensor, logvar: Tensor) -> Tensor:
 def cvae_loss(cfg: LossConfig, x_hat: Tensor, x: Tensor, mu: Tensor, logvar: Tensor,
               fk: TorchFK | None = None, with_task_space: bool | None = None, kl_scale: float = 1.0,
               fit_scale: Tensor | None = None, prior: tuple[Tensor, Tensor] | None = None) -> dict[str, Tensor]:
-    """Loss parts {recon, mae, kl, task_space, tip_smax, total, total_each} (module docstring for
+    """Loss parts {recon, mae, kl, task_space, tip_smax, stroke, pen, total, total_each} (module docstring for
     the reductions). ``total_each`` (B,) is each datum's own objective with the plain KL (free bits
     act on batch means, so without them ``total`` is its mean): what a per-datum search minimises.
 
@@ -81,10 +92,26 @@ def cvae_loss(cfg: LossConfig, x_hat: Tensor, x: Tensor, mu: Tensor, logvar: Ten
     use_ts = cfg.kind == "task-space"
     nan = torch.full((), float("nan"), device=x.device)
     ts, smax = nan, nan
-    if use_ts or with_task_space or cfg.tip_weight > 0:
+    strokes, pen = nan, nan
+    if use_ts or with_task_space or cfg.tip_weight > 0 or cfg.stroke_weight > 0 or cfg.pen_weight > 0:
         if fk is None:
-            raise ValueError("the task-space and tip terms need a TorchFK")
-        d = fk.tip_distances(x_hat, x)  # (B, L), m
+            raise ValueError("the task-space, tip, stroke and pen terms need a TorchFK")
+        d, height, height_hat = fk.tip_distances_and_heights(x_hat, x)  # (B, L), m
+        surface = height.amin(dim=1, keepdim=True)  # the lowest target tip: on a horizontal canvas, the surface
+        down = (height <= surface + cfg.stroke_height).to(d.dtype)
+        if cfg.stroke_weight > 0:
+            stroke_each = (d * down).sum(dim=1) / down.sum(dim=1)  # never empty: the lowest step is down
+            strokes = stroke_each.mean()
+            total = total + cfg.stroke_weight * strokes
+            total_each = total_each + cfg.stroke_weight * stroke_each
+        if cfg.pen_weight > 0:
+            up = (height >= surface + cfg.pen_up_from).to(d.dtype)
+            over = (height_hat - surface - cfg.pen_down_below).clamp_min(0) * down  # ink missed
+            under = (surface + cfg.pen_up_above - height_hat).clamp_min(0) * up  # ink drawn on a transit
+            pen_each = (over + under).mean(dim=1)
+            pen = pen_each.mean()
+            total = total + cfg.pen_weight * pen
+            total_each = total_each + cfg.pen_weight * pen_each
         ts = d.mean()
         if use_ts:
             total = total + cfg.task_space_weight * ts
@@ -96,4 +123,4 @@ def cvae_loss(cfg: LossConfig, x_hat: Tensor, x: Tensor, mu: Tensor, logvar: Ten
             total = total + cfg.tip_weight * smax
             total_each = total_each + cfg.tip_weight * smax_each
     return {"recon": recon_each.mean(), "mae": abs_err.mean().detach(), "kl": kl, "task_space": ts,
-            "tip_smax": smax, "total": total, "total_each": total_each}
+            "tip_smax": smax, "stroke": strokes, "pen": pen, "total": total, "total_each": total_each}

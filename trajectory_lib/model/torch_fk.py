@@ -110,11 +110,16 @@ class TorchFK(nn.Module):
     def tip_distances(self, x_hat: Tensor, x: Tensor) -> Tensor:
         """Pen-tip distance (m) at every step between normalised trajectories x_hat and x
         (..., 7) -> (...). The target carries no gradient: its FK runs without building a graph."""
+        return self.tip_distances_and_heights(x_hat, x)[0]
+
+    def tip_distances_and_heights(self, x_hat: Tensor, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`tip_distances`, the target's and x_hat's pen-tip heights (world z, m) at every step."""
         tip_hat = self._tip_columns(self.lower + self._to_t(x_hat) * self.span)
         with torch.no_grad():
             tip = self._tip_columns(self.lower + self._to_t(x) * self.span)
         # clamp: a finite (zero) gradient where both tips coincide (d sqrt / d0 is infinite)
-        return (tip_hat - tip).square().sum(dim=0).clamp_min(1e-18).sqrt().reshape(x.shape[:-1])
+        d = (tip_hat - tip).square().sum(dim=0).clamp_min(1e-18).sqrt().reshape(x.shape[:-1])
+        return d, tip[2].reshape(x.shape[:-1]), tip_hat[2].reshape(x.shape[:-1])
 
     def tip_distance(self, x_hat: Tensor, x: Tensor) -> Tensor:
         """Mean pen-tip distance (m) between normalised trajectories x_hat and x (..., 7)."""

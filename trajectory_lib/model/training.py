@@ -49,8 +49,8 @@ from trajectory_lib.model.pca import fit_pca_on
 from trajectory_lib.model.losses import cvae_loss
 from trajectory_lib.model.torch_fk import TorchFK
 
-PARTS = ("total", "recon", "mae", "kl", "task_space", "tip_smax")
-OPTIONAL_PARTS = ("task_space", "tip_smax")  # NaN when the loss does not compute them
+PARTS = ("total", "recon", "mae", "kl", "task_space", "tip_smax", "stroke", "pen")
+OPTIONAL_PARTS = ("task_space", "tip_smax", "stroke", "pen")  # NaN when the loss does not compute them
 # validation only, decoded from z = mu: pen-tip error (m) max and mean over the path, per-sample
 # means; active units (Burda et al. 2016: Cov_x E[z_k | x] > 0.01)
 VAL_EXTRAS = ("tip_max", "tip_mean", "active_units")
