@@ -171,6 +171,7 @@ def main() -> int:
     ap.add_argument("--check", type=int, default=0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--diffusion", default="{}", help="DiffusionConfig overrides as JSON")
+    ap.add_argument("--repair", default="{}", help="generate.repair overrides as JSON (RepairConfig fields)")
     ap.add_argument("--label", default="")
     ap.add_argument("--log", default=str(ROOT / "benchmarks" / "results" / "generation_experiments.jsonl"))
     args = ap.parse_args()
@@ -199,7 +200,10 @@ def main() -> int:
     tasks = list(meta["tasks"])
     scene, tip = dataset_scene(manifest)
     robot = PandaModel(tip_offset=tip)
-    cfg = GenerateConfig.from_dict(catalog.generate_defaults)
+    gen_settings = dict(catalog.generate_defaults)
+    if json.loads(args.repair):
+        gen_settings["repair"] = {**(gen_settings.get("repair") or {}), **json.loads(args.repair)}
+    cfg = GenerateConfig.from_dict(gen_settings)
     real = real_joints(manifest, args.reference, args.n)
     ref_drawn = drawn(real.source, real.joints, {}, robot, scene, cfg)
     ref = gq.reference(rec, ref_drawn, data["train_y"], data["train_x"])
@@ -222,6 +226,9 @@ def main() -> int:
                 runs.append((f"diffusion-w{w:g}", {**json.loads(args.diffusion), "guidance": w}, fit_s))
         else:
             runs.append((sampler, extra, fit_s))
+    if json.loads(args.repair):
+        runs = [(name, {**settings, "repair": json.loads(args.repair)}, fit_s) for name, settings, fit_s in runs]
+        rows = [(rows[0][0], {"repair": json.loads(args.repair)}, *rows[0][2:])]
     for name, settings, fit_s in runs:
         t0 = time.perf_counter()
         ctx["guidance"] = settings.get("guidance", 0.0)

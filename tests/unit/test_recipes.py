@@ -232,5 +232,5 @@ def test_pen_hinge_costs_a_hovering_stroke_and_a_sunken_transit_only():
     want = (((h_hat - surface - 0.004).clamp_min(0) * down + (surface + 0.024 - h_hat).clamp_min(0) * up).mean())
     parts = cvae_loss(cfg, x_hat, x, mu, logvar, fk)
     assert float(parts["pen"]) == pytest.approx(float(want), rel=1e-5) and float(want) > 0
-    exact = cvae_loss(LossConfig(pen_weight=1.0, pen_up_above=0.0), x, x, mu, logvar, fk)
-    assert float(exact["pen"]) == 0.0  # on the surface where down (below 4 mm), above 0 where up
+    exact = cvae_loss(LossConfig(pen_weight=1.0, pen_down_below=0.005, pen_up_above=0.0), x, x, mu, logvar, fk)
+    assert float(exact["pen"]) == 0.0  # the target: its down steps within 5 mm, its up ones above the surface
