@@ -230,6 +230,8 @@ def test_cli_generate_writes_bag_table_figure_and_prints_the_rate(trained, capsy
     assert 0 < scorer[0].data.metrics["val_accuracy"] <= 1
     assert main(["run", "generate", "--all-tasks", "--sources", "tests", "--data-root", str(root)]) == 2
     assert "sources ['tests']: must be some of" in capsys.readouterr().err
+    assert main(["run", "generate", "--task", CATS[0], "--prior", "gaussian", "--data-root", str(root)]) == 2
+    assert "generate.prior = 'gaussian': must be one of ['parzen', 'model', 'diffusion']" in capsys.readouterr().err
     assert main(["run", "generate", "--task", "not a task", "--latent", "16", "--data-root", str(root)]) == 1
     assert "is not one of the model's tasks" in capsys.readouterr().err
     assert main(["export", "ros", "--data-root", str(root), "--limit", "2"]) == 0
