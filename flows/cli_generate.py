@@ -135,7 +135,7 @@ def run_study(args: argparse.Namespace) -> int:
     from trajectory_lib.core.config import ConfigError
 
     if args.from_test or args.prior is not None:
-        print("flow: with --all-tasks give --sources test,prior,aggregate (test: the posteriors of n test drawings per task)",
+        print("flow: with --all-tasks give --sources test,prior,parzen (test: the posteriors of n test drawings per task)",
               file=sys.stderr)
         return 2
     try:

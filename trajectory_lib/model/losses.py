@@ -97,8 +97,9 @@ def cvae_loss(cfg: LossConfig, x_hat: Tensor, x: Tensor, mu: Tensor, logvar: Ten
         if fk is None:
             raise ValueError("the task-space, tip, stroke and pen terms need a TorchFK")
         d, height, height_hat = fk.tip_distances_and_heights(x_hat, x)  # (B, L), m
-        surface = height.amin(dim=1, keepdim=True)  # the lowest target tip: on a horizontal canvas, the surface
-        down = (height <= surface + cfg.stroke_height).to(d.dtype)
+        if cfg.stroke_weight > 0 or cfg.pen_weight > 0:  # not on the recipes' hot path when both are off
+            surface = height.amin(dim=1, keepdim=True)  # the lowest target tip: on a horizontal canvas, the surface
+            down = (height <= surface + cfg.stroke_height).to(d.dtype)
         if cfg.stroke_weight > 0:
             stroke_each = (d * down).sum(dim=1) / down.sum(dim=1)  # never empty: the lowest step is down
             strokes = stroke_each.mean()
