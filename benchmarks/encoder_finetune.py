@@ -1,0 +1,111 @@
+"""Close the amortization gap in the encoder itself: fine-tune it with the decoder frozen. An experiment.
+
+    python benchmarks/encoder_finetune.py --manifest PATH --model-dir DIR --out DIR
+        [--steps 1000] [--learning-rate 5e-4] [--input-noise 0.5] [--no-kl]
+
+Refining each drawing's code by gradient descent on the decoder (model/inference.py) gains
+0.5-0.7 cm of Table 2 over the encoder's own code (docs/experiments.md points 16-17): a better
+code exists for the frozen decoder, and the encoder does not find it (Cremer et al. 2018, the
+amortization gap). Here the decoder (and the learned prior) stay frozen and the encoder, with
+its mean and variance heads, trains on the recipe's own loss at its final KL scale, through
+the frozen decoder, on the training split with the recipe's denoising corruption (the
+decoder's target stays the clean path). The result is saved like a training
+(``model.safetensors`` + sidecar) for ``train_experiments.py --rescore``. Run it alone on the
+machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from trajectory_lib.model.checkpoint import load_weights, save_weights  # noqa: E402
+from trajectory_lib.model.config import TrainConfig, loss_from_dict  # noqa: E402
+from trajectory_lib.model.data import ShardBatches  # noqa: E402
+from trajectory_lib.model.losses import cvae_loss  # noqa: E402
+from trajectory_lib.model.torch_fk import TorchFK  # noqa: E402
+from trajectory_lib.model.training import corrupt  # noqa: E402
+from trajectory_lib.robot.panda import PandaModel  # noqa: E402
+
+ENCODER = ("encoder", "mu", "logvar")  # CVAE parameter prefixes of q(z | x, y)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--manifest", type=Path, required=True)
+    ap.add_argument("--model-dir", type=Path, required=True)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--learning-rate", type=float, default=5e-4)
+    ap.add_argument("--input-noise", type=float, default=None, help="fraction of corrupted inputs (default: the recipe's)")
+    ap.add_argument("--no-kl", action="store_true", help="reconstruction terms only (the codes may sharpen)")
+    ap.add_argument("--mean-code", action="store_true",
+                    help="decode the posterior mean, not a sample: the refinement's own objective, amortized")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    (weights,) = sorted(args.model_dir.rglob("model.safetensors"))
+    model, meta = load_weights(weights)
+    loss_cfg = loss_from_dict(meta["loss_config"])
+    known = TrainConfig.__dataclass_fields__
+    train_cfg = TrainConfig(**{k: v for k, v in meta["train_config"].items() if k in known})
+    if args.input_noise is not None:
+        train_cfg = replace(train_cfg, input_noise=args.input_noise)
+    from trajectory_lib.evaluation.commands import dataset_scene
+
+    fk = TorchFK(PandaModel(tip_offset=dataset_scene(args.manifest)[1]))
+    for name, p in model.named_parameters():
+        p.requires_grad_(name.split(".")[0] in ENCODER)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=args.learning_rate)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, args.steps)
+    gen = torch.Generator().manual_seed(args.seed)
+    scale = model.loss_fit_scale()
+    start, step = time.perf_counter(), 0
+    model.train()
+    with ShardBatches(args.manifest, "train", train_cfg.batch_size, preload=True) as data:
+        epoch = 0
+        while step < args.steps:
+            for x, label in data.epoch(args.seed + 1000, epoch):
+                if step >= args.steps:
+                    break
+                x_in = corrupt(x, train_cfg, gen) if train_cfg.input_noise > 0 else x
+                y = model.one_hot(label)
+                mu, logvar = model.encode(x_in, y)
+                z = mu if args.mean_code else mu + torch.exp(0.5 * logvar) * torch.randn(mu.shape, generator=gen)
+                x_hat = model.decode(z, y)  # the target stays the clean x
+                parts = cvae_loss(loss_cfg, x_hat, x, mu, logvar, fk, kl_scale=0.0 if args.no_kl else 1.0,
+                                  fit_scale=scale, prior=model.prior(y))
+                opt.zero_grad(set_to_none=True)
+                parts["total"].backward()
+                opt.step()
+                sched.step()
+                step += 1
+                if step % 250 == 0:
+                    print(f"step {step}/{args.steps}: total {float(parts['total'].detach()):.1f}, "
+                          f"{time.perf_counter() - start:.0f} s", flush=True)
+            epoch += 1
+    model.eval()
+    out = args.out / f"encoder_ft{args.steps}{'_mean' if args.mean_code else ''}_lr{args.learning_rate:g}"
+    out.mkdir(parents=True, exist_ok=True)
+    side = {k: v for k, v in meta.items() if k not in ("format", "weights_sha256")}
+    side["encoder_finetune"] = {"steps": args.steps, "learning_rate": args.learning_rate,
+                                "input_noise": train_cfg.input_noise, "kl": not args.no_kl,
+                                "mean_code": args.mean_code, "from": str(weights),
+                                "minutes": round((time.perf_counter() - start) / 60, 2)}
+    save_weights(out, model.state_dict(), side)
+    print(json.dumps(side["encoder_finetune"]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
