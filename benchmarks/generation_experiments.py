@@ -25,6 +25,10 @@ drawings per task through the robot checks (feasible after repair). Samplers:
   uniform in [a, 1 - a] (latent interpolation, the paper's Fig. 5, as a sampler);
 * ``kdecov<r>``: a train drawing's code plus r times a draw of N(0, Sigma_y), the task's code
   covariance (a kernel shaped like the data, Silverman 1986 sec. 4.2.1, instead of isotropic);
+* ``kdenn<c>``: ``kde`` with the bandwidth c times the task's code spacing (the median distance
+  from a train code to its nearest other one, per latent dimension: model/latent_prior.py
+  ``code_spacing``), so that the window shrinks as the codes get denser (more train drawings);
+  ``kdenn1.0`` is what the default ``parzen`` prior draws;
 * ``kderef<r>``: the Parzen window on refined codes (100 Adam steps on each drawing's own loss,
   model/inference.py) of 128 train drawings per task: centres that decode closer to their drawing;
 * ``smote<m>[n<r>]``: a train drawing's code moved a uniform fraction of the way toward one of
@@ -62,7 +66,7 @@ from trajectory_lib.evaluation.recogniser import RecogniserConfig, fit_or_load, 
 from trajectory_lib.generation.config import GenerateConfig  # noqa: E402
 from trajectory_lib.generation.generate import aggregate_posterior  # noqa: E402
 from trajectory_lib.generation.quality import SourceJoints, checked, drawn, real_joints  # noqa: E402
-from trajectory_lib.model.latent_prior import DiffusionConfig, LatentDiffusion, train_codes  # noqa: E402
+from trajectory_lib.model.latent_prior import DiffusionConfig, LatentDiffusion, code_spacing, train_codes  # noqa: E402
 from trajectory_lib.model.registry import load_model, tracking_uri  # noqa: E402
 from trajectory_lib.robot.panda import PandaModel, denormalise_joints  # noqa: E402
 
@@ -134,6 +138,12 @@ def codes_for(sampler: str, model, label: int, n: int, gen: torch.Generator, ctx
         j = nn_idx[i, torch.randint(0, int(m), (n,), generator=gen)]
         u = torch.rand((n, 1), generator=gen)
         return mu[i] + u * (mu[j] - mu[i]) + float(r or 0) * torch.randn((n, k), generator=gen)
+    if sampler.startswith("kdenn"):  # kdenn<c>: the Parzen window, bandwidth c x the task's median code spacing
+        mu = _task_codes(model, label, ctx)
+        spacing = ctx.setdefault("spacing", {}).setdefault(label, code_spacing(mu))
+        r = float(sampler[5:]) * spacing
+        pick = torch.randint(0, len(mu), (n,), generator=gen)
+        return mu[pick] + r * torch.randn((n, k), generator=gen)
     if sampler.startswith("kderef"):  # kderef<r>: the Parzen window on refined codes of train drawings
         r = float(sampler[6:])
         mu = _refined_codes(model, label, ctx)
@@ -243,6 +253,9 @@ def main() -> int:
         readies = checked(src, args.check, args.seed, robot, scene, cfg, cfg.feasibility.pen_compliance_mm) \
             if args.check else {}
         d = drawn(name, joints, readies, robot, scene, cfg)
+        if name.startswith("kdenn"):  # the bandwidth it used, per task
+            settings = {**settings, "bandwidth": {tasks[k]: round(float(name[5:]) * v, 4)
+                                                  for k, v in ctx["spacing"].items()}}
         rows.append((name, settings, fit_s + time.perf_counter() - t0, gq.quality_rows(d, ref, rec, {})))
     print(f"\nmodel {args.model_uri} (run {meta['run_id'][:8]}), dataset {version}, reference: real {args.reference} "
           f"drawings; recogniser val accuracy {rec.info['val_accuracy']:.1%}\n")

@@ -60,7 +60,7 @@ def latent_prior(model_uri: str, manifest_path: str, data_root: str, kind: str =
 
     from trajectory_lib.core.hashing import settings_key
     from trajectory_lib.generation.run import fit_latent_prior
-    from trajectory_lib.model.latent_prior import PARZEN_BANDWIDTH, DiffusionConfig
+    from trajectory_lib.model.latent_prior import PARZEN_SCALE, DiffusionConfig
     from trajectory_lib.model.registry import mlflow_client, run_id_of
 
     logger = get_run_logger()
@@ -68,7 +68,7 @@ def latent_prior(model_uri: str, manifest_path: str, data_root: str, kind: str =
     uri = registry_uri(catalog)
     run_id = run_id_of(model_uri, mlflow_client(uri))
     version = json.loads(open(manifest_path).read())["dataset_version"]
-    settings = {"kind": kind, **({"bandwidth": PARZEN_BANDWIDTH} if kind == "parzen" else asdict(DiffusionConfig()))}
+    settings = {"kind": kind, **({"bandwidth_scale": PARZEN_SCALE} if kind == "parzen" else asdict(DiffusionConfig()))}
     folder = catalog.path("latent_prior", dataset_version=version, run_id=run_id, settings_key=settings_key(settings))
     found = (folder / "latent_prior.json").exists()
     folder = fit_latent_prior(model_uri, uri, manifest_path, folder, progress=logger.info, kind=kind)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from trajectory_lib.model.latent_prior import DiffusionConfig, LatentDiffusion, _cosine_alpha_bar
@@ -40,7 +41,7 @@ def test_the_parzen_prior_draws_around_its_tasks_codes_at_its_bandwidth_and_read
     means = torch.tensor([[0.0, 0.0], [10.0, 0.0], [0.0, 50.0]])
     labels = torch.tensor([0, 0, 1])
     prior = latent_prior.ParzenPrior(means, labels, bandwidth=0.5)
-    prior.info = {"format": latent_prior.FORMAT, "kind": "parzen", "config": {"bandwidth": 0.5}, "tasks": ["a", "b"]}
+    prior.info = {"format": latent_prior.FORMAT, "kind": "parzen", "config": {"bandwidth_scale": 1.0}, "tasks": ["a", "b"]}
     z = prior.sample(torch.tensor([0] * 2000 + [1] * 500), torch.Generator().manual_seed(0))
     z0, z1 = z[:2000], z[2000:]
     nearest = torch.cdist(z0, means[:2]).min(1).values
@@ -49,3 +50,33 @@ def test_the_parzen_prior_draws_around_its_tasks_codes_at_its_bandwidth_and_read
     back = latent_prior.load(latent_prior.save(prior, tmp_path / "p"))
     g = torch.Generator().manual_seed(3)
     assert torch.equal(back.sample(torch.tensor([1, 0]), g), prior.sample(torch.tensor([1, 0]), torch.Generator().manual_seed(3)))
+
+
+def test_the_parzen_bandwidth_is_each_tasks_code_spacing_and_an_old_fixed_width_prior_still_loads(tmp_path):
+    """code_spacing by an identity: codes h apart on a line in k dimensions are h from their
+    nearest neighbour, h / sqrt(k) per dimension; a task with one code takes the others' (lower) median;
+    a prior saved with one fixed width (before per-task widths) samples at that width."""
+    from safetensors.torch import load_file, save_file
+
+    from trajectory_lib.model import latent_prior
+
+    k = 4
+    line = torch.zeros((10, k))
+    line[:, 0] = torch.arange(10.0)
+    means = torch.cat([0.5 * line, 2.0 * line, torch.zeros((1, k))])
+    labels = torch.tensor([0] * 10 + [1] * 10 + [2])
+    assert latent_prior.code_spacing(means[:10]) == pytest.approx(0.5 / k ** 0.5)
+    widths = latent_prior.spacing_bandwidths(means, labels, scale=2.0)
+    assert widths.tolist() == pytest.approx([2 * 0.25, 2 * 1.0, 2 * 0.25])  # task 2: the others' (lower) median
+    prior = latent_prior.ParzenPrior(means, labels, widths)
+    z = prior.sample(torch.tensor([1] * 4000), torch.Generator().manual_seed(0))
+    picked = means[10:20][torch.cdist(z, means[10:20]).argmin(1)]
+    assert (z - picked)[:, 1:].std().item() == pytest.approx(2.0, rel=0.05)  # task 1's own width
+    # an old prior folder: one width in its sidecar, no per-task buffer
+    prior.info = {"format": latent_prior.FORMAT, "kind": "parzen", "config": {"bandwidth": 0.3}, "tasks": ["a", "b", "c"]}
+    folder = latent_prior.save(prior, tmp_path / "old")
+    state = load_file(folder / latent_prior.WEIGHTS)
+    del state["bandwidths"]
+    save_file(state, folder / latent_prior.WEIGHTS)
+    old = latent_prior.load(folder)
+    assert old.bandwidths.tolist() == pytest.approx([0.3] * 3)

@@ -17,11 +17,14 @@ train split:
   standardised per dimension before, and back after.
 
 * :class:`ParzenPrior`: a Parzen-window (kernel) density on the posterior means of the task's
-  train drawings, bandwidth r: z = mu(x_i, y) + r eps for a random train drawing i of the task
-  (Parzen 1962; an ex-post density as in Ghosh et al. 2020, "From variational to deterministic
-  autoencoders", sec. 4; a VampPrior whose pseudo-inputs are the train drawings, Tomczak &
-  Welling 2018, with a fixed width). Small r redraws train drawings, large r falls into the
-  holes between them; r = 0.3 was chosen on val (docs/experiments.md point 18).
+  train drawings, bandwidth r_y: z = mu(x_i, y) + r_y eps for a random train drawing i of the
+  task (Parzen 1962; an ex-post density as in Ghosh et al. 2020, "From variational to
+  deterministic autoencoders", sec. 4; a VampPrior whose pseudo-inputs are the train drawings,
+  Tomczak & Welling 2018, with a fixed width). Small r redraws train drawings, large r falls
+  into the holes between them. r_y = ``PARZEN_SCALE`` x the task's code spacing
+  (:func:`code_spacing`), so that the window shrinks as the codes get denser, as a kernel
+  density's bandwidth does with n (Silverman 1986, sec. 3.4); scale 1.0 was chosen on val on two
+  datasets (docs/experiments.md point 21; a fixed r = 0.3 before, point 18).
 
 Saved as ``latent_prior.safetensors`` (the diffusion MLP's state_dict, ``code_mean``,
 ``code_std``; or the Parzen prior's ``means`` and ``labels``) with a ``latent_prior.json``
@@ -175,28 +178,56 @@ def train_codes(model: nn.Module, x: np.ndarray, label: np.ndarray, per_drawing:
 
 WEIGHTS, SIDECAR = "latent_prior.safetensors", "latent_prior.json"
 KINDS = ("parzen", "diffusion")
-PARZEN_BANDWIDTH = 0.3  # latent units, chosen on val (docs/experiments.md point 18)
+PARZEN_SCALE = 1.0  # bandwidth / the task's code spacing, chosen on val (docs/experiments.md point 21)
+
+
+def code_spacing(codes: Tensor) -> float:
+    """The median distance from each code to its nearest other one, per latent dimension (over
+    sqrt(k), the length of a N(0, I) draw): the scale the Parzen bandwidth is measured in. NaN
+    for fewer than two codes."""
+    if len(codes) < 2:
+        return float("nan")
+    d = torch.cdist(codes.double(), codes.double())
+    d.fill_diagonal_(float("inf"))
+    return float(d.min(1).values.median()) / codes.shape[1] ** 0.5
+
+
+def spacing_bandwidths(means: Tensor, labels: Tensor, scale: float = PARZEN_SCALE) -> Tensor:
+    """Per task (0 .. max label): ``scale`` x the code spacing of its codes; a task with a single
+    code gets the (lower) median of the others' (it has no spacing of its own)."""
+    n_tasks = int(labels.max()) + 1 if len(labels) else 0
+    spacing = torch.tensor([code_spacing(means[labels == k]) for k in range(n_tasks)], dtype=torch.float64)
+    known = spacing[~spacing.isnan()]
+    if not len(known):
+        raise ValueError("a Parzen prior needs two train codes of some task to measure their spacing")
+    return (scale * torch.where(spacing.isnan(), known.median(), spacing)).float()
 
 
 class ParzenPrior(nn.Module):
-    """z = mu_i + r eps, i a random train drawing of the task (module docstring)."""
+    """z = mu_i + r_y eps, i a random train drawing of task y (module docstring); ``bandwidth``
+    one width for every task or one per task (n_tasks,)."""
 
-    def __init__(self, means: Tensor, labels: Tensor, bandwidth: float = PARZEN_BANDWIDTH):
+    def __init__(self, means: Tensor, labels: Tensor, bandwidth: float | Tensor):
         super().__init__()
         self.register_buffer("means", means.float())
         self.register_buffer("labels", labels.long())
-        self.bandwidth, self.latent = float(bandwidth), int(means.shape[1])
+        widths = torch.as_tensor(bandwidth, dtype=torch.float32)
+        if widths.ndim == 0:
+            widths = widths.expand(int(labels.max()) + 1 if len(labels) else 1).clone()
+        self.register_buffer("bandwidths", widths)
+        self.latent = int(means.shape[1])
         self.info: dict = {}
 
     @torch.no_grad()
     def sample(self, label: Tensor, generator: torch.Generator, bandwidth: float | None = None) -> Tensor:
-        r = self.bandwidth if bandwidth is None else bandwidth
+        """``bandwidth``: one width for this call instead of the tasks' own."""
         out = torch.empty((len(label), self.latent))
         for k in label.unique():
             where = torch.nonzero(label == k)[:, 0]
             mine = torch.nonzero(self.labels == k)[:, 0]
             if not len(mine):
                 raise ValueError(f"task {int(k)} has no train codes in this prior")
+            r = float(self.bandwidths[k]) if bandwidth is None else bandwidth
             pick = mine[torch.randint(0, len(mine), (len(where),), generator=generator)]
             out[where] = self.means[pick] + r * torch.randn((len(where), self.latent), generator=generator)
         return out
@@ -204,10 +235,10 @@ class ParzenPrior(nn.Module):
 
 def fit_for(model: nn.Module, manifest_path: str, cfg: DiffusionConfig = DiffusionConfig(),
             progress: Callable[[str], None] | None = None, kind: str = "diffusion",
-            bandwidth: float = PARZEN_BANDWIDTH) -> nn.Module:
+            bandwidth_scale: float = PARZEN_SCALE) -> nn.Module:
     """The prior of one trained CVAE from the codes of its train split, the CVAE untouched:
     ``diffusion`` (``samples_per_drawing`` codes from each posterior, the model fitted to them) or
-    ``parzen`` (the posterior means, bandwidth ``bandwidth``)."""
+    ``parzen`` (the posterior means, each task's bandwidth ``bandwidth_scale`` x its code spacing)."""
     if kind not in KINDS:
         raise ValueError(f"latent prior kind {kind!r}: must be one of {list(KINDS)}")
     from trajectory_lib.model.data import ShardBatches
@@ -225,8 +256,11 @@ def fit_for(model: nn.Module, manifest_path: str, cfg: DiffusionConfig = Diffusi
             x, y = np.concatenate(xs), np.concatenate(ys)
             means = torch.cat([model.encode(torch.as_tensor(x[s:s + 256]), model.one_hot(torch.as_tensor(y[s:s + 256])))[0]
                                for s in range(0, len(x), 256)])
-        parzen = ParzenPrior(means, torch.as_tensor(y), bandwidth)
-        parzen.info = {"format": FORMAT, "kind": kind, "config": {"bandwidth": bandwidth}, "train_codes": len(y),
+        labels = torch.as_tensor(y)
+        widths = spacing_bandwidths(means, labels, bandwidth_scale)
+        parzen = ParzenPrior(means, labels, widths)
+        parzen.info = {"format": FORMAT, "kind": kind, "config": {"bandwidth_scale": bandwidth_scale},
+                       "bandwidths": dict(zip(tasks, [round(float(w), 4) for w in widths])), "train_codes": len(y),
                        "tasks": tasks}
         return parzen
     codes, labels = train_codes(model, np.concatenate(xs), np.concatenate(ys), cfg.samples_per_drawing, cfg.seed)
@@ -269,7 +303,8 @@ def load(folder: str | os.PathLike[str]) -> nn.Module:
         raise ValueError(f"{folder}: not a latent prior of format {FORMAT} ({info.get('format')!r})")
     state = load_file(folder / WEIGHTS)
     if info.get("kind", "diffusion") == "parzen":
-        prior = ParzenPrior(state["means"], state["labels"], info["config"]["bandwidth"])
+        # a prior saved before per-task widths: its one fixed width
+        prior = ParzenPrior(state["means"], state["labels"], state.get("bandwidths", info["config"].get("bandwidth")))
     else:
         prior = LatentDiffusion(info["latent"], info["n_tasks"], DiffusionConfig(**info["config"]))
         prior.load_state_dict(state)
