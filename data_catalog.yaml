@@ -256,7 +256,8 @@ generate:
   n: 16                             # drawings per run
   seed: 0
   # where `flow run generate --prior` draws its codes: parzen (a Parzen window on the model's train
-  # codes, the prior that draws its task: docs/experiments.md point 18), model (the recipe's own
+  # codes, each task's width its code spacing: the prior that draws its task, docs/experiments.md
+  # points 18 and 21), model (the recipe's own
   # p(z | y): fit's learned diagonal Gaussian, N(0, I) for the paper's) or diffusion
   prior: parzen
   feasibility:                      # trajectory_lib/simulation/feasibility.py
