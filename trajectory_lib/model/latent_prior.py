@@ -27,7 +27,7 @@ train split:
   datasets (docs/experiments.md point 21; a fixed r = 0.3 before, point 18).
 
 Saved as ``latent_prior.safetensors`` (the diffusion MLP's state_dict, ``code_mean``,
-``code_std``; or the Parzen prior's ``means`` and ``labels``) with a ``latent_prior.json``
+``code_std``; or the Parzen prior's ``means``, ``labels`` and per-task ``bandwidths``) with a ``latent_prior.json``
 sidecar (format, kind, config, the model's run id, train codes, seconds).
 """
 
