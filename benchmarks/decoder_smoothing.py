@@ -19,6 +19,7 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -32,6 +33,39 @@ from trajectory_lib.model.data import ShardBatches  # noqa: E402
 from trajectory_lib.model.losses import cvae_loss  # noqa: E402
 from trajectory_lib.model.torch_fk import TorchFK  # noqa: E402
 from trajectory_lib.robot.panda import PandaModel  # noqa: E402
+
+
+def finetune(model: torch.nn.Module, params: list, manifest: Path, batch_size: int, steps: int, learning_rate: float,
+             data_seed: int, loss_of: Callable[[torch.Tensor, torch.Tensor], dict]) -> float:
+    """``steps`` Adam steps (cosine-annealed) on ``params`` of ``model`` over the train split,
+    ``loss_of(x, label)["total"]`` each batch; the model left in eval mode. Returns minutes."""
+    opt = torch.optim.Adam(params, lr=learning_rate)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    start, step = time.perf_counter(), 0
+    model.train()
+    with ShardBatches(manifest, "train", batch_size, preload=True) as data:
+        epoch = 0
+        while step < steps:
+            for x, label in data.epoch(data_seed, epoch):
+                if step >= steps:
+                    break
+                parts = loss_of(x, label)
+                opt.zero_grad(set_to_none=True)
+                parts["total"].backward()
+                opt.step()
+                sched.step()
+                step += 1
+                if step % 250 == 0:
+                    print(f"step {step}/{steps}: total {float(parts['total'].detach()):.1f}, "
+                          f"{time.perf_counter() - start:.0f} s", flush=True)
+            epoch += 1
+    model.eval()
+    return round((time.perf_counter() - start) / 60, 2)
+
+
+def sidecar(meta: dict) -> dict:
+    """A fine-tuned model's sidecar: its source's, less what save_weights writes anew."""
+    return {k: v for k, v in meta.items() if k not in ("format", "weights_sha256")}
 
 
 def main() -> int:
@@ -56,40 +90,24 @@ def main() -> int:
         p.requires_grad_(False)
     for p in decoder:
         p.requires_grad_(True)
-    opt = torch.optim.Adam(decoder, lr=args.learning_rate)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, args.steps)
     gen = torch.Generator().manual_seed(args.seed)
     scale = model.loss_fit_scale()
-    start, step = time.perf_counter(), 0
-    model.train()
-    with ShardBatches(args.manifest, "train", 64, preload=True) as data:
-        epoch = 0
-        while step < args.steps:
-            for x, label in data.epoch(args.seed, epoch):
-                if step >= args.steps:
-                    break
-                y = model.one_hot(label)
-                with torch.no_grad():
-                    mu, logvar = model.encode(x, y)
-                sigma = torch.exp(0.5 * logvar).clamp_min(args.sigma_min)
-                z = mu + sigma * torch.randn(mu.shape, generator=gen)
-                parts = cvae_loss(loss_cfg, model.decode(z, y), x, mu, logvar, fk, kl_scale=0.0, fit_scale=scale,
-                                  prior=model.prior(y))
-                opt.zero_grad(set_to_none=True)
-                parts["total"].backward()
-                opt.step()
-                sched.step()
-                step += 1
-                if step % 250 == 0:
-                    print(f"step {step}/{args.steps}: total {float(parts['total'].detach()):.1f}, "
-                          f"{time.perf_counter() - start:.0f} s", flush=True)
-            epoch += 1
-    model.eval()
+
+    def loss_of(x: torch.Tensor, label: torch.Tensor) -> dict:
+        y = model.one_hot(label)
+        with torch.no_grad():
+            mu, logvar = model.encode(x, y)
+        sigma = torch.exp(0.5 * logvar).clamp_min(args.sigma_min)
+        z = mu + sigma * torch.randn(mu.shape, generator=gen)
+        return cvae_loss(loss_cfg, model.decode(z, y), x, mu, logvar, fk, kl_scale=0.0, fit_scale=scale,
+                         prior=model.prior(y))
+
+    minutes = finetune(model, decoder, args.manifest, 64, args.steps, args.learning_rate, args.seed, loss_of)
+    side = sidecar(meta)
+    side["decoder_smoothing"] = {"sigma_min": args.sigma_min, "steps": args.steps, "learning_rate": args.learning_rate,
+                                 "from": str(weights), "minutes": minutes}
     out = args.out / f"smoothed_sigma{args.sigma_min:g}"
     out.mkdir(parents=True, exist_ok=True)
-    side = {k: v for k, v in meta.items() if k not in ("format", "weights_sha256")}
-    side["decoder_smoothing"] = {"sigma_min": args.sigma_min, "steps": args.steps, "learning_rate": args.learning_rate,
-                                 "from": str(weights), "minutes": round((time.perf_counter() - start) / 60, 2)}
     save_weights(out, model.state_dict(), side)
     print(json.dumps(side["decoder_smoothing"]))
     return 0

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -30,11 +29,11 @@ sys.path.insert(0, str(ROOT))
 
 from trajectory_lib.model.checkpoint import load_weights, save_weights  # noqa: E402
 from trajectory_lib.model.config import TrainConfig, loss_from_dict  # noqa: E402
-from trajectory_lib.model.data import ShardBatches  # noqa: E402
 from trajectory_lib.model.losses import cvae_loss  # noqa: E402
 from trajectory_lib.model.torch_fk import TorchFK  # noqa: E402
 from trajectory_lib.model.training import corrupt  # noqa: E402
 from trajectory_lib.robot.panda import PandaModel  # noqa: E402
+from benchmarks.decoder_smoothing import finetune, sidecar  # noqa: E402
 
 ENCODER = ("encoder", "mu", "logvar")  # CVAE parameter prefixes of q(z | x, y)
 
@@ -66,42 +65,27 @@ def main() -> int:
     for name, p in model.named_parameters():
         p.requires_grad_(name.split(".")[0] in ENCODER)
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=args.learning_rate)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, args.steps)
     gen = torch.Generator().manual_seed(args.seed)
     scale = model.loss_fit_scale()
-    start, step = time.perf_counter(), 0
-    model.train()
-    with ShardBatches(args.manifest, "train", train_cfg.batch_size, preload=True) as data:
-        epoch = 0
-        while step < args.steps:
-            for x, label in data.epoch(args.seed + 1000, epoch):
-                if step >= args.steps:
-                    break
-                x_in = corrupt(x, train_cfg, gen) if train_cfg.input_noise > 0 else x
-                y = model.one_hot(label)
-                mu, logvar = model.encode(x_in, y)
-                z = mu if args.mean_code else mu + torch.exp(0.5 * logvar) * torch.randn(mu.shape, generator=gen)
-                x_hat = model.decode(z, y)  # the target stays the clean x
-                parts = cvae_loss(loss_cfg, x_hat, x, mu, logvar, fk, kl_scale=0.0 if args.no_kl else 1.0,
-                                  fit_scale=scale, prior=model.prior(y))
-                opt.zero_grad(set_to_none=True)
-                parts["total"].backward()
-                opt.step()
-                sched.step()
-                step += 1
-                if step % 250 == 0:
-                    print(f"step {step}/{args.steps}: total {float(parts['total'].detach()):.1f}, "
-                          f"{time.perf_counter() - start:.0f} s", flush=True)
-            epoch += 1
-    model.eval()
+
+    def loss_of(x: torch.Tensor, label: torch.Tensor) -> dict:
+        x_in = corrupt(x, train_cfg, gen) if train_cfg.input_noise > 0 else x
+        y = model.one_hot(label)
+        mu, logvar = model.encode(x_in, y)
+        z = mu if args.mean_code else mu + torch.exp(0.5 * logvar) * torch.randn(mu.shape, generator=gen)
+        x_hat = model.decode(z, y)  # the target stays the clean x
+        return cvae_loss(loss_cfg, x_hat, x, mu, logvar, fk, kl_scale=0.0 if args.no_kl else 1.0,
+                         fit_scale=scale, prior=model.prior(y))
+
+    minutes = finetune(model, params, args.manifest, train_cfg.batch_size, args.steps, args.learning_rate,
+                       args.seed + 1000, loss_of)
     out = args.out / f"encoder_ft{args.steps}{'_mean' if args.mean_code else ''}_lr{args.learning_rate:g}"
-    out.mkdir(parents=True, exist_ok=True)
-    side = {k: v for k, v in meta.items() if k not in ("format", "weights_sha256")}
+    side = sidecar(meta)
     side["encoder_finetune"] = {"steps": args.steps, "learning_rate": args.learning_rate,
                                 "input_noise": train_cfg.input_noise, "kl": not args.no_kl,
                                 "mean_code": args.mean_code, "from": str(weights),
-                                "minutes": round((time.perf_counter() - start) / 60, 2)}
+                                "minutes": minutes}
+    out.mkdir(parents=True, exist_ok=True)
     save_weights(out, model.state_dict(), side)
     print(json.dumps(side["encoder_finetune"]))
     return 0
