@@ -30,6 +30,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -108,33 +109,66 @@ def fit_pca(manifest_path: str | os.PathLike[str], latent: int, split: str = "tr
 
 
 def fit_pca_on(data: ShardBatches, latent: int) -> PCAModel:
-    """Fit the baseline on an open split: task means, then the residual covariance streamed in
-    float64 (any dataset size: D x D = 3584^2), then its eigen-decomposition."""
+    """Fit the baseline on an open split: task means, then the leading eigenpairs of the
+    residual covariance (``principal_components``)."""
     n_steps, n_joints = data.sample_shape
     _, _, task_mean = split_moments(data)
     mean_flat = task_mean.reshape(len(data.tasks), -1)
     d = n_steps * n_joints
-    cov = np.zeros((d, d))
-    for x, label in data.epoch(0, 0, shuffle=False):
-        r = x.numpy().reshape(len(x), -1).astype(np.float64) - mean_flat[label.numpy()]
-        cov += r.T @ r
-    cov /= max(data.n_samples, 1)
-    tasks, version = data.tasks, data.dataset_version
-    lam, U = np.linalg.eigh(cov)
-    lam, U = lam[::-1].clip(min=0.0), U[:, ::-1]
     if latent >= d:
         raise ValueError(f"latent {latent} must be below the data dimension {d}")
-    s2 = float(lam[latent:].mean())
-    lam_k = np.maximum(lam[:latent], s2 + 1e-12)
+    residuals = (x.numpy().reshape(len(x), -1).astype(np.float64) - mean_flat[label.numpy()]
+                 for x, label in data.epoch(0, 0, shuffle=False))
+    lam_top, U, s2, explained = principal_components(residuals, data.n_samples, d, latent)
+    tasks, version = data.tasks, data.dataset_version
+    lam_k = np.maximum(lam_top, s2 + 1e-12)
     model = PCAModel(PCAConfig(latent, len(tasks), n_steps, n_joints))
     with torch.no_grad():
         model.task_mean.copy_(torch.as_tensor(mean_flat))
         model.W.copy_(torch.as_tensor(U[:, :latent] * np.sqrt(lam_k - s2)))
         model.E.copy_(torch.as_tensor(U[:, :latent] * (np.sqrt(lam_k - s2) / lam_k)))
         model.post_logvar.copy_(torch.as_tensor(np.log(np.maximum(s2, 1e-30) / lam_k)))
-    model.meta = {"tasks": tasks, "dataset_version": version, "eigenvalues": lam[:latent].tolist(), "noise_var": s2,
-                  "explained": float(lam[:latent].sum() / max(lam.sum(), 1e-30))}
+    model.meta = {"tasks": tasks, "dataset_version": version, "eigenvalues": lam_top.tolist(), "noise_var": s2,
+                  "explained": explained}
     return model.eval()
+
+
+def principal_components(residuals: Iterable[np.ndarray], n: int, d: int, k: int
+                         ) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """The k leading eigenpairs of C = R^T R / n, the covariance of n residual rows of length d
+    (streamed as float64 batches), without C's full eigen-decomposition (3584^2: 10-20 s on one
+    core). Returns (lambda_1..k descending (k,), U_k (d, k) orthonormal, s^2 = the mean of
+    lambda_{k+1..d}, the fraction lambda_1..k / trace C).
+
+    n <= d (a small dataset): the eigenvectors of the n x n Gram matrix G = R R^T give C's, u =
+    R^T v / sqrt(mu) with lambda = mu / n (the snapshot method; C has rank <= n, its other
+    eigenvalues are 0, and U_k is completed by an orthonormal basis of the rest). n > d: C is
+    accumulated and only its k largest eigenpairs are computed. s^2 needs no other eigenvalue:
+    the trace of C is their sum."""
+    if n <= d:
+        R = np.concatenate(list(residuals)) if n else np.zeros((0, d))
+        mu, V = np.linalg.eigh(R @ R.T)
+        mu, V = mu[::-1].clip(min=0.0), V[:, ::-1]
+        rank = int((mu > mu[:1].max(initial=0.0) * 1e-12).sum()) if n else 0
+        r = min(rank, k)
+        U = R.T @ (V[:, :r] / np.sqrt(mu[:r]))
+        if r < k:  # the null space: any orthonormal basis of U_r's complement (Householder QR)
+            Q = np.linalg.qr(np.concatenate([U, np.eye(d)[:, :k]], axis=1))[0]
+            U = np.concatenate([U, Q[:, r:k]], axis=1)
+        lam = np.concatenate([mu[:r], np.zeros(k - r)]) / max(n, 1)
+        trace = float(np.einsum("ij,ij->", R, R)) / max(n, 1)
+    else:
+        import scipy.linalg
+
+        cov = np.zeros((d, d))
+        for r_batch in residuals:
+            cov += r_batch.T @ r_batch
+        cov /= n
+        lam, U = scipy.linalg.eigh(cov, subset_by_index=[d - k, d - 1])
+        lam, U = lam[::-1].clip(min=0.0), U[:, ::-1]
+        trace = float(np.trace(cov))
+    s2 = max(trace - float(lam.sum()), 0.0) / (d - k)
+    return lam, np.ascontiguousarray(U), s2, float(lam.sum() / max(trace, 1e-30))
 
 
 def save(model: PCAModel, out_dir: str | os.PathLike[str]) -> tuple[Path, Path]:
