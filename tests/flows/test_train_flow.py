@@ -265,11 +265,13 @@ def test_a_deleted_weights_file_is_one_line_for_evaluate_and_generate_and_regist
     assert "1 with problems, 1 of them behind an alias" in out
 
 
-def test_two_identical_trainings_at_once_make_one_training_and_one_version(built):
+def test_two_identical_trainings_at_once_make_one_training_and_one_version(built, tmp_path):
     """Two `flow run train` of the same families on one data root: the second waits for the first
     (one line), then reuses the versions it registered; no error, one registry version of the
-    CVAE and one of the pca baseline."""
+    CVAE and one of the pca baseline. The first is paused (SIGSTOP) while it holds its training's
+    lock until the second says it waits, so the overlap is certain whatever the machine's speed."""
     import fcntl
+    import signal
     import subprocess
     import sys
     import time
@@ -278,7 +280,7 @@ def test_two_identical_trainings_at_once_make_one_training_and_one_version(built
 
     root = built
     cmd = [sys.executable, "-m", "flows.cli", "run", "train", "--latent", "16", "--recipe", "fit,pca", "--epochs",
-           "90", "--data-root", str(root)]
+           "8", "--data-root", str(root)]
     first = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
     def held() -> bool:  # the first training holds its folder's lock
@@ -293,19 +295,33 @@ def test_two_identical_trainings_at_once_make_one_training_and_one_version(built
 
     deadline = time.time() + 120
     while not held() and first.poll() is None and time.time() < deadline:
-        time.sleep(0.2)
+        time.sleep(0.05)
     assert held(), "the first training never took its lock"
-    second = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    os.kill(first.pid, signal.SIGSTOP)
+    log = tmp_path / "second.log"
+    try:
+        with open(log, "w") as out:
+            second = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, text=True)
+            deadline = time.time() + 300
+            while "waiting for it to finish" not in log.read_text() and second.poll() is None \
+                    and time.time() < deadline:
+                time.sleep(0.2)
+    finally:
+        os.kill(first.pid, signal.SIGCONT)
     out_first = first.communicate(timeout=600)[0]
-    assert first.returncode == 0 and second.returncode == 0, out_first[-2000:] + second.stderr[-2000:]
-    said = second.stdout + second.stderr
+    second.wait(timeout=600)
+    said = log.read_text()
+    assert first.returncode == 0 and second.returncode == 0, out_first[-2000:] + said[-2000:]
     assert "an identical training (same configuration and dataset) holds" in said and "waiting for it to finish" in said
     assert "reusing cvae-latent16-fit v1" in said and "reusing cvae-latent16-fit" not in out_first
     client = MlflowClient(_uri(root))
     assert len(client.search_model_versions("name='cvae-latent16-fit'")) == 1
-    # the baseline too: whichever fit it first, the other reuses its version (model/lifecycle.py)
+    # the baseline too: one version, whichever run fits it first. A fit takes milliseconds, so the
+    # other finds it done (a cache hit) or, at once, waits and reuses its version (the lock path:
+    # test_an_identical_pca_fit_waits_for_the_one_under_way_and_reuses_its_version)
     assert len(client.search_model_versions("name='pca-latent16'")) == 1
-    assert "reusing pca-latent16 v1" in out_first + said
+    pca_lines = [line for line in (out_first + said).splitlines() if "fit-pca[latent16]" in line]
+    assert any("reusing pca-latent16 v1" in line or "Cached(type=COMPLETED)" in line for line in pca_lines), pca_lines
 
 
 def test_kill_9_mid_training_then_a_rerun_resumes_to_the_uninterrupted_weights(trained, tmp_path):

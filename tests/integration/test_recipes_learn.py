@@ -200,3 +200,27 @@ def test_a_pca_residual_cvae_starts_as_the_pca_baseline_of_its_size(overfit_set,
                               model.decode(model.encode(x, y.float())[0], y.float()))
     # and the baseline is not the identity: it leaves an error for the network to learn
     assert _mu_tip_max_cm(baseline.float(), overfit_set) > 0.5
+
+
+def test_an_identical_pca_fit_waits_for_the_one_under_way_and_reuses_its_version(overfit_set, tmp_path):
+    """Two fits of one pca family at once register one version (model/lifecycle.py): the second
+    waits on the folder's lock (on_wait), then finds the version the first registered. The lock
+    is held here, as a fit under way elsewhere holds it."""
+    import threading
+
+    from trajectory_lib.core.fileio import exclusive_lock
+    from trajectory_lib.model import lifecycle
+
+    uri, out = f"sqlite:///{tmp_path / 'mlflow.db'}", tmp_path / "pca4"
+    kwargs = dict(uri=uri, data_format="simplified", artifact_root=tmp_path / "artifacts")
+    first = lifecycle.fit_and_register_baseline(overfit_set, 4, out, **kwargs)
+    assert not first["reused"] and first["version"] == 1
+    waited, results = threading.Event(), []
+    with exclusive_lock(out / lifecycle.REGISTER_LOCK):
+        second = threading.Thread(target=lambda: results.append(
+            lifecycle.fit_and_register_baseline(overfit_set, 4, out, on_wait=waited.set, **kwargs)))
+        second.start()
+        assert waited.wait(60), "the second fit never waited for the lock"
+        assert second.is_alive() and not results  # it waits while the lock is held
+    second.join(60)
+    assert results and results[0]["reused"] and (results[0]["version"], results[0]["run_id"]) == (1, first["run_id"])
