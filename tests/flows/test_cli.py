@@ -1,4 +1,6 @@
-"""`flow run build-dataset` as a user runs it: a subprocess, temporary local Prefect API."""
+"""`flow run build-dataset` as a user runs it: a subprocess, on a temporary local Prefect API
+(the CLI's own, ``_env``) or, where the server is not what a test is about, on the session's
+(``_on_the_session_server``: no server start per run)."""
 
 from __future__ import annotations
 
@@ -19,13 +21,18 @@ def _env(tmp_path: Path) -> dict[str, str]:
     return env
 
 
-def test_cli_raw_format_on_a_folder_of_unseen_categories(fixtures_dir, tmp_path):
+def _on_the_session_server(tmp_path: Path) -> dict[str, str]:
+    """``_env`` with the session's server (the ``prefect_api`` fixture's PREFECT_API_URL)."""
+    return {**_env(tmp_path), "PREFECT_API_URL": os.environ["PREFECT_API_URL"]}
+
+
+def test_cli_raw_format_on_a_folder_of_unseen_categories(fixtures_dir, tmp_path, prefect_api):
     report = tmp_path / "out" / "report.json"
     proc = subprocess.run(
         [*FLOW, "run", "build-dataset", "--source", str(fixtures_dir), "--format", "raw",
          "--categories", "The Eiffel Tower,zigzag", "--per-class", "20",
          "--data-root", str(tmp_path / "data"), "--report", str(report)],
-        capture_output=True, text=True, env=_env(tmp_path), timeout=300)
+        capture_output=True, text=True, env=_on_the_session_server(tmp_path), timeout=300)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     rep = json.loads(report.read_text())
     assert rep["format"] == "raw" and rep["reconciles"]
@@ -36,11 +43,11 @@ def test_cli_raw_format_on_a_folder_of_unseen_categories(fixtures_dir, tmp_path)
     assert "counts reconcile: True" in proc.stdout and "zigzag" in proc.stdout
 
 
-def test_cli_missing_category_file_fails_that_category_with_exit_1(fixtures_dir, tmp_path):
+def test_cli_missing_category_file_fails_that_category_with_exit_1(fixtures_dir, tmp_path, prefect_api):
     proc = subprocess.run(
         [*FLOW, "run", "build-dataset", "--source", str(fixtures_dir), "--categories", "teddy-bear,zigzag",
          "--data-root", str(tmp_path / "data")],
-        capture_output=True, text=True, env=_env(tmp_path), timeout=300)
+        capture_output=True, text=True, env=_on_the_session_server(tmp_path), timeout=300)
     assert proc.returncode == 1
     rep = json.loads((tmp_path / "data" / "08_reporting" / "build_report_simplified.json").read_text())
     assert rep["categories"]["teddy-bear"]["status"] == "ok"
@@ -66,16 +73,24 @@ def test_cli_rejects_a_name_that_is_not_a_category(tmp_path):
     assert proc.returncode == 2 and "path separator" in proc.stderr
 
 
-def test_cli_bad_arguments_get_one_line_and_exit_2_before_anything_starts(tmp_path):
-    for args, words in ((["--per-class", "-1"], ("per_class", "-1", ">= 1")),
-                        (["--workers", "0"], ("workers", "0", ">= 1")),
-                        (["--batch-size", "0"], ("batch_size", "0", ">= 1")),
-                        (["--vertical-floor", "0.004"], ("vertical_floor", "0.004", "pen_up_clearance")),
-                        (["--source", str(tmp_path / "nowhere")], ("--source", "no such file or folder"))):
-        proc = subprocess.run([*FLOW, "run", "build-dataset", *args, "--data-root", str(tmp_path / "data")],
-                              capture_output=True, text=True, env=_env(tmp_path), timeout=60)
-        assert proc.returncode == 2, (args, proc.stderr[-2000:])
-        lines = proc.stderr.strip().splitlines()
+def test_cli_bad_arguments_get_one_line_and_exit_2_before_anything_starts(tmp_path, capsys):
+    """The first case as a user meets it (a process), the others in this one (the same `main`)."""
+    from flows.cli import main
+
+    cases = ((["--per-class", "-1"], ("per_class", "-1", ">= 1")),
+             (["--workers", "0"], ("workers", "0", ">= 1")),
+             (["--batch-size", "0"], ("batch_size", "0", ">= 1")),
+             (["--vertical-floor", "0.004"], ("vertical_floor", "0.004", "pen_up_clearance")),
+             (["--source", str(tmp_path / "nowhere")], ("--source", "no such file or folder")))
+    for i, (args, words) in enumerate(cases):
+        argv = ["run", "build-dataset", *args, "--data-root", str(tmp_path / "data")]
+        if i == 0:
+            proc = subprocess.run([*FLOW, *argv], capture_output=True, text=True, env=_env(tmp_path), timeout=60)
+            code, err = proc.returncode, proc.stderr
+        else:
+            code, err = main(argv), capsys.readouterr().err
+        assert code == 2, (args, err[-2000:])
+        lines = err.strip().splitlines()
         assert len(lines) == 1 and all(w in lines[0] for w in words), (args, lines)
         assert not (tmp_path / "data").exists()  # nothing ran
 
@@ -160,7 +175,7 @@ def test_cli_runs_share_one_migrated_server_database_and_record_their_runs(fixtu
     assert states == {"COMPLETED": 3 * 5}, states
 
 
-def test_a_bad_catalog_setting_is_one_line_and_exit_2_when_the_catalog_is_loaded(tmp_path):
+def test_a_bad_catalog_setting_is_one_line_and_exit_2_when_the_catalog_is_loaded(tmp_path, capsys, monkeypatch):
     """A recipe whose kernel cannot undo its stride, or an unknown default recipe, is caught
     before any command works (not when a model is built), with one line and exit 2."""
     import yaml
@@ -177,14 +192,22 @@ def test_a_bad_catalog_setting_is_one_line_and_exit_2_when_the_catalog_is_loaded
     unknown = json.loads(json.dumps(raw))
     unknown["train"]["recipe"] = "fast"
     cases.append((unknown, "train.recipe = 'fast': must be one of"))
+    from flows.cli import main
+
     for i, (catalog, expected) in enumerate(cases):
         path = tmp_path / f"catalog{i}.yaml"
         path.write_text(yaml.safe_dump(catalog))
-        for argv in (["run", "train", "--latent", "16"], ["run", "evaluate"], ["registry", "check"]):
-            proc = subprocess.run([*FLOW, *argv, "--data-root", str(tmp_path / "data")], capture_output=True, text=True,
-                                  env={**_env(tmp_path), "TRAJECTORY_CATALOG": str(path)}, timeout=120)
-            lines = proc.stderr.strip().splitlines()
-            assert proc.returncode == 2 and len(lines) == 1 and expected in lines[0], (argv, proc.stderr[-2000:])
+        monkeypatch.setenv("TRAJECTORY_CATALOG", str(path))
+        for j, argv in enumerate((["run", "train", "--latent", "16"], ["run", "evaluate"], ["registry", "check"])):
+            argv = [*argv, "--data-root", str(tmp_path / "data")]
+            if i == j == 0:  # once as a user meets it (a process), then in this one (the same `main`)
+                proc = subprocess.run([*FLOW, *argv], capture_output=True, text=True,
+                                      env={**_env(tmp_path), "TRAJECTORY_CATALOG": str(path)}, timeout=120)
+                code, err = proc.returncode, proc.stderr
+            else:
+                code, err = main(argv), capsys.readouterr().err
+            lines = err.strip().splitlines()
+            assert code == 2 and len(lines) == 1 and expected in lines[0], (argv, err[-2000:])
     assert not (tmp_path / "data").exists()  # nothing started
 
 
