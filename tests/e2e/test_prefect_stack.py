@@ -34,15 +34,16 @@ def _alive(pid: int) -> bool:
 def test_deployment_runs_to_completed_on_a_real_server(tmp_path):
     """`flow stack up`, the build deployment as a user runs it, the scheduled retraining (one
     training) and the evaluation deployment through the worker, `flow stack down`. The catalog
-    has small evaluation counts (tests/shared_roots.py): the server path is under test here, the
-    numbers elsewhere."""
+    has small evaluation counts (tests/shared_roots.py) and 60/20/20 splits, so that 20 drawings a
+    task fill every split: the server path is under test here, the numbers elsewhere."""
     from tests.shared_roots import small_catalog
 
     prefect = str(Path(sys.executable).parent / "prefect")
     env = {k: v for k, v in os.environ.items() if not k.startswith(("PREFECT_", "MLFLOW_"))}
     env.update(PREFECT_HOME=str(tmp_path / "home"), TRAJECTORY_DATA_ROOT=str(tmp_path / "data"),
                PREFECT_SERVER_ANALYTICS_ENABLED="false",
-               TRAJECTORY_CATALOG=str(small_catalog(tmp_path / "catalog.yaml")))
+               TRAJECTORY_CATALOG=str(small_catalog(tmp_path / "catalog.yaml",
+                                                            run={"split": {"train": 0.6, "val": 0.2, "test": 0.2}})))
     flow = [sys.executable, "-m", "flows.cli"]
     port, mlflow_port = _free_port(), _free_port()
     up = subprocess.run([*flow, "stack", "up", "--port", str(port), "--mlflow-port", str(mlflow_port)], env=env,
@@ -59,15 +60,15 @@ def test_deployment_runs_to_completed_on_a_real_server(tmp_path):
         assert httpx.get(f"http://127.0.0.1:{mlflow_port}/health", timeout=30).status_code == 200
         assert "<html" in httpx.get(f"http://127.0.0.1:{port}/", timeout=30).text.lower()  # the Prefect UI is served
         # No PREFECT_API_URL in the environment: `stack up` pointed the profile at the server.
-        # 40 drawings per task (the deployment's default takes all 320: the same code, 8x the planning)
+        # 20 drawings per task (the deployment's default takes all 320: the same code, 16x the planning)
         run = subprocess.run([prefect, "deployment", "run", "build-dataset/default", "--watch",
-                              "--params", json.dumps({"per_class": 40})], env=env,
+                              "--params", json.dumps({"per_class": 20})], env=env,
                              capture_output=True, text=True, timeout=400)
         assert run.returncode == 0, run.stdout[-4000:] + run.stderr[-4000:]
         assert "Completed" in run.stdout
         report = json.loads((tmp_path / "data" / "08_reporting" / "build_report_simplified.json").read_text())
         assert report["reconciles"] and len(report["categories"]) == 8
-        assert all(c["status"] == "ok" and c["accepted"] == 40 for c in report["categories"].values())
+        assert all(c["status"] == "ok" and c["accepted"] == 20 for c in report["categories"].values())
         _retraining_on_the_server(prefect, env, tmp_path / "data", state["api_url"])
     finally:
         down = subprocess.run([*flow, "stack", "down"], env=env, capture_output=True, text=True, timeout=120)

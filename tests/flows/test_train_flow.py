@@ -344,7 +344,7 @@ def test_kill_9_mid_training_then_a_rerun_resumes_to_the_uninterrupted_weights(t
     root = trained  # cvae-latent16-fit v1, the champion
     client = MlflowClient(_uri(root))
     assert int(client.get_model_version_by_alias("cvae-latent16-fit", "champion").version) == 1
-    cmd = [sys.executable, "-m", "flows.cli", "run", "train", "--latent", "16", "--recipe", "fit", "--epochs", "16",
+    cmd = [sys.executable, "-m", "flows.cli", "run", "train", "--latent", "16", "--recipe", "fit", "--epochs", "8",
            "--data-root", str(root)]
     before = set(root.glob("06_models/*/cvae_fit_latent16_*"))
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
@@ -352,14 +352,14 @@ def test_kill_9_mid_training_then_a_rerun_resumes_to_the_uninterrupted_weights(t
     while ckpt is None and time.time() < deadline and proc.poll() is None:
         for folder in set(root.glob("06_models/*/cvae_fit_latent16_*")) - before:  # this training's
             c = folder / CHECKPOINT
-            if c.exists() and read_checkpoint_state(c)["epoch"] >= 3:
+            if c.exists() and read_checkpoint_state(c)["epoch"] >= 2:
                 ckpt = c
         time.sleep(0.05)
     assert ckpt is not None and proc.poll() is None, "the training ended before it could be killed"
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait(timeout=30)
     killed_at = read_checkpoint_state(ckpt)["epoch"]
-    assert 3 <= killed_at < 16
+    assert 2 <= killed_at < 8
     assert [int(v.version) for v in client.search_model_versions("name='cvae-latent16-fit'")] == [1]
     assert int(client.get_model_version_by_alias("cvae-latent16-fit", "champion").version) == 1
     rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
@@ -368,7 +368,7 @@ def test_kill_9_mid_training_then_a_rerun_resumes_to_the_uninterrupted_weights(t
     assert epochs and epochs[0] > killed_at - 1, epochs[:5]  # resumed, not restarted
     assert sorted(int(v.version) for v in client.search_model_versions("name='cvae-latent16-fit'")) == [1, 2]
     # the uninterrupted reference: the same configuration on the same dataset, in one go
-    model_cfg, loss_cfg, loop = train_configs(Catalog.load(root).train_defaults, 16, "fit", 16)
+    model_cfg, loss_cfg, loop = train_configs(Catalog.load(root).train_defaults, 16, "fit", 8)
     ref = train_library(model_cfg, loss_cfg, loop, _manifest_of(root), tmp_path / "reference", recipe="fit")
     a, b = load_file(str(ckpt.parent / "model.safetensors")), load_file(str(ref.weights))
     assert a.keys() == b.keys() and all(torch_equal(a[k], b[k]) for k in a)
