@@ -227,9 +227,10 @@ def _train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig,
             m = EpochMetrics(epoch, train_parts, val, n_seen / t_train, time.perf_counter() - t0,
                              state["best_epoch"], state["best_val_loss"], improved, step, lr)
             history.append(m)
+            state["history"].append(asdict(m))  # one entry an epoch (rebuilding the list each epoch is quadratic)
             patience_out = (step - state["best_step"] >= train_cfg.patience_steps if train_cfg.patience_steps
                             else state["bad_epochs"] >= train_cfg.patience)
-            state.update(epoch=epoch, history=[asdict(h) for h in history], stopped_early=patience_out)
+            state.update(epoch=epoch, stopped_early=patience_out)
             save_checkpoint(ckpt, model, opt, state, best, averaged=averaged)
             bar.end_epoch(m)
             for c in cb:
