@@ -42,8 +42,15 @@ def sample_dir() -> Path:
 
 @pytest.fixture(scope="session")
 def prefect_api():
-    """One real Prefect API server (subprocess) for the flow tests of this session."""
+    """One real Prefect API server (subprocess) for the flow tests of this session, tuned as
+    every server the project starts is (flows/local_api.py SERVER_TUNING: task-run events
+    recorded 100 at a time)."""
     from prefect.testing.utilities import prefect_test_harness
+
+    from flows.local_api import SERVER_TUNING
+
+    for key, value in SERVER_TUNING.items():
+        os.environ.setdefault(key, value)
 
     from prefect.settings import get_current_settings
 
