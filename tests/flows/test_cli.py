@@ -107,12 +107,12 @@ def test_flow_parameters_from_a_deployment_get_the_same_checks():
         build_dataset.fn(overrides={"execution": {"workers": 0}})
 
 
-def test_cli_rerun_of_a_finished_build_exits_0_from_the_cache(fixtures_dir, tmp_path):
+def test_cli_rerun_of_a_finished_build_exits_0_from_the_cache(fixtures_dir, tmp_path, prefect_api):
     args = [*FLOW, "run", "build-dataset", "--source", str(fixtures_dir), "--categories", "teddy-bear,alarm clock",
             "--data-root", str(tmp_path / "data")]
-    first = subprocess.run(args, capture_output=True, text=True, env=_env(tmp_path), timeout=300)
+    first = subprocess.run(args, capture_output=True, text=True, env=_on_the_session_server(tmp_path), timeout=300)
     assert first.returncode == 0, first.stderr[-3000:]
-    again = subprocess.run(args, capture_output=True, text=True, env=_env(tmp_path), timeout=300)
+    again = subprocess.run(args, capture_output=True, text=True, env=_on_the_session_server(tmp_path), timeout=300)
     assert again.returncode == 0, again.stderr[-3000:]
     assert "cached" in again.stdout and "counts reconcile: True" in again.stdout
 
