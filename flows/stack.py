@@ -132,8 +132,8 @@ def _spawn_mlflow_ui(catalog: Catalog, port: int, log: Path, env: dict[str, str]
     uri = tracking_uri(catalog.path("model_registry"))
     mlflow = Path(sys.executable).with_name("mlflow")
     # Without MLflow's job execution (GenAI evaluation jobs, trace roll-ups; nothing this UI shows):
-    # it starts a job runner and four huey consumers, six more processes importing MLflow (~35
-    # CPU-s on 2 cores, ~1.5 GB), beside the UI's one.
+    # it starts a job runner and 4-8 huey consumers, each a process importing MLflow (~35 CPU-s
+    # and ~1.5 GB on 2 cores), beside the UI's own.
     env = {**env, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
     return subprocess.Popen([str(mlflow), "ui", "--backend-store-uri", uri, "--host", "127.0.0.1", "--port", str(port),
                              "--workers", "1"], env=env, stdout=open(log, "wb"), stderr=subprocess.STDOUT,

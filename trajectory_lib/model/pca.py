@@ -29,8 +29,8 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from pathlib import Path
 from collections.abc import Iterable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -125,8 +125,8 @@ def fit_pca_on(data: ShardBatches, latent: int) -> PCAModel:
     model = PCAModel(PCAConfig(latent, len(tasks), n_steps, n_joints))
     with torch.no_grad():
         model.task_mean.copy_(torch.as_tensor(mean_flat))
-        model.W.copy_(torch.as_tensor(U[:, :latent] * np.sqrt(lam_k - s2)))
-        model.E.copy_(torch.as_tensor(U[:, :latent] * (np.sqrt(lam_k - s2) / lam_k)))
+        model.W.copy_(torch.as_tensor(U * np.sqrt(lam_k - s2)))
+        model.E.copy_(torch.as_tensor(U * (np.sqrt(lam_k - s2) / lam_k)))
         model.post_logvar.copy_(torch.as_tensor(np.log(np.maximum(s2, 1e-30) / lam_k)))
     model.meta = {"tasks": tasks, "dataset_version": version, "eigenvalues": lam_top.tolist(), "noise_var": s2,
                   "explained": explained}
@@ -146,17 +146,16 @@ def principal_components(residuals: Iterable[np.ndarray], n: int, d: int, k: int
     accumulated and only its k largest eigenpairs are computed. s^2 needs no other eigenvalue:
     the trace of C is their sum."""
     if n <= d:
-        R = np.concatenate(list(residuals)) if n else np.zeros((0, d))
+        R = np.concatenate(list(residuals))
         mu, V = np.linalg.eigh(R @ R.T)
         mu, V = mu[::-1].clip(min=0.0), V[:, ::-1]
-        rank = int((mu > mu[:1].max(initial=0.0) * 1e-12).sum()) if n else 0
-        r = min(rank, k)
+        r = min(int((mu > mu[0] * 1e-12).sum()), k)  # the rank, at most k
         U = R.T @ (V[:, :r] / np.sqrt(mu[:r]))
         if r < k:  # the null space: any orthonormal basis of U_r's complement (Householder QR)
             Q = np.linalg.qr(np.concatenate([U, np.eye(d)[:, :k]], axis=1))[0]
             U = np.concatenate([U, Q[:, r:k]], axis=1)
-        lam = np.concatenate([mu[:r], np.zeros(k - r)]) / max(n, 1)
-        trace = float(np.einsum("ij,ij->", R, R)) / max(n, 1)
+        lam = np.concatenate([mu[:r], np.zeros(k - r)]) / n
+        trace = float(np.einsum("ij,ij->", R, R)) / n
     else:
         import scipy.linalg
 
