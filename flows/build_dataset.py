@@ -51,7 +51,8 @@ def make_trajectories(execution: ExecutionSection, **kwargs: Any) -> dict[str, A
     runner, so every task runs on the cluster. Locally: the tasks run in threads of this flow
     run (one per batch in flight, 2 per process, plus the categories in preparation, <= 1 more
     than processes), with the batches computing in the local process pool
-    (tasks/compute_pool.py); no nested flow, whose run costs ~0.3 s before the first task."""
+    (tasks/compute_pool.py), or with ``workers`` 0 in this process, one batch at a time; no nested
+    flow, whose run costs ~0.3 s before the first task."""
     if execution.dask_address:
         from prefect_dask import DaskTaskRunner
 
@@ -129,8 +130,9 @@ def _trajectories(catalog: Catalog, cfg: RunConfig, cats: list[str], src: str) -
         # batch does (compute_pool's lock).
         threading.Thread(target=compute_pool, args=(processes, json.dumps(traj_cfg, sort_keys=True)),
                          name="compute-pool-start", daemon=True).start()
-    get_run_logger().info("planning in batches of up to %d drawings on %s", execution.batch_size,
-                          execution.dask_address or f"{execution.workers} local process(es)")
+    get_run_logger().info("planning in batches of up to %d drawings %s", execution.batch_size,
+                          f"on {execution.dask_address}" if execution.dask_address else
+                          f"on {processes} local process(es)" if processes else "in this process")
     ingest = {"per_class": cfg.ingest.per_class, "max_line_bytes": cfg.ingest.max_line_bytes,
               "rdp_epsilon": cfg.ingest.rdp_epsilon, "augment": cfg.ingest.augment,
               "augment_rotation_deg": cfg.ingest.augment_rotation_deg, "augment_scale": list(cfg.ingest.augment_scale)}

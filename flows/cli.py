@@ -43,8 +43,15 @@ os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("PREFECT_SERVER_LOGGING_LEVEL", "CRITICAL")
 # Registered first, so run after the other exit handlers: the interpreter's final collections then
 # skip the objects alive at exit (Prefect's ~1,400 modules: ~0.25 s of a CLI run's exit).
-# Finalizers and exit handlers still run.
-atexit.register(gc.freeze)
+# Finalizers and exit handlers still run. Not after planning in this process (--workers 0): OMPL's
+# bindings (nanobind) would report the objects the freeze keeps as leaks, a screen of them.
+
+
+@atexit.register
+def _skip_final_collections() -> None:
+    if "ompl._ompl" not in sys.modules:
+        gc.freeze()
+
 
 
 def _csv(value: str) -> list[str]:
@@ -89,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "(split by source drawing; default: the catalog's run.ingest.augment, 0)")
     add_data_root(b)
     b.add_argument("--report", help="also copy the build report here")
-    b.add_argument("--workers", type=int, help="processes for the planning tasks (default 2)")
+    b.add_argument("--workers", type=int, help="processes for the planning tasks (default 2; 0: in this process)")
     b.add_argument("--batch-size", type=int, help="drawings per planning task (default 128)")
     b.add_argument("--dask-address", help="run the planning tasks on this Dask scheduler (tcp://host:8786)")
     b.add_argument("--force-ompl", action="store_true", default=None, help="plan every transit with OMPL")

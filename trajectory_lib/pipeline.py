@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -28,6 +29,9 @@ from trajectory_lib.planning.builder import TrajectoryBuilder, TrajectoryConfig
 from trajectory_lib.dataset.trajectory_io import TrajectoryBatch, save_batch
 
 _WORKERS: dict[str, "_Worker"] = {}
+# A worker's planner and pybullet client serve one piece at a time: tasks that compute in the
+# flow's own threads (run.execution.workers = 0) take turns.
+_WORKER_LOCK = threading.Lock()
 
 
 class _Worker:
@@ -80,6 +84,11 @@ class PlannedPiece:
 def plan_piece(waypoints_path: str | Path, start: int, stop: int, cfg: RunConfig) -> PlannedPiece:
     """Make and validate trajectories for drawings [start, stop) of a waypoint file (the unit of
     work a pool process runs; a batch is one piece or several)."""
+    with _WORKER_LOCK:
+        return _plan_piece(waypoints_path, start, stop, cfg)
+
+
+def _plan_piece(waypoints_path: str | Path, start: int, stop: int, cfg: RunConfig) -> PlannedPiece:
     t0 = time.perf_counter()
     w = worker_for(cfg)
     ws = load_waypoint_set(waypoints_path)

@@ -46,7 +46,7 @@ def test_cli_raw_format_on_a_folder_of_unseen_categories(fixtures_dir, tmp_path,
 def test_cli_missing_category_file_fails_that_category_with_exit_1(fixtures_dir, tmp_path, prefect_api):
     proc = subprocess.run(
         [*FLOW, "run", "build-dataset", "--source", str(fixtures_dir), "--categories", "teddy-bear,zigzag",
-         "--data-root", str(tmp_path / "data")],
+         "--workers", "0", "--data-root", str(tmp_path / "data")],
         capture_output=True, text=True, env=_on_the_session_server(tmp_path), timeout=300)
     assert proc.returncode == 1
     rep = json.loads((tmp_path / "data" / "08_reporting" / "build_report_simplified.json").read_text())
@@ -55,12 +55,13 @@ def test_cli_missing_category_file_fails_that_category_with_exit_1(fixtures_dir,
     assert "zigzag" in rep["categories"]["zigzag"]["error"] and "SourceNotFoundError" in rep["categories"]["zigzag"]["error"]
 
 
-def test_a_build_refused_for_an_empty_split_says_so_in_one_line_without_a_traceback(tmp_path):
+def test_a_build_refused_for_an_empty_split_says_so_in_one_line_without_a_traceback(tmp_path, prefect_api):
     """Four bundled tasks of 4 drawings each leave a val or test split empty: the dataset is not
     published; the user sees Prefect's run lines and one `flow:` line, no traceback."""
     proc = subprocess.run(
         [*FLOW, "run", "build-dataset", "--categories", "ant,apple,cactus,candle", "--per-class", "4",
-         "--data-root", str(tmp_path / "data")], capture_output=True, text=True, env=_env(tmp_path), timeout=300)
+         "--workers", "0", "--data-root", str(tmp_path / "data")], capture_output=True, text=True,
+        env=_on_the_session_server(tmp_path), timeout=300)
     assert proc.returncode == 1, proc.stderr[-3000:]
     said = [line for line in proc.stderr.splitlines() if line.startswith("flow: ")]
     assert len(said) == 1 and "the dataset was not published" in said[0] and "is empty for task" in said[0], said
@@ -78,7 +79,7 @@ def test_cli_bad_arguments_get_one_line_and_exit_2_before_anything_starts(tmp_pa
     from flows.cli import main
 
     cases = ((["--per-class", "-1"], ("per_class", "-1", ">= 1")),
-             (["--workers", "0"], ("workers", "0", ">= 1")),
+             (["--workers", "-1"], ("workers", "-1", ">= 0")),
              (["--batch-size", "0"], ("batch_size", "0", ">= 1")),
              (["--vertical-floor", "0.004"], ("vertical_floor", "0.004", "pen_up_clearance")),
              (["--source", str(tmp_path / "nowhere")], ("--source", "no such file or folder")))
@@ -103,13 +104,13 @@ def test_flow_parameters_from_a_deployment_get_the_same_checks():
 
     with pytest.raises(ConfigError, match=r"run\.ingest\.per_class = -1: must be an integer >= 1"):
         build_dataset.fn(per_class=-1)
-    with pytest.raises(ConfigError, match=r"run\.execution\.workers = 0"):
-        build_dataset.fn(overrides={"execution": {"workers": 0}})
+    with pytest.raises(ConfigError, match=r"run\.execution\.workers = -1: must be an integer >= 0"):
+        build_dataset.fn(overrides={"execution": {"workers": -1}})
 
 
 def test_cli_rerun_of_a_finished_build_exits_0_from_the_cache(fixtures_dir, tmp_path, prefect_api):
     args = [*FLOW, "run", "build-dataset", "--source", str(fixtures_dir), "--categories", "teddy-bear,alarm clock",
-            "--data-root", str(tmp_path / "data")]
+            "--workers", "0", "--data-root", str(tmp_path / "data")]
     first = subprocess.run(args, capture_output=True, text=True, env=_on_the_session_server(tmp_path), timeout=300)
     assert first.returncode == 0, first.stderr[-3000:]
     again = subprocess.run(args, capture_output=True, text=True, env=_on_the_session_server(tmp_path), timeout=300)
@@ -149,7 +150,7 @@ def test_cli_runs_share_one_migrated_server_database_and_record_their_runs(fixtu
 
     def cmd(name: str) -> list[str]:
         return [*FLOW, "run", "build-dataset", "--source", str(fixtures_dir), "--format", "raw",
-                "--categories", "zigzag", "--per-class", "20", "--data-root", str(tmp_path / name)]
+                "--categories", "zigzag", "--per-class", "20", "--workers", "0", "--data-root", str(tmp_path / name)]
 
     pair = [subprocess.Popen(cmd(n), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
             for n in ("a", "b")]

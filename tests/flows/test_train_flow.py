@@ -513,7 +513,8 @@ def test_a_build_publishing_while_a_streaming_training_reads_loses_no_file(built
     os.kill(trainer.pid, signal.SIGSTOP)
     try:
         build = subprocess.run([sys.executable, "-m", "flows.cli", "run", "build-dataset", "--source", str(fixtures_dir),
-                                "--categories", ",".join(CATS), "--per-class", "20", "--data-root", str(root)],
+                                "--categories", ",".join(CATS), "--per-class", "20", "--workers", "0",
+                                "--data-root", str(root)],
                                env=env, capture_output=True, text=True, timeout=600)
     finally:
         os.kill(trainer.pid, signal.SIGCONT)

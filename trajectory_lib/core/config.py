@@ -95,7 +95,9 @@ class ExecutionSection:
     # the last batches of a build are cut into pieces of this many drawings, spread over the local
     # pool's processes, so none idles at the end (not used on Dask)
     piece_size: int = 32
-    workers: int = 2  # processes for the planning tasks (the workers have 2 cores)
+    # processes for the planning tasks (the workers have 2 cores); 0: plan in the flow's own
+    # process, one batch at a time (a small build: no pool to start, ~8 CPU-s less)
+    workers: int = 2
     dask_address: str | None = None  # e.g. tcp://scheduler:8786: run batch tasks on that Dask cluster
 
 
@@ -192,7 +194,7 @@ _RANGES: dict[str, tuple[type, float | None, float | None, bool]] = {
     "planning.time_budget": (float, 0, None, True), "planning.resolution": (float, 0, None, True),
     "planning.transit_metres_per_rad": (float, 0, None, True), "planning.vertical_floor": (float, 0, None, True),
     "validation.max_tip_error": (float, 0, None, True), "validation.max_joint_step": (float, 0, None, True),
-    "execution.batch_size": (int, 1, None, False), "execution.workers": (int, 1, None, False),
+    "execution.batch_size": (int, 1, None, False), "execution.workers": (int, 0, None, False),
     "execution.piece_size": (int, 1, None, False),
     "shards.shard_size": (int, 1, None, False),
 }
