@@ -15,6 +15,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 import urllib.error
 import urllib.request
@@ -194,11 +195,17 @@ def down() -> int:
         print("no stack recorded; nothing to stop")
         return 0
     st = json.loads(state_file.read_text())
-    _stop_group(st.get("worker_pid", -1))
-    _stop_group(st.get("mlflow_pid", -1))
+    # the profile's URL is unset beside the stops (a `prefect` process: seconds of imports)
+    unset = subprocess.Popen(_prefect_cmd("config", "unset", "PREFECT_API_URL", "-y"), stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL, env={k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"})
+    # the worker and the MLflow UI together, the server last (the worker reports to it as it stops)
+    stops = [threading.Thread(target=_stop_group, args=(st.get(k, -1),)) for k in ("worker_pid", "mlflow_pid")]
+    for t in stops:
+        t.start()
+    for t in stops:
+        t.join()
     _stop_group(st.get("server_pid", -1))
-    subprocess.run(_prefect_cmd("config", "unset", "PREFECT_API_URL", "-y"), capture_output=True,
-                   env={k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"})
+    unset.wait()
     state_file.unlink()
     print("stack down")
     return 0

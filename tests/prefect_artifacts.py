@@ -1,14 +1,23 @@
-"""Read back what a flow run published as Prefect artifacts (flows/artifacts.py)."""
+"""Read back what a flow run published as Prefect artifacts (flows/artifacts.py). A test finds its
+own runs' artifacts by the data root the run was given, not as the newest on the server, which
+other tests of the session also write to."""
 
 from __future__ import annotations
 
 import asyncio
 import json
+from pathlib import Path
 from typing import Any
 
 
-def latest_artifact(key: str) -> tuple[Any, str, Any]:
-    """(the newest artifact of ``key``, the name of the flow whose run made it, its data parsed)."""
+def _same_root(run: Any, data_root: Path) -> bool:
+    given = (run.parameters or {}).get("data_root")
+    return given is not None and Path(given).resolve() == data_root.resolve()
+
+
+def artifacts_of(key: str, data_root: str | Path) -> list[tuple[Any, str]]:
+    """Every artifact of ``key`` made by a flow run on ``data_root``, newest first, each with the
+    name of the flow whose run made it."""
     from prefect.client.orchestration import get_client
     from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey
     from prefect.client.schemas.sorting import ArtifactSort
@@ -16,13 +25,23 @@ def latest_artifact(key: str) -> tuple[Any, str, Any]:
     async def read():
         async with get_client() as client:
             found = await client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=[key])),
-                                                sort=ArtifactSort.CREATED_DESC, limit=1)
-            assert found, f"no artifact {key}"
-            run = await client.read_flow_run(found[0].flow_run_id)
-            flow = await client.read_flow(run.flow_id)
-            return found[0], flow.name
+                                                sort=ArtifactSort.CREATED_DESC)
+            out = []
+            for artifact in found:
+                run = await client.read_flow_run(artifact.flow_run_id)
+                if _same_root(run, Path(data_root)):
+                    out.append((artifact, (await client.read_flow(run.flow_id)).name))
+            return out
 
-    artifact, flow_name = asyncio.run(read())
+    return asyncio.run(read())
+
+
+def latest_artifact(key: str, data_root: str | Path) -> tuple[Any, str, Any]:
+    """(the newest artifact of ``key`` from a run on ``data_root``, the name of the flow whose run
+    made it, its data parsed)."""
+    found = artifacts_of(key, data_root)
+    assert found, f"no artifact {key} from a run on {data_root}"
+    artifact, flow_name = found[0]
     data = artifact.data
     if artifact.type == "table" and isinstance(data, str):
         data = json.loads(data)

@@ -56,11 +56,9 @@ def test_rerun_hits_the_cache_for_every_task(prefect_api, source, tmp_path):
     assert cli(["dataset", "verify", "--data-root", str(root)]) == 0
     assert cli(["dataset", "info", "--data-root", str(root)]) == 0
     # the progress artifact of the run: every drawing planned, the valid ones counted
-    from prefect.client.orchestration import get_client
-    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey
+    from tests.prefect_artifacts import artifacts_of, latest_artifact
 
-    with get_client(sync_client=True) as client:
-        latest = client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=["build-progress"])))
+    latest = [a for a, _ in artifacts_of("build-progress", root)]  # this run's, newest first
     accepted = sum(c["accepted"] for c in report["categories"].values())
     valid = sum(c["valid"] for c in report["categories"].values())
     assert latest and max(a.data for a in latest) == 100.0
@@ -69,9 +67,7 @@ def test_rerun_hits_the_cache_for_every_task(prefect_api, source, tmp_path):
     second = _run(source, root)
     assert set(second["task_states"].values()) == {"Cached"}, second["task_states"]
     # the build report as a table artifact of the run, also when every step was cached
-    from tests.prefect_artifacts import latest_artifact
-
-    art, flow_name, rows = latest_artifact("build-report-simplified")
+    art, flow_name, rows = latest_artifact("build-report-simplified", root)
     assert flow_name == "build-dataset" and art.flow_run_id != latest[0].flow_run_id
     assert {r["category"]: r["valid"] for r in rows} == {c: v["valid"] for c, v in report["categories"].items()}
     assert first["dataset"]["dataset_version"] in art.description

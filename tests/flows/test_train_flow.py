@@ -109,7 +109,7 @@ def _the_evaluation_is_in_the_prefect_and_mlflow_uis(root: Path, t2, champion_ru
 
     from tests.prefect_artifacts import latest_artifact
 
-    table, flow_name, rows = latest_artifact("table2-simplified")
+    table, flow_name, rows = latest_artifact("table2-simplified", root)
     assert flow_name == "evaluate" and table.type == "table"
     clean = t2[(t2.split == "test") & (t2.condition == "clean")]
     assert len(rows) == len(clean) > 0
@@ -120,7 +120,7 @@ def _the_evaluation_is_in_the_prefect_and_mlflow_uis(root: Path, t2, champion_ru
             assert r[col] == float(want[col]), (r, col)
     task1_16 = [r for r in rows if r["latent"] == 16 and r["task"].startswith("Task 1 ")]
     assert task1_16 and all(r["paper_accuracy_cm_mean"] == 4.84 for r in task1_16)  # the paper's beside ours
-    md, flow_name, text = latest_artifact("table2-simplified-report")
+    md, flow_name, text = latest_artifact("table2-simplified-report", root)
     assert flow_name == "evaluate" and md.type == "markdown" and "(4.84 ± 3.22)" in text
     # MLflow: the champion's run holds its share of the evaluation
     client = MlflowClient(_uri(root))
@@ -200,10 +200,10 @@ def test_cli_generate_writes_bag_table_figure_and_prints_the_rate(trained, capsy
     assert len(per) == len(CATS) * 3 * 2 * 2 and per.bag_index.notna().sum() == exported
     from tests.prefect_artifacts import latest_artifact
 
-    art, flow_name, rows = latest_artifact("feasibility-study-simplified")
+    art, flow_name, rows = latest_artifact("feasibility-study-simplified", root)
     assert flow_name == "feasibility" and {r["task"] for r in rows} == set(CATS)
     assert {r["source"] for r in rows} == {"test:2", "prior", "parzen"} and "repaired 8 mm" in rows[0]
-    art, flow_name, rows = latest_artifact("feasibility-simplified")
+    art, flow_name, rows = latest_artifact("feasibility-simplified", root)
     assert flow_name == "generate" and {r["task"] for r in rows} == {CATS[0]} and {r["n"] for r in rows} == {3}
     # the generation-quality table: every source x task (+ all), scored by the dataset's recogniser
     quality = pd.read_parquet(catalog.path("metric_tables", table="generation_quality"))
@@ -215,7 +215,7 @@ def test_cli_generate_writes_bag_table_figure_and_prints_the_rate(trained, capsy
     assert quality[quality.source == "real-train"].memorising.all()
     assert quality.feasible_after_repair.between(0, 1).all() and quality.recognised.between(0, 1).all()
     assert (study_dir / "generation_quality.parquet").exists() and (study_dir / "samples.png").exists()
-    art, flow_name, rows = latest_artifact("generation-quality-simplified")
+    art, flow_name, rows = latest_artifact("generation-quality-simplified", root)
     assert flow_name == "feasibility" and {r["source"] for r in rows} == sources
     from trajectory_lib.model.registry import get_champion, mlflow_client, tracking_uri
 
