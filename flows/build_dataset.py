@@ -58,8 +58,9 @@ def make_trajectories(execution: ExecutionSection, **kwargs: Any) -> dict[str, A
 
         nested = make_trajectories_on_dask.with_options(task_runner=DaskTaskRunner(address=execution.dask_address))
         return nested(**kwargs)
-    with ThreadPoolTaskRunner(max_workers=3 * execution.workers + 2) as runner:
-        return pipeline_categories(lambda task, kw: runner.submit(task, kw), **kwargs)
+    slots = max(execution.workers, 1)  # batches computing at once (workers 0: one, in this process)
+    with ThreadPoolTaskRunner(max_workers=3 * slots + 2) as runner:
+        return pipeline_categories(lambda task, kw: runner.submit(task, kw), **kwargs, slots=slots)
 
 
 @flow(name="make-trajectories")
@@ -75,11 +76,12 @@ def make_trajectories_on_dask(source: str, fmt: str, categories: list[str], inge
 def pipeline_categories(submit_task: Callable[[Any, dict[str, Any]], Any], source: str, fmt: str,
                         categories: list[str], ingest: dict[str, Any], canvas: dict[str, Any], pen: dict[str, Any],
                         trajectory_config: dict[str, Any], batch_size: int, processes: int, data_root: str,
-                        result_storage: str, piece_size: int = 32) -> dict[str, Any]:
+                        result_storage: str, piece_size: int = 32, slots: int | None = None) -> dict[str, Any]:
     """Download -> ingest -> planning batches, pipelined per category (flows/category_pipeline.py).
-    ``submit_task(task, kwargs)`` submits a task run and returns its future."""
+    ``submit_task(task, kwargs)`` submits a task run and returns its future; ``slots``: batches
+    that compute at once (None: as many as are ready, on a Dask cluster)."""
     return CategoryPipeline(submit_task, source, fmt, categories, ingest, canvas, pen, trajectory_config, batch_size,
-                            processes, data_root, result_storage, piece_size).run()
+                            processes, data_root, result_storage, piece_size, slots).run()
 
 
 @flow(name="build-dataset", task_runner=ThreadPoolTaskRunner(max_workers=2), log_prints=False)

@@ -38,7 +38,8 @@ class CategoryPipeline:
 
     def __init__(self, submit_task: SubmitTask, source: str, fmt: str, categories: list[str], ingest: dict[str, Any],
                  canvas: dict[str, Any], pen: dict[str, Any], trajectory_config: dict[str, Any], batch_size: int,
-                 processes: int, data_root: str, result_storage: str, piece_size: int = 32):
+                 processes: int, data_root: str, result_storage: str, piece_size: int = 32,
+                 slots: int | None = None):
         storage = dict(result_storage=Path(result_storage))
         self.tasks = {"download": download_raw.with_options(**storage), "ingest": ingest_category.with_options(**storage),
                       "plan": plan_validate_batch.with_options(**storage)}
@@ -47,7 +48,10 @@ class CategoryPipeline:
         self.batch_size, self.processes, self.data_root, self.piece_size = batch_size, processes, data_root, piece_size
         self.out: dict[str, Any] = {"ingest": {}, "waypoints": {}, "batches": [], "states": {}, "failures": {}}
         self.pending: dict[Any, tuple[str, str, Any, dict[str, Any]]] = {}
-        self.plan_limit = 2 * processes if processes else 10**9
+        # batches computing at once, for the flow control: the pool's processes, 1 in this process
+        # (workers 0: the batches take turns), unbounded on a Dask cluster (None)
+        self.slots = slots if slots is not None else (processes or None)
+        self.plan_limit = 2 * self.slots if self.slots else 10**9
         self.todo: deque[str] = deque(categories)
         self.plans: deque[tuple[str, dict[str, Any]]] = deque()
         self.in_prep = self.in_plan = self.n_batches = 0
@@ -102,11 +106,11 @@ class CategoryPipeline:
             self.n_batches += 1
 
     def _prep_limit(self) -> int:
-        if not self.processes:
+        if not self.slots:
             return 10**9
         if self.n_batches == 0:
             return 1
-        return self.processes if len(self.plans) + self.in_plan >= self.plan_limit else self.processes + 1
+        return self.slots if len(self.plans) + self.in_plan >= self.plan_limit else self.slots + 1
 
     def _submit(self, stage: str, name: str, kwargs: dict[str, Any]) -> None:
         self.pending[self.submit_task(self.tasks[stage], kwargs)] = (stage, name, self.tasks[stage], kwargs)

@@ -28,6 +28,8 @@ def artifacts_of(key: str, data_root: str | Path) -> list[tuple[Any, str]]:
                                                 sort=ArtifactSort.CREATED_DESC)
             out = []
             for artifact in found:
+                if artifact.flow_run_id is None:  # made outside a flow run
+                    continue
                 run = await client.read_flow_run(artifact.flow_run_id)
                 if _same_root(run, Path(data_root)):
                     out.append((artifact, (await client.read_flow(run.flow_id)).name))
