@@ -53,7 +53,6 @@ def _skip_final_collections() -> None:
         gc.freeze()
 
 
-
 def _csv(value: str) -> list[str]:
     return [v.strip() for v in value.split(",") if v.strip()]
 
