@@ -50,7 +50,7 @@ class CategoryPipeline:
         self.pending: dict[Any, tuple[str, str, Any, dict[str, Any]]] = {}
         # batches computing at once, for the flow control: the pool's processes, 1 in this process
         # (workers 0: the batches take turns), unbounded on a Dask cluster (None)
-        self.slots = slots if slots is not None else (processes or None)
+        self.slots = slots
         self.plan_limit = 2 * self.slots if self.slots else 10**9
         self.todo: deque[str] = deque(categories)
         self.plans: deque[tuple[str, dict[str, Any]]] = deque()

@@ -41,14 +41,12 @@ from typing import Any
 # Quiet, offline-friendly Prefect defaults; the user's environment wins.
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("PREFECT_SERVER_LOGGING_LEVEL", "CRITICAL")
-# Registered first, so run after the other exit handlers: the interpreter's final collections then
-# skip the objects alive at exit (Prefect's ~1,400 modules: ~0.25 s of a CLI run's exit).
-# Finalizers and exit handlers still run. Not after planning in this process (--workers 0): OMPL's
-# bindings (nanobind) would report the objects the freeze keeps as leaks, a screen of them.
-
-
-@atexit.register
+@atexit.register  # registered first, so it runs after the other exit handlers
 def _skip_final_collections() -> None:
+    """The interpreter's final collections skip the objects alive at exit (Prefect's ~1,400
+    modules: ~0.25 s of a CLI run's exit); finalizers and exit handlers still run. Not after
+    planning in this process (--workers 0): OMPL's bindings (nanobind) would report the objects
+    the freeze keeps as leaks, a screen of them."""
     if "ompl._ompl" not in sys.modules:
         gc.freeze()
 
