@@ -43,6 +43,8 @@ def _prefect_cmd(*args: str) -> list[str]:
 
 
 def _alive(pid: int) -> bool:
+    if pid <= 0:  # not started (-1 in the record); os.kill(-1, 0) would ask about every process
+        return False
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -199,13 +201,28 @@ def down() -> int:
     unset = subprocess.Popen(_prefect_cmd("config", "unset", "PREFECT_API_URL", "-y"), stdout=subprocess.DEVNULL,
                              stderr=subprocess.DEVNULL, env={k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"})
     # the worker and the MLflow UI together, the server last (the worker reports to it as it stops)
-    stops = [threading.Thread(target=_stop_group, args=(st.get(k, -1),)) for k in ("worker_pid", "mlflow_pid")]
+    errors: dict[str, BaseException] = {}
+
+    def stop(key: str) -> None:
+        try:
+            _stop_group(st.get(key, -1))
+        except Exception as exc:  # reported below, with what is still running
+            errors[key] = exc
+
+    stops = [threading.Thread(target=stop, args=(k,)) for k in ("worker_pid", "mlflow_pid")]
     for t in stops:
         t.start()
     for t in stops:
         t.join()
-    _stop_group(st.get("server_pid", -1))
+    stop("server_pid")
     unset.wait()
+    running = [k for k in ("worker_pid", "mlflow_pid", "server_pid") if _alive(st.get(k, -1))]
+    if running or errors:
+        for k in dict.fromkeys([*running, *errors]):
+            why = f": {errors[k]}" if k in errors else ""
+            print(f"stack down: the {k.split('_')[0]} (pid {st.get(k)}) is still running{why}", file=sys.stderr)
+        print(f"the stack's record stays in {state_file}; run `flow stack down` again", file=sys.stderr)
+        return 1
     state_file.unlink()
     print("stack down")
     return 0

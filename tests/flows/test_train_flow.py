@@ -389,6 +389,7 @@ def test_kill_9_between_registering_and_promoting_leaves_a_consistent_registry(t
     the new, whole version, the old champion, and `flow registry check` passes; the rerun
     (a cache hit on the finished training) promotes by the rule without a third version."""
     import signal
+    import sqlite3
     import subprocess
     import sys
     import time
@@ -402,12 +403,21 @@ def test_kill_9_between_registering_and_promoting_leaves_a_consistent_registry(t
     cmd = [sys.executable, "-m", "flows.cli", "run", "train", "--latent", "16", "--recipe", "fit", "--epochs", "3",
            "--data-root", str(root)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    # the registry's own table read directly: a query of ~1 ms where MlflowClient's takes ~40 ms,
+    # which, 50 times a second, took a core from the training it waits for
+    registry = sqlite3.connect(f"file:{root / '06_models' / 'mlflow.db'}?mode=ro", uri=True)
     deadline = time.time() + 180
     while time.time() < deadline and proc.poll() is None:
-        if len(client.search_model_versions("name='cvae-latent16-fit'")) == 2:
+        try:
+            versions = registry.execute("SELECT count(*) FROM model_versions WHERE name = 'cvae-latent16-fit' "
+                                        "AND current_stage != 'Deleted_Internal'").fetchone()[0]
+        except sqlite3.OperationalError:  # locked by the writer for a moment
+            versions = 0
+        if versions == 2:
             os.killpg(proc.pid, signal.SIGKILL)  # registered; the promotion decision (an evaluation) is under way
             break
         time.sleep(0.02)
+    registry.close()
     proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
     assert int(client.get_model_version_by_alias("cvae-latent16-fit", "champion").version) == 1

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -75,14 +76,16 @@ def joints_vs_command(data: dict[str, np.ndarray], tasks: list[str], title: str,
     """The 7 joint angles of one command (black) and its generated paths (colour) over the steps."""
     plt = _plt()
     fig, axes = plt.subplots(7, 1, figsize=(7, 9), sharex=True)
+    fig.subplots_adjust(left=0.11, right=0.98, bottom=0.05, top=0.95, hspace=0.12)  # fixed: no second draw to fit
     q_cmd, q_gen = data["command_joints"][which], data["path_joints"][which]
     for j, ax in enumerate(axes):
         ax.plot(q_gen[:, :, j].T, lw=0.6, alpha=0.6)
         ax.plot(q_cmd[:, j], "k", lw=1.2)
         ax.set_ylabel(f"q{j + 1} (rad)", fontsize=7)
     axes[-1].set_xlabel("step")
-    fig.suptitle(f"{title}: {tasks[data['label'][which]]}, command (black) vs {len(q_gen)} generated", fontsize=9)
-    return _save(fig, out)
+    fig.suptitle(f"{title}: {tasks[data['label'][which]]}, command (black) vs {len(q_gen)} generated", fontsize=9,
+                 y=0.985)
+    return _save(fig, out, tight_bbox=False)
 
 
 def interpolation_strip(interp: dict[str, np.ndarray], tasks: list[str], world_T_canvas: np.ndarray, title: str,
@@ -107,7 +110,10 @@ def accuracy_bars(table2: pd.DataFrame, out: str | os.PathLike[str], split: str 
     plt = _plt()
     t = table2[(table2.split == split) & (table2.condition == "clean")]
     recipes = sorted(set(t.recipe), key=lambda s: (s != "paper", s))
-    fig, axes = plt.subplots(len(recipes), 2, figsize=(12, 3.2 * len(recipes)), squeeze=False, layout="constrained")
+    # one colour per latent size across the figure (its one legend); latent 0 is the task-mean's
+    colours = {k: f"C{i}" for i, k in enumerate(sorted(t.latent.unique()))}
+    label = {k: f"Model {k}" if k else "task mean (no code)" for k in colours}
+    fig, axes = plt.subplots(len(recipes), 2, figsize=(12, 3.2 * len(recipes)), squeeze=False)
     for r, recipe in enumerate(recipes):
         tl = t[t.recipe == recipe]
         tasks = tl.sort_values("label").task.unique()
@@ -118,12 +124,20 @@ def accuracy_bars(table2: pd.DataFrame, out: str | os.PathLike[str], split: str 
             for i, k in enumerate(latents):
                 rows = tl[tl.latent == k].set_index("task").reindex(tasks)
                 ax.bar(np.arange(len(tasks)) + i * width, rows[f"{metric}_mean"], width,
-                       yerr=rows[f"{metric}_std"], capsize=2, label=f"Model {k}")
+                       yerr=rows[f"{metric}_std"], capsize=2, color=colours[k], label=label[k])
             ax.set_xticks(np.arange(len(tasks)) + width * (len(latents) - 1) / 2, tasks, rotation=30, fontsize=8)
             ax.set_ylabel(f"{metric.replace('_cm', '').replace('_', ' ')} (cm)")
             ax.set_title(f"{recipe} recipe, {split} command paths", fontsize=9)
-            ax.legend(fontsize=7)
-    return _save(fig, out)
+    # one legend for the figure (placing one per axes at its "best" spot was a third of the drawing)
+    handles: dict[str, Any] = {}
+    for ax in axes.ravel():
+        for h, name in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(name, h)
+    names = [label[k] for k in colours if label[k] in handles]
+    fig.legend([handles[n] for n in names], names, loc="upper center", ncol=max(len(names), 1), fontsize=8,
+               bbox_to_anchor=(0.5, 1.0))
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.35 / fig.get_figheight()))  # once: no constrained layout, no tight bbox
+    return _save(fig, out, tight_bbox=False)
 
 
 def noise_sweep(sweep: pd.DataFrame, out: str | os.PathLike[str]) -> Path:
@@ -167,13 +181,15 @@ def _frame(ax, lim) -> None:
     ax.set_yticks([])
 
 
-def _save(fig, out: str | os.PathLike[str]) -> Path:
+def _save(fig, out: str | os.PathLike[str], tight_bbox: bool = True) -> Path:
+    """``fig`` written to ``out`` atomically (a temporary file, then renamed). A tight bounding box
+    costs a second draw of the figure; one laid out already (``tight_layout``) needs none."""
     import matplotlib.pyplot as plt
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.stem}.tmp.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    fig.savefig(tmp, dpi=110, bbox_inches="tight" if tight_bbox else None)
     plt.close(fig)
     os.replace(tmp, out)
     return out
