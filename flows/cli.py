@@ -17,7 +17,7 @@ Usage::
     flow run generate --all-tasks [--n 8]               # the feasibility study of Model 64
     flow registry check [--data-root DIR]           # every version's artifacts present and unaltered
     flow stack up [--port 4200] [--data-root DIR]   # Prefect server + work pool + deployments + worker
-    flow stack down
+    flow stack down [--force]
     flow stack status
 
 ``flow run ...`` runs the flow in this process: against the server in ``PREFECT_API_URL`` when
@@ -139,7 +139,9 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--port", type=int, default=4200, help="Prefect server and UI port (default 4200)")
     up.add_argument("--mlflow-port", type=int, default=5000, help="MLflow UI port (default 5000)")
     up.add_argument("--data-root", help="data root the deployments write to")
-    stack.add_parser("down", help="stop what `stack up` started")
+    down = stack.add_parser("down", help="stop what `stack up` started")
+    down.add_argument("--force", action="store_true",
+                      help="remove the stack's record even if a process it names still runs")
     stack.add_parser("status", help="show what is running")
     return p
 
@@ -225,7 +227,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         from flows import stack
 
         return {"up": lambda: stack.up(port=args.port, data_root=args.data_root, mlflow_port=args.mlflow_port),
-                "down": stack.down, "status": stack.status}[args.stack_cmd]()
+                "down": lambda: stack.down(force=args.force), "status": stack.status}[args.stack_cmd]()
     raise AssertionError(args)
 
 

@@ -53,8 +53,11 @@ def _alive(pid: int) -> bool:
         return True
     try:  # a zombie child counts as gone
         return os.waitpid(pid, os.WNOHANG) == (0, 0)
-    except ChildProcessError:
-        return True
+    except ChildProcessError:  # not our child: gone if a zombie (a PID 1 that never reaps leaves them)
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+        except (OSError, IndexError):
+            return True
 
 
 def _wait_healthy(api_url: str, timeout: float, proc: subprocess.Popen[bytes], log: Path) -> None:
@@ -188,10 +191,15 @@ def _stop_group(pid: int, grace: float = 20.0) -> None:
         try:
             os.killpg(pid, signal.SIGKILL)
         except ProcessLookupError:
-            pass
+            return
+        deadline = time.monotonic() + 5.0  # SIGKILL is not instant: the caller checks what is left
+        while time.monotonic() < deadline and _alive(pid):
+            time.sleep(0.1)
 
 
-def down() -> int:
+def down(force: bool = False) -> int:
+    """Stop what the record names; the record goes when nothing of it runs any more, or with
+    ``force`` (a process this user cannot signal, or a PID reused since)."""
     state_file = _state_file()
     if not state_file.exists():
         print("no stack recorded; nothing to stop")
@@ -201,7 +209,7 @@ def down() -> int:
     unset = subprocess.Popen(_prefect_cmd("config", "unset", "PREFECT_API_URL", "-y"), stdout=subprocess.DEVNULL,
                              stderr=subprocess.DEVNULL, env={k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"})
     # the worker and the MLflow UI together, the server last (the worker reports to it as it stops)
-    errors: dict[str, BaseException] = {}
+    errors: dict[str, Exception] = {}
 
     def stop(key: str) -> None:
         try:
@@ -217,15 +225,17 @@ def down() -> int:
     stop("server_pid")
     unset.wait()
     running = [k for k in ("worker_pid", "mlflow_pid", "server_pid") if _alive(st.get(k, -1))]
-    if running or errors:
-        for k in dict.fromkeys([*running, *errors]):
-            why = f": {errors[k]}" if k in errors else ""
-            print(f"stack down: the {k.split('_')[0]} (pid {st.get(k)}) is still running{why}", file=sys.stderr)
-        print(f"the stack's record stays in {state_file}; run `flow stack down` again", file=sys.stderr)
+    for k in errors:
+        print(f"stack down: stopping the {k.split('_')[0]} (pid {st.get(k)}) failed: {errors[k]}", file=sys.stderr)
+    for k in running:
+        print(f"stack down: the {k.split('_')[0]} (pid {st.get(k)}) is still running", file=sys.stderr)
+    if running and not force:
+        print(f"the stack's record stays in {state_file}: `flow stack down` again, or `flow stack down --force` "
+              "to forget it", file=sys.stderr)
         return 1
     state_file.unlink()
-    print("stack down")
-    return 0
+    print("stack down" if not running else "stack record removed (--force); what still runs was left as it is")
+    return 1 if running else 0
 
 
 def status() -> int:

@@ -35,9 +35,30 @@ def test_the_mosaic_holds_every_shown_raster_at_its_task_row_and_source_block():
     assert np.isclose(float(mosaic.sum()), shown, rtol=1e-5)
 
 
-def test_grid_cells_do_not_overlap():
-    half = 0.15
-    centres = [_cell_origin(r, c, half) for r in range(3) for c in range(4)]
-    for i, (x, y) in enumerate(centres):
-        for (u, v) in centres[i + 1:]:
-            assert abs(x - u) >= 2 * half or abs(y - v) >= 2 * half
+def test_a_drawing_lands_in_its_cell_canvas_x_up_and_clipped_to_it():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from types import SimpleNamespace
+
+    from trajectory_lib.core.config import CanvasConfig
+    from trajectory_lib.generation.plots import CANVAS_HALF, _draw
+    from trajectory_lib.sketches.canvas import world_T_canvas
+
+    T = world_T_canvas(CanvasConfig())
+    canvas = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.1, -0.05, 0.0], [0.4, 0.0, 0.0]])  # the last off the canvas
+    f = SimpleNamespace(tips=canvas @ T[:3, :3].T + T[:3, 3], pen_down=np.ones(4, bool), valid=True, reason="", step=0)
+    fig, ax = plt.subplots()
+    _draw(ax, f, True, T, row=1, col=2, fontsize=6)
+    cx, cy = _cell_origin(1, 2, CANVAS_HALF)
+    line = ax.lines[-1]  # pen down
+    x, y = np.asarray(line.get_xdata()), np.asarray(line.get_ydata())
+    assert np.allclose([x[0], y[0]], [cx, cy])  # the canvas centre at the cell's centre
+    assert y[1] > y[0] and np.isclose(x[1], x[0])  # canvas +x is up
+    assert x[2] > x[1]  # canvas -y is right (Quick, Draw!'s right)
+    # the off-canvas point is cut at the cell's frame (a Rectangle clips as a box, in display units)
+    frame = ax.patches[-1].get_window_extent()
+    assert line.get_clip_on() and np.allclose(line.get_clip_box().extents, frame.extents)
+    plt.close(fig)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -31,7 +32,7 @@ def generated_on_canvas(ready: RobotReady, world_T_canvas: np.ndarray, title: st
     return _save(fig, out, dpi=110)
 
 
-def _grid_figure(rows: int, cols: int, inch: float):
+def _grid_figure(rows: int, cols: int, inch: float) -> tuple[Any, Any]:
     """A figure of one axes holding ``rows`` x ``cols`` cells, ``inch`` wide a cell, framed by
     :func:`_grid_limits` (the figure's shape follows the cells', so no band is left empty)."""
     import matplotlib
@@ -58,6 +59,7 @@ def _cell_origin(row: int, col: int, half_size: float) -> tuple[float, float]:
 
 
 def _grid_limits(rows: int, cols: int, half_size: float = CANVAS_HALF) -> tuple[tuple[float, float], tuple[float, float]]:
+    """(x, y) limits of the axes that hold ``rows`` x ``cols`` cells, with room for row 0's titles."""
     side = 2 * half_size
     x_last, y_last = _cell_origin(rows - 1, cols - 1, half_size)
     return ((-half_size - 0.05 * side, x_last + half_size + 0.05 * side),
@@ -77,10 +79,11 @@ def _draw(ax, f, ok: bool, world_T_canvas: np.ndarray, row: int, col: int, fonts
     colour = "tab:green" if ok else "tab:red"
     down = np.where(f.pen_down[:, None], p, np.nan) if len(p) else p
     up = np.where(~f.pen_down[:, None], p, np.nan) if len(p) else p
-    ax.plot(cx - up[:, 1], cy + up[:, 0], ":", color="0.6", lw=0.6)
-    ax.plot(cx - down[:, 1], cy + down[:, 0], "-", color=colour, lw=1.0)
-    ax.add_patch(Rectangle((cx - half_size, cy - half_size), 2 * half_size, 2 * half_size, fill=False, lw=0.8,
-                           edgecolor=colour))
+    frame = ax.add_patch(Rectangle((cx - half_size, cy - half_size), 2 * half_size, 2 * half_size, fill=False,
+                                   lw=0.8, edgecolor=colour))
+    for line in (*ax.plot(cx - up[:, 1], cy + up[:, 0], ":", color="0.6", lw=0.6),
+                 *ax.plot(cx - down[:, 1], cy + down[:, 0], "-", color=colour, lw=1.0)):
+        line.set_clip_path(frame)  # a path off the canvas stays in its own cell, as on its own axes before
     reason = f"{f.reason} @ {f.step}" if not f.valid else "timing_failed"
     ax.text(cx, cy + half_size * 1.08, "feasible" if ok else reason, ha="center", va="bottom", fontsize=fontsize,
             color=colour, clip_on=False)
