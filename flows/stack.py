@@ -184,17 +184,19 @@ def _stop_group(pid: int, grace: float = 20.0) -> None:
         os.killpg(pid, signal.SIGTERM)
     except ProcessLookupError:
         return
-    deadline = time.monotonic() + grace
-    while time.monotonic() < deadline and _alive(pid):
-        time.sleep(0.2)
-    if _alive(pid):
+    if not _gone_within(pid, grace):
         try:
             os.killpg(pid, signal.SIGKILL)
         except ProcessLookupError:
             return
-        deadline = time.monotonic() + 5.0  # SIGKILL is not instant: the caller checks what is left
-        while time.monotonic() < deadline and _alive(pid):
-            time.sleep(0.1)
+        _gone_within(pid, 5.0)  # SIGKILL is not instant: the caller checks what is left
+
+
+def _gone_within(pid: int, seconds: float) -> bool:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline and _alive(pid):
+        time.sleep(0.1)
+    return not _alive(pid)
 
 
 def down(force: bool = False) -> int:
