@@ -182,6 +182,9 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--diffusion", default="{}", help="DiffusionConfig overrides as JSON")
     ap.add_argument("--repair", default="{}", help="generate.repair overrides as JSON (RepairConfig fields)")
+    ap.add_argument("--pen", default="heights", choices=("heights", "head", "both"),
+                    help="the pen state repair draws with: read from the decoded heights, the model's pen head "
+                         "(model.pen_head), or each sampler twice, once with each")
     ap.add_argument("--label", default="")
     ap.add_argument("--log", default=str(ROOT / "benchmarks" / "results" / "generation_experiments.jsonl"))
     args = ap.parse_args()
@@ -239,24 +242,34 @@ def main() -> int:
     if json.loads(args.repair):
         runs = [(name, {**settings, "repair": json.loads(args.repair)}, fit_s) for name, settings, fit_s in runs]
         rows = [(rows[0][0], {"repair": json.loads(args.repair)}, *rows[0][2:])]
+    pen_modes = ("heights", "head") if args.pen == "both" else (args.pen,)
+    if "head" in pen_modes and not getattr(model.cfg, "pen_head", False):
+        raise SystemExit(f"--pen {args.pen}: the model has no pen head (model.pen_head)")
     for name, settings, fit_s in runs:
         t0 = time.perf_counter()
         ctx["guidance"] = settings.get("guidance", 0.0)
-        joints = {}
+        joints, pens = {}, {}
         with torch.no_grad():
             for k, task in enumerate(tasks):
                 gen = torch.Generator().manual_seed(seed_int(args.seed, task, name))
                 z = codes_for(name, model, k, args.n, gen, ctx)
-                joints[k] = denormalise_joints(model.decode(z, model.one_hot(torch.full((args.n,), k))).numpy()
-                                               .astype(np.float64))
-        src = SourceJoints(name, tasks, joints, {k: [""] * args.n for k in joints})
-        readies = checked(src, args.check, args.seed, robot, scene, cfg, cfg.feasibility.pen_compliance_mm) \
-            if args.check else {}
-        d = drawn(name, joints, readies, robot, scene, cfg)
+                x, logit = model.decode_with_pen(z, model.one_hot(torch.full((args.n,), k))) \
+                    if hasattr(model, "decode_with_pen") else (model.decode(z, model.one_hot(torch.full((args.n,), k))), None)
+                joints[k] = denormalise_joints(x.numpy().astype(np.float64))
+                pens[k] = logit.numpy() > 0 if logit is not None else None
         if name.startswith("kdenn"):  # the bandwidth it used, per task
             settings = {**settings, "bandwidth": {tasks[k]: round(float(name[5:]) * v, 4)
                                                   for k, v in ctx["spacing"].items()}}
-        rows.append((name, settings, fit_s + time.perf_counter() - t0, gq.quality_rows(d, ref, rec, {})))
+        gen_s = time.perf_counter() - t0
+        for mode in pen_modes:
+            t1 = time.perf_counter()
+            src = SourceJoints(name, tasks, joints, {k: [""] * args.n for k in joints})
+            readies = checked(src, args.check, args.seed, robot, scene, cfg, cfg.feasibility.pen_compliance_mm) \
+                if args.check else {}
+            d = drawn(name, joints, readies, robot, scene, cfg, pen_down=pens if mode == "head" else None)
+            label = name if args.pen == "heights" else f"{name}/pen-{mode}"
+            rows.append((label, {**settings, "pen": mode}, fit_s + gen_s + time.perf_counter() - t1,
+                         gq.quality_rows(d, ref, rec, {})))
     print(f"\nmodel {args.model_uri} (run {meta['run_id'][:8]}), dataset {version}, reference: real {args.reference} "
           f"drawings; recogniser val accuracy {rec.info['val_accuracy']:.1%}\n")
     print(f"{'source':<18}{'n':>5}{'recog':>8}{'worst':>8}{'divers':>8}{'Fréchet':>9}{'memo':>7}{'feas':>7}{'s':>7}")

@@ -252,3 +252,38 @@ def test_write_animations_draws_the_first_exported_drawings_of_each_task(tiny_da
                                                     f"{tasks[0].replace(' ', '_')}_01.gif"]
     assert write_animations([(tasks[0], ready)], robot, scene, tmp_path / "off",
                             AnimationConfig(enabled=False)) == [] and not (tmp_path / "off").exists()
+
+
+def test_a_pen_head_sets_the_pen_state_repair_draws_with(tiny_dataset):
+    """generate_trajectories returns a pen head's state and make_robot_ready's repair draws with
+    it: a head that says "up" everywhere draws nothing, one that says "down" puts every step over
+    the canvas on it. The decoder writes the task's mean trajectory (its last layer zeroed)."""
+    import torch
+
+    from trajectory_lib.generation.generate import generate_trajectories, make_robot_ready
+    from trajectory_lib.model.cvae import CVAE
+    from trajectory_lib.model.data import ShardBatches, split_moments
+
+    manifest, tasks = tiny_dataset
+    scene, tip = dataset_scene(manifest)
+    robot = PandaModel(tip_offset=tip)
+    torch.manual_seed(0)
+    model = CVAE(ModelConfig(latent=16, n_tasks=len(tasks), residual="task_mean", output="linear", pen_head=True))
+    with ShardBatches(manifest, "train", 8) as data:
+        model.fit_statistics(*split_moments(data))
+    with torch.no_grad():
+        model.decoder[-1].weight.zero_()
+        model.decoder[-1].bias.zero_()
+    cfg = GenerateConfig(n=2)
+    pen_down = {}
+    for bias in (-50.0, 50.0):
+        with torch.no_grad():
+            model.pen_decoder[-1].bias.fill_(bias)
+        gen = generate_trajectories(model, tasks, tasks[0], 2, seed=0)
+        assert gen.pen_down.shape == (2, 512) and gen.pen_down.all() == (bias > 0)
+        ready = make_robot_ready(gen, robot, scene, cfg.feasibility, cfg.timing, cfg.repair)
+        pen_down[bias] = [r.pen_down_steps for r in ready.repairs]
+    assert pen_down[-50.0] == [0, 0]
+    assert min(pen_down[50.0]) > 100  # the task mean trajectory lies over the canvas for most of its steps
+    plain = CVAE(ModelConfig(latent=16, n_tasks=len(tasks)))
+    assert generate_trajectories(plain, tasks, tasks[0], 2, seed=0).pen_down is None

@@ -115,6 +115,29 @@ def test_repair_never_leaves_a_pen_up_tip_below_the_clearance(planned):
         np.testing.assert_allclose(after[high], before[high], atol=1e-9)  # only the low ones moved
 
 
+def test_repair_draws_with_a_given_pen_state_where_the_heights_would_leave_the_pen_up(planned):
+    """A pen head's state (generate.py): a stroke floated 25 mm above the board is not drawn by the
+    heights' reading (above pen_up_above), and is put on the board when the pen state says down."""
+    joints, pen, scene, robot = planned
+    kin = BatchKinematics(robot)
+    cfg = RepairConfig()
+    surface = scene.canvas.center_xyz[2]
+    q = joints[5]
+    tips, rot = kin.tip(q)
+    down = np.flatnonzero(pen[5])
+    targets = tips[down].copy()
+    targets[:, 2] = surface + 0.025
+    floated = q.copy()
+    floated[down], _ = solve_pose(kin, q[down], targets, rot[down], cfg, FEASIBLE_LOWER, FEASIBLE_UPPER)
+    by_height = repair(floated, kin, scene.canvas, cfg)
+    assert not by_height.pen_down[down].any()
+    given = repair(floated, kin, scene.canvas, cfg, pen_down=pen[5])
+    assert np.array_equal(given.pen_down, pen[5])
+    after, _ = kin.tip(given.joints)
+    np.testing.assert_allclose(after[down, 2], surface, atol=2 * cfg.ik_tolerance)
+    np.testing.assert_allclose(after[down, :2], tips[down, :2], atol=1e-3)  # x and y kept (to the IK's 1 mm)
+
+
 def test_pen_state_hysteresis_holds_between_its_thresholds_and_merges_flickers():
     mm = 1e-3
     h = np.array([0, 0, 14, 0, 0, 16, 25, 30, 14, 30, 30, 11, 11, 11, 30], float) * mm

@@ -152,6 +152,57 @@ def test_loss_reductions_as_documented(robot):
     assert float(ts["total"]) == pytest.approx(float(ts["recon"] + ts["kl"] + 100 * ts["task_space"]), rel=1e-5)
 
 
+def test_pen_head_writes_one_logit_per_step_and_its_loss_is_the_summed_bce_of_the_pen_down_steps(robot):
+    torch.manual_seed(0)
+    cfg = ModelConfig(latent=16, channels=(4, 8), n_steps=32, n_tasks=2, pen_head=True)
+    model = CVAE(cfg)
+    x, label = torch.rand(3, 32, 7), torch.tensor([0, 1, 1])
+    y = model.one_hot(label)
+    z = torch.randn(3, 16)
+    x_hat, logit = model.decode_with_pen(z, y)
+    assert logit.shape == (3, 32) and torch.equal(model.decode(z, y), x_hat)
+    assert 0 <= float(x_hat.min()) and float(x_hat.max()) <= 1  # the sigmoid is on the joints only
+    torch.manual_seed(0)
+    plain = CVAE(replace(cfg, pen_head=False))
+    assert plain.decode_with_pen(z, y)[1] is None
+    assert torch.equal(plain.decode(z, y), x_hat)  # built last: every other weight starts the same
+    fk = TorchFK(robot)
+    height = fk.tip_position(fk.denormalise(x))[..., 2]
+    down = (height <= height.amin(dim=1, keepdim=True) + 0.005).float()
+    mu, logvar = torch.zeros(3, 16), torch.zeros(3, 16)
+    on = cvae_loss(LossConfig(pen_state_weight=2.0), x_hat, x, mu, logvar, fk, pen_logit=logit)
+    off = cvae_loss(LossConfig(), x_hat, x, mu, logvar, fk)
+    bce = -(down * torch.log(torch.sigmoid(logit)) + (1 - down) * torch.log(1 - torch.sigmoid(logit))).sum(1).mean()
+    assert float(on["pen_state"]) == pytest.approx(float(bce), rel=1e-5)
+    assert float(on["total"]) == pytest.approx(float(off["total"] + 2.0 * bce), rel=1e-5)
+    assert torch.isnan(off["pen_state"])
+
+
+def test_the_pen_head_leaves_the_joints_training_bit_equal(robot):
+    """The head reads detached features: with the same seed, a few steps of training give the
+    same joint weights with and without it (the head's own weights do learn)."""
+    fk = TorchFK(robot)
+    x, label = torch.rand(4, 32, 7), torch.tensor([0, 1, 1, 0])
+    trained = {}
+    for head in (False, True):
+        torch.manual_seed(0)
+        model = CVAE(ModelConfig(latent=16, channels=(4, 8), n_steps=32, n_tasks=2, pen_head=head))
+        opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+        start = {k: v.clone() for k, v in model.state_dict().items()}
+        for _ in range(3):
+            x_hat, pen, mu, logvar = model.forward_with_pen(x, label, torch.Generator().manual_seed(1))
+            opt.zero_grad()
+            cvae_loss(LossConfig(pen_state_weight=5.0, tip_weight=1000.0), x_hat, x, mu, logvar, fk,
+                      pen_logit=pen)["total"].backward()
+            opt.step()
+        trained[head] = model.state_dict()
+        if head:
+            assert any(not torch.equal(v, start[k]) for k, v in trained[head].items() if k.startswith("pen_decoder"))
+    assert trained[False].keys() == {k for k in trained[True] if not k.startswith("pen_decoder")}
+    for k, v in trained[False].items():
+        assert torch.equal(v, trained[True][k]), k
+
+
 def test_kl_against_a_learned_conditional_prior_matches_torch_and_the_prior_samples_it():
     torch.manual_seed(0)
     mu, logvar = torch.randn(5, 16), torch.randn(5, 16)
@@ -182,6 +233,45 @@ def _safetensors_header(path: Path) -> dict:
     raw = path.read_bytes()
     (n,) = struct.unpack("<Q", raw[:8])
     return json.loads(raw[8:8 + n])
+
+
+def test_encoder_tip_channels_are_the_standardised_fk_of_the_input_and_reach_mu(tmp_path, robot):
+    torch.manual_seed(0)
+    cfg = ModelConfig(latent=16, channels=(4, 8), n_steps=32, n_tasks=2, normalization="dataset", encoder_tip=True)
+    model = CVAE(cfg)
+    task_mean = 0.45 + 0.1 * np.random.default_rng(0).random((2, 32, 7))
+    model.fit_statistics(np.full(7, 0.5), np.full(7, 0.05), task_mean)
+    x = torch.as_tensor(task_mean, dtype=torch.float32)
+    tips = model._tip_channels(x).reshape(-1, 3).double()
+    # standardised by the task means' own tip statistics: mean 0, std 1 over those paths
+    assert torch.allclose(tips.mean(0), torch.zeros(3, dtype=torch.float64), atol=1e-4)
+    assert torch.allclose(tips.std(0), torch.ones(3, dtype=torch.float64), atol=1e-4)
+    # and they are FK in metres: undo the standardisation, compare with Pinocchio-checked numpy FK
+    world = tips * model.tip_scale.double() + model.tip_offset.double()
+    q = PAPER_LOWER + task_mean.reshape(-1, 7) * (PAPER_UPPER - PAPER_LOWER)
+    assert np.allclose(world.numpy(), BatchKinematics(robot).tip(q)[0], atol=1e-5)
+    # with the joint channels' weights zeroed, mu still follows the input: through the tip channels
+    with torch.no_grad():
+        model.encoder[0].weight[:, :7].zero_()
+    y = model.one_hot(torch.tensor([0, 0]))
+    mu = model.encode(torch.stack([x[0], x[1]]), y)[0]
+    assert not torch.allclose(mu[0], mu[1])
+    weights, _ = save_weights(tmp_path, model.state_dict(), {"model_config": json.loads(json.dumps(cfg.__dict__))})
+    loaded, _ = load_weights(weights)
+    assert torch.equal(loaded.tip_offset, model.tip_offset) and torch.equal(loaded.tip_scale, model.tip_scale)
+
+
+def test_encoder_dropout_acts_in_training_only():
+    torch.manual_seed(0)
+    model = CVAE(ModelConfig(latent=16, channels=(4, 8), n_steps=32, n_tasks=2, encoder_dropout=0.5))
+    x, y = torch.rand(3, 32, 7), model.one_hot(torch.tensor([0, 1, 1]))
+    model.train()
+    assert not torch.equal(model.encode(x, y)[0], model.encode(x, y)[0])
+    model.eval()
+    assert torch.equal(model.encode(x, y)[0], model.encode(x, y)[0])
+    # a rate of 1 drops everything: rejected in one line
+    with pytest.raises(ConfigError, match="encoder_dropout"):
+        model_from_dict({"encoder_dropout": 1.0})
 
 
 def test_weights_and_checkpoint_round_trip_without_pickle(tmp_path):

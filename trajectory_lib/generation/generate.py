@@ -14,7 +14,8 @@ z drawn from one of five sources:
   K train drawings (``from_aggregate = K``): ex-post density estimation (Ghosh et al. 2020, "From
   Variational to Deterministic Autoencoders", sec. 4). It samples where the decoder was trained
   when the aggregate posterior is far from N(0, I), which a KL weight below 1 allows.
- ``make_robot_ready``: every trajectory through the feasibility rules
+A model with a pen head (model.pen_head) also returns its pen state, which repair then draws
+with. ``make_robot_ready``: every trajectory through the feasibility rules
 (simulation/feasibility.py) as decoded and, with repair on, again after repair
 (generation/repair.py); the feasible ones time-parameterised under the Panda's limits
 (export/timing.py). A drawing the check accepts as decoded but rejects after repair is exported
@@ -47,6 +48,7 @@ class Generated:
     seed: int
     joints: np.ndarray  # (n, 512, 7) rad
     key_ids: list[str]  # the test drawing each one came from ("" from the prior)
+    pen_down: np.ndarray | None = None  # (n, 512) bool, a pen head's state (model.pen_head); None: read from heights
 
 
 @dataclass(frozen=True)
@@ -139,8 +141,9 @@ def generate_trajectories(model: torch.nn.Module, tasks: list[str], task: str, n
         z = model.sample_prior(y, gen) if hasattr(model, "sample_prior") else torch.randn((n, k), generator=gen,
                                                                                           device=device)
         source = "prior"
-    x = model.decode(z, y).cpu().numpy().astype(np.float64)
-    return Generated(task, label, source, seed, denormalise_joints(x), keys)
+    x, pen_logit = model.decode_with_pen(z, y) if hasattr(model, "decode_with_pen") else (model.decode(z, y), None)
+    pen_down = (pen_logit > 0).cpu().numpy() if pen_logit is not None else None
+    return Generated(task, label, source, seed, denormalise_joints(x.cpu().numpy().astype(np.float64)), keys, pen_down)
 
 
 @torch.no_grad()
@@ -171,7 +174,9 @@ def make_robot_ready(gen: Generated, robot: PandaModel, scene: SceneConfig, feas
         if not repair_cfg.enabled:
             return RobotReady(gen, decoded, None, None, None)
         kin = BatchKinematics(robot)
-        fixed = [repair(q, kin, scene.canvas, repair_cfg) if np.isfinite(q).all() else None for q in gen.joints]
+        pens = gen.pen_down if gen.pen_down is not None else [None] * len(gen.joints)
+        fixed = [repair(q, kin, scene.canvas, repair_cfg, pen_down=p) if np.isfinite(q).all() else None
+                 for q, p in zip(gen.joints, pens)]
         joints = np.stack([r.joints if r is not None else q for r, q in zip(fixed, gen.joints)])
         repaired = check_and_time(joints, checker, timing)
     reverted = [d.valid and not r.valid for d, r in zip(decoded.feasibility, repaired.feasibility)]

@@ -42,6 +42,7 @@ class SourceJoints:
     tasks: list[str]
     joints: dict[int, np.ndarray]  # label -> (n, 512, 7) rad
     key_ids: dict[int, list[str]]
+    pen_down: dict[int, np.ndarray] | None = None  # label -> (n, 512) bool: a pen head's (generate.py)
 
 
 def real_joints(manifest_path: str | os.PathLike[str], split: str, n: int) -> SourceJoints:
@@ -85,24 +86,28 @@ def checked(source: SourceJoints, n_checked: int, seed: int, robot: PandaModel, 
     feas = replace(cfg.feasibility, pen_compliance_mm=float(compliance_mm))
     out = {}
     for k, q in source.joints.items():
-        gen = Generated(source.tasks[k], k, source.source, seed, q[:n_checked], source.key_ids[k][:n_checked])
+        pen = source.pen_down[k][:n_checked] if source.pen_down is not None else None
+        gen = Generated(source.tasks[k], k, source.source, seed, q[:n_checked], source.key_ids[k][:n_checked], pen)
         out[k] = make_robot_ready(gen, robot, scene, feas, cfg.timing, cfg.repair)
     return out
 
 
 def drawn(source: str, joints: dict[int, np.ndarray], readies: dict[int, RobotReady], robot: PandaModel,
-          scene: SceneConfig, cfg: GenerateConfig) -> Drawn:
+          scene: SceneConfig, cfg: GenerateConfig, pen_down: dict[int, np.ndarray] | None = None) -> Drawn:
     """Rasters of every drawing (radians in) as the robot would draw it, after repair when repair
     is on (the decoder's own pen heights float a few mm over the board, which repair settles;
-    the raster's pen state is the feasibility rule's), and the robot verdicts of the checked ones."""
+    the raster's pen state is the feasibility rule's), and the robot verdicts of the checked ones.
+    ``pen_down`` (label -> (n, 512) bool), a decoder's own pen state, is what repair draws with."""
     from trajectory_lib.generation.repair import repair
     from trajectory_lib.robot.kinematics import BatchKinematics
 
     labels = sorted(joints)
     q = np.concatenate([joints[k] for k in labels])
+    pens = np.concatenate([pen_down[k] for k in labels]) if pen_down is not None else [None] * len(q)
     if cfg.repair.enabled:
         kin = BatchKinematics(robot)
-        q = np.stack([repair(x, kin, scene.canvas, cfg.repair).joints if np.isfinite(x).all() else x for x in q])
+        q = np.stack([repair(x, kin, scene.canvas, cfg.repair, pen_down=p).joints if np.isfinite(x).all() else x
+                      for x, p in zip(q, pens)])
     return Drawn(source, np.concatenate([np.full(len(joints[k]), k) for k in labels]),
                  render(q, robot, scene.canvas, normalised=False),
                  {k: [t is not None for t in r.timed] for k, r in readies.items()})
@@ -127,7 +132,8 @@ def quality_table(model_sources: dict[str, tuple[SourceJoints, dict[int, RobotRe
             sources[s.source] = (s, checked(s, n_checked, seed, robot, scene, cfg, compliance_mm))
             if progress:
                 progress(f"generation quality: {s.source} checked on the robot")
-    drawings = {name: drawn(name, s.joints, readies, robot, scene, cfg) for name, (s, readies) in sources.items()}
+    drawings = {name: drawn(name, s.joints, readies, robot, scene, cfg, s.pen_down)
+                for name, (s, readies) in sources.items()}
     ref = reference(rec, drawings["real-test"], data["train_y"], data["train_x"])
     order = [*REAL, *model_sources, *BASELINES]
     rows = [r for name in order for r in quality_rows(drawings[name], ref, rec, keys)]

@@ -12,7 +12,8 @@ kinematic corrections, in this order:
    the fewest neighbouring steps that keep every step within it;
 3. **pen state** from the tip height over the canvas, with hysteresis: a pen-up tip goes down
    below ``pen_down_below``, a pen-down tip goes up above ``pen_up_above`` (between the two the
-   state holds); then runs shorter than ``min_run`` steps between two runs of the other state
+   state holds), or the state a model's pen head gives (``pen_down``; off the canvas the pen
+   stays up); then runs shorter than ``min_run`` steps between two runs of the other state
    (a one-step flicker) take their neighbours' state, so a flicker does not split a stroke.
    The defaults sit between the surface and the dataset's 30 mm pen lift;
 4. **projection**: every pen-down tip farther than ``surface_tolerance`` from the drawing
@@ -82,9 +83,11 @@ class Repaired:
     report: RepairReport
 
 
-def repair(joints: np.ndarray, kin: BatchKinematics, canvas: CanvasConfig, cfg: RepairConfig = RepairConfig()
-           ) -> Repaired:
-    """The corrections of the module docstring on one trajectory (n, 7) rad (finite)."""
+def repair(joints: np.ndarray, kin: BatchKinematics, canvas: CanvasConfig, cfg: RepairConfig = RepairConfig(),
+           pen_down: np.ndarray | None = None) -> Repaired:
+    """The corrections of the module docstring on one trajectory (n, 7) rad (finite). ``pen_down``
+    (n,) bool, when given, is the pen state to draw with instead of step 3's reading of the
+    heights (a decoder that outputs its pen state); off the canvas the pen stays up."""
     q0 = np.asarray(joints, float)
     if not np.isfinite(q0).all():
         raise ValueError("repair needs finite joints (the check rejects non-finite ones as they are)")
@@ -96,7 +99,10 @@ def repair(joints: np.ndarray, kin: BatchKinematics, canvas: CanvasConfig, cfg: 
     over = over_canvas(tips, canvas)
     surface_z = canvas.center_xyz[2]
     height = np.where(over, tips[:, 2] - surface_z, np.inf)  # over the drawing surface
-    down, flickers = pen_state_with_hysteresis(height, cfg.pen_down_below, cfg.pen_up_above, cfg.min_run)
+    if pen_down is None:
+        down, flickers = pen_state_with_hysteresis(height, cfg.pen_down_below, cfg.pen_up_above, cfg.min_run)
+    else:
+        down, flickers = merge_flickers(np.asarray(pen_down, bool) & over, cfg.min_run)
     under_z = np.where(over, surface_z, 0.0)  # what a pen-up tip must clear: the canvas or the table
     project = down & (np.abs(tips[:, 2] - surface_z) > cfg.surface_tolerance)
     lift = ~down & (tips[:, 2] - under_z < cfg.clearance)
@@ -125,6 +131,13 @@ def pen_state_with_hysteresis(height: np.ndarray, down_below: float, up_above: f
     for i, h in enumerate(height.tolist()):
         state = h <= up_above if state else h < down_below
         down[i] = state
+    return merge_flickers(down, min_run)
+
+
+def merge_flickers(down: np.ndarray, min_run: int) -> tuple[np.ndarray, int]:
+    """(pen down (n,), flickers merged): a run shorter than ``min_run`` between two runs of the
+    other state takes their state (module step 3)."""
+    down = down.copy()
     flickers = 0
     if min_run > 1 and len(down):
         edges = np.flatnonzero(np.diff(down.astype(np.int8))) + 1

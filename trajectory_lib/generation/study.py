@@ -117,11 +117,15 @@ def run_study(model: Any, model_info: dict[str, Any], tasks: list[str], manifest
                                           manifest_path, AGGREGATE_FIT if source == "aggregate" else None,
                                           (latent_priors or {}).get(source))
             gen = replace(every, joints=every.joints[:n], key_ids=every.key_ids[:n],  # the ones checked
+                          pen_down=every.pen_down[:n] if every.pen_down is not None else None,
                           source=f"test:{n}" if source == "test" else every.source)
             name = QUALITY_NAMES.get(source, source)
             label = tasks.index(task)
-            src = model_sources.setdefault(name, (SourceJoints(name, tasks, {}, {}), {}))
+            src = model_sources.setdefault(name, (SourceJoints(name, tasks, {}, {},
+                                                               {} if every.pen_down is not None else None), {}))
             src[0].joints[label], src[0].key_ids[label] = every.joints, every.key_ids
+            if src[0].pen_down is not None:
+                src[0].pen_down[label] = every.pen_down
             keys = {**_model_keys(model_info), "task": task, "source": gen.source, "seed": gen.seed}
             for c, compliance in enumerate(settings.compliance_mm):
                 feas = replace(cfg.feasibility, pen_compliance_mm=float(compliance))

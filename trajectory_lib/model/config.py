@@ -68,6 +68,18 @@ class ModelConfig:
     # p(z | y): standard N(0, I) (paper); learned: N(m_y, diag s_y^2) per task, learnt with the
     # KL term (a conditional prior, Sohn et al. 2015), so sampling from the prior meets the codes
     prior: Literal["standard", "learned"] = "standard"
+    # the encoder also reads the pen-tip path (FK of its input, 3 channels standardised by the
+    # train split's task means): the drawing in the space its shape and its copies' similarity
+    # transforms are simple in, which the joints reach only through the Panda's kinematics
+    encoder_tip: bool = False
+    # dropout after every encoder convolution while training (0 = none): a regulariser for an
+    # encoder that fits its train drawings better than it generalises (docs/experiments.md point 20)
+    encoder_dropout: float = 0.0
+    # the decoder also writes the pen state: a head on the features of its last layer, detached
+    # (the joints are fitted as without it), a pen-down logit per step, trained by
+    # loss.pen_state_weight; generation's repair draws with it instead of reading the pen from
+    # the decoded tip's height (a pen bit like sketch-rnn's, Ha & Eck 2017)
+    pen_head: bool = False
 
     @property
     def bottleneck_steps(self) -> int:
@@ -104,6 +116,9 @@ class LossConfig:
     pen_down_below: float = 0.004
     pen_up_from: float = 0.025
     pen_up_above: float = 0.024
+    # weight of the pen head's binary cross-entropy (model.pen_head), summed over the steps and
+    # averaged over the batch; the target's pen is down within stroke_height of its lowest tip
+    pen_state_weight: float = 0.0
     # reduction (losses.py): MAE summed over the 512 x 7 elements of a trajectory and KL summed over
     # the latent, both averaged over the batch (eq. 1's 1/N over data pairs); tip distance: mean, m
 
@@ -244,6 +259,9 @@ def model_from_dict(data: dict[str, Any] | None) -> ModelConfig:
         raise ConfigError(f"train.model.kernel = {cfg.kernel!r} with stride {cfg.stride!r}: the decoder cannot "
                           "undo the stride exactly; use an odd kernel (the paper's: kernel 5, stride 2)")
     _one_of("model", cfg, normalization=NORMALIZATIONS, residual=RESIDUALS, output=OUTPUTS, prior=PRIORS)
+    for name in ("encoder_tip", "pen_head"):
+        if not isinstance(getattr(cfg, name), bool):
+            raise ConfigError(f"train.model.{name} = {getattr(cfg, name)!r}: must be true or false")
     return cfg
 
 
@@ -279,13 +297,13 @@ def train_from_dict(data: dict[str, Any] | None) -> TrainConfig:
 # Allowed ranges: (kind, lower, upper, lower bound exclusive); None = unbounded.
 _RANGES: dict[str, tuple[type, float | None, float | None, bool]] = {
     "model.kernel": (int, 1, None, False), "model.stride": (int, 1, None, False),
-    "model.hidden": (int, 0, None, False), "model.blocks": (int, 0, None, False), "model.n_joints": (int, 1, None, False),
+    "model.hidden": (int, 0, None, False), "model.encoder_dropout": (float, 0.0, 0.9, False), "model.blocks": (int, 0, None, False), "model.n_joints": (int, 1, None, False),
     "model.n_steps": (int, 1, None, False), "model.n_tasks": (int, 1, None, False),
     "loss.kl_weight": (float, 0, None, False), "loss.task_space_weight": (float, 0, None, False),
     "loss.kl_warmup_steps": (int, 0, None, False), "loss.free_bits": (float, 0, None, False),
     "loss.tip_weight": (float, 0, None, False), "loss.tip_temperature": (float, 0, None, True),
     "loss.stroke_weight": (float, 0, None, False), "loss.stroke_height": (float, 0, None, True),
-    "loss.pen_weight": (float, 0, None, False), "loss.pen_down_below": (float, 0, None, False),
+    "loss.pen_weight": (float, 0, None, False), "loss.pen_state_weight": (float, 0, None, False), "loss.pen_down_below": (float, 0, None, False),
     "loss.pen_up_from": (float, 0, None, True), "loss.pen_up_above": (float, 0, None, True),
     "loop.weight_decay": (float, 0, None, False), "loop.warmup_steps": (int, 0, None, False),
     "loop.max_steps": (int, 0, None, False), "loop.grad_clip": (float, 0, None, False),

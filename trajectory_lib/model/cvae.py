@@ -3,7 +3,7 @@
 Shapes (defaults; all derived from :class:`ModelConfig`, none hard-coded)::
 
     x (B, 512, 7) in [0, 1], y one-hot (B, T)
-    encode: [x ; y repeated over time] (B, 7 + T, 512)
+    encode: [x ; y repeated over time [; pen-tip path, encoder_tip]] (B, 7 + T [+ 3], 512)
             -> Conv1d stride 2 + ReLU  x 4 -> (B, 256, 32) -> flatten
             -> [dense + ReLU if hidden] -> linear mu (B, k), linear log sigma^2 (B, k)
     reparameterize: z = mu + sigma * eps, eps ~ N(0, I)
@@ -51,9 +51,11 @@ import torch
 from torch import Tensor, nn
 
 from trajectory_lib.model.config import ModelConfig
+from trajectory_lib.model.torch_fk import TorchFK
 
 # floor of a joint's fit scale, in the shards' units (0.1 % of the joint's range, ~0.5 mm at the tip)
 MIN_FIT_SCALE = 1e-3
+MIN_TIP_SCALE = 1e-3  # m: floor of a tip coordinate's scale (encoder_tip)
 
 
 class ResBlock(nn.Module):
@@ -90,9 +92,11 @@ class CVAE(nn.Module):
         flat = cfg.channels[-1] * cfg.bottleneck_steps
 
         layers: list[nn.Module] = []
-        c_in = cfg.n_joints + cfg.n_tasks
+        c_in = cfg.n_joints + cfg.n_tasks + (3 if cfg.encoder_tip else 0)
         for c in cfg.channels:
             layers += [nn.Conv2d(c_in, c, (1, k), stride=(1, s), padding=(0, pad)), nn.ReLU()]
+            if cfg.encoder_dropout:
+                layers.append(nn.Dropout(cfg.encoder_dropout))
             layers += [ResBlock(c) for _ in range(cfg.blocks)]
             c_in = c
         self.encoder = nn.Sequential(*layers)
@@ -119,9 +123,7 @@ class CVAE(nn.Module):
             up += [ResBlock(c_to) for _ in range(cfg.blocks)]
         if cfg.blocks:
             up += [nn.Conv2d(last, cfg.n_joints, (1, 1)), nn.ReLU()]
-        up[-1] = nn.Sigmoid()  # the last layer: [0, 1] like the normalised joints (SPEC 3.5)
-        if cfg.output == "linear":
-            up.pop()
+        up.pop()  # the last activation: decode applies the sigmoid of output "sigmoid" (SPEC 3.5)
         self.decoder = nn.Sequential(*up)
         self.encoder.to(memory_format=torch.channels_last)
         self.decoder.to(memory_format=torch.channels_last)
@@ -137,9 +139,28 @@ class CVAE(nn.Module):
             for last in (self.mu, [m for m in self.decoder if hasattr(m, "weight")][-1]):
                 nn.init.zeros_(last.weight)
                 nn.init.zeros_(last.bias)
+        if cfg.encoder_tip:  # the tip channels' standardisation (world frame, m), set by fit_statistics
+            self.register_buffer("tip_offset", torch.zeros(3))
+            self.register_buffer("tip_scale", torch.ones(3))
+            self._fk: dict[tuple, TorchFK] = {}  # per (device, dtype); a dict, not a submodule: no weights
         if cfg.prior == "learned":  # starts as N(0, I)
             self.prior_mu = nn.Parameter(torch.zeros(cfg.n_tasks, cfg.latent))
             self.prior_logvar = nn.Parameter(torch.zeros(cfg.n_tasks, cfg.latent))
+        if cfg.pen_head:  # built last: every other weight starts as without it (the same seeded draws)
+            self.pen_decoder = self._pen_decoder()
+            self.pen_decoder.to(memory_format=torch.channels_last)
+
+    def _pen_decoder(self) -> nn.Sequential:
+        """The pen head: a kernel-3 convolution and ReLU on the features the decoder's last layer
+        reads, then a copy of that layer's geometry with one output channel, the pen-down logit."""
+        out = self.decoder[-1]
+        c = out.in_channels
+        if isinstance(out, nn.ConvTranspose2d):
+            logit = nn.ConvTranspose2d(c, 1, out.kernel_size, stride=out.stride, padding=out.padding,
+                                       output_padding=out.output_padding)
+        else:
+            logit = nn.Conv2d(c, 1, out.kernel_size)
+        return nn.Sequential(nn.Conv2d(c, c, (1, 3), padding=(0, 1)), nn.ReLU(), logit)
 
     @torch.no_grad()
     def fit_statistics(self, joint_mean: np.ndarray, joint_std: np.ndarray, task_mean: np.ndarray,
@@ -156,6 +177,11 @@ class CVAE(nn.Module):
         if self.cfg.residual in ("task_mean", "pca"):
             self.task_mean.copy_(self.to_fit(torch.as_tensor(task_mean, dtype=torch.float64))
                                  .reshape(self.cfg.n_tasks, -1))
+        if self.cfg.encoder_tip:
+            fk = TorchFK(dtype=torch.float64)
+            tips = fk.tip_position(fk.denormalise(torch.as_tensor(task_mean, dtype=torch.float64))).reshape(-1, 3)
+            self.tip_offset.copy_(tips.mean(0))
+            self.tip_scale.copy_(tips.std(0).clamp_min(MIN_TIP_SCALE))
         if self.cfg.residual == "pca":
             if linear is None:
                 raise ValueError("residual 'pca' needs the baseline's linear code (pca.fit_pca_on)")
@@ -194,13 +220,25 @@ class CVAE(nn.Module):
         u = self.to_fit(x)
         if self.cfg.residual != "none":
             u = u - self._task_mean(y)
-        h = torch.cat([u, y[:, None, :].expand(-1, x.shape[1], -1)], dim=2)  # (B, L, 7 + T)
+        parts = [u, y[:, None, :].expand(-1, x.shape[1], -1)]
+        if self.cfg.encoder_tip:
+            parts.append(self._tip_channels(x))
+        h = torch.cat(parts, dim=2)  # (B, L, 7 + T [+ 3])
         h = self.encoder(h[:, None].permute(0, 3, 1, 2))  # (B, C, 1, L) in channels-last: no copy
         # flatten in memory order (step-major): a view, not a copy
         h = self.encoder_dense(h.permute(0, 2, 3, 1).reshape(len(h), -1))
         if self.cfg.residual == "pca":
             return u.reshape(len(u), -1) @ self.linear_E + self.mu(h), self.logvar(h)
         return self.mu(h), self.logvar(h)
+
+    def _tip_channels(self, x: Tensor) -> Tensor:
+        """The pen-tip path of x (B, L, 7) in the shards' units, standardised: (B, L, 3)."""
+        fk = self._fk.get((x.device, x.dtype))
+        if fk is None:
+            fk = self._fk[(x.device, x.dtype)] = TorchFK(dtype=x.dtype).to(x.device)
+        with torch.no_grad():  # an input feature: nothing trains through the kinematics
+            tip = fk.tip_position(fk.denormalise(x))
+        return (tip - self.tip_offset.to(x.dtype)) / self.tip_scale.to(x.dtype)
 
     def prior(self, y: Tensor) -> tuple[Tensor, Tensor] | None:
         """p(z | y) as (mean, logvar) (B, k) for one-hot y; None for the standard N(0, I)."""
@@ -222,24 +260,41 @@ class CVAE(nn.Module):
 
     def decode(self, z: Tensor, y: Tensor) -> Tensor:
         """z (B, k), y one-hot (B, T) -> x_hat (B, n_steps, n_joints) as in the shards."""
+        return self.decode_with_pen(z, y)[0]
+
+    def decode_with_pen(self, z: Tensor, y: Tensor) -> tuple[Tensor, Tensor | None]:
+        """:meth:`decode` and the pen head's pen-down logits (B, n_steps) (None without ``pen_head``)."""
         h = self.decoder_dense(torch.cat([z, y], dim=1))
         # step-major like the encoder's flatten: a channels-last (B, C, 1, L) view, no copy
         h = h.view(len(z), 1, self.cfg.bottleneck_steps, self.cfg.channels[-1]).permute(0, 3, 1, 2)
-        h = self.decoder(h)  # (B, 7, 1, L) channels-last
+        for layer in self.decoder[:-1]:
+            h = layer(h)
+        # the pen head reads the features without training them: the joints are fitted as without it
+        pen = self.pen_decoder(h.detach())[:, 0, 0] if self.cfg.pen_head else None  # (B, L)
+        h = self.decoder[-1](h)  # (B, 7, 1, L) channels-last
         u = h[:, :, 0].transpose(1, 2)  # (B, L, 7), contiguous
+        if self.cfg.output == "sigmoid":
+            u = torch.sigmoid(u)
         if self.cfg.residual != "none":
             u = u + self._task_mean(y)
         if self.cfg.residual == "pca":
             u = u + (z @ self.linear_W.t()).view_as(u)
-        return self.from_fit(u)
+        return self.from_fit(u), pen
 
     def forward(self, x: Tensor, label: Tensor, generator: torch.Generator | None = None
                 ) -> tuple[Tensor, Tensor, Tensor]:
         """x (B, n_steps, n_joints), integer labels (B,) -> (x_hat, mu, logvar)."""
+        x_hat, _, mu, logvar = self.forward_with_pen(x, label, generator)
+        return x_hat, mu, logvar
+
+    def forward_with_pen(self, x: Tensor, label: Tensor, generator: torch.Generator | None = None
+                         ) -> tuple[Tensor, Tensor | None, Tensor, Tensor]:
+        """:meth:`forward` with the pen head's logits: (x_hat, pen logits or None, mu, logvar)."""
         y = self.one_hot(label)
         mu, logvar = self.encode(x, y)
         z = self.reparameterize(mu, logvar, generator)
-        return self.decode(z, y), mu, logvar
+        x_hat, pen = self.decode_with_pen(z, y)
+        return x_hat, pen, mu, logvar
 
 
 def build_model(cfg: ModelConfig, n_tasks: int | None = None) -> CVAE:

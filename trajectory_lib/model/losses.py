@@ -38,6 +38,10 @@ on the target's pen-down steps the height above ``pen_down_below``, on its pen-u
 two-valued (on the board, or 30 mm over it) and an L1 fit blurs short strokes into hovering:
 generation's repair reads the pen state from the height (12 / 18 mm), so a blurred leg of an
 ant is never drawn, and a sunken transit draws a line (docs/experiments.md point 19).
+With a pen head (model.pen_head) and ``pen_state_weight`` > 0, ``pen_state`` = mean over the
+batch of the binary cross-entropy of the head's pen-down logits against the target's pen-down
+steps (as for ``stroke``), summed over the steps: the pen state is learnt as a bit, not read
+from a blurred height.
 """
 
 from __future__ import annotations
@@ -73,8 +77,9 @@ def kl_divergence(mu: Tensor, logvar: Tensor) -> Tensor:
 
 def cvae_loss(cfg: LossConfig, x_hat: Tensor, x: Tensor, mu: Tensor, logvar: Tensor,
               fk: TorchFK | None = None, with_task_space: bool | None = None, kl_scale: float = 1.0,
-              fit_scale: Tensor | None = None, prior: tuple[Tensor, Tensor] | None = None) -> dict[str, Tensor]:
-    """Loss parts {recon, mae, kl, task_space, tip_smax, stroke, pen, total, total_each} (module docstring for
+              fit_scale: Tensor | None = None, prior: tuple[Tensor, Tensor] | None = None,
+              pen_logit: Tensor | None = None) -> dict[str, Tensor]:
+    """Loss parts {recon, mae, kl, task_space, tip_smax, stroke, pen, pen_state, total, total_each} (module docstring for
     the reductions). ``total_each`` (B,) is each datum's own objective with the plain KL (free bits
     act on batch means, so without them ``total`` is its mean): what a per-datum search minimises.
 
@@ -92,12 +97,14 @@ def cvae_loss(cfg: LossConfig, x_hat: Tensor, x: Tensor, mu: Tensor, logvar: Ten
     use_ts = cfg.kind == "task-space"
     nan = torch.full((), float("nan"), device=x.device)
     ts, smax = nan, nan
-    strokes, pen = nan, nan
-    if use_ts or with_task_space or cfg.tip_weight > 0 or cfg.stroke_weight > 0 or cfg.pen_weight > 0:
+    strokes, pen, pen_state = nan, nan, nan
+    wants_pen_state = pen_logit is not None and cfg.pen_state_weight > 0
+    if use_ts or with_task_space or cfg.tip_weight > 0 or cfg.stroke_weight > 0 or cfg.pen_weight > 0 \
+            or wants_pen_state:
         if fk is None:
             raise ValueError("the task-space, tip, stroke and pen terms need a TorchFK")
         d, height, height_hat = fk.tip_distances_and_heights(x_hat, x)  # (B, L), m
-        if cfg.stroke_weight > 0 or cfg.pen_weight > 0:  # not on the recipes' hot path when both are off
+        if cfg.stroke_weight > 0 or cfg.pen_weight > 0 or wants_pen_state:  # off the hot path when all are off
             surface = height.amin(dim=1, keepdim=True)  # the lowest target tip: on a horizontal canvas, the surface
             down = (height <= surface + cfg.stroke_height).to(d.dtype)
         if cfg.stroke_weight > 0:
@@ -113,6 +120,12 @@ def cvae_loss(cfg: LossConfig, x_hat: Tensor, x: Tensor, mu: Tensor, logvar: Ten
             pen = pen_each.mean()
             total = total + cfg.pen_weight * pen
             total_each = total_each + cfg.pen_weight * pen_each
+        if wants_pen_state:
+            bce = torch.nn.functional.binary_cross_entropy_with_logits(pen_logit, down, reduction="none")
+            pen_state_each = bce.sum(dim=1)
+            pen_state = pen_state_each.mean()
+            total = total + cfg.pen_state_weight * pen_state
+            total_each = total_each + cfg.pen_state_weight * pen_state_each
         ts = d.mean()
         if use_ts:
             total = total + cfg.task_space_weight * ts
@@ -124,4 +137,5 @@ def cvae_loss(cfg: LossConfig, x_hat: Tensor, x: Tensor, mu: Tensor, logvar: Ten
             total = total + cfg.tip_weight * smax
             total_each = total_each + cfg.tip_weight * smax_each
     return {"recon": recon_each.mean(), "mae": abs_err.mean().detach(), "kl": kl, "task_space": ts,
-            "tip_smax": smax, "stroke": strokes, "pen": pen, "total": total, "total_each": total_each}
+            "tip_smax": smax, "stroke": strokes, "pen": pen, "pen_state": pen_state, "total": total,
+            "total_each": total_each}

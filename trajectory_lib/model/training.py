@@ -49,8 +49,8 @@ from trajectory_lib.model.pca import fit_pca_on
 from trajectory_lib.model.losses import cvae_loss
 from trajectory_lib.model.torch_fk import TorchFK
 
-PARTS = ("total", "recon", "mae", "kl", "task_space", "tip_smax", "stroke", "pen")
-OPTIONAL_PARTS = ("task_space", "tip_smax", "stroke", "pen")  # NaN when the loss does not compute them
+PARTS = ("total", "recon", "mae", "kl", "task_space", "tip_smax", "stroke", "pen", "pen_state")
+OPTIONAL_PARTS = ("task_space", "tip_smax", "stroke", "pen", "pen_state")  # NaN when the loss does not compute them
 # validation only, decoded from z = mu: pen-tip error (m) max and mean over the path, per-sample
 # means; active units (Burda et al. 2016: Cov_x E[z_k | x] > 0.01)
 VAL_EXTRAS = ("tip_max", "tip_mean", "active_units")
@@ -279,7 +279,7 @@ def _initial_model(model_cfg: ModelConfig, train_cfg: TrainConfig, train_data: S
     np.random.seed(train_cfg.seed % 2**32)
     torch.manual_seed(train_cfg.seed)
     model = CVAE(model_cfg)
-    if model_cfg.normalization != "limits" or model_cfg.residual != "none":
+    if model_cfg.normalization != "limits" or model_cfg.residual != "none" or model_cfg.encoder_tip:
         linear = None
         if model_cfg.residual == "pca":
             baseline = fit_pca_on(train_data, model_cfg.latent)
@@ -339,9 +339,9 @@ def _train_epoch(model: CVAE, opt: torch.optim.Optimizer, data: ShardBatches, lo
             group["lr"] = lr
         x, label = x.to(device, non_blocking=True), label.to(device, non_blocking=True)
         x_in = corrupt(x, train_cfg, gen) if train_cfg.input_noise > 0 else x
-        x_hat, mu, logvar = model(x_in, label, generator=gen)  # the target stays the clean x
+        x_hat, pen, mu, logvar = model.forward_with_pen(x_in, label, generator=gen)  # the target stays the clean x
         parts = cvae_loss(loss_cfg, x_hat, x, mu, logvar, fk, kl_scale=kl_scale, fit_scale=scale,
-                          prior=model.prior(model.one_hot(label)))
+                          prior=model.prior(model.one_hot(label)), pen_logit=pen)
         opt.zero_grad(set_to_none=True)
         parts["total"].backward()
         if train_cfg.grad_clip > 0:
@@ -417,9 +417,9 @@ def _evaluate(model: CVAE, data: ShardBatches, loss_cfg: LossConfig, fk: TorchFK
     tip_max, tip_mean, mus = [], [], []
     for x, label in data.epoch(seed, 0, shuffle=False):
         x, label = x.to(device), label.to(device)
-        x_hat, mu, logvar = model(x, label, generator=gen)
+        x_hat, pen, mu, logvar = model.forward_with_pen(x, label, generator=gen)
         sums.add(cvae_loss(loss_cfg, x_hat, x, mu, logvar, fk, with_task_space=True, fit_scale=scale,
-                           prior=model.prior(model.one_hot(label))), len(x))
+                           prior=model.prior(model.one_hot(label)), pen_logit=pen), len(x))
         d = fk.tip_distances(model.decode(mu, model.one_hot(label)), x)  # (B, L), m
         tip_max.append(d.amax(dim=1))
         tip_mean.append(d.mean(dim=1))
