@@ -263,7 +263,7 @@ def main() -> int:
         gen_s = time.perf_counter() - t0
         for mode in pen_modes:
             t1 = time.perf_counter()
-            src = SourceJoints(name, tasks, joints, {k: [""] * args.n for k in joints})
+            src = SourceJoints(name, tasks, joints, {k: [""] * args.n for k in joints}, pens if mode == "head" else None)
             readies = checked(src, args.check, args.seed, robot, scene, cfg, cfg.feasibility.pen_compliance_mm) \
                 if args.check else {}
             d = drawn(name, joints, readies, robot, scene, cfg, pen_down=pens if mode == "head" else None)

@@ -254,3 +254,25 @@ def test_a_write_failure_during_a_checkpoint_save_leaves_the_previous_checkpoint
     assert not list(out.glob("*.tmp"))  # no half-written file left behind
     resumed = train(*two, manifest, out)
     assert resumed.epochs_run == 2
+
+
+def test_a_pen_head_leaves_the_joints_training_bit_equal_with_clipping_on(dataset, tmp_path):
+    """The real loop (AdamW, the tip term, gradient clipping that always engages): the weights of
+    everything but the head end the same with and without it, the head learns, and the val loss
+    that chooses the epoch leaves the head's term out."""
+    manifest, _ = dataset
+    loop = replace(LOOP, epochs=2, optimizer="adamw", learning_rate=2e-3, grad_clip=1e-3)
+    runs = {}
+    for head in (False, True):
+        loss = LossConfig(kind="task-space", tip_weight=1000.0, pen_state_weight=1.0 if head else 0.0)
+        runs[head] = train(replace(TINY, normalization="dataset", pen_head=head), loss, loop, manifest, tmp_path / str(head))
+    plain, with_head = runs[False].model.state_dict(), runs[True].model.state_dict()
+    assert plain.keys() == {k for k in with_head if not k.startswith("pen_decoder.")}
+    for k, v in plain.items():
+        assert torch.equal(v, with_head[k]), k
+    assert runs[True].best_epoch == runs[False].best_epoch
+    assert all(np.isfinite(m.val["pen_state"]) for m in runs[True].history)
+    first, last = (runs[True].history[i].train["pen_state"] for i in (0, -1))
+    assert last < first
+    with pytest.raises(ValueError, match="pen_state_weight"):
+        train(replace(TINY, pen_head=True), LossConfig(), loop, manifest, tmp_path / "untrained-head")

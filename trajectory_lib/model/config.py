@@ -72,11 +72,11 @@ class ModelConfig:
     # train split's task means): the drawing in the space its shape and its copies' similarity
     # transforms are simple in, which the joints reach only through the Panda's kinematics
     encoder_tip: bool = False
-    # dropout after every encoder convolution while training (0 = none): a regulariser for an
+    # dropout after every strided encoder convolution while training (0 = none): a regulariser for an
     # encoder that fits its train drawings better than it generalises (docs/experiments.md point 20)
     encoder_dropout: float = 0.0
     # the decoder also writes the pen state: a head on the features of its last layer, detached
-    # (the joints are fitted as without it), a pen-down logit per step, trained by
+    # and clipped apart (the joints are fitted as without it), a pen-down logit per step, trained by
     # loss.pen_state_weight; generation's repair draws with it instead of reading the pen from
     # the decoded tip's height (a pen bit like sketch-rnn's, Ha & Eck 2017)
     pen_head: bool = False
@@ -236,11 +236,21 @@ class TrainSection:
             merged["model"]["latent"] = latent
         size_over = {int(k): v or {} for k, v in by_latent.items()}.get(int(merged["model"].get("latent", 64)), {})
         merged = {k: {**merged[k], **(size_over.get(k) or {})} for k in merged}
-        return cls(model=model_from_dict(merged["model"]), loss=loss_from_dict(merged["loss"]),
-                   loop=train_from_dict(merged["loop"]))
+        section = cls(model=model_from_dict(merged["model"]), loss=loss_from_dict(merged["loss"]),
+                      loop=train_from_dict(merged["loop"]))
+        check_pen_head(section.model, section.loss)
+        return section
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+def check_pen_head(model: ModelConfig, loss: LossConfig) -> None:
+    """ConfigError unless a pen head and its loss come together: an untrained head would hand
+    generation's repair a random pen state, and the loss term alone would train nothing."""
+    if model.pen_head != (loss.pen_state_weight > 0):
+        raise ConfigError(f"train.model.pen_head = {str(model.pen_head).lower()} with train.loss.pen_state_weight = "
+                          f"{loss.pen_state_weight}: a pen head needs a weight > 0, and the weight needs the head")
 
 
 def model_from_dict(data: dict[str, Any] | None) -> ModelConfig:

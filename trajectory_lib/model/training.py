@@ -42,7 +42,7 @@ from trajectory_lib.core.seeding import seed_int
 from trajectory_lib.dataset.versions import pinned
 from trajectory_lib.model.checkpoint import (CHECKPOINT, SIDECAR, WEIGHTS, config_dict, load_checkpoint,
                                              read_checkpoint_state, save_checkpoint, save_weights)
-from trajectory_lib.model.config import LossConfig, ModelConfig, TrainConfig
+from trajectory_lib.model.config import LossConfig, ModelConfig, TrainConfig, check_pen_head
 from trajectory_lib.model.cvae import CVAE
 from trajectory_lib.model.data import ShardBatches, split_moments
 from trajectory_lib.model.pca import fit_pca_on
@@ -194,6 +194,7 @@ def _train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig,
     cb = [getattr(c, "on_epoch_end", c) for c in callbacks]
     train_data, val_data = _open_splits(manifest_path, train_cfg, tasks, stream_copy_dir)
     model_cfg = _checked_model_config(model_cfg, train_data, manifest_path)
+    check_pen_head(model_cfg, loss_cfg)
     model, averaged = _initial_model(model_cfg, train_cfg, train_data, device)
     scored = averaged if averaged is not None else model  # what validation scores and what is exported
     opt = make_optimizer(model, train_cfg)
@@ -223,7 +224,8 @@ def _train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig,
                                "learning rate or clip the gradients (train.loop)")
             val = _evaluate(scored, val_data, loss_cfg, fk, device, train_cfg.seed)
             step = min(step0 + per_epoch, int(total_steps))
-            improved, best = _track_best(state, best, scored, val, train_cfg, epoch, step, out, meta)
+            improved, best = _track_best(state, best, scored, val, train_cfg, epoch, step, out, meta,
+                                         loss_cfg.pen_state_weight)
             m = EpochMetrics(epoch, train_parts, val, n_seen / t_train, time.perf_counter() - t0,
                              state["best_epoch"], state["best_val_loss"], improved, step, lr)
             history.append(m)
@@ -306,10 +308,12 @@ def _restore(ckpt: Path, fingerprint: str, model: CVAE, opt: torch.optim.Optimiz
 
 
 def _track_best(state: dict[str, Any], best: dict[str, torch.Tensor] | None, scored: CVAE, val: dict[str, float],
-                train_cfg: TrainConfig, epoch: int, step: int, out: Path, meta: dict[str, Any]
-                ) -> tuple[bool, dict[str, torch.Tensor] | None]:
-    """Early stopping's bookkeeping: on a better monitored score the weights are kept and saved."""
-    score = val["tip_max"] if train_cfg.monitor == "val_tip_max" else val["total"]
+                train_cfg: TrainConfig, epoch: int, step: int, out: Path, meta: dict[str, Any],
+                pen_state_weight: float = 0.0) -> tuple[bool, dict[str, torch.Tensor] | None]:
+    """Early stopping's bookkeeping: on a better monitored score the weights are kept and saved.
+    The val loss monitored leaves out a pen head's term: the head does not choose the epoch."""
+    pen = pen_state_weight * val["pen_state"] if "pen_state" in val else 0.0
+    score = val["tip_max"] if train_cfg.monitor == "val_tip_max" else val["total"] - pen
     if not score < state["best_score"] - train_cfg.min_delta:
         state["bad_epochs"] += 1
         return False, best
@@ -344,14 +348,25 @@ def _train_epoch(model: CVAE, opt: torch.optim.Optimizer, data: ShardBatches, lo
                           prior=model.prior(model.one_hot(label)), pen_logit=pen)
         opt.zero_grad(set_to_none=True)
         parts["total"].backward()
-        if train_cfg.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
+        if train_cfg.grad_clip > 0:  # the pen head apart: its gradients must not rescale the joints'
+            for group in _clip_groups(model):
+                torch.nn.utils.clip_grad_norm_(group, train_cfg.grad_clip)
         opt.step()
         if averaged is not None:
             ema_update(averaged, model, train_cfg.ema_decay, step)
         sums.add(parts, len(x))
         bar.advance(parts["total"])
     return sums.means(), lr, sums.n
+
+
+def _clip_groups(model: torch.nn.Module) -> list[list[torch.nn.Parameter]]:
+    """The parameters clipped together: all of them, or, with a pen head (cvae.py), the head's
+    apart from the rest, so that the joints train as without it."""
+    head = getattr(model, "pen_decoder", None)
+    if head is None:
+        return [list(model.parameters())]
+    mine = {id(p) for p in head.parameters()}
+    return [[p for p in model.parameters() if id(p) not in mine], list(head.parameters())]
 
 
 def corrupt(x: torch.Tensor, cfg: TrainConfig, gen: torch.Generator) -> torch.Tensor:
