@@ -64,11 +64,11 @@ from trajectory_lib.evaluation import generation_quality as gq  # noqa: E402
 from trajectory_lib.evaluation.commands import dataset_scene  # noqa: E402
 from trajectory_lib.evaluation.recogniser import RecogniserConfig, fit_or_load, load_rasters, split_drawings  # noqa: E402
 from trajectory_lib.generation.config import GenerateConfig  # noqa: E402
-from trajectory_lib.generation.generate import aggregate_posterior  # noqa: E402
+from trajectory_lib.generation.generate import aggregate_posterior, decode_drawings  # noqa: E402
 from trajectory_lib.generation.quality import SourceJoints, checked, drawn, real_joints  # noqa: E402
 from trajectory_lib.model.latent_prior import DiffusionConfig, LatentDiffusion, code_spacing, train_codes  # noqa: E402
 from trajectory_lib.model.registry import load_model, tracking_uri  # noqa: E402
-from trajectory_lib.robot.panda import PandaModel, denormalise_joints  # noqa: E402
+from trajectory_lib.robot.panda import PandaModel  # noqa: E402
 
 
 def _task_codes(model, label: int, ctx: dict) -> torch.Tensor:
@@ -253,10 +253,7 @@ def main() -> int:
             for k, task in enumerate(tasks):
                 gen = torch.Generator().manual_seed(seed_int(args.seed, task, name))
                 z = codes_for(name, model, k, args.n, gen, ctx)
-                x, logit = model.decode_with_pen(z, model.one_hot(torch.full((args.n,), k))) \
-                    if hasattr(model, "decode_with_pen") else (model.decode(z, model.one_hot(torch.full((args.n,), k))), None)
-                joints[k] = denormalise_joints(x.numpy().astype(np.float64))
-                pens[k] = logit.numpy() > 0 if logit is not None else None
+                joints[k], pens[k] = decode_drawings(model, z, model.one_hot(torch.full((args.n,), k)))
         if name.startswith("kdenn"):  # the bandwidth it used, per task
             settings = {**settings, "bandwidth": {tasks[k]: round(float(name[5:]) * v, 4)
                                                   for k, v in ctx["spacing"].items()}}

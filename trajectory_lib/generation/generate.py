@@ -141,9 +141,17 @@ def generate_trajectories(model: torch.nn.Module, tasks: list[str], task: str, n
         z = model.sample_prior(y, gen) if hasattr(model, "sample_prior") else torch.randn((n, k), generator=gen,
                                                                                           device=device)
         source = "prior"
-    x, pen_logit = model.decode_with_pen(z, y) if hasattr(model, "decode_with_pen") else (model.decode(z, y), None)
-    pen_down = (pen_logit > 0).cpu().numpy() if pen_logit is not None else None
-    return Generated(task, label, source, seed, denormalise_joints(x.cpu().numpy().astype(np.float64)), keys, pen_down)
+    joints, pen_down = decode_drawings(model, z, y)
+    return Generated(task, label, source, seed, joints, keys, pen_down)
+
+
+@torch.no_grad()
+def decode_drawings(model: torch.nn.Module, z: torch.Tensor, y: torch.Tensor) -> tuple[np.ndarray, np.ndarray | None]:
+    """Codes -> (joints (n, 512, 7) rad, the pen head's pen-down state (n, 512) bool, or None for a
+    model without one: repair then reads the pen from the heights)."""
+    x, logit = model.decode_with_pen(z, y) if hasattr(model, "decode_with_pen") else (model.decode(z, y), None)
+    pen_down = (logit > 0).cpu().numpy() if logit is not None else None
+    return denormalise_joints(x.cpu().numpy().astype(np.float64)), pen_down
 
 
 @torch.no_grad()
