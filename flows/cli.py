@@ -118,7 +118,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_generate_parsers(run, sub)
     pl = subcommand(run, "pipeline", "the main job: build the dataset, train, evaluate, check what Model 64 draws",
-                    "flow run pipeline   (the embedded sample; --latent 16,32,64,128 for the whole Table 2)",
+                    "flow run pipeline   (the embedded sample, 3 augmented copies, the pen's descent in steps down to 6 mm;\n"
+                    "  --latent 16,32,64,128 for the whole Table 2)",
                     registry=True)
     for action in b._actions:
         if action.option_strings and action.dest != "help":

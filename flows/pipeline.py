@@ -13,7 +13,8 @@ A failed build stops the chain before training: the published dataset and the re
 they were.
 
 The main job builds the embedded default with 3 augmented copies of every drawing
-(``MAIN_JOB_AUGMENT``; ``--augment 0`` for none) and trains Model 64 (``MAIN_JOB_LATENTS``) with
+(``MAIN_JOB_AUGMENT``; ``--augment 0`` for none), the pen's descent and rise in steps
+(``MAIN_JOB_VERTICAL_FLOOR``; ``--vertical-floor``), and trains Model 64 (``MAIN_JOB_LATENTS``) with
 the catalog's recipe (``fit``: a step budget, ~4.5 min on 2 cores) and the pca baseline of the
 same size, so that README command 1 stays within minutes; ``latents`` (CLI ``--latent 16,32,64,128``) gives the
 whole Table 2, ``recipes`` (``--recipe fit,paper``) other recipes, ``epochs`` caps the epochs.
@@ -36,10 +37,23 @@ MAIN_JOB_LATENTS = [64]
 # accuracy 3.73 cm against 3.94 without, at the same step budget); a build of its own
 # (`flow run build-dataset`) takes the catalog's run.ingest.augment (0) unless --augment says
 MAIN_JOB_AUGMENT = 3
+# and the pen's descent and rise in steps by length down to 6 mm over the paper rather than one
+# 30 mm step (docs/dataset.md): test path accuracy 0.12-0.13 cm better at the same step budget, on
+# two CPU types, and the same Parzen prior drawings (docs/experiments.md points 19 and 23);
+# `--vertical-floor` overrides it, a build of its own takes the catalog's (null: one step)
+MAIN_JOB_VERTICAL_FLOOR = 0.006
 MAIN_JOB_STUDY_N = 8  # drawings per task of the closing feasibility study
 # reconstructions of test drawings; new drawings from the model's own prior p(z | y) and from the Parzen
 # prior on its train codes (model/latent_prior.py), which draws its task (docs/experiments.md point 18)
 MAIN_JOB_STUDY_SOURCES = ("test", "prior", "parzen")
+
+
+def main_job_overrides(overrides: dict[str, dict[str, Any]] | None) -> dict[str, dict[str, Any]]:
+    """The build's run-config overrides: the main job's augmentation and pen descent unless given."""
+    given = {section: {k: v for k, v in ((overrides or {}).get(section) or {}).items() if v is not None}
+             for section in ("ingest", "planning")}
+    return {**(overrides or {}), "ingest": {"augment": MAIN_JOB_AUGMENT, **given["ingest"]},
+            "planning": {"vertical_floor": MAIN_JOB_VERTICAL_FLOOR, **given["planning"]}}
 
 
 @flow(name="pipeline")
@@ -49,8 +63,7 @@ def pipeline(source: str | None = None, format: str | None = None, categories: l
              overrides: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
     catalog = Catalog.load(data_root)
     latents = latents or MAIN_JOB_LATENTS
-    given = {k: v for k, v in ((overrides or {}).get("ingest") or {}).items() if v is not None}
-    overrides = {**(overrides or {}), "ingest": {"augment": MAIN_JOB_AUGMENT, **given}}
+    overrides = main_job_overrides(overrides)
     check_train_args(latents, recipes, epochs, catalog.train_defaults)  # fail before hours of building
     built = build_dataset(source=source, format=format, categories=categories, per_class=per_class,
                           data_root=str(catalog.data_root), overrides=overrides)

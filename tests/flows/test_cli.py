@@ -240,3 +240,19 @@ def test_every_run_subcommand_help_gives_an_example_and_the_defaults_it_will_use
         example = out.split("example:\n", 1)[1].splitlines()[0].strip()
         assert example.startswith(f"flow {' '.join(argv)}"), (argv, example)
         assert f"defaults: data root {root}" in out and all(w in out for w in wants), (argv, out[-600:])
+
+
+def test_the_main_job_builds_with_its_augmentation_and_pen_descent_unless_told_otherwise():
+    """flow run pipeline's dataset: 3 copies and the pen's descent in steps to 6 mm (flows/pipeline.py);
+    a given --augment or --vertical-floor wins, the CLI's unset options (None) do not."""
+    from flows.pipeline import MAIN_JOB_AUGMENT, MAIN_JOB_VERTICAL_FLOOR, main_job_overrides
+
+    unset = main_job_overrides({"ingest": {"augment": None}, "planning": {"vertical_floor": None, "force_ompl": None}})
+    assert unset["ingest"] == {"augment": MAIN_JOB_AUGMENT} and MAIN_JOB_AUGMENT == 3
+    assert unset["planning"] == {"vertical_floor": MAIN_JOB_VERTICAL_FLOOR} and MAIN_JOB_VERTICAL_FLOOR == 0.006
+    given = main_job_overrides({"ingest": {"augment": 0}, "planning": {"vertical_floor": 0.01, "force_ompl": True},
+                                "scene": {"pen_up_clearance": 0.005}})
+    assert given["ingest"] == {"augment": 0}
+    assert given["planning"] == {"vertical_floor": 0.01, "force_ompl": True}
+    assert given["scene"] == {"pen_up_clearance": 0.005}
+    assert main_job_overrides(None)["planning"] == {"vertical_floor": 0.006}
