@@ -274,6 +274,34 @@ def test_encoder_dropout_acts_in_training_only():
         model_from_dict({"encoder_dropout": 1.0})
 
 
+def test_encoder_smoothing_keeps_lines_and_divides_white_noise_by_the_kernels_energy():
+    """encoder_smoothing (cvae.py): a normalised symmetric kernel keeps a constant (ends included,
+    repeated) and a line (inside), and white noise's variance falls by sum(w^2) = 1 / (2 sqrt(pi)
+    sigma) for a wide Gaussian; sigma 0 is the model without it, weight for weight."""
+    from trajectory_lib.model.cvae import gaussian_kernel
+
+    w = gaussian_kernel(4.0)
+    assert len(w) == 25 and abs(float(w.sum()) - 1) < 1e-6 and torch.equal(w, w.flip(0))
+    model = CVAE(ModelConfig(latent=16, channels=(4, 8), n_steps=256, n_tasks=2, encoder_smoothing=4.0))
+    t = torch.arange(256, dtype=torch.float64)
+    line = torch.stack([0.3 + 0.01 * t] * 7, dim=1)[None]
+    inner = slice(12, -12)
+    assert torch.allclose(model._smoothed(line.float())[0, inner], line[0, inner].float(), atol=1e-5)
+    const = torch.full((1, 256, 7), 0.7)
+    assert torch.allclose(model._smoothed(const), const, atol=1e-6)
+    noise = torch.randn(64, 256, 7, generator=torch.Generator().manual_seed(0))
+    ratio = float(model._smoothed(noise)[:, inner].var() / noise.var())
+    assert abs(ratio - float((w ** 2).sum())) < 0.01 and abs(ratio - 1 / (2 * np.pi ** 0.5 * 4.0)) < 0.01
+    torch.manual_seed(0)
+    plain = CVAE(ModelConfig(latent=16, channels=(4, 8), n_steps=32, n_tasks=2))
+    torch.manual_seed(0)
+    off = CVAE(ModelConfig(latent=16, channels=(4, 8), n_steps=32, n_tasks=2, encoder_smoothing=0.0))
+    x, y = torch.rand(3, 32, 7), plain.one_hot(torch.tensor([0, 1, 1]))
+    assert torch.equal(plain.encode(x, y)[0], off.encode(x, y)[0]) and "smoothing_kernel" not in off.state_dict()
+    with pytest.raises(ConfigError, match="encoder_smoothing"):
+        model_from_dict({"encoder_smoothing": -1.0})
+
+
 def test_weights_and_checkpoint_round_trip_without_pickle(tmp_path):
     torch.manual_seed(0)
     cfg = ModelConfig(latent=16, channels=(4, 8), n_steps=32, n_tasks=2)

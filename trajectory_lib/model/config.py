@@ -75,6 +75,12 @@ class ModelConfig:
     # dropout after every strided encoder convolution while training (0 = none): a regulariser for an
     # encoder that fits its train drawings better than it generalises (docs/experiments.md point 20)
     encoder_dropout: float = 0.0
+    # the encoder reads its joint channels low-passed by a fixed Gaussian of this standard
+    # deviation in steps (0 = as they are; cut at 3 sigma, the ends padded by repetition): an
+    # anti-aliasing filter before the strided convolutions (Zhang 2019, "Making convolutional
+    # networks shift-invariant again"), so that step-to-step input noise, which a path of
+    # 512 steps does not have, is averaged before it reaches them (issue 33)
+    encoder_smoothing: float = 0.0
     # the decoder also writes the pen state: a head on the features of its last layer, detached
     # and clipped apart (the joints are fitted as without it), a pen-down logit per step, trained by
     # loss.pen_state_weight; generation's repair draws with it instead of reading the pen from
@@ -307,7 +313,8 @@ def train_from_dict(data: dict[str, Any] | None) -> TrainConfig:
 # Allowed ranges: (kind, lower, upper, lower bound exclusive); None = unbounded.
 _RANGES: dict[str, tuple[type, float | None, float | None, bool]] = {
     "model.kernel": (int, 1, None, False), "model.stride": (int, 1, None, False),
-    "model.hidden": (int, 0, None, False), "model.encoder_dropout": (float, 0.0, 0.9, False), "model.blocks": (int, 0, None, False), "model.n_joints": (int, 1, None, False),
+    "model.hidden": (int, 0, None, False), "model.encoder_dropout": (float, 0.0, 0.9, False),
+    "model.encoder_smoothing": (float, 0.0, 32.0, False), "model.blocks": (int, 0, None, False), "model.n_joints": (int, 1, None, False),
     "model.n_steps": (int, 1, None, False), "model.n_tasks": (int, 1, None, False),
     "loss.kl_weight": (float, 0, None, False), "loss.task_space_weight": (float, 0, None, False),
     "loss.kl_warmup_steps": (int, 0, None, False), "loss.free_bits": (float, 0, None, False),

@@ -3,7 +3,8 @@
 Shapes (defaults; all derived from :class:`ModelConfig`, none hard-coded)::
 
     x (B, 512, 7) in [0, 1], y one-hot (B, T)
-    encode: [x ; y repeated over time [; pen-tip path, encoder_tip]] (B, 7 + T [+ 3], 512)
+    encode: [x [low-passed, encoder_smoothing] ; y repeated over time [; pen-tip path, encoder_tip]]
+            (B, 7 + T [+ 3], 512)
             -> Conv1d stride 2 + ReLU  x 4 -> (B, 256, 32) -> flatten
             -> [dense + ReLU if hidden] -> linear mu (B, k), linear log sigma^2 (B, k)
     reparameterize: z = mu + sigma * eps, eps ~ N(0, I)
@@ -56,6 +57,14 @@ from trajectory_lib.model.torch_fk import TorchFK
 # floor of a joint's fit scale, in the shards' units (0.1 % of the joint's range, ~0.5 mm at the tip)
 MIN_FIT_SCALE = 1e-3
 MIN_TIP_SCALE = 1e-3  # m: floor of a tip coordinate's scale (encoder_tip)
+
+
+def gaussian_kernel(sigma: float) -> Tensor:
+    """A normalised Gaussian of standard deviation ``sigma`` steps, cut at 3 sigma (odd length)."""
+    half = max(1, int(np.ceil(3 * sigma)))
+    t = torch.arange(-half, half + 1, dtype=torch.float64)
+    w = torch.exp(-0.5 * (t / sigma) ** 2)
+    return (w / w.sum()).float()
 
 
 class ResBlock(nn.Module):
@@ -146,6 +155,8 @@ class CVAE(nn.Module):
         if cfg.prior == "learned":  # starts as N(0, I)
             self.prior_mu = nn.Parameter(torch.zeros(cfg.n_tasks, cfg.latent))
             self.prior_logvar = nn.Parameter(torch.zeros(cfg.n_tasks, cfg.latent))
+        if cfg.encoder_smoothing:  # a buffer, not a weight: the filter is fixed
+            self.register_buffer("smoothing_kernel", gaussian_kernel(cfg.encoder_smoothing))
         if cfg.pen_head:  # built last: every other weight starts as without it (the same seeded draws)
             self.pen_decoder = self._pen_decoder()
             self.pen_decoder.to(memory_format=torch.channels_last)
@@ -220,7 +231,7 @@ class CVAE(nn.Module):
         u = self.to_fit(x)
         if self.cfg.residual != "none":
             u = u - self._task_mean(y)
-        parts = [u, y[:, None, :].expand(-1, x.shape[1], -1)]
+        parts = [self._smoothed(u) if self.cfg.encoder_smoothing else u, y[:, None, :].expand(-1, x.shape[1], -1)]
         if self.cfg.encoder_tip:
             parts.append(self._tip_channels(x))
         h = torch.cat(parts, dim=2)  # (B, L, 7 + T [+ 3])
@@ -230,6 +241,14 @@ class CVAE(nn.Module):
         if self.cfg.residual == "pca":
             return u.reshape(len(u), -1) @ self.linear_E + self.mu(h), self.logvar(h)
         return self.mu(h), self.logvar(h)
+
+    def _smoothed(self, u: Tensor) -> Tensor:
+        """u (B, L, J) low-passed over time by the fixed kernel, each joint alone, the ends repeated."""
+        w = self.smoothing_kernel.to(u.dtype)
+        half = (len(w) - 1) // 2
+        v = nn.functional.pad(u.transpose(1, 2), (half, half), mode="replicate")  # (B, J, L + 2 half)
+        j = u.shape[2]
+        return nn.functional.conv1d(v, w.expand(j, 1, -1), groups=j).transpose(1, 2)
 
     def _tip_channels(self, x: Tensor) -> Tensor:
         """The pen-tip path of x (B, L, 7) in the shards' units, standardised: (B, L, 3)."""
