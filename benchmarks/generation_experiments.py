@@ -279,7 +279,7 @@ def main() -> int:
             log.write(json.dumps({"label": args.label, "date": time.strftime("%Y-%m-%d %H:%M"), "sampler": name,
                                   "settings": settings, "model_uri": args.model_uri, "run_id": meta["run_id"],
                                   "dataset_version": version, "reference": args.reference, "n_per_task": args.n,
-                                  "seconds": round(secs, 1), "worst_task": worst,
+                                  "seed": args.seed, "repair": json.loads(args.repair), "seconds": round(secs, 1), "worst_task": worst,
                                   **{k: a[k] for k in ("recognised", "diversity", "frechet", "nearest_train",
                                                        "memorisation_ratio", "feasible_after_repair", "n_checked")},
                                   "per_task": {r["task"]: r["recognised"] for r in rs[:-1]}}) + "\n")

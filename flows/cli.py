@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import atexit
+import copy
 import gc
 import os
 import shutil
@@ -121,8 +122,16 @@ def build_parser() -> argparse.ArgumentParser:
                     "flow run pipeline   (the embedded sample, 3 augmented copies, the pen's descent in steps down to 6 mm;\n"
                     "  --latent 16,32,64,128 for the whole Table 2)",
                     registry=True)
+    main_job_help = {  # the main job's own defaults (flows/pipeline.py), not build-dataset's
+        "augment": "K randomly rotated, scaled and shifted copies of every drawing, each planned and validated "
+                   "(default for the main job: 3)",
+        "vertical_floor": "give the pen's descent and rise steps by length down to M metres above the paper "
+                          "(default for the main job: 0.006, over the catalog's run.planning.vertical_floor)"}
     for action in b._actions:
         if action.option_strings and action.dest != "help":
+            if action.dest in main_job_help:
+                action = copy.copy(action)
+                action.help = main_job_help[action.dest]
             pl._add_action(action)
     add_train_options(pl, with_data_root=False)
 
@@ -232,10 +241,11 @@ def _dispatch(args: argparse.Namespace) -> int:
     raise AssertionError(args)
 
 
-def _check_build_args(args: argparse.Namespace) -> str | None:
-    """Every argument and the configuration they make, checked before anything is built or
-    run (only the temporary Prefect server starts alongside, see ``main``): None, or one line
-    naming what is wrong."""
+def _check_build_args(args: argparse.Namespace, main_job: bool = False) -> str | None:
+    """Every argument and the configuration they make (with ``main_job``, the main job's own
+    settings over them: flows/pipeline.py), checked before anything is built or run (only the
+    temporary Prefect server starts alongside, see ``main``): None, or one line naming what is
+    wrong."""
     from trajectory_lib.core.catalog import Catalog, CatalogError
     from trajectory_lib.core.config import ConfigError, RunConfig
     from trajectory_lib.sketches.quickdraw import InvalidCategoryError, check_category, is_remote, local_source_root
@@ -244,8 +254,12 @@ def _check_build_args(args: argparse.Namespace) -> str | None:
         return "--categories: an empty list (leave the option out for the catalog's tasks)"
     try:
         catalog = Catalog.load(args.data_root)
-        cfg = RunConfig.resolve(catalog.run_defaults, args.format, args.categories, args.per_class,
-                                _build_overrides(args))
+        overrides = _build_overrides(args)
+        if main_job:
+            from flows.pipeline import main_job_overrides
+
+            overrides = main_job_overrides(overrides)
+        cfg = RunConfig.resolve(catalog.run_defaults, args.format, args.categories, args.per_class, overrides)
         for c in cfg.ingest.categories:
             check_category(c)
     except (ConfigError, InvalidCategoryError, CatalogError, OSError) as exc:
@@ -303,7 +317,7 @@ def _run_pipeline(args: argparse.Namespace) -> int:
     the training table, then Table 2."""
     from flows.cli_train import check_train_cli, print_training
 
-    problem = _check_build_args(args) or check_train_cli(args)
+    problem = _check_build_args(args, main_job=True) or check_train_cli(args)
     if problem:
         print(f"flow: {problem}", file=sys.stderr)
         return 2

@@ -256,3 +256,23 @@ def test_the_main_job_builds_with_its_augmentation_and_pen_descent_unless_told_o
     assert given["planning"] == {"vertical_floor": 0.01, "force_ompl": True}
     assert given["scene"] == {"pen_up_clearance": 0.005}
     assert main_job_overrides(None)["planning"] == {"vertical_floor": 0.006}
+
+
+def test_the_main_job_checks_its_own_pen_descent_against_the_catalog_before_anything_starts(tmp_path, capsys,
+                                                                                          monkeypatch):
+    """A catalog whose pen-up clearance lies above the main job's 6 mm floor: `flow run pipeline`
+    says so in one line with exit 2 before building (not as a traceback from inside the flow)."""
+    import yaml
+
+    from flows.cli import main
+    from trajectory_lib.core.catalog import default_catalog_path
+
+    raw = yaml.safe_load(default_catalog_path().read_text())
+    raw["run"]["scene"]["pen_up_clearance"] = 0.008
+    path = tmp_path / "catalog.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    monkeypatch.setenv("TRAJECTORY_CATALOG", str(path))
+    code, err = main(["run", "pipeline", "--data-root", str(tmp_path / "data")]), capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and "run.planning.vertical_floor = 0.006" in lines[0], err[-2000:]
+    assert not (tmp_path / "data").exists()

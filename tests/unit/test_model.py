@@ -297,7 +297,8 @@ def test_encoder_smoothing_keeps_lines_and_divides_white_noise_by_the_kernels_en
     torch.manual_seed(0)
     off = CVAE(ModelConfig(latent=16, channels=(4, 8), n_steps=32, n_tasks=2, encoder_smoothing=0.0))
     x, y = torch.rand(3, 32, 7), plain.one_hot(torch.tensor([0, 1, 1]))
-    assert torch.equal(plain.encode(x, y)[0], off.encode(x, y)[0]) and "smoothing_kernel" not in off.state_dict()
+    assert torch.equal(plain.encode(x, y)[0], off.encode(x, y)[0])
+    assert "smoothing_kernel" not in model.state_dict()  # fixed by the config: the weights load without it
     with pytest.raises(ConfigError, match="encoder_smoothing"):
         model_from_dict({"encoder_smoothing": -1.0})
 

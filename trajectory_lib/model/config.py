@@ -79,7 +79,8 @@ class ModelConfig:
     # deviation in steps (0 = as they are; cut at 3 sigma, the ends padded by repetition): an
     # anti-aliasing filter before the strided convolutions (Zhang 2019, "Making convolutional
     # networks shift-invariant again"), so that step-to-step input noise, which a path of
-    # 512 steps does not have, is averaged before it reaches them (issue 33)
+    # 512 steps does not have, is averaged before it reaches them (issue 33). Only the convolutions'
+    # joint channels: the pca residual's linear code and the encoder_tip channels read x unfiltered
     encoder_smoothing: float = 0.0
     # the decoder also writes the pen state: a head on the features of its last layer, detached
     # and clipped apart (the joints are fitted as without it), a pen-down logit per step, trained by

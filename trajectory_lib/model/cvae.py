@@ -155,8 +155,8 @@ class CVAE(nn.Module):
         if cfg.prior == "learned":  # starts as N(0, I)
             self.prior_mu = nn.Parameter(torch.zeros(cfg.n_tasks, cfg.latent))
             self.prior_logvar = nn.Parameter(torch.zeros(cfg.n_tasks, cfg.latent))
-        if cfg.encoder_smoothing:  # a buffer, not a weight: the filter is fixed
-            self.register_buffer("smoothing_kernel", gaussian_kernel(cfg.encoder_smoothing))
+        if cfg.encoder_smoothing:  # fixed by the config: neither a weight nor in the weights file
+            self.register_buffer("smoothing_kernel", gaussian_kernel(cfg.encoder_smoothing), persistent=False)
         if cfg.pen_head:  # built last: every other weight starts as without it (the same seeded draws)
             self.pen_decoder = self._pen_decoder()
             self.pen_decoder.to(memory_format=torch.channels_last)
