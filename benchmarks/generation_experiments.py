@@ -214,8 +214,9 @@ def main() -> int:
     scene, tip = dataset_scene(manifest)
     robot = PandaModel(tip_offset=tip)
     gen_settings = dict(catalog.generate_defaults)
-    if json.loads(args.repair):
-        gen_settings["repair"] = {**(gen_settings.get("repair") or {}), **json.loads(args.repair)}
+    repair_overrides = json.loads(args.repair)
+    if repair_overrides:
+        gen_settings["repair"] = {**(gen_settings.get("repair") or {}), **repair_overrides}
     cfg = GenerateConfig.from_dict(gen_settings)
     real = real_joints(manifest, args.reference, args.n)
     ref_drawn = drawn(real.source, real.joints, {}, robot, scene, cfg)
@@ -239,9 +240,9 @@ def main() -> int:
                 runs.append((f"diffusion-w{w:g}", {**json.loads(args.diffusion), "guidance": w}, fit_s))
         else:
             runs.append((sampler, extra, fit_s))
-    if json.loads(args.repair):
-        runs = [(name, {**settings, "repair": json.loads(args.repair)}, fit_s) for name, settings, fit_s in runs]
-        rows = [(rows[0][0], {"repair": json.loads(args.repair)}, *rows[0][2:])]
+    if repair_overrides:
+        runs = [(name, {**settings, "repair": repair_overrides}, fit_s) for name, settings, fit_s in runs]
+        rows = [(rows[0][0], {"repair": repair_overrides}, *rows[0][2:])]
     pen_modes = ("heights", "head") if args.pen == "both" else (args.pen,)
     if "head" in pen_modes and not getattr(model.cfg, "pen_head", False):
         raise SystemExit(f"--pen {args.pen}: the model has no pen head (model.pen_head)")
@@ -279,7 +280,7 @@ def main() -> int:
             log.write(json.dumps({"label": args.label, "date": time.strftime("%Y-%m-%d %H:%M"), "sampler": name,
                                   "settings": settings, "model_uri": args.model_uri, "run_id": meta["run_id"],
                                   "dataset_version": version, "reference": args.reference, "n_per_task": args.n,
-                                  "seed": args.seed, "repair": json.loads(args.repair), "seconds": round(secs, 1), "worst_task": worst,
+                                  "seed": args.seed, "repair": repair_overrides, "seconds": round(secs, 1), "worst_task": worst,
                                   **{k: a[k] for k in ("recognised", "diversity", "frechet", "nearest_train",
                                                        "memorisation_ratio", "feasible_after_repair", "n_checked")},
                                   "per_task": {r["task"]: r["recognised"] for r in rs[:-1]}}) + "\n")
