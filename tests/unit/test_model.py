@@ -303,6 +303,54 @@ def test_encoder_smoothing_keeps_lines_and_divides_white_noise_by_the_kernels_en
         model_from_dict({"encoder_smoothing": -1.0})
 
 
+def test_encoder_noise_level_reads_white_noise_and_not_a_piecewise_linear_path():
+    """encoder_noise_level (cvae.py): the MAD of second differences is 0 on a piecewise-linear
+    path (what the resampling writes), sigma on white Gaussian noise over it, and the
+    channels are constant over time and order clean below noisy."""
+    t = torch.arange(512, dtype=torch.float64) / 512
+    path = torch.stack([torch.where(t < 0.4, 0.2 + t, 0.6 - 0.3 * (t - 0.4))] * 7, dim=1)[None]
+    assert float(CVAE.noise_level(path).abs().max()) < 1e-12
+    gen = torch.Generator().manual_seed(0)
+    for sigma in (0.01, 0.1):
+        noisy = path + sigma * torch.randn(16, 512, 7, generator=gen, dtype=torch.float64)
+        est = CVAE.noise_level(noisy)
+        # unbiased; one estimate from 510 correlated differences spreads ~7 %
+        assert est.shape == (16, 7) and abs(float(est.mean()) / sigma - 1) < 0.03
+        assert float((est / sigma - 1).abs().max()) < 0.3
+    model = CVAE(ModelConfig(latent=16, channels=(4, 8), n_steps=512, n_tasks=2, encoder_noise_level=True))
+    clean, noisy = model.noise_channels(path.float()), model.noise_channels((path + 0.1 * torch.randn(
+        1, 512, 7, generator=gen, dtype=torch.float64)).float())
+    assert torch.equal(clean, clean[:, :1].expand_as(clean)) and float(clean.max()) < -1 < 1 < float(noisy.min())
+    assert model.encode(path.float(), model.one_hot(torch.tensor([1])))[0].shape == (1, 16)
+    with pytest.raises(ConfigError, match="encoder_noise_level"):
+        model_from_dict({"encoder_noise_level": 1})
+
+
+def test_the_denoising_encoder_reads_the_noisy_commands_and_only_them():
+    """denoising_encoder_above (cvae.py): clean rows get the codes of the same model without the
+    second encoder (built last, so the shared weights are the same seeded draws), noisy rows the
+    second encoder's, and each encoder's weights get gradients from its own rows only."""
+    cfg = ModelConfig(latent=16, channels=(4, 8), n_steps=64, n_tasks=2)
+    torch.manual_seed(0)
+    one = CVAE(cfg)
+    torch.manual_seed(0)
+    two = CVAE(replace(cfg, denoising_encoder_above=1e-3))
+    t = torch.arange(64, dtype=torch.float32) / 64
+    clean = torch.stack([0.3 + 0.2 * t] * 7, dim=1)[None].expand(3, -1, -1)
+    noisy = clean + 0.1 * torch.randn(3, 64, 7, generator=torch.Generator().manual_seed(0))
+    x, y = torch.cat([clean, noisy]), one.one_hot(torch.tensor([0, 1, 0, 1, 0, 1]))
+    mu, logvar = two.encode(x, y)
+    assert torch.equal(mu[:3], one.encode(clean, y[:3])[0]) and torch.equal(logvar[:3], one.encode(clean, y[:3])[1])
+    assert torch.allclose(mu[3:], CVAE._encode_with(tuple(two.denoising.values()), torch.cat(
+        [two.to_fit(noisy), y[3:, None, :].expand(-1, 64, -1)], dim=2))[0])
+    assert not torch.allclose(mu[3:], one.encode(noisy, y[3:])[0])
+    two.encode(clean, y[:3])[0].sum().backward()
+    assert float(two.mu.weight.grad.abs().sum()) > 0 and two.denoising["mu"].weight.grad is None
+    two.zero_grad(set_to_none=True)
+    two.encode(noisy, y[3:])[0].sum().backward()
+    assert two.mu.weight.grad is None and float(two.denoising["mu"].weight.grad.abs().sum()) > 0
+
+
 def test_weights_and_checkpoint_round_trip_without_pickle(tmp_path):
     torch.manual_seed(0)
     cfg = ModelConfig(latent=16, channels=(4, 8), n_steps=32, n_tasks=2)

@@ -82,6 +82,21 @@ class ModelConfig:
     # 512 steps does not have, is averaged before it reaches them (issue 33). Only the convolutions'
     # joint channels: the pca residual's linear code and the encoder_tip channels read x unfiltered
     encoder_smoothing: float = 0.0
+    # the encoder also reads, per joint, a robust estimate of its input's noise (the MAD of the
+    # second differences over time, Donoho & Johnstone 1994), as channels constant over time like
+    # the label: one network that knows whether a command is clean or noisy, so the denoising
+    # criterion (loop.input_noise) need not cost the clean commands their accuracy (issue 33)
+    encoder_noise_level: bool = False
+    # the encoder's joint channels clipped to [-c, c] in fit space (0 = not clipped): clean
+    # commands lie within 4.2 of the train mean in each joint's std (dataset normalisation), while
+    # the paper's Gaussian noise is 1-27 of them, so a clip at 5 leaves clean commands as they are
+    # and bounds what noise can push through the ReLUs (issue 33)
+    encoder_clip: float = 0.0
+    # a second encoder, of the same shape, reads the commands whose estimated noise (the
+    # encoder_noise_level estimate, its largest joint, the shards' units) lies above this level; 0 =
+    # one encoder. The denoising criterion's strong noise then trains that encoder and not the one
+    # that reads clean commands (issue 33)
+    denoising_encoder_above: float = 0.0
     # the decoder also writes the pen state: a head on the features of its last layer, detached
     # and clipped apart (the joints are fitted as without it), a pen-down logit per step, trained by
     # loss.pen_state_weight; generation's repair draws with it instead of reading the pen from
@@ -176,6 +191,11 @@ class TrainConfig:
     input_noise: float = 0.0
     input_noise_min: float = 1e-4
     input_noise_max: float = 0.01
+    # the noisy inputs' loss trains the encoder (and the prior) only: the decoder learns from the
+    # clean inputs' codes alone, so that it is not taught to hedge for the codes a noisy command
+    # gets; the encoder learns to send a noisy command where the decoder draws it clean (issue 33)
+    input_noise_encoder_only: bool = False
+    input_noise_gaussian: float = 0.5  # the share of the noisy trajectories that get Gaussian noise (the rest uniform)
 
 
 # Recipes: named overrides of the model / loss / loop sections (catalog ``train.recipes``). A
@@ -276,7 +296,7 @@ def model_from_dict(data: dict[str, Any] | None) -> ModelConfig:
         raise ConfigError(f"train.model.kernel = {cfg.kernel!r} with stride {cfg.stride!r}: the decoder cannot "
                           "undo the stride exactly; use an odd kernel (the paper's: kernel 5, stride 2)")
     _one_of("model", cfg, normalization=NORMALIZATIONS, residual=RESIDUALS, output=OUTPUTS, prior=PRIORS)
-    for name in ("encoder_tip", "pen_head"):
+    for name in ("encoder_tip", "pen_head", "encoder_noise_level"):
         if not isinstance(getattr(cfg, name), bool):
             raise ConfigError(f"train.model.{name} = {getattr(cfg, name)!r}: must be true or false")
     return cfg
@@ -305,7 +325,7 @@ def train_from_dict(data: dict[str, Any] | None) -> TrainConfig:
                           f"{cfg.input_noise_max!r}")
     if not (isinstance(cfg.preload, bool) or cfg.preload == "auto"):
         raise ConfigError(f"train.loop.preload = {cfg.preload!r}: must be true, false or auto")
-    for name in ("progress", "stream_copy"):
+    for name in ("progress", "stream_copy", "input_noise_encoder_only"):
         if not isinstance(getattr(cfg, name), bool):
             raise ConfigError(f"train.loop.{name} = {getattr(cfg, name)!r}: must be true or false")
     return cfg
@@ -315,7 +335,7 @@ def train_from_dict(data: dict[str, Any] | None) -> TrainConfig:
 _RANGES: dict[str, tuple[type, float | None, float | None, bool]] = {
     "model.kernel": (int, 1, None, False), "model.stride": (int, 1, None, False),
     "model.hidden": (int, 0, None, False), "model.encoder_dropout": (float, 0.0, 0.9, False),
-    "model.encoder_smoothing": (float, 0.0, 32.0, False), "model.blocks": (int, 0, None, False), "model.n_joints": (int, 1, None, False),
+    "model.encoder_smoothing": (float, 0.0, 32.0, False), "model.encoder_clip": (float, 0.0, None, False), "model.denoising_encoder_above": (float, 0.0, None, False), "model.blocks": (int, 0, None, False), "model.n_joints": (int, 1, None, False),
     "model.n_steps": (int, 1, None, False), "model.n_tasks": (int, 1, None, False),
     "loss.kl_weight": (float, 0, None, False), "loss.task_space_weight": (float, 0, None, False),
     "loss.kl_warmup_steps": (int, 0, None, False), "loss.free_bits": (float, 0, None, False),
@@ -331,7 +351,7 @@ _RANGES: dict[str, tuple[type, float | None, float | None, bool]] = {
     "loop.rmsprop_eps": (float, 0, None, True), "loop.patience": (int, 1, None, False),
     "loop.min_delta": (float, 0, None, False), "loop.seed": (int, 0, 2**63 - 1, False),
     "loop.threads": (int, 1, None, False), "loop.block_rows": (int, 1, None, False),
-    "loop.input_noise": (float, 0, 1, False), "loop.input_noise_min": (float, 0, None, True),
+    "loop.input_noise": (float, 0, 1, False), "loop.input_noise_gaussian": (float, 0, 1, False), "loop.input_noise_min": (float, 0, None, True),
     "loop.input_noise_max": (float, 0, None, True),
 }
 

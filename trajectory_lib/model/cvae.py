@@ -3,8 +3,9 @@
 Shapes (defaults; all derived from :class:`ModelConfig`, none hard-coded)::
 
     x (B, 512, 7) in [0, 1], y one-hot (B, T)
-    encode: [x [low-passed, encoder_smoothing] ; y repeated over time [; pen-tip path, encoder_tip]]
-            (B, 7 + T [+ 3], 512)
+    encode: [x [low-passed, encoder_smoothing] ; y repeated over time [; pen-tip path, encoder_tip]
+             [; log noise level per joint, encoder_noise_level]]
+            (B, 7 + T [+ 3] [+ 7], 512)
             -> Conv1d stride 2 + ReLU  x 4 -> (B, 256, 32) -> flatten
             -> [dense + ReLU if hidden] -> linear mu (B, k), linear log sigma^2 (B, k)
     reparameterize: z = mu + sigma * eps, eps ~ N(0, I)
@@ -57,6 +58,10 @@ from trajectory_lib.model.torch_fk import TorchFK
 # floor of a joint's fit scale, in the shards' units (0.1 % of the joint's range, ~0.5 mm at the tip)
 MIN_FIT_SCALE = 1e-3
 MIN_TIP_SCALE = 1e-3  # m: floor of a tip coordinate's scale (encoder_tip)
+# encoder_noise_level: the channels are (ln(sigma + NOISE_FLOOR) - ln(NOISE_CENTRE)) / NOISE_SPREAD,
+# sigma in the shards' units: clean commands (~1e-5) read about -1.5, the paper's Gaussian (0.1) +1.5
+NOISE_FLOOR, NOISE_CENTRE, NOISE_SPREAD = 1e-5, 1e-3, 3.0
+MAD_TO_SIGMA = 1.0 / (0.6745 * 6 ** 0.5)  # a second difference of white noise has std sqrt(6) sigma
 
 
 def gaussian_kernel(sigma: float) -> Tensor:
@@ -100,19 +105,7 @@ class CVAE(nn.Module):
             raise ValueError(f"kernel {k} with stride {s} cannot exactly double the length; use kernel >= stride")
         flat = cfg.channels[-1] * cfg.bottleneck_steps
 
-        layers: list[nn.Module] = []
-        c_in = cfg.n_joints + cfg.n_tasks + (3 if cfg.encoder_tip else 0)
-        for c in cfg.channels:
-            layers += [nn.Conv2d(c_in, c, (1, k), stride=(1, s), padding=(0, pad)), nn.ReLU()]
-            if cfg.encoder_dropout:
-                layers.append(nn.Dropout(cfg.encoder_dropout))
-            layers += [ResBlock(c) for _ in range(cfg.blocks)]
-            c_in = c
-        self.encoder = nn.Sequential(*layers)
-        self.encoder_dense = nn.Sequential(nn.Linear(flat, cfg.hidden), nn.ReLU()) if cfg.hidden else nn.Identity()
-        head_in = cfg.hidden or flat
-        self.mu = nn.Linear(head_in, cfg.latent)
-        self.logvar = nn.Linear(head_in, cfg.latent)
+        self.encoder, self.encoder_dense, self.mu, self.logvar = self._encoder_nets()
 
         dense: list[nn.Module] = []
         d_in = cfg.latent + cfg.n_tasks
@@ -160,6 +153,29 @@ class CVAE(nn.Module):
         if cfg.pen_head:  # built last: every other weight starts as without it (the same seeded draws)
             self.pen_decoder = self._pen_decoder()
             self.pen_decoder.to(memory_format=torch.channels_last)
+        if cfg.denoising_encoder_above:  # after every other weight, for the same reason
+            enc, dense, mu, logvar = self._encoder_nets()
+            self.denoising = nn.ModuleDict({"encoder": enc.to(memory_format=torch.channels_last),
+                                            "encoder_dense": dense, "mu": mu, "logvar": logvar})
+
+    def _encoder_nets(self) -> tuple[nn.Sequential, nn.Module, nn.Linear, nn.Linear]:
+        """q(z | x, y)'s networks: the strided convolutions, the dense layer (or the identity) and
+        the mu and log sigma^2 heads."""
+        cfg = self.cfg
+        k, s, pad = cfg.kernel, cfg.stride, (cfg.kernel - 1) // 2
+        layers: list[nn.Module] = []
+        c_in = (cfg.n_joints + cfg.n_tasks + (3 if cfg.encoder_tip else 0)
+                + (cfg.n_joints if cfg.encoder_noise_level else 0))
+        for c in cfg.channels:
+            layers += [nn.Conv2d(c_in, c, (1, k), stride=(1, s), padding=(0, pad)), nn.ReLU()]
+            if cfg.encoder_dropout:
+                layers.append(nn.Dropout(cfg.encoder_dropout))
+            layers += [ResBlock(c) for _ in range(cfg.blocks)]
+            c_in = c
+        flat = cfg.channels[-1] * cfg.bottleneck_steps
+        dense = nn.Sequential(nn.Linear(flat, cfg.hidden), nn.ReLU()) if cfg.hidden else nn.Identity()
+        head_in = cfg.hidden or flat
+        return nn.Sequential(*layers), dense, nn.Linear(head_in, cfg.latent), nn.Linear(head_in, cfg.latent)
 
     def _pen_decoder(self) -> nn.Sequential:
         """The pen head: a kernel-3 convolution and ReLU on the features the decoder's last layer
@@ -231,16 +247,37 @@ class CVAE(nn.Module):
         u = self.to_fit(x)
         if self.cfg.residual != "none":
             u = u - self._task_mean(y)
-        parts = [self._smoothed(u) if self.cfg.encoder_smoothing else u, y[:, None, :].expand(-1, x.shape[1], -1)]
+        v = self._smoothed(u) if self.cfg.encoder_smoothing else u
+        if self.cfg.encoder_clip:
+            v = v.clamp(-self.cfg.encoder_clip, self.cfg.encoder_clip)
+        parts = [v, y[:, None, :].expand(-1, x.shape[1], -1)]
         if self.cfg.encoder_tip:
             parts.append(self._tip_channels(x))
-        h = torch.cat(parts, dim=2)  # (B, L, 7 + T [+ 3])
-        h = self.encoder(h[:, None].permute(0, 3, 1, 2))  # (B, C, 1, L) in channels-last: no copy
-        # flatten in memory order (step-major): a view, not a copy
-        h = self.encoder_dense(h.permute(0, 2, 3, 1).reshape(len(h), -1))
+        if self.cfg.encoder_noise_level:
+            parts.append(self.noise_channels(x))
+        h = torch.cat(parts, dim=2)  # (B, L, 7 + T [+ 3] [+ 7])
+        if self.cfg.denoising_encoder_above:
+            noisy = self.noise_level(x).amax(dim=1) > self.cfg.denoising_encoder_above
+            mu = h.new_empty(len(h), self.cfg.latent)
+            logvar = h.new_empty(len(h), self.cfg.latent)
+            for rows, nets in ((~noisy, (self.encoder, self.encoder_dense, self.mu, self.logvar)),
+                               (noisy, tuple(self.denoising.values()))):
+                if bool(rows.any()):
+                    mu[rows], logvar[rows] = self._encode_with(nets, h[rows])
+        else:
+            mu, logvar = self._encode_with((self.encoder, self.encoder_dense, self.mu, self.logvar), h)
         if self.cfg.residual == "pca":
-            return u.reshape(len(u), -1) @ self.linear_E + self.mu(h), self.logvar(h)
-        return self.mu(h), self.logvar(h)
+            return u.reshape(len(u), -1) @ self.linear_E + mu, logvar
+        return mu, logvar
+
+    @staticmethod
+    def _encode_with(nets: tuple[nn.Module, ...], h: Tensor) -> tuple[Tensor, Tensor]:
+        """(mu, logvar) of the encoder ``nets`` (convolutions, dense, mu, logvar) for its input h (B, L, C)."""
+        conv, dense, mu, logvar = nets
+        h = conv(h[:, None].permute(0, 3, 1, 2))  # (B, C, 1, L) in channels-last: no copy
+        # flatten in memory order (step-major): a view, not a copy
+        h = dense(h.permute(0, 2, 3, 1).reshape(len(h), -1))
+        return mu(h), logvar(h)
 
     def _smoothed(self, u: Tensor) -> Tensor:
         """u (B, L, J) low-passed over time by the fixed kernel, each joint alone, the ends repeated."""
@@ -249,6 +286,21 @@ class CVAE(nn.Module):
         v = nn.functional.pad(u.transpose(1, 2), (half, half), mode="replicate")  # (B, J, L + 2 half)
         j = u.shape[2]
         return nn.functional.conv1d(v, w.expand(j, 1, -1), groups=j).transpose(1, 2)
+
+    @staticmethod
+    def noise_level(x: Tensor) -> Tensor:
+        """x (B, L, J) in the shards' units -> (B, J): each joint's noise standard deviation,
+        estimated robustly as median |second difference| / (0.6745 sqrt 6) (the MAD estimate of
+        Donoho & Johnstone 1994). A smooth path's second differences are ~1e-5; white noise's are
+        sqrt(6) sigma, so the median reads the noise and not the path's few fast steps."""
+        d2 = x[:, 2:] - 2 * x[:, 1:-1] + x[:, :-2]
+        return d2.abs().median(dim=1).values * MAD_TO_SIGMA
+
+    def noise_channels(self, x: Tensor) -> Tensor:
+        """The encoder_noise_level channels (B, L, J): the log noise level, constant over time."""
+        with torch.no_grad():  # an input feature, like the label
+            c = (torch.log(self.noise_level(x) + NOISE_FLOOR) - np.log(NOISE_CENTRE)) / NOISE_SPREAD
+        return c[:, None, :].expand(-1, x.shape[1], -1)
 
     def _tip_channels(self, x: Tensor) -> Tensor:
         """The pen-tip path of x (B, L, 7) in the shards' units, standardised: (B, L, 3)."""

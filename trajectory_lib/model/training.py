@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import nn
+from torch.func import functional_call
 
 from trajectory_lib import __version__
 from trajectory_lib.core.fileio import exclusive_lock
@@ -342,8 +344,11 @@ def _train_epoch(model: CVAE, opt: torch.optim.Optimizer, data: ShardBatches, lo
         for group in opt.param_groups:
             group["lr"] = lr
         x, label = x.to(device, non_blocking=True), label.to(device, non_blocking=True)
-        x_in = corrupt(x, train_cfg, gen) if train_cfg.input_noise > 0 else x
-        x_hat, pen, mu, logvar = model.forward_with_pen(x_in, label, generator=gen)  # the target stays the clean x
+        if train_cfg.input_noise > 0 and train_cfg.input_noise_encoder_only:
+            x, label, x_hat, pen, mu, logvar = _forward_noisy_encoder_only(model, x, label, train_cfg, gen)
+        else:
+            x_in = corrupt(x, train_cfg, gen) if train_cfg.input_noise > 0 else x
+            x_hat, pen, mu, logvar = model.forward_with_pen(x_in, label, generator=gen)  # the target stays the clean x
         parts = cvae_loss(loss_cfg, x_hat, x, mu, logvar, fk, kl_scale=kl_scale, fit_scale=scale,
                           prior=model.prior(model.one_hot(label)), pen_logit=pen)
         opt.zero_grad(set_to_none=True)
@@ -371,18 +376,56 @@ def _clip_groups(model: torch.nn.Module) -> list[list[torch.nn.Parameter]]:
 
 def corrupt(x: torch.Tensor, cfg: TrainConfig, gen: torch.Generator) -> torch.Tensor:
     """The denoising criterion's encoder input (Im et al. 2017; config.TrainConfig.input_noise):
-    a fraction of the trajectories get Gaussian or uniform noise, half each, at a level
+    a fraction of the trajectories get Gaussian or uniform noise (half each by default), at a level
     log-uniform in [input_noise_min, input_noise_max] (variance, peak), as the evaluation
     perturbs a command (evaluation/study.py ``perturb``); the rest stay clean."""
+    return corrupt_with_mask(x, cfg, gen)[0]
+
+
+class _Decode(nn.Module):
+    """The model's decoder as a module's forward, for torch.func.functional_call."""
+
+    def __init__(self, model: CVAE):
+        super().__init__()
+        self.model = model
+
+    def forward(self, z: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        return self.model.decode_with_pen(z, y)
+
+
+def _forward_noisy_encoder_only(model: CVAE, x: torch.Tensor, label: torch.Tensor, cfg: TrainConfig,
+                                gen: torch.Generator) -> tuple[torch.Tensor, ...]:
+    """``forward_with_pen`` under ``input_noise_encoder_only``: the batch reordered clean rows
+    first, the noisy rows decoded by the same weights detached, so their loss reaches the
+    encoder through z and not the decoder's weights. Returns (x, label, x_hat, pen, mu, logvar),
+    x and label in the new order (the loss is a mean over rows: the order does not change it)."""
+    x_in, noisy = corrupt_with_mask(x, cfg, gen)
+    order = torch.argsort(noisy.to(torch.int8), stable=True)
+    n_clean = int((~noisy).sum())
+    x, x_in, label = x[order], x_in[order], label[order]
+    y = model.one_hot(label)
+    mu, logvar = model.encode(x_in, y)
+    z = model.reparameterize(mu, logvar, gen)
+    x_clean, pen_clean = model.decode_with_pen(z[:n_clean], y[:n_clean])
+    frozen = {f"model.{k}": v.detach() for k, v in model.named_parameters()}
+    x_noisy, pen_noisy = functional_call(_Decode(model), frozen, (z[n_clean:], y[n_clean:]), strict=False)
+    x_hat = torch.cat([x_clean, x_noisy])
+    pen = None if pen_clean is None else torch.cat([pen_clean, pen_noisy])
+    return x, label, x_hat, pen, mu, logvar
+
+
+def corrupt_with_mask(x: torch.Tensor, cfg: TrainConfig, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`corrupt` and which rows it made noisy (B,) bool."""
     b = len(x)
     u = torch.rand((b, 3), generator=gen, device=x.device, dtype=x.dtype)
     lo, hi = math.log(cfg.input_noise_min), math.log(cfg.input_noise_max)
     level = torch.exp(lo + (hi - lo) * u[:, 1])
-    gaussian = u[:, 2] < 0.5
-    scale = torch.where(gaussian, level.sqrt(), level) * (u[:, 0] < cfg.input_noise)
+    gaussian = u[:, 2] < cfg.input_noise_gaussian
+    noisy = u[:, 0] < cfg.input_noise
+    scale = torch.where(gaussian, level.sqrt(), level) * noisy
     normal = torch.randn(x.shape, generator=gen, device=x.device, dtype=x.dtype)
     flat = 2 * torch.rand(x.shape, generator=gen, device=x.device, dtype=x.dtype) - 1
-    return x + scale[:, None, None] * torch.where(gaussian[:, None, None], normal, flat)
+    return x + scale[:, None, None] * torch.where(gaussian[:, None, None], normal, flat), noisy
 
 
 @torch.no_grad()
