@@ -351,6 +351,52 @@ def test_the_denoising_encoder_reads_the_noisy_commands_and_only_them():
     assert two.mu.weight.grad is None and float(two.denoising["mu"].weight.grad.abs().sum()) > 0
 
 
+def test_noisy_rows_train_only_the_encoder_under_input_noise_encoder_only():
+    """loop.input_noise_encoder_only (training.py): the noisy rows are decoded by detached weights,
+    so the decoder's gradients come from the clean rows alone, while the encoder gets both; the
+    corruption is the default's draw for draw, and input_noise_gaussian sets the noise kinds."""
+    from trajectory_lib.model.config import TrainConfig
+    from trajectory_lib.model.training import _forward_noisy_encoder_only, corrupt, corrupt_with_mask
+
+    torch.manual_seed(0)
+    model = CVAE(ModelConfig(latent=16, channels=(4, 8), n_steps=32, n_tasks=2, normalization="dataset"))
+    cfg = TrainConfig(input_noise=0.5, input_noise_encoder_only=True)
+    x, label = torch.rand(16, 32, 7), torch.tensor([0, 1] * 8)
+    x_in, noisy = corrupt_with_mask(x, cfg, torch.Generator().manual_seed(3))
+    assert torch.equal(x_in, corrupt(x, cfg, torch.Generator().manual_seed(3))) and 0 < int(noisy.sum()) < 16
+    assert torch.equal(x_in[~noisy], x[~noisy]) and not torch.equal(x_in[noisy], x[noisy])
+    x2, label2, x_hat, _, mu, _ = _forward_noisy_encoder_only(model, x, label, cfg, torch.Generator().manual_seed(3))
+    n_clean = int((~noisy).sum())
+    assert torch.equal(x2[:n_clean], x[~noisy]) and torch.equal(label2[n_clean:], label[noisy])
+    decoder = [p for n, p in model.named_parameters() if n.startswith("decoder")]
+    x_hat[n_clean:].sum().backward(retain_graph=True)
+    assert all(p.grad is None or float(p.grad.abs().sum()) == 0 for p in decoder)
+    assert float(model.mu.weight.grad.abs().sum()) > 0
+    x_hat[:n_clean].sum().backward()
+    assert all(float(p.grad.abs().sum()) > 0 for p in decoder if p.dim() > 1)
+    for share in (0.0, 1.0):  # uniform noise never exceeds its peak (<= 0.01); every Gaussian row does
+        x_in, noisy = corrupt_with_mask(torch.zeros(64, 32, 7), TrainConfig(input_noise=1.0, input_noise_gaussian=share),
+                                        torch.Generator().manual_seed(0))
+        peaks = x_in.abs().amax(dim=(1, 2))
+        assert bool(noisy.all()) and (bool((peaks <= 0.01).all()) if share == 0 else bool((peaks > 0.01).all()))
+
+
+def test_encoder_clip_leaves_commands_within_it_as_they_are():
+    """encoder_clip (cvae.py): a command within c of the fit offset encodes as without the clip;
+    one pushed past it encodes as the command clipped to c."""
+    cfg = ModelConfig(latent=16, channels=(4, 8), n_steps=32, n_tasks=2)
+    torch.manual_seed(0)
+    plain = CVAE(cfg)
+    torch.manual_seed(0)
+    clipped = CVAE(replace(cfg, encoder_clip=0.5))
+    y = plain.one_hot(torch.tensor([0, 1]))
+    inside = 0.3 * torch.rand(2, 32, 7)
+    assert torch.equal(clipped.encode(inside, y)[0], plain.encode(inside, y)[0])
+    outside = inside + 2.0
+    assert torch.equal(clipped.encode(outside, y)[0], plain.encode(outside.clamp(-0.5, 0.5), y)[0])
+    assert not torch.equal(clipped.encode(outside, y)[0], plain.encode(outside, y)[0])
+
+
 def test_weights_and_checkpoint_round_trip_without_pickle(tmp_path):
     torch.manual_seed(0)
     cfg = ModelConfig(latent=16, channels=(4, 8), n_steps=32, n_tasks=2)
