@@ -397,6 +397,28 @@ def test_encoder_clip_leaves_commands_within_it_as_they_are():
     assert not torch.equal(clipped.encode(outside, y)[0], plain.encode(outside, y)[0])
 
 
+def test_encoder_subspace_is_an_orthogonal_projection_around_the_task_mean():
+    """encoder_subspace (cvae.py): m_y + (x - m_y) U U^T keeps a command in the subspace (around
+    its task's mean) as it is, is idempotent, and keeps m / D of white noise's energy."""
+    cfg = ModelConfig(latent=16, channels=(4, 8), n_steps=32, n_tasks=2, encoder_subspace=8)
+    model = CVAE(cfg)
+    d = 32 * 7
+    gen = torch.Generator().manual_seed(0)
+    U = torch.linalg.qr(torch.randn(d, 8, generator=gen, dtype=torch.float64))[0]
+    means = torch.rand(2, d, generator=gen, dtype=torch.float64)
+    model.double().fit_subspace(means.numpy(), U.numpy())
+    y = model.one_hot(torch.tensor([1, 0])).double()
+    inside = (means[[1, 0]] + torch.randn(2, 8, generator=gen, dtype=torch.float64) @ U.t()).view(2, 32, 7)
+    assert torch.allclose(model.projected(inside, y), inside, atol=1e-12)
+    noise = torch.randn(2000, 32, 7, generator=gen, dtype=torch.float64)
+    labels = model.one_hot(torch.zeros(2000, dtype=torch.long)).double()
+    kept = model.projected(means[0].view(32, 7) + noise, labels) - means[0].view(32, 7)
+    assert torch.allclose(model.projected(means[0].view(32, 7) + kept, labels) - means[0].view(32, 7), kept, atol=1e-10)
+    assert abs(float(kept.square().sum() / noise.square().sum()) - 8 / d) < 0.005
+    assert model.encode(inside, y)[0].shape == (2, 16)
+    assert {"subspace_mean", "subspace_U"} <= model.state_dict().keys()  # they travel with the weights
+
+
 def test_weights_and_checkpoint_round_trip_without_pickle(tmp_path):
     torch.manual_seed(0)
     cfg = ModelConfig(latent=16, channels=(4, 8), n_steps=32, n_tasks=2)

@@ -97,6 +97,11 @@ class ModelConfig:
     # one encoder. The denoising criterion's strong noise then trains that encoder and not the one
     # that reads clean commands (issue 33)
     denoising_encoder_above: float = 0.0
+    # the encoder's joint channels read the command projected onto the leading principal subspace
+    # of this many components of the train split's residuals from the task means (the shards'
+    # units; 0 = as it is): white input noise keeps only m / 3584 of its energy, while a clean
+    # command, which lies near that subspace, keeps nearly all of its (a PCA denoiser; issue 33)
+    encoder_subspace: int = 0
     # the decoder also writes the pen state: a head on the features of its last layer, detached
     # and clipped apart (the joints are fitted as without it), a pen-down logit per step, trained by
     # loss.pen_state_weight; generation's repair draws with it instead of reading the pen from
@@ -335,7 +340,7 @@ def train_from_dict(data: dict[str, Any] | None) -> TrainConfig:
 _RANGES: dict[str, tuple[type, float | None, float | None, bool]] = {
     "model.kernel": (int, 1, None, False), "model.stride": (int, 1, None, False),
     "model.hidden": (int, 0, None, False), "model.encoder_dropout": (float, 0.0, 0.9, False),
-    "model.encoder_smoothing": (float, 0.0, 32.0, False), "model.encoder_clip": (float, 0.0, None, False), "model.denoising_encoder_above": (float, 0.0, None, False), "model.blocks": (int, 0, None, False), "model.n_joints": (int, 1, None, False),
+    "model.encoder_smoothing": (float, 0.0, 32.0, False), "model.encoder_clip": (float, 0.0, None, False), "model.denoising_encoder_above": (float, 0.0, None, False), "model.encoder_subspace": (int, 0, None, False), "model.blocks": (int, 0, None, False), "model.n_joints": (int, 1, None, False),
     "model.n_steps": (int, 1, None, False), "model.n_tasks": (int, 1, None, False),
     "loss.kl_weight": (float, 0, None, False), "loss.task_space_weight": (float, 0, None, False),
     "loss.kl_warmup_steps": (int, 0, None, False), "loss.free_bits": (float, 0, None, False),

@@ -148,6 +148,9 @@ class CVAE(nn.Module):
         if cfg.prior == "learned":  # starts as N(0, I)
             self.prior_mu = nn.Parameter(torch.zeros(cfg.n_tasks, cfg.latent))
             self.prior_logvar = nn.Parameter(torch.zeros(cfg.n_tasks, cfg.latent))
+        if cfg.encoder_subspace:  # the train split's (task means, orthonormal basis U (D, m)): fit_statistics
+            self.register_buffer("subspace_mean", torch.zeros(cfg.n_tasks, d))
+            self.register_buffer("subspace_U", torch.zeros(d, cfg.encoder_subspace))
         if cfg.encoder_smoothing:  # fixed by the config: neither a weight nor in the weights file
             self.register_buffer("smoothing_kernel", gaussian_kernel(cfg.encoder_smoothing), persistent=False)
         if cfg.pen_head:  # built last: every other weight starts as without it (the same seeded draws)
@@ -219,6 +222,20 @@ class CVAE(nn.Module):
             self.linear_W.copy_(W / per_value)
             self.linear_E.copy_(E * per_value)
 
+    @torch.no_grad()
+    def fit_subspace(self, task_mean_flat: np.ndarray, basis: np.ndarray) -> None:
+        """encoder_subspace's buffers: each task's mean trajectory (T, D) and the residuals'
+        leading principal directions (D, m), orthonormal, the shards' units (pca.residual_components)."""
+        self.subspace_mean.copy_(torch.as_tensor(task_mean_flat))
+        self.subspace_U.copy_(torch.as_tensor(basis))
+
+    def projected(self, x: Tensor, y: Tensor) -> Tensor:
+        """x (B, L, J) projected onto the encoder_subspace: m_y + (x - m_y) U U^T."""
+        m = y @ self.subspace_mean.to(x.dtype)
+        r = x.reshape(len(x), -1) - m
+        U = self.subspace_U.to(x.dtype)
+        return (m + (r @ U) @ U.t()).view_as(x)
+
     def to_fit(self, x: Tensor) -> Tensor:
         """Shard values -> the space the network fits (identity for the paper's limits)."""
         if self.cfg.normalization == "dataset":
@@ -247,7 +264,13 @@ class CVAE(nn.Module):
         u = self.to_fit(x)
         if self.cfg.residual != "none":
             u = u - self._task_mean(y)
-        v = self._smoothed(u) if self.cfg.encoder_smoothing else u
+        v = u
+        if self.cfg.encoder_subspace:
+            v = self.to_fit(self.projected(x, y))
+            if self.cfg.residual != "none":
+                v = v - self._task_mean(y)
+        if self.cfg.encoder_smoothing:
+            v = self._smoothed(v)
         if self.cfg.encoder_clip:
             v = v.clamp(-self.cfg.encoder_clip, self.cfg.encoder_clip)
         parts = [v, y[:, None, :].expand(-1, x.shape[1], -1)]

@@ -112,14 +112,7 @@ def fit_pca_on(data: ShardBatches, latent: int) -> PCAModel:
     """Fit the baseline on an open split: task means, then the leading eigenpairs of the
     residual covariance (``principal_components``)."""
     n_steps, n_joints = data.sample_shape
-    _, _, task_mean = split_moments(data)
-    mean_flat = task_mean.reshape(len(data.tasks), -1)
-    d = n_steps * n_joints
-    if latent >= d:
-        raise ValueError(f"latent {latent} must be below the data dimension {d}")
-    residuals = (x.numpy().reshape(len(x), -1).astype(np.float64) - mean_flat[label.numpy()]
-                 for x, label in data.epoch(0, 0, shuffle=False))
-    lam_top, U, s2, explained = principal_components(residuals, data.n_samples, d, latent)
+    mean_flat, (lam_top, U, s2, explained) = residual_components(data, latent)
     tasks, version = data.tasks, data.dataset_version
     lam_k = np.maximum(lam_top, s2 + 1e-12)
     model = PCAModel(PCAConfig(latent, len(tasks), n_steps, n_joints))
@@ -131,6 +124,20 @@ def fit_pca_on(data: ShardBatches, latent: int) -> PCAModel:
     model.meta = {"tasks": tasks, "dataset_version": version, "eigenvalues": lam_top.tolist(), "noise_var": s2,
                   "explained": explained}
     return model.eval()
+
+
+def residual_components(data: ShardBatches, k: int) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, float, float]]:
+    """(each task's mean trajectory flattened (T, D), ``principal_components`` of the residuals
+    from it) of an open split, in the shards' units."""
+    n_steps, n_joints = data.sample_shape
+    _, _, task_mean = split_moments(data)
+    mean_flat = task_mean.reshape(len(data.tasks), -1)
+    d = n_steps * n_joints
+    if k >= d:
+        raise ValueError(f"latent {k} must be below the data dimension {d}")
+    residuals = (x.numpy().reshape(len(x), -1).astype(np.float64) - mean_flat[label.numpy()]
+                 for x, label in data.epoch(0, 0, shuffle=False))
+    return mean_flat, principal_components(residuals, data.n_samples, d, k)
 
 
 def principal_components(residuals: Iterable[np.ndarray], n: int, d: int, k: int

@@ -47,7 +47,7 @@ from trajectory_lib.model.checkpoint import (CHECKPOINT, SIDECAR, WEIGHTS, confi
 from trajectory_lib.model.config import LossConfig, ModelConfig, TrainConfig, check_pen_head
 from trajectory_lib.model.cvae import CVAE
 from trajectory_lib.model.data import ShardBatches, split_moments
-from trajectory_lib.model.pca import fit_pca_on
+from trajectory_lib.model.pca import fit_pca_on, residual_components
 from trajectory_lib.model.losses import cvae_loss
 from trajectory_lib.model.torch_fk import TorchFK
 
@@ -289,6 +289,9 @@ def _initial_model(model_cfg: ModelConfig, train_cfg: TrainConfig, train_data: S
             baseline = fit_pca_on(train_data, model_cfg.latent)
             linear = (baseline.W.detach(), baseline.E.detach())
         model.fit_statistics(*split_moments(train_data), linear=linear)
+    if model_cfg.encoder_subspace:
+        task_mean_flat, (_, basis, _, _) = residual_components(train_data, model_cfg.encoder_subspace)
+        model.fit_subspace(task_mean_flat, basis)
     model = model.to(device)
     return model, (copy.deepcopy(model).eval() if train_cfg.ema_decay > 0 else None)
 
