@@ -59,7 +59,7 @@ from trajectory_lib.model.torch_fk import TorchFK
 MIN_FIT_SCALE = 1e-3
 MIN_TIP_SCALE = 1e-3  # m: floor of a tip coordinate's scale (encoder_tip)
 # encoder_noise_level: the channels are (ln(sigma + NOISE_FLOOR) - ln(NOISE_CENTRE)) / NOISE_SPREAD,
-# sigma in the shards' units: clean commands (~1e-5) read about -1.5, the paper's Gaussian (0.1) +1.5
+# sigma in the shards' units: clean commands (sigma 0, at the floor) read -1.5, the paper's Gaussian (0.1) +1.5
 NOISE_FLOOR, NOISE_CENTRE, NOISE_SPREAD = 1e-5, 1e-3, 3.0
 MAD_TO_SIGMA = 1.0 / (0.6745 * 6 ** 0.5)  # a second difference of white noise has std sqrt(6) sigma
 
@@ -314,8 +314,8 @@ class CVAE(nn.Module):
     def noise_level(x: Tensor) -> Tensor:
         """x (B, L, J) in the shards' units -> (B, J): each joint's noise standard deviation,
         estimated robustly as median |second difference| / (0.6745 sqrt 6) (the MAD estimate of
-        Donoho & Johnstone 1994). A smooth path's second differences are ~1e-5; white noise's are
-        sqrt(6) sigma, so the median reads the noise and not the path's few fast steps."""
+        Donoho & Johnstone 1994). A resampled command is piecewise linear, its second differences 0
+        but at its corners; white noise's are sqrt(6) sigma, so the median reads the noise."""
         d2 = x[:, 2:] - 2 * x[:, 1:-1] + x[:, :-2]
         return d2.abs().median(dim=1).values * MAD_TO_SIGMA
 
