@@ -189,10 +189,9 @@ train:
       loss: {kl_weight: 0.1, kl_warmup_steps: 1000, free_bits: 0.05, tip_weight: 5000.0, tip_temperature: 0.005}
       # and the denoising criterion: half the encoder's inputs noisy (Gaussian or uniform, level
       # log-uniform in [1e-4, 0.02]), the target clean: under the paper's Gaussian noise 45.9 -> 10.0
-      # cm on val for +0.2 cm clean (docs/experiments.md point 17); 4,000 steps, not 3,000: val 3.50 ->
-      # 3.46 cm clean and 10.14 -> 10.08 Gaussian, two seeds each (point 24)
+      # cm on val for +0.2 cm clean (docs/experiments.md point 17)
       loop: {optimizer: adamw, learning_rate: 0.002, weight_decay: 0.0001, lr_schedule: warmup_cosine,
-             warmup_steps: 100, max_steps: 4000, grad_clip: 100.0, monitor: val_tip_max,
+             warmup_steps: 100, max_steps: 3000, grad_clip: 100.0, monitor: val_tip_max,
              patience: 1000000, patience_steps: 600, input_noise: 0.5, input_noise_max: 0.02}
       # at 128 the linear code is strong: the CVAE starts as pca-latent128 and learns what it
       # misses (3.09 vs fit's 3.69 and pca's 3.26 cm; at 16-64 it does not help: docs/experiments.md)
