@@ -13,7 +13,8 @@ Shapes (defaults; all derived from :class:`ModelConfig`, none hard-coded)::
             -> ConvTranspose1d stride 2 + ReLU x 3 -> ConvTranspose1d to 7 channels -> sigmoid
             -> x_hat (B, 512, 7)
 
-See config.py for the choices the paper leaves open.
+See config.py for the choices the paper leaves open, encoder_input.py for the fixed transforms the
+encoder may read its input through (smoothing, noise level, a principal subspace).
 
 Fit space. The network never sees the shards' values directly: ``to_fit`` maps them to the
 space it is trained in, and ``decode`` maps its output back, so every caller (evaluation,
@@ -53,23 +54,12 @@ import torch
 from torch import Tensor, nn
 
 from trajectory_lib.model.config import ModelConfig
+from trajectory_lib.model.encoder_input import gaussian_kernel, noise_channels, noise_level, projected, smoothed
 from trajectory_lib.model.torch_fk import TorchFK
 
 # floor of a joint's fit scale, in the shards' units (0.1 % of the joint's range, ~0.5 mm at the tip)
 MIN_FIT_SCALE = 1e-3
 MIN_TIP_SCALE = 1e-3  # m: floor of a tip coordinate's scale (encoder_tip)
-# encoder_noise_level: the channels are (ln(sigma + NOISE_FLOOR) - ln(NOISE_CENTRE)) / NOISE_SPREAD,
-# sigma in the shards' units: clean commands (sigma 0, at the floor) read -1.5, the paper's Gaussian (0.1) +1.5
-NOISE_FLOOR, NOISE_CENTRE, NOISE_SPREAD = 1e-5, 1e-3, 3.0
-MAD_TO_SIGMA = 1.0 / (0.6745 * 6 ** 0.5)  # a second difference of white noise has std sqrt(6) sigma
-
-
-def gaussian_kernel(sigma: float) -> Tensor:
-    """A normalised Gaussian of standard deviation ``sigma`` steps, cut at 3 sigma (odd length)."""
-    half = max(1, int(np.ceil(3 * sigma)))
-    t = torch.arange(-half, half + 1, dtype=torch.float64)
-    w = torch.exp(-0.5 * (t / sigma) ** 2)
-    return (w / w.sum()).float()
 
 
 class ResBlock(nn.Module):
@@ -230,11 +220,8 @@ class CVAE(nn.Module):
         self.subspace_U.copy_(torch.as_tensor(basis))
 
     def projected(self, x: Tensor, y: Tensor) -> Tensor:
-        """x (B, L, J) projected onto the encoder_subspace: m_y + (x - m_y) U U^T."""
-        m = y @ self.subspace_mean.to(x.dtype)
-        r = x.reshape(len(x), -1) - m
-        U = self.subspace_U.to(x.dtype)
-        return (m + (r @ U) @ U.t()).view_as(x)
+        """x (B, L, J) projected onto the encoder_subspace (encoder_input.py)."""
+        return projected(x, y, self.subspace_mean, self.subspace_U)
 
     def to_fit(self, x: Tensor) -> Tensor:
         """Shard values -> the space the network fits (identity for the paper's limits)."""
@@ -303,27 +290,10 @@ class CVAE(nn.Module):
         return mu(h), logvar(h)
 
     def _smoothed(self, u: Tensor) -> Tensor:
-        """u (B, L, J) low-passed over time by the fixed kernel, each joint alone, the ends repeated."""
-        w = self.smoothing_kernel.to(u.dtype)
-        half = (len(w) - 1) // 2
-        v = nn.functional.pad(u.transpose(1, 2), (half, half), mode="replicate")  # (B, J, L + 2 half)
-        j = u.shape[2]
-        return nn.functional.conv1d(v, w.expand(j, 1, -1), groups=j).transpose(1, 2)
+        return smoothed(u, self.smoothing_kernel)
 
-    @staticmethod
-    def noise_level(x: Tensor) -> Tensor:
-        """x (B, L, J) in the shards' units -> (B, J): each joint's noise standard deviation,
-        estimated robustly as median |second difference| / (0.6745 sqrt 6) (the MAD estimate of
-        Donoho & Johnstone 1994). A resampled command is piecewise linear, its second differences 0
-        but at its corners; white noise's are sqrt(6) sigma, so the median reads the noise."""
-        d2 = x[:, 2:] - 2 * x[:, 1:-1] + x[:, :-2]
-        return d2.abs().median(dim=1).values * MAD_TO_SIGMA
-
-    def noise_channels(self, x: Tensor) -> Tensor:
-        """The encoder_noise_level channels (B, L, J): the log noise level, constant over time."""
-        with torch.no_grad():  # an input feature, like the label
-            c = (torch.log(self.noise_level(x) + NOISE_FLOOR) - np.log(NOISE_CENTRE)) / NOISE_SPREAD
-        return c[:, None, :].expand(-1, x.shape[1], -1)
+    noise_level = staticmethod(noise_level)
+    noise_channels = staticmethod(noise_channels)
 
     def _tip_channels(self, x: Tensor) -> Tensor:
         """The pen-tip path of x (B, L, 7) in the shards' units, standardised: (B, L, 3)."""
