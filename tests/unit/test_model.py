@@ -417,6 +417,8 @@ def test_encoder_subspace_is_an_orthogonal_projection_around_the_task_mean():
     assert abs(float(kept.square().sum() / noise.square().sum()) - 8 / d) < 0.005
     assert model.encode(inside, y)[0].shape == (2, 16)
     assert {"subspace_mean", "subspace_U"} <= model.state_dict().keys()  # they travel with the weights
+    with pytest.raises(ConfigError, match="encoder_subspace"):  # one line, not a traceback from the fit
+        model_from_dict({"encoder_subspace": 512 * 7})
 
 
 def test_weights_and_checkpoint_round_trip_without_pickle(tmp_path):

@@ -301,6 +301,10 @@ def model_from_dict(data: dict[str, Any] | None) -> ModelConfig:
         raise ConfigError(f"train.model.kernel = {cfg.kernel!r} with stride {cfg.stride!r}: the decoder cannot "
                           "undo the stride exactly; use an odd kernel (the paper's: kernel 5, stride 2)")
     _one_of("model", cfg, normalization=NORMALIZATIONS, residual=RESIDUALS, output=OUTPUTS, prior=PRIORS)
+    if _is_int(cfg.encoder_subspace) and _is_int(cfg.n_steps) and _is_int(cfg.n_joints) \
+            and cfg.encoder_subspace >= cfg.n_steps * cfg.n_joints:
+        raise ConfigError(f"train.model.encoder_subspace = {cfg.encoder_subspace!r}: must be below the command's "
+                          f"{cfg.n_steps * cfg.n_joints} values (n_steps x n_joints)")
     for name in ("encoder_tip", "pen_head", "encoder_noise_level"):
         if not isinstance(getattr(cfg, name), bool):
             raise ConfigError(f"train.model.{name} = {getattr(cfg, name)!r}: must be true or false")

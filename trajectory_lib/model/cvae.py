@@ -263,11 +263,12 @@ class CVAE(nn.Module):
         parts = [v, y[:, None, :].expand(-1, x.shape[1], -1)]
         if self.cfg.encoder_tip:
             parts.append(self._tip_channels(x))
+        sigma = self.noise_level(x) if self.cfg.encoder_noise_level or self.cfg.denoising_encoder_above else None
         if self.cfg.encoder_noise_level:
-            parts.append(self.noise_channels(x))
+            parts.append(self.noise_channels(x, sigma))
         h = torch.cat(parts, dim=2)  # (B, L, 7 + T [+ 3] [+ 7])
         if self.cfg.denoising_encoder_above:
-            noisy = self.noise_level(x).amax(dim=1) > self.cfg.denoising_encoder_above
+            noisy = sigma.amax(dim=1) > self.cfg.denoising_encoder_above
             mu = h.new_empty(len(h), self.cfg.latent)
             logvar = h.new_empty(len(h), self.cfg.latent)
             for rows, nets in ((~noisy, (self.encoder, self.encoder_dense, self.mu, self.logvar)),

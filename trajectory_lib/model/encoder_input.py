@@ -52,9 +52,10 @@ def noise_level(x: Tensor) -> Tensor:
 
 
 @torch.no_grad()  # an input feature, like the label
-def noise_channels(x: Tensor) -> Tensor:
-    """The log noise level of x (B, L, J), scaled to about [-1.5, 1.5], constant over time: (B, L, J)."""
-    c = (torch.log(noise_level(x) + NOISE_FLOOR) - np.log(NOISE_CENTRE)) / NOISE_SPREAD
+def noise_channels(x: Tensor, sigma: Tensor | None = None) -> Tensor:
+    """The log noise level of x (B, L, J), scaled to about [-1.5, 1.5], constant over time: (B, L, J).
+    ``sigma``: ``noise_level(x)`` when the caller has it already."""
+    c = (torch.log((noise_level(x) if sigma is None else sigma) + NOISE_FLOOR) - np.log(NOISE_CENTRE)) / NOISE_SPREAD
     return c[:, None, :].expand(-1, x.shape[1], -1)
 
 

@@ -134,7 +134,7 @@ def residual_components(data: ShardBatches, k: int) -> tuple[np.ndarray, tuple[n
     mean_flat = task_mean.reshape(len(data.tasks), -1)
     d = n_steps * n_joints
     if k >= d:
-        raise ValueError(f"latent {k} must be below the data dimension {d}")
+        raise ValueError(f"{k} components must be below the data dimension {d}")
     residuals = (x.numpy().reshape(len(x), -1).astype(np.float64) - mean_flat[label.numpy()]
                  for x, label in data.epoch(0, 0, shuffle=False))
     return mean_flat, principal_components(residuals, data.n_samples, d, k)
