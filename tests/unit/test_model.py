@@ -326,6 +326,36 @@ def test_encoder_noise_level_reads_white_noise_and_not_a_piecewise_linear_path()
         model_from_dict({"encoder_noise_level": 1})
 
 
+def test_the_noise_conditional_decoder_reads_the_commands_noise_and_draws_clean_by_default():
+    """decoder_noise_level (cvae.py): forward decodes with the input's noise level, a clean command's
+    level reads as no level at all (what a prior's new drawing gets), a noisy one's changes the
+    drawing, and the evaluation's sampler passes it (the default model has none to pass)."""
+    from trajectory_lib.evaluation.sampling import Sampler
+
+    cfg = ModelConfig(latent=16, channels=(4, 8), n_steps=64, n_tasks=2, decoder_noise_level=True)
+    torch.manual_seed(0)
+    model = CVAE(cfg).eval()
+    t = torch.arange(64, dtype=torch.float32) / 64
+    clean = torch.stack([torch.where(t < 0.5, 0.3 + 0.2 * t, 0.5 - 0.1 * t)] * 7, dim=1)[None].expand(2, -1, -1)
+    noisy = clean + 0.1 * torch.randn(2, 64, 7, generator=torch.Generator().manual_seed(0))
+    label = torch.tensor([0, 1])
+    y = model.one_hot(label)
+    z = torch.randn(2, 16, generator=torch.Generator().manual_seed(1))
+    assert float(model.input_noise(clean).max()) < 1e-7  # float32 rounding of a piecewise-linear path
+    assert torch.allclose(model.decode(z, y), model.decode(z, y, model.input_noise(clean)), atol=1e-5)
+    assert not torch.allclose(model.decode(z, y), model.decode(z, y, model.input_noise(noisy)), atol=1e-4)
+    x_hat, mu, logvar = model(noisy, label, generator=torch.Generator().manual_seed(2))
+    z_drawn = model.reparameterize(mu, logvar, torch.Generator().manual_seed(2))
+    assert torch.allclose(x_hat, model.decode(z_drawn, y, model.input_noise(noisy)))
+    sampler = Sampler(model, np.eye(3))
+    mu_noisy = model.encode(noisy, y)[0]
+    assert np.allclose(sampler.from_mean(noisy.numpy(), label.numpy()),
+                       model.decode(mu_noisy, y, model.input_noise(noisy)).detach().numpy(), atol=1e-6)
+    assert CVAE(replace(cfg, decoder_noise_level=False)).input_noise(noisy) is None
+    with pytest.raises(ConfigError, match="decoder_noise_level"):
+        model_from_dict({"decoder_noise_level": "yes"})
+
+
 def test_the_denoising_encoder_reads_the_noisy_commands_and_only_them():
     """denoising_encoder_above (cvae.py): clean rows get the codes of the same model without the
     second encoder (built last, so the shared weights are the same seeded draws), noisy rows the

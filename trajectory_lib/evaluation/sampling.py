@@ -61,24 +61,36 @@ class Sampler:
         return self._refined[key]
 
     @torch.no_grad()
-    def decode(self, z: torch.Tensor, label: np.ndarray) -> np.ndarray:
-        """z (N, k), labels (N,) -> normalised trajectories (N, L, 7), in batches."""
+    def decode(self, z: torch.Tensor, label: np.ndarray, noise: torch.Tensor | None = None) -> np.ndarray:
+        """z (N, k), labels (N,) -> normalised trajectories (N, L, 7), in batches. ``noise``: the
+        redrawn commands' noise level (N, 7) for a model whose decoder reads it (input_noise)."""
         y = self.model.one_hot(torch.as_tensor(label, device=self.device))
         out = [self.model.decode(z[i:i + self.batch_size], y[i:i + self.batch_size])
+               if noise is None else
+               self.model.decode(z[i:i + self.batch_size], y[i:i + self.batch_size], noise[i:i + self.batch_size])
                for i in range(0, len(z), self.batch_size)]
         return torch.cat(out).cpu().numpy()
+
+    @torch.no_grad()
+    def input_noise(self, x: np.ndarray) -> torch.Tensor | None:
+        """What the model's decoder reads of the commands x (C, L, 7) besides their codes, or None."""
+        if not hasattr(self.model, "input_noise"):
+            return None
+        return self.model.input_noise(torch.as_tensor(x, dtype=torch.float32, device=self.device))
 
     def posterior(self, x: np.ndarray, label: np.ndarray, n: int, generator: torch.Generator) -> np.ndarray:
         """n samples of q(z | x, y) per command, decoded: (C, L, 7) -> (C, n, L, 7) normalised."""
         mu, logvar = self.encode(x, label)
         eps = torch.randn((len(mu), n, mu.shape[1]), generator=generator, device=self.device, dtype=mu.dtype)
         z = (mu[:, None] + torch.exp(0.5 * logvar)[:, None] * eps).reshape(-1, mu.shape[1])
-        return self.decode(z, np.repeat(label, n)).reshape(len(x), n, *x.shape[1:])
+        noise = self.input_noise(x)
+        noise = None if noise is None else noise.repeat_interleave(n, dim=0)
+        return self.decode(z, np.repeat(label, n), noise).reshape(len(x), n, *x.shape[1:])
 
     def from_mean(self, x: np.ndarray, label: np.ndarray) -> np.ndarray:
         """Reconstruction from z = mu (no sampling): (C, L, 7) normalised."""
         mu, _ = self.encode(x, label)
-        return self.decode(mu, label)
+        return self.decode(mu, label, self.input_noise(x))
 
     @torch.no_grad()
     def poses(self, x: np.ndarray) -> Poses:

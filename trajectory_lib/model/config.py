@@ -102,6 +102,11 @@ class ModelConfig:
     # units; 0 = as it is): white input noise keeps only m / 3584 of its energy, while a clean
     # command, which lies near that subspace, keeps nearly all of its (a PCA denoiser; issue 33)
     encoder_subspace: int = 0
+    # the decoder also reads the encoder_noise_level estimate of the command it redraws (the same
+    # channels, one value per joint, appended to [z, y]; clean: the floor, as when generating from
+    # a prior): a noisy command's code may then be drawn as the blur its noise leaves, and a
+    # clean one sharply, by one network (a noise-conditional decoder; issue 33)
+    decoder_noise_level: bool = False
     # the decoder also writes the pen state: a head on the features of its last layer, detached
     # and clipped apart (the joints are fitted as without it), a pen-down logit per step, trained by
     # loss.pen_state_weight; generation's repair draws with it instead of reading the pen from
@@ -305,7 +310,7 @@ def model_from_dict(data: dict[str, Any] | None) -> ModelConfig:
             and cfg.encoder_subspace >= cfg.n_steps * cfg.n_joints:
         raise ConfigError(f"train.model.encoder_subspace = {cfg.encoder_subspace!r}: must be below the command's "
                           f"{cfg.n_steps * cfg.n_joints} values (n_steps x n_joints)")
-    for name in ("encoder_tip", "pen_head", "encoder_noise_level"):
+    for name in ("encoder_tip", "pen_head", "encoder_noise_level", "decoder_noise_level"):
         if not isinstance(getattr(cfg, name), bool):
             raise ConfigError(f"train.model.{name} = {getattr(cfg, name)!r}: must be true or false")
     return cfg

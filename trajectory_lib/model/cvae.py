@@ -9,7 +9,7 @@ Shapes (defaults; all derived from :class:`ModelConfig`, none hard-coded)::
             -> Conv1d stride 2 + ReLU  x 4 -> (B, 256, 32) -> flatten
             -> [dense + ReLU if hidden] -> linear mu (B, k), linear log sigma^2 (B, k)
     reparameterize: z = mu + sigma * eps, eps ~ N(0, I)
-    decode: [z ; y] -> dense + ReLU -> (B, 256, 32)
+    decode: [z ; y [; log noise level per joint, decoder_noise_level]] -> dense + ReLU -> (B, 256, 32)
             -> ConvTranspose1d stride 2 + ReLU x 3 -> ConvTranspose1d to 7 channels -> sigmoid
             -> x_hat (B, 512, 7)
 
@@ -98,7 +98,7 @@ class CVAE(nn.Module):
         self.encoder, self.encoder_dense, self.mu, self.logvar = self._encoder_nets()
 
         dense: list[nn.Module] = []
-        d_in = cfg.latent + cfg.n_tasks
+        d_in = cfg.latent + cfg.n_tasks + (cfg.n_joints if cfg.decoder_noise_level else 0)
         if cfg.hidden:
             dense += [nn.Linear(d_in, cfg.hidden), nn.ReLU()]
             d_in = cfg.hidden
@@ -323,13 +323,23 @@ class CVAE(nn.Module):
         eps = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
         return mu + torch.exp(0.5 * logvar) * eps
 
-    def decode(self, z: Tensor, y: Tensor) -> Tensor:
-        """z (B, k), y one-hot (B, T) -> x_hat (B, n_steps, n_joints) as in the shards."""
-        return self.decode_with_pen(z, y)[0]
+    def input_noise(self, x: Tensor) -> Tensor | None:
+        """What :meth:`decode` reads of the command x (B, L, J) it redraws: its noise level (B, J)
+        under ``decoder_noise_level``, else None."""
+        return self.noise_level(x) if self.cfg.decoder_noise_level else None
 
-    def decode_with_pen(self, z: Tensor, y: Tensor) -> tuple[Tensor, Tensor | None]:
+    def decode(self, z: Tensor, y: Tensor, noise: Tensor | None = None) -> Tensor:
+        """z (B, k), y one-hot (B, T) -> x_hat (B, n_steps, n_joints) as in the shards. ``noise``: the
+        redrawn command's :meth:`input_noise` (B, J); None = a clean command (and new drawings)."""
+        return self.decode_with_pen(z, y, noise)[0]
+
+    def decode_with_pen(self, z: Tensor, y: Tensor, noise: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
         """:meth:`decode` and the pen head's pen-down logits (B, n_steps) (None without ``pen_head``)."""
-        h = self.decoder_dense(torch.cat([z, y], dim=1))
+        parts = [z, y]
+        if self.cfg.decoder_noise_level:
+            sigma = z.new_zeros(len(z), self.cfg.n_joints) if noise is None else noise.to(z.dtype)
+            parts.append(self.noise_channels(sigma[:, None, :], sigma)[:, 0])  # (B, J), as the encoder reads it
+        h = self.decoder_dense(torch.cat(parts, dim=1))
         # step-major like the encoder's flatten: a channels-last (B, C, 1, L) view, no copy
         h = h.view(len(z), 1, self.cfg.bottleneck_steps, self.cfg.channels[-1]).permute(0, 3, 1, 2)
         for layer in self.decoder[:-1]:
@@ -358,7 +368,7 @@ class CVAE(nn.Module):
         y = self.one_hot(label)
         mu, logvar = self.encode(x, y)
         z = self.reparameterize(mu, logvar, generator)
-        x_hat, pen = self.decode_with_pen(z, y)
+        x_hat, pen = self.decode_with_pen(z, y, self.input_noise(x))
         return x_hat, pen, mu, logvar
 
 

@@ -392,8 +392,9 @@ class _Decode(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, z: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        return self.model.decode_with_pen(z, y)
+    def forward(self, z: torch.Tensor, y: torch.Tensor, noise: torch.Tensor | None
+                ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        return self.model.decode_with_pen(z, y, noise)
 
 
 def _forward_noisy_encoder_only(model: CVAE, x: torch.Tensor, label: torch.Tensor, cfg: TrainConfig,
@@ -409,9 +410,12 @@ def _forward_noisy_encoder_only(model: CVAE, x: torch.Tensor, label: torch.Tenso
     y = model.one_hot(label)
     mu, logvar = model.encode(x_in, y)
     z = model.reparameterize(mu, logvar, gen)
-    x_clean, pen_clean = model.decode_with_pen(z[:n_clean], y[:n_clean])
+    noise = model.input_noise(x_in)
+    x_clean, pen_clean = model.decode_with_pen(z[:n_clean], y[:n_clean], None if noise is None else noise[:n_clean])
     frozen = {f"model.{k}": v.detach() for k, v in model.named_parameters()}
-    x_noisy, pen_noisy = functional_call(_Decode(model), frozen, (z[n_clean:], y[n_clean:]), strict=False)
+    x_noisy, pen_noisy = functional_call(_Decode(model), frozen,
+                                         (z[n_clean:], y[n_clean:], None if noise is None else noise[n_clean:]),
+                                         strict=False)
     x_hat = torch.cat([x_clean, x_noisy])
     pen = None if pen_clean is None else torch.cat([pen_clean, pen_noisy])
     return x, label, x_hat, pen, mu, logvar
@@ -481,7 +485,7 @@ def _evaluate(model: CVAE, data: ShardBatches, loss_cfg: LossConfig, fk: TorchFK
         x_hat, pen, mu, logvar = model.forward_with_pen(x, label, generator=gen)
         sums.add(cvae_loss(loss_cfg, x_hat, x, mu, logvar, fk, with_task_space=True, fit_scale=scale,
                            prior=model.prior(model.one_hot(label)), pen_logit=pen), len(x))
-        d = fk.tip_distances(model.decode(mu, model.one_hot(label)), x)  # (B, L), m
+        d = fk.tip_distances(model.decode(mu, model.one_hot(label), model.input_noise(x)), x)  # (B, L), m
         tip_max.append(d.amax(dim=1))
         tip_mean.append(d.mean(dim=1))
         mus.append(mu)
