@@ -185,17 +185,14 @@ train:
     fit:                            # learns the command (docs/experiments.md): dataset-standardised joints,
       # a linear head, KL weight 0.1 with warm-up and free bits, a smooth-max pen-tip error term,
       # and a learned per-task prior p(z | y), so that drawings sampled from the prior are feasible
-      model: {normalization: dataset, residual: none, output: linear, prior: learned,
-              encoder_noise_level: true, decoder_noise_level: true}
+      model: {normalization: dataset, residual: none, output: linear, prior: learned}
       loss: {kl_weight: 0.1, kl_warmup_steps: 1000, free_bits: 0.05, tip_weight: 5000.0, tip_temperature: 0.005}
       # and the denoising criterion: half the encoder's inputs noisy (Gaussian or uniform, level
       # log-uniform in [1e-4, 0.02]), the target clean: under the paper's Gaussian noise 45.9 -> 10.0
-      # cm on val for +0.2 cm clean (docs/experiments.md point 17); the encoder and the decoder both
-      # read the command's estimated noise level, and 6,000 steps run their whole cosine: clean val
-      # 3.54 -> 3.28 cm and Gaussian val 10.20 -> 9.76 (point 25)
+      # cm on val for +0.2 cm clean (docs/experiments.md point 17)
       loop: {optimizer: adamw, learning_rate: 0.002, weight_decay: 0.0001, lr_schedule: warmup_cosine,
-             warmup_steps: 100, max_steps: 6000, grad_clip: 100.0, monitor: val_tip_max,
-             patience: 1000000, input_noise: 0.5, input_noise_max: 0.02}
+             warmup_steps: 100, max_steps: 3000, grad_clip: 100.0, monitor: val_tip_max,
+             patience: 1000000, patience_steps: 600, input_noise: 0.5, input_noise_max: 0.02}
       # at 128 the linear code is strong: the CVAE starts as pca-latent128 and learns what it
       # misses (3.09 vs fit's 3.69 and pca's 3.26 cm; at 16-64 it does not help: docs/experiments.md)
       by_latent: {128: {model: {residual: pca}}}

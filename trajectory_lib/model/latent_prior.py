@@ -178,7 +178,7 @@ def train_codes(model: nn.Module, x: np.ndarray, label: np.ndarray, per_drawing:
 
 WEIGHTS, SIDECAR = "latent_prior.safetensors", "latent_prior.json"
 KINDS = ("parzen", "diffusion")
-PARZEN_SCALE = 1.2  # bandwidth / the task's code spacing, chosen on val (docs/experiments.md points 21, 25)
+PARZEN_SCALE = 1.0  # bandwidth / the task's code spacing, chosen on val (docs/experiments.md point 21)
 
 
 def code_spacing(codes: Tensor) -> float:
