@@ -65,10 +65,9 @@ class Sampler:
         """z (N, k), labels (N,) -> normalised trajectories (N, L, 7), in batches. ``noise``: the
         redrawn commands' noise level (N, 7) for a model whose decoder reads it (input_noise)."""
         y = self.model.one_hot(torch.as_tensor(label, device=self.device))
-        out = [self.model.decode(z[i:i + self.batch_size], y[i:i + self.batch_size])
-               if noise is None else
-               self.model.decode(z[i:i + self.batch_size], y[i:i + self.batch_size], noise[i:i + self.batch_size])
-               for i in range(0, len(z), self.batch_size)]
+        b = self.batch_size
+        out = [self.model.decode(z[i:i + b], y[i:i + b], *(() if noise is None else (noise[i:i + b],)))
+               for i in range(0, len(z), b)]
         return torch.cat(out).cpu().numpy()
 
     @torch.no_grad()
