@@ -260,6 +260,9 @@ generate:
   # points 18 and 21), model (the recipe's own
   # p(z | y): fit's learned diagonal Gaussian, N(0, I) for the paper's) or diffusion
   prior: parzen
+  # the parzen prior's bandwidth over each task's code spacing (null: model/latent_prior.py
+  # PARZEN_SCALE, 1.0, chosen on val for fit; 1.2 for fit at 6,000 steps: docs/experiments.md point 25)
+  parzen_scale: null
   feasibility:                      # trajectory_lib/simulation/feasibility.py
     max_joint_step: 0.25            # rad between consecutive steps (the build's bound)
     pen_down_height: 0.002          # m: tip at most this above the surface (over the canvas) = pen down

@@ -59,6 +59,7 @@ def latent_prior(model_uri: str, manifest_path: str, data_root: str, kind: str =
     from dataclasses import asdict
 
     from trajectory_lib.core.hashing import settings_key
+    from trajectory_lib.generation.config import GenerateConfig
     from trajectory_lib.generation.run import fit_latent_prior
     from trajectory_lib.model.latent_prior import PARZEN_SCALE, DiffusionConfig
     from trajectory_lib.model.registry import mlflow_client, run_id_of
@@ -68,10 +69,12 @@ def latent_prior(model_uri: str, manifest_path: str, data_root: str, kind: str =
     uri = registry_uri(catalog)
     run_id = run_id_of(model_uri, mlflow_client(uri))
     version = json.loads(open(manifest_path).read())["dataset_version"]
-    settings = {"kind": kind, **({"bandwidth_scale": PARZEN_SCALE} if kind == "parzen" else asdict(DiffusionConfig()))}
+    scale = GenerateConfig.from_dict(catalog.generate_defaults).parzen_scale or PARZEN_SCALE
+    settings = {"kind": kind, **({"bandwidth_scale": scale} if kind == "parzen" else asdict(DiffusionConfig()))}
     folder = catalog.path("latent_prior", dataset_version=version, run_id=run_id, settings_key=settings_key(settings))
     found = (folder / "latent_prior.json").exists()
-    folder = fit_latent_prior(model_uri, uri, manifest_path, folder, progress=logger.info, kind=kind)
+    folder = fit_latent_prior(model_uri, uri, manifest_path, folder, progress=logger.info, kind=kind,
+                              bandwidth_scale=scale)
     logger.info("%s latent prior of %s (run %s) %s: %s", kind, model_uri, run_id, "found" if found else "fitted",
                 folder)
     return str(folder)

@@ -542,3 +542,28 @@ def test_a_build_publishing_while_a_streaming_training_reads_loses_no_file(built
 
     assert main(["dataset", "gc", "--data-root", str(root)]) == 0
     assert verify(versions.version_manifest(pointer.parent, old)) == []
+
+
+def test_the_parzen_prior_takes_the_catalogs_bandwidth_scale(trained, tmp_path, monkeypatch):
+    """generate.parzen_scale (null: latent_prior.PARZEN_SCALE) sets each task's Parzen width as that
+    multiple of its code spacing, and a prior fitted at another scale is another folder, not a
+    stale cache hit."""
+    from tasks.generate import latent_prior
+    from tests.shared_roots import small_catalog
+    from trajectory_lib.model.latent_prior import PARZEN_SCALE
+
+    manifest = str(Catalog.load(trained).path("shard_manifest", format="simplified"))
+    uri = "models:/cvae-latent16-fit@champion"
+    default = Path(latent_prior(uri, manifest, str(trained)))
+    monkeypatch.setenv("TRAJECTORY_CATALOG", str(small_catalog(tmp_path / "wider.yaml",
+                                                               generate={"parzen_scale": 2 * PARZEN_SCALE})))
+    wider = Path(latent_prior(uri, manifest, str(trained)))
+    a, b = (json.loads((folder / "latent_prior.json").read_text()) for folder in (default, wider))
+    assert wider != default and a["config"]["bandwidth_scale"] == PARZEN_SCALE
+    assert b["config"]["bandwidth_scale"] == 2 * PARZEN_SCALE
+    assert a["bandwidths"].keys() == b["bandwidths"].keys() == set(CATS)
+    assert all(b["bandwidths"][t] == pytest.approx(2 * a["bandwidths"][t], abs=2e-4) for t in CATS)
+    monkeypatch.setenv("TRAJECTORY_CATALOG", str(small_catalog(tmp_path / "bad.yaml", generate={"parzen_scale": 0})))
+    from trajectory_lib.core.config import ConfigError
+    with pytest.raises(ConfigError, match="generate.parzen_scale = 0: must be"):
+        latent_prior(uri, manifest, str(trained))

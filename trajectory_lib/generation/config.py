@@ -23,6 +23,9 @@ class GenerateConfig:
     # docs/experiments.md point 18), "model" (the recipe's own p(z | y): the learned diagonal
     # Gaussian of fit, N(0, I) of the paper's) or "diffusion" (model/latent_prior.py)
     prior: str = "parzen"
+    # the parzen prior's bandwidth over each task's code spacing; None: model/latent_prior.py
+    # PARZEN_SCALE, chosen on val for fit (docs/experiments.md points 21 and 25)
+    parzen_scale: float | None = None
     feasibility: FeasibilityConfig = FeasibilityConfig()
     timing: TimingConfig = TimingConfig()
     repair: RepairConfig = RepairConfig()  # `repair: false` or a mapping of RepairConfig's fields
@@ -31,10 +34,12 @@ class GenerateConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None) -> "GenerateConfig":
         d = dict(d or {})
-        reject_unknown(d, {"n", "seed", "prior", "feasibility", "timing", "repair", "animation"}, "generate keys",
-                       show_allowed=True)
+        reject_unknown(d, {"n", "seed", "prior", "parzen_scale", "feasibility", "timing", "repair", "animation"},
+                       "generate keys", show_allowed=True)
         if d.get("prior", cls.prior) not in PRIORS:
             raise ConfigError(f"generate.prior = {d['prior']!r}: must be one of {list(PRIORS)}")
+        if d.get("parzen_scale") is not None:
+            check_range("generate", "parzen_scale", d["parzen_scale"], {"parzen_scale": (float, 0.0, None, True)})
         for k in ("n", "seed"):
             if k in d:
                 check_range("generate", k, d[k], {"n": (int, 1, None, False), "seed": (int, 0, None, False)})
@@ -54,7 +59,8 @@ class GenerateConfig:
                 tim[k] = tuple(float(x) for x in v)
         if "scale" in tim:
             check_range("generate.timing", "scale", tim["scale"], {"scale": (float, 0.0, 1.0, True)})
-        return cls(n=d.get("n", cls.n), seed=d.get("seed", cls.seed), prior=d.get("prior", cls.prior), feasibility=FeasibilityConfig(**feas),
+        return cls(n=d.get("n", cls.n), seed=d.get("seed", cls.seed), prior=d.get("prior", cls.prior),
+                   parzen_scale=None if d.get("parzen_scale") is None else float(d["parzen_scale"]), feasibility=FeasibilityConfig(**feas),
                    timing=TimingConfig(**tim), repair=repair, animation=_animation_config(d.get("animation", True)))
 
     def to_dict(self) -> dict[str, Any]:

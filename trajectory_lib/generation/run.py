@@ -80,8 +80,9 @@ def _latent_prior(folder: str | os.PathLike[str], meta: dict[str, Any]) -> Any:
 
 
 def fit_latent_prior(model_uri: str, uri: str, manifest_path: str | os.PathLike[str], folder: str | os.PathLike[str],
-                     progress: Any = None, kind: str = "parzen") -> Path:
-    """The latent prior of a registered model: found in ``folder``, or fitted and saved there."""
+                     progress: Any = None, kind: str = "parzen", bandwidth_scale: float | None = None) -> Path:
+    """The latent prior of a registered model: found in ``folder``, or fitted and saved there
+    (``bandwidth_scale``: the parzen prior's, None = latent_prior.PARZEN_SCALE)."""
     from trajectory_lib.model import latent_prior
     from trajectory_lib.model.registry import load_model
 
@@ -90,7 +91,8 @@ def fit_latent_prior(model_uri: str, uri: str, manifest_path: str | os.PathLike[
         return folder
     with pinned(manifest_path) as manifest_path:
         model, meta = load_model(model_uri, uri, manifest_path=manifest_path)
-        prior = latent_prior.fit_for(model, str(manifest_path), progress=progress, kind=kind)
+        scale = latent_prior.PARZEN_SCALE if bandwidth_scale is None else bandwidth_scale
+        prior = latent_prior.fit_for(model, str(manifest_path), progress=progress, kind=kind, bandwidth_scale=scale)
         return latent_prior.save(prior, folder, {"run_id": meta["run_id"], "model_uri": model_uri,
                                                  "dataset_version": meta["dataset_version"]})
 
