@@ -548,9 +548,15 @@ def test_the_parzen_prior_takes_the_catalogs_bandwidth_scale(trained, tmp_path, 
     """generate.parzen_scale (null: latent_prior.PARZEN_SCALE) sets each task's Parzen width as that
     multiple of its code spacing, and a prior fitted at another scale is another folder, not a
     stale cache hit."""
-    from tasks.generate import latent_prior
+    from prefect import flow
+
+    from tasks.generate import latent_prior as latent_prior_task
     from tests.shared_roots import small_catalog
     from trajectory_lib.model.latent_prior import PARZEN_SCALE
+
+    @flow(name="parzen-prior")  # as the generate flows call it
+    def latent_prior(uri: str, manifest: str, root: str) -> str:
+        return latent_prior_task(uri, manifest, root)
 
     manifest = str(Catalog.load(trained).path("shard_manifest", format="simplified"))
     uri = "models:/cvae-latent16-fit@champion"
