@@ -107,8 +107,7 @@ def mu_tip_errors(model: torch.nn.Module, manifest: Path, split: str, refinement
             x = torch.as_tensor(x_all[i:i + 256])
             y = model.one_hot(torch.as_tensor(lab_all[i:i + 256].astype(np.int64)))
             mu, _ = refine_posterior(model, x, y, *refinement, fk=fk) if refinement else model.encode(x, y)
-            noise = model.input_noise(x) if hasattr(model, "input_noise") else None  # pca has none
-            d = fk.tip_distances(model.decode(mu, y, *(() if noise is None else (noise,))), x)
+            d = fk.tip_distances(model.decode(mu, y, model.input_noise(x)), x)
             mx.append(d.amax(1))
             mn.append(d.mean(1))
     return 100 * float(torch.cat(mx).mean()), 100 * float(torch.cat(mn).mean())

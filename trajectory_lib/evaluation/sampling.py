@@ -66,15 +66,13 @@ class Sampler:
         redrawn commands' noise level (N, 7) for a model whose decoder reads it (input_noise)."""
         y = self.model.one_hot(torch.as_tensor(label, device=self.device))
         b = self.batch_size
-        out = [self.model.decode(z[i:i + b], y[i:i + b], *(() if noise is None else (noise[i:i + b],)))
+        out = [self.model.decode(z[i:i + b], y[i:i + b], None if noise is None else noise[i:i + b])
                for i in range(0, len(z), b)]
         return torch.cat(out).cpu().numpy()
 
     @torch.no_grad()
     def input_noise(self, x: np.ndarray) -> torch.Tensor | None:
         """What the model's decoder reads of the commands x (C, L, 7) besides their codes, or None."""
-        if not hasattr(self.model, "input_noise"):
-            return None
         return self.model.input_noise(torch.as_tensor(x, dtype=torch.float32, device=self.device))
 
     def posterior(self, x: np.ndarray, label: np.ndarray, n: int, generator: torch.Generator) -> np.ndarray:

@@ -54,7 +54,7 @@ import torch
 from torch import Tensor, nn
 
 from trajectory_lib.model.config import ModelConfig
-from trajectory_lib.model.encoder_input import gaussian_kernel, noise_channels, noise_level, projected, smoothed
+from trajectory_lib.model.encoder_input import gaussian_kernel, noise_channels, noise_code, noise_level, projected, smoothed
 from trajectory_lib.model.torch_fk import TorchFK
 
 # floor of a joint's fit scale, in the shards' units (0.1 % of the joint's range, ~0.5 mm at the tip)
@@ -246,8 +246,9 @@ class CVAE(nn.Module):
     def one_hot(self, label: Tensor) -> Tensor:
         return nn.functional.one_hot(label.long(), self.cfg.n_tasks).to(self.mu.weight.dtype)
 
-    def encode(self, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
-        """x (B, n_steps, n_joints) as in the shards, y one-hot (B, T) -> mu, logvar (B, k)."""
+    def encode(self, x: Tensor, y: Tensor, noise: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """x (B, n_steps, n_joints) as in the shards, y one-hot (B, T) -> mu, logvar (B, k).
+        ``noise``: ``noise_level(x)`` when the caller has it already."""
         u = self.to_fit(x)
         if self.cfg.residual != "none":
             u = u - self._task_mean(y)
@@ -263,7 +264,8 @@ class CVAE(nn.Module):
         parts = [v, y[:, None, :].expand(-1, x.shape[1], -1)]
         if self.cfg.encoder_tip:
             parts.append(self._tip_channels(x))
-        sigma = self.noise_level(x) if self.cfg.encoder_noise_level or self.cfg.denoising_encoder_above else None
+        sigma = noise if noise is not None else (
+            self.noise_level(x) if self.cfg.encoder_noise_level or self.cfg.denoising_encoder_above else None)
         if self.cfg.encoder_noise_level:
             parts.append(self.noise_channels(x, sigma))
         h = torch.cat(parts, dim=2)  # (B, L, 7 + T [+ 3] [+ 7])
@@ -338,7 +340,7 @@ class CVAE(nn.Module):
         parts = [z, y]
         if self.cfg.decoder_noise_level:
             sigma = z.new_zeros(len(z), self.cfg.n_joints) if noise is None else noise.to(z.dtype)
-            parts.append(self.noise_channels(sigma[:, None, :], sigma)[:, 0])  # (B, J), as the encoder reads it
+            parts.append(noise_code(sigma))  # (B, J), as the encoder reads it
         h = self.decoder_dense(torch.cat(parts, dim=1))
         # step-major like the encoder's flatten: a channels-last (B, C, 1, L) view, no copy
         h = h.view(len(z), 1, self.cfg.bottleneck_steps, self.cfg.channels[-1]).permute(0, 3, 1, 2)
@@ -366,9 +368,10 @@ class CVAE(nn.Module):
                          ) -> tuple[Tensor, Tensor | None, Tensor, Tensor]:
         """:meth:`forward` with the pen head's logits: (x_hat, pen logits or None, mu, logvar)."""
         y = self.one_hot(label)
-        mu, logvar = self.encode(x, y)
+        noise = self.input_noise(x)  # computed once, read by both ends
+        mu, logvar = self.encode(x, y, noise)
         z = self.reparameterize(mu, logvar, generator)
-        x_hat, pen = self.decode_with_pen(z, y, self.input_noise(x))
+        x_hat, pen = self.decode_with_pen(z, y, noise)
         return x_hat, pen, mu, logvar
 
 

@@ -3,7 +3,7 @@ of its input (cvae.py ``encode``; each an option of config.ModelConfig, off by d
 
 - ``smoothed``: a low-pass over time by a normalised Gaussian (``encoder_smoothing``; an
   anti-aliasing filter before strided convolutions, Zhang 2019);
-- ``noise_level`` / ``noise_channels``: each joint's noise standard deviation, estimated by the
+- ``noise_level`` / ``noise_code`` / ``noise_channels``: each joint's noise standard deviation, estimated by the
   median absolute second difference (the MAD estimate of Donoho & Johnstone 1994,
   ``encoder_noise_level``);
 - ``projected``: the command projected onto the train residuals' leading principal directions
@@ -52,10 +52,16 @@ def noise_level(x: Tensor) -> Tensor:
 
 
 @torch.no_grad()  # an input feature, like the label
+def noise_code(sigma: Tensor) -> Tensor:
+    """Noise levels sigma (B, J), the shards' units -> their logs scaled to about [-1.5, 1.5] (B, J)."""
+    return (torch.log(sigma + NOISE_FLOOR) - np.log(NOISE_CENTRE)) / NOISE_SPREAD
+
+
+@torch.no_grad()
 def noise_channels(x: Tensor, sigma: Tensor | None = None) -> Tensor:
-    """The log noise level of x (B, L, J), scaled to about [-1.5, 1.5], constant over time: (B, L, J).
-    ``sigma``: ``noise_level(x)`` when the caller has it already."""
-    c = (torch.log((noise_level(x) if sigma is None else sigma) + NOISE_FLOOR) - np.log(NOISE_CENTRE)) / NOISE_SPREAD
+    """:func:`noise_code` of x (B, L, J), constant over time: (B, L, J). ``sigma``:
+    ``noise_level(x)`` when the caller has it already."""
+    c = noise_code(noise_level(x) if sigma is None else sigma)
     return c[:, None, :].expand(-1, x.shape[1], -1)
 
 

@@ -52,8 +52,7 @@ def refine_posterior(model: torch.nn.Module, x: Tensor, y: Tensor, loss_cfg: Los
     with torch.no_grad():
         mu, logvar = model.encode(x, y)
         prior = model.prior(y)
-        noise = model.input_noise(x) if hasattr(model, "input_noise") else None
-        decoder_extra = () if noise is None else (noise,)  # what the decoder reads besides (z, y)
+        noise = model.input_noise(x)  # what the decoder reads of x besides the code
     if refinement.steps == 0:
         return mu, logvar
     cfg = replace(loss_cfg, free_bits=0.0)
@@ -63,7 +62,7 @@ def refine_posterior(model: torch.nn.Module, x: Tensor, y: Tensor, loss_cfg: Los
     opt = torch.optim.Adam([z], lr=refinement.learning_rate)
     with torch.enable_grad():
         for step in range(refinement.steps + 1):  # the objective at steps 0 (the encoder's) .. steps
-            parts = cvae_loss(cfg, model.decode(z, y, *decoder_extra), x, z, logvar, fk=fk,
+            parts = cvae_loss(cfg, model.decode(z, y, noise), x, z, logvar, fk=fk,
                               fit_scale=model.loss_fit_scale(), prior=prior)
             each = parts["total_each"].detach()
             better = each < best  # NaN never is: a diverged code keeps its best finite step

@@ -71,7 +71,11 @@ class PCAModel(nn.Module):
         mu = r @ self.E
         return mu, self.post_logvar.expand_as(mu)
 
-    def decode(self, z: Tensor, y: Tensor) -> Tensor:
+    def input_noise(self, x: Tensor) -> None:
+        """The CVAE's interface (cvae.py): the linear decoder reads nothing of the command but its code."""
+        return None
+
+    def decode(self, z: Tensor, y: Tensor, noise: None = None) -> Tensor:
         return (y @ self.task_mean + z @ self.W.t()).reshape(len(z), self.cfg.n_steps, self.cfg.n_joints)
 
     def forward(self, x: Tensor, label: Tensor, generator: torch.Generator | None = None
@@ -98,7 +102,10 @@ class TaskMeanModel(nn.Module):
         mu = torch.zeros((len(x), self.pca.cfg.latent), dtype=y.dtype, device=y.device)
         return mu, torch.full_like(mu, -80.0)  # sigma e^-40: sampled codes are the point 0
 
-    def decode(self, z: Tensor, y: Tensor) -> Tensor:
+    def input_noise(self, x: Tensor) -> None:
+        return None
+
+    def decode(self, z: Tensor, y: Tensor, noise: None = None) -> Tensor:
         return self.pca.decode(torch.zeros_like(z), y)
 
 
