@@ -92,10 +92,12 @@ def test_stream_copy_gives_the_shards_batches_and_is_rewritten_when_damaged(data
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
-def test_loss_falls_and_best_weights_are_safetensors(dataset, tmp_path):
+@pytest.mark.parametrize("loop", [{}, {"optimizer": "adamw", "precision": "bfloat16", "fused_optimizer": True}],
+                         ids=["float32", "bfloat16-fused-adamw"])
+def test_loss_falls_and_best_weights_are_safetensors(dataset, tmp_path, loop):
     manifest, tasks = dataset
     seen = []
-    result = train(TINY, LossConfig(), replace(LOOP, epochs=6), manifest, tmp_path, callbacks=[seen.append],
+    result = train(TINY, LossConfig(), replace(LOOP, epochs=6, **loop), manifest, tmp_path, callbacks=[seen.append],
                    tasks=tasks)
     totals = [m.train["total"] for m in result.history]
     assert [m.epoch for m in seen] == [1, 2, 3, 4, 5, 6]

@@ -14,7 +14,7 @@ import torch
 
 from trajectory_lib.core.config import ConfigError
 from trajectory_lib.model.checkpoint import load_checkpoint, load_weights, save_checkpoint, save_weights
-from trajectory_lib.model.config import LATENT_SIZES, LossConfig, ModelConfig, TrainSection, model_from_dict
+from trajectory_lib.model.config import LATENT_SIZES, LossConfig, ModelConfig, TrainSection, model_from_dict, train_from_dict
 from trajectory_lib.model.cvae import CVAE
 from trajectory_lib.model.losses import cvae_loss, kl_divergence
 from trajectory_lib.model.torch_fk import TorchFK
@@ -354,6 +354,36 @@ def test_the_noise_conditional_decoder_reads_the_commands_noise_and_draws_clean_
     assert CVAE(replace(cfg, decoder_noise_level=False)).input_noise(noisy) is None
     with pytest.raises(ConfigError, match="decoder_noise_level"):
         model_from_dict({"decoder_noise_level": "yes"})
+
+
+def test_bfloat16_training_keeps_the_code_and_the_joints_in_float32():
+    """loop.precision bfloat16 (training.py): under the loop's autocast the convolutions run in
+    bfloat16 but the code heads and the output layer in float32 (cvae.py _float32), so the joints
+    are not rounded to bfloat16's 3 digits; outside an autocast nothing changes; bad values are one
+    config line."""
+    cfg = ModelConfig(latent=16, channels=(4, 8), n_steps=64, n_tasks=2)
+    torch.manual_seed(0)
+    model = CVAE(cfg)
+    x = 0.5 + 0.03 * torch.randn(3, 64, 7, generator=torch.Generator().manual_seed(0))
+    label = torch.tensor([0, 1, 0])
+    seen: dict[str, torch.dtype] = {}
+    hooks = [m.register_forward_hook(lambda mod, inp, out, name=name: seen.__setitem__(name, out.dtype))
+             for name, m in (("first conv", model.encoder[0]), ("mu", model.mu), ("output", model.decoder[-1]))]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        x_hat, mu, logvar = model(x, label, generator=torch.Generator().manual_seed(1))
+    assert seen == {"first conv": torch.bfloat16, "mu": torch.float32, "output": torch.float32}
+    assert x_hat.dtype == mu.dtype == logvar.dtype == torch.float32
+    reference, *_ = model(x, label, generator=torch.Generator().manual_seed(1))
+    assert float((x_hat - reference).abs().max()) < 0.01  # bfloat16 features, the same network
+    assert float((x_hat - reference).abs().max()) > 0  # and it did run in bfloat16
+    for h in hooks:
+        h.remove()
+    model(x, label)
+    assert set(seen.values()) == {torch.float32}
+    with pytest.raises(ConfigError, match="precision"):
+        train_from_dict({"precision": "float16"})
+    with pytest.raises(ConfigError, match="fused_optimizer"):
+        train_from_dict({"fused_optimizer": "yes"})
 
 
 def test_the_denoising_encoder_reads_the_noisy_commands_and_only_them():

@@ -40,6 +40,7 @@ PRIORS = ("standard", "learned")
 OPTIMIZERS = ("rmsprop", "adamw")
 LR_SCHEDULES = ("constant", "warmup_cosine")
 MONITORS = ("val_loss", "val_tip_max")
+PRECISIONS = ("float32", "bfloat16")
 SPLIT_NAMES = ("train", "val", "test")
 
 
@@ -206,6 +207,12 @@ class TrainConfig:
     # gets; the encoder learns to send a noisy command where the decoder draws it clean (issue 33)
     input_noise_encoder_only: bool = False
     input_noise_gaussian: float = 0.5  # the share of the noisy trajectories that get Gaussian noise (the rest uniform)
+    # the network's forward pass in training: float32, or bfloat16 autocast (convolutions and dense
+    # layers in bfloat16, weights, loss, gradients and optimiser state in float32; ~1.4x the steps
+    # per second on an AVX-512 BF16 CPU: benchmarks/train_step_options.py). Validation and
+    # evaluation always run in float32
+    precision: Literal["float32", "bfloat16"] = "float32"
+    fused_optimizer: bool = False  # AdamW's fused kernel (one pass over the weights; ~5 % per step on CPU)
 
 
 # Recipes: named overrides of the model / loss / loop sections (catalog ``train.recipes``). A
@@ -330,7 +337,7 @@ def train_from_dict(data: dict[str, Any] | None) -> TrainConfig:
             raise ConfigError(f"train.loop.{name} = {getattr(cfg, name)!r}: must be one of {list(SPLIT_NAMES)}")
     if cfg.device not in DEVICES:
         raise ConfigError(f"train.loop.device = {cfg.device!r}: must be one of {list(DEVICES)}")
-    _one_of("loop", cfg, optimizer=OPTIMIZERS, lr_schedule=LR_SCHEDULES, monitor=MONITORS)
+    _one_of("loop", cfg, optimizer=OPTIMIZERS, lr_schedule=LR_SCHEDULES, monitor=MONITORS, precision=PRECISIONS)
     if cfg.ema_decay >= 1:  # the range check admits 1.0: an average that never leaves the initial weights
         raise ConfigError(f"train.loop.ema_decay = {cfg.ema_decay!r}: must be a number in [0, 1) "
                           "(0 turns the moving average off)")
@@ -339,7 +346,7 @@ def train_from_dict(data: dict[str, Any] | None) -> TrainConfig:
                           f"{cfg.input_noise_max!r}")
     if not (isinstance(cfg.preload, bool) or cfg.preload == "auto"):
         raise ConfigError(f"train.loop.preload = {cfg.preload!r}: must be true, false or auto")
-    for name in ("progress", "stream_copy", "input_noise_encoder_only"):
+    for name in ("progress", "stream_copy", "input_noise_encoder_only", "fused_optimizer"):
         if not isinstance(getattr(cfg, name), bool):
             raise ConfigError(f"train.loop.{name} = {getattr(cfg, name)!r}: must be true or false")
     return cfg

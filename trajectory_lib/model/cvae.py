@@ -290,7 +290,9 @@ class CVAE(nn.Module):
         h = conv(h[:, None].permute(0, 3, 1, 2))  # (B, C, 1, L) in channels-last: no copy
         # flatten in memory order (step-major): a view, not a copy
         h = dense(h.permute(0, 2, 3, 1).reshape(len(h), -1))
-        return mu(h), logvar(h)
+        with _float32(h):  # the code itself at full precision under a bfloat16 autocast
+            h = h.float()
+            return mu(h), logvar(h)
 
     def _smoothed(self, u: Tensor) -> Tensor:
         return smoothed(u, self.smoothing_kernel)
@@ -348,7 +350,8 @@ class CVAE(nn.Module):
             h = layer(h)
         # the pen head reads the features without training them: the joints are fitted as without it
         pen = self.pen_decoder(h.detach())[:, 0, 0] if self.cfg.pen_head else None  # (B, L)
-        h = self.decoder[-1](h)  # (B, 7, 1, L) channels-last
+        with _float32(h):  # bfloat16 would round the joints to 3 digits (~4e-4 rad: the tip error's scale)
+            h = self.decoder[-1](h.float())  # (B, 7, 1, L) channels-last
         u = h[:, :, 0].transpose(1, 2)  # (B, L, 7), contiguous
         if self.cfg.output == "sigmoid":
             u = torch.sigmoid(u)
@@ -373,6 +376,12 @@ class CVAE(nn.Module):
         z = self.reparameterize(mu, logvar, generator)
         x_hat, pen = self.decode_with_pen(z, y, noise)
         return x_hat, pen, mu, logvar
+
+
+def _float32(t: Tensor) -> torch.autocast:
+    """A block that runs in float32 under a training loop's bfloat16 autocast (loop.precision);
+    a no-op otherwise: the default computation is unchanged."""
+    return torch.autocast(t.device.type, enabled=False)
 
 
 def build_model(cfg: ModelConfig, n_tasks: int | None = None) -> CVAE:

@@ -130,7 +130,8 @@ def schedule(cfg: TrainConfig, loss_cfg: LossConfig, step: int, total_steps: int
 
 def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
     if cfg.optimizer == "adamw":
-        return torch.optim.AdamW(model.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
+        return torch.optim.AdamW(model.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay,
+                                 fused=cfg.fused_optimizer or None)
     return torch.optim.RMSprop(model.parameters(), lr=cfg.learning_rate, alpha=cfg.rmsprop_alpha,
                                eps=cfg.rmsprop_eps, weight_decay=cfg.weight_decay)
 
@@ -347,11 +348,15 @@ def _train_epoch(model: CVAE, opt: torch.optim.Optimizer, data: ShardBatches, lo
         for group in opt.param_groups:
             group["lr"] = lr
         x, label = x.to(device, non_blocking=True), label.to(device, non_blocking=True)
-        if train_cfg.input_noise > 0 and train_cfg.input_noise_encoder_only:
-            x, label, x_hat, pen, mu, logvar = _forward_noisy_encoder_only(model, x, label, train_cfg, gen)
-        else:
-            x_in = corrupt(x, train_cfg, gen) if train_cfg.input_noise > 0 else x
-            x_hat, pen, mu, logvar = model.forward_with_pen(x_in, label, generator=gen)  # the target stays the clean x
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=train_cfg.precision == "bfloat16"):
+            if train_cfg.input_noise > 0 and train_cfg.input_noise_encoder_only:
+                x, label, x_hat, pen, mu, logvar = _forward_noisy_encoder_only(model, x, label, train_cfg, gen)
+            else:
+                x_in = corrupt(x, train_cfg, gen) if train_cfg.input_noise > 0 else x
+                x_hat, pen, mu, logvar = model.forward_with_pen(x_in, label, generator=gen)  # the target stays the clean x
+        # the loss in float32 (the pen tip's forward kinematics above all): autocast's outputs cast back
+        x_hat, mu, logvar = x_hat.float(), mu.float(), logvar.float()
+        pen = None if pen is None else pen.float()
         parts = cvae_loss(loss_cfg, x_hat, x, mu, logvar, fk, kl_scale=kl_scale, fit_scale=scale,
                           prior=model.prior(model.one_hot(label)), pen_logit=pen)
         opt.zero_grad(set_to_none=True)
