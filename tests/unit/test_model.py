@@ -358,7 +358,7 @@ def test_the_noise_conditional_decoder_reads_the_commands_noise_and_draws_clean_
 
 def test_bfloat16_training_keeps_the_code_and_the_joints_in_float32():
     """loop.precision bfloat16 (training.py): under the loop's autocast the convolutions run in
-    bfloat16 but the code heads and the output layer in float32 (cvae.py _float32), so the joints
+    bfloat16 but the code heads and the output layer in float32 (cvae.py _full_precision), so the joints
     are not rounded to bfloat16's 3 digits; outside an autocast nothing changes; bad values are one
     config line."""
     cfg = ModelConfig(latent=16, channels=(4, 8), n_steps=64, n_tasks=2)

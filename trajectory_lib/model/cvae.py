@@ -290,8 +290,8 @@ class CVAE(nn.Module):
         h = conv(h[:, None].permute(0, 3, 1, 2))  # (B, C, 1, L) in channels-last: no copy
         # flatten in memory order (step-major): a view, not a copy
         h = dense(h.permute(0, 2, 3, 1).reshape(len(h), -1))
-        with _float32(h):  # the code itself at full precision under a bfloat16 autocast
-            h = h.float()
+        with _full_precision(h):  # the code itself at the weights' precision under a bfloat16 autocast
+            h = h.to(mu.weight.dtype)
             return mu(h), logvar(h)
 
     def _smoothed(self, u: Tensor) -> Tensor:
@@ -350,8 +350,9 @@ class CVAE(nn.Module):
             h = layer(h)
         # the pen head reads the features without training them: the joints are fitted as without it
         pen = self.pen_decoder(h.detach())[:, 0, 0] if self.cfg.pen_head else None  # (B, L)
-        with _float32(h):  # bfloat16 would round the joints to 3 digits (~4e-4 rad: the tip error's scale)
-            h = self.decoder[-1](h.float())  # (B, 7, 1, L) channels-last
+        out = self.decoder[-1]
+        with _full_precision(h):  # bfloat16 would round the joints to 3 digits (~4e-4 rad: the tip error's scale)
+            h = out(h.to(out.weight.dtype))  # (B, 7, 1, L) channels-last
         u = h[:, :, 0].transpose(1, 2)  # (B, L, 7), contiguous
         if self.cfg.output == "sigmoid":
             u = torch.sigmoid(u)
@@ -378,9 +379,9 @@ class CVAE(nn.Module):
         return x_hat, pen, mu, logvar
 
 
-def _float32(t: Tensor) -> torch.autocast:
-    """A block that runs in float32 under a training loop's bfloat16 autocast (loop.precision);
-    a no-op otherwise: the default computation is unchanged."""
+def _full_precision(t: Tensor) -> torch.autocast:
+    """A block that runs at the weights' precision under a training loop's bfloat16 autocast
+    (loop.precision); a no-op otherwise: the float32 computation is unchanged."""
     return torch.autocast(t.device.type, enabled=False)
 
 
