@@ -560,6 +560,7 @@ def test_the_parzen_prior_takes_the_catalogs_bandwidth_scale(trained, tmp_path, 
 
     manifest = str(Catalog.load(trained).path("shard_manifest", format="simplified"))
     uri = "models:/cvae-latent16-fit@champion"
+    monkeypatch.setenv("TRAJECTORY_CATALOG", str(small_catalog(tmp_path / "null.yaml", generate={"parzen_scale": None})))
     default = Path(latent_prior(uri, manifest, str(trained)))
     monkeypatch.setenv("TRAJECTORY_CATALOG", str(small_catalog(tmp_path / "wider.yaml",
                                                                generate={"parzen_scale": 2 * PARZEN_SCALE})))

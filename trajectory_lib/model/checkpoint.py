@@ -143,9 +143,21 @@ def load_checkpoint(path: str | os.PathLike[str], model: torch.nn.Module, optimi
     for pid, other in meta["optim"]["other"].items():
         opt_state.setdefault(int(pid), {}).update(other)
     optimizer.load_state_dict({"state": dict(sorted(opt_state.items())), "param_groups": meta["optim"]["param_groups"]})
+    _match_param_layouts(optimizer)
     if restore_rng:
         set_rng_states({k: v for k, v in tensors.items() if k.startswith("rng.")}, meta["rng"])
     return meta["state"], best
+
+
+def _match_param_layouts(optimizer: torch.optim.Optimizer) -> None:
+    """Give each restored moment its parameter's memory layout. The file holds them contiguous,
+    the convolutions' weights are channels-last (cvae.py), and AdamW's fused kernel pairs elements
+    by memory position: with mismatched strides it would mix the moments of different weights."""
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            for key, v in optimizer.state.get(p, {}).items():
+                if isinstance(v, torch.Tensor) and v.shape == p.shape and v.stride() != p.stride():
+                    optimizer.state[p][key] = torch.empty_like(p, dtype=v.dtype).copy_(v)
 
 
 def save_weights(out_dir: str | os.PathLike[str], state_dict: dict[str, torch.Tensor],
