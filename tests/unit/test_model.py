@@ -623,3 +623,33 @@ def test_refinement_returns_each_datums_best_step_not_its_last():
     assert bool((objective(best) < last).all())
     good, _ = refine_posterior(model, x, y, loss, Refinement(steps=30, learning_rate=0.05))
     assert bool((objective(good) < start).all())
+
+
+def test_a_restored_fused_adamw_continues_as_the_uninterrupted_one(tmp_path):
+    """load_checkpoint gives each restored moment its parameter's memory layout: the file holds
+    them contiguous, the convolutions are channels-last, and the fused kernel pairs elements by
+    position (mismatched, its next step moved a weight by 0.15 where it should by 1e-8)."""
+    cfg = ModelConfig(latent=16, channels=(4, 8), n_steps=64, n_tasks=2)
+    x = 0.5 + 0.03 * torch.randn(4, 64, 7, generator=torch.Generator().manual_seed(0))
+    label = torch.tensor([0, 1, 0, 1])
+
+    def step(model, opt):
+        opt.zero_grad()
+        model(x, label, generator=torch.Generator().manual_seed(1))[0].square().sum().backward()
+        opt.step()
+
+    torch.manual_seed(0)
+    model = CVAE(cfg)
+    opt = torch.optim.AdamW(model.parameters(), lr=0.01, fused=True)
+    step(model, opt)
+    ckpt = save_checkpoint(tmp_path / "checkpoint.safetensors", model, opt, {"epoch": 1})
+    step(model, opt)
+    torch.manual_seed(1)  # other initial weights: all of them come from the file
+    again = CVAE(cfg)
+    opt2 = torch.optim.AdamW(again.parameters(), lr=0.01, fused=True)
+    load_checkpoint(ckpt, again, opt2, restore_rng=False)
+    conv = again.encoder[0].weight
+    assert not conv.is_contiguous() and opt2.state[conv]["exp_avg"].stride() == conv.stride()
+    step(again, opt2)
+    for (name, a), b in zip(model.state_dict().items(), again.state_dict().values()):
+        assert torch.equal(a, b), name
