@@ -155,6 +155,18 @@ def test_evaluating_one_family_keeps_the_others_rows(registered, tiny_dataset, t
     assert set(pd.read_parquet(table("table2")).model) == {"cvae-latent32"}
 
 
+def test_command_paths_from_the_val_split_give_every_table_and_figure(registered, tmp_path):
+    """evaluate --split val: the tables are of val's command paths and the figures are drawn from
+    them (the accuracy bars once asked for test's rows and found none)."""
+    manifest, _, uri, run_id = registered
+    cfg = replace(CFG, split="val", compare_split=None, conditions=("clean",), noise_sweep=(), refine_steps=0)
+    part = run.evaluate_part(f"runs:/{run_id}", uri, manifest, cfg, tmp_path / "part", log_to_run=False)
+    result = run.publish([part], lambda n: tmp_path / "metrics" / f"{n}.parquet",
+                         lambda n: tmp_path / "figures" / f"{n}.png")
+    assert set(pd.read_parquet(result["tables"]["table2"]).split) == {"val"}
+    assert Path(result["figures"]["eval_bars"]).stat().st_size > 0
+
+
 def test_a_refined_family_scores_the_same_model_with_refined_codes(registered, tmp_path):
     manifest, tasks, uri, run_id = registered
     quick = replace(CFG, conditions=("clean",), compare_split=None, interpolation_steps=2, noise_sweep=())

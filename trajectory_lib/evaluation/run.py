@@ -252,7 +252,7 @@ def publish(parts: list[str | os.PathLike[str]], table_path: Callable[[str], Pat
                   train_vs_test=tables.train_vs_test(t2, settings.split, settings.compare_split),
                   noise_sweep=tables.noise_sweep(frames["paths"], settings.split, settings.noise_of))
     written = {n: str(tables.write_table(df, n, table_path(n), meta)) for n, df in frames.items()}
-    drawn = _figures(parts, own, t2, frames["noise_sweep"], figure_path) if figures else {}
+    drawn = _figures(parts, own, t2, frames["noise_sweep"], figure_path, settings.split) if figures else {}
     if dump_path:
         from trajectory_lib.evaluation.dump import copy_models
 
@@ -333,10 +333,11 @@ def _keep_previous(frames: dict[str, pd.DataFrame], infos: list[dict[str, Any]],
 
 
 def _figures(parts: list[Path], infos: list[dict[str, Any]], t2: pd.DataFrame, sweep: pd.DataFrame,
-             figure_path: Callable[[str], Path]) -> dict[str, str]:
+             figure_path: Callable[[str], Path], split: str) -> dict[str, str]:
     from trajectory_lib.evaluation import plots
 
-    out = {"eval_bars": str(plots.accuracy_bars(t2, figure_path("eval_bars")))}
+    # the bars of the split the command paths came from (evaluate --split): test by default
+    out = {"eval_bars": str(plots.accuracy_bars(t2, figure_path("eval_bars"), split))}
     if len(sweep):
         out["eval_noise_sweep"] = str(plots.noise_sweep(sweep, figure_path("eval_noise_sweep")))
     for p, info in zip(parts, infos):
