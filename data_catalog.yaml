@@ -190,14 +190,15 @@ train:
       # log-uniform in [1e-4, 0.02]), the target clean: under the paper's Gaussian noise 45.9 -> 10.0
       # cm on val for +0.2 cm clean (docs/experiments.md point 17); the encoder and the decoder read
       # the command's noise level (noise_level), so one decoder draws noisy codes blurred and clean
-      # ones sharply (point 25); 4,000 steps, the cosine run to its end, in bfloat16 with fused AdamW
-      # (the steps of 3,000 in float32: Table 2 3.86 -> 3.56, Gaussian 10.23 -> 9.98; point 26)
+      # ones sharply (point 25); 4,000 steps, the cosine run to its end, with fused AdamW and in
+      # bfloat16 where the CPU has it natively (precision: auto; float32 elsewhere): in the time of
+      # 3,000 float32 steps, Table 2 3.86 -> 3.56, Gaussian 10.23 -> 9.98 (point 26)
       model: {normalization: dataset, residual: none, output: linear, prior: learned,
               encoder_noise_level: true, decoder_noise_level: true}
       loop: {optimizer: adamw, learning_rate: 0.002, weight_decay: 0.0001, lr_schedule: warmup_cosine,
              warmup_steps: 100, max_steps: 4000, grad_clip: 100.0, monitor: val_tip_max,
              patience: 1000000, input_noise: 0.5, input_noise_max: 0.02,
-             precision: bfloat16, fused_optimizer: true}
+             precision: auto, fused_optimizer: true}
       # at 128 the linear code is strong: the CVAE starts as pca-latent128 and learns what it
       # misses (3.09 vs fit's 3.69 and pca's 3.26 cm; at 16-64 it does not help: docs/experiments.md)
       by_latent: {128: {model: {residual: pca}}}

@@ -161,7 +161,7 @@ def test_pen_head_writes_one_logit_per_step_and_its_loss_is_the_summed_bce_of_th
     z = torch.randn(3, 16)
     x_hat, logit = model.decode_with_pen(z, y)
     assert logit.shape == (3, 32) and torch.equal(model.decode(z, y), x_hat)
-    assert 0 <= float(x_hat.min()) and float(x_hat.max()) <= 1  # the sigmoid is on the joints only
+    assert 0 <= float(x_hat.detach().min()) and float(x_hat.detach().max()) <= 1  # the sigmoid is on the joints only
     torch.manual_seed(0)
     plain = CVAE(replace(cfg, pen_head=False))
     assert plain.decode_with_pen(z, y)[1] is None
@@ -170,6 +170,7 @@ def test_pen_head_writes_one_logit_per_step_and_its_loss_is_the_summed_bce_of_th
     height = fk.tip_position(fk.denormalise(x))[..., 2]
     down = (height <= height.amin(dim=1, keepdim=True) + 0.005).float()
     mu, logvar = torch.zeros(3, 16), torch.zeros(3, 16)
+    x_hat, logit = x_hat.detach(), logit.detach()  # values only: no graph to convert to scalars
     on = cvae_loss(LossConfig(pen_state_weight=2.0), x_hat, x, mu, logvar, fk, pen_logit=logit)
     off = cvae_loss(LossConfig(), x_hat, x, mu, logvar, fk)
     bce = -(down * torch.log(torch.sigmoid(logit)) + (1 - down) * torch.log(1 - torch.sigmoid(logit))).sum(1).mean()
@@ -369,11 +370,12 @@ def test_bfloat16_training_keeps_the_code_and_the_joints_in_float32():
     seen: dict[str, torch.dtype] = {}
     hooks = [m.register_forward_hook(lambda mod, inp, out, name=name: seen.__setitem__(name, out.dtype))
              for name, m in (("first conv", model.encoder[0]), ("mu", model.mu), ("output", model.decoder[-1]))]
-    with torch.autocast("cpu", dtype=torch.bfloat16):
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         x_hat, mu, logvar = model(x, label, generator=torch.Generator().manual_seed(1))
     assert seen == {"first conv": torch.bfloat16, "mu": torch.float32, "output": torch.float32}
     assert x_hat.dtype == mu.dtype == logvar.dtype == torch.float32
-    reference, *_ = model(x, label, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        reference, *_ = model(x, label, generator=torch.Generator().manual_seed(1))
     assert float((x_hat - reference).abs().max()) < 0.01  # bfloat16 features, the same network
     assert float((x_hat - reference).abs().max()) > 0  # and it did run in bfloat16
     for h in hooks:
@@ -382,6 +384,11 @@ def test_bfloat16_training_keeps_the_code_and_the_joints_in_float32():
     assert set(seen.values()) == {torch.float32}
     with pytest.raises(ConfigError, match="precision"):
         train_from_dict({"precision": "float16"})
+    from trajectory_lib.model.training import resolve_precision
+
+    native = torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+    assert resolve_precision("auto", torch.device("cpu")) == ("bfloat16" if native else "float32")
+    assert [resolve_precision(p, torch.device("cpu")) for p in ("float32", "bfloat16")] == ["float32", "bfloat16"]
     with pytest.raises(ConfigError, match="fused_optimizer"):
         train_from_dict({"fused_optimizer": "yes"})
 

@@ -40,7 +40,7 @@ PRIORS = ("standard", "learned")
 OPTIMIZERS = ("rmsprop", "adamw")
 LR_SCHEDULES = ("constant", "warmup_cosine")
 MONITORS = ("val_loss", "val_tip_max")
-PRECISIONS = ("float32", "bfloat16")
+PRECISIONS = ("float32", "bfloat16", "auto")
 SPLIT_NAMES = ("train", "val", "test")
 
 
@@ -208,10 +208,11 @@ class TrainConfig:
     input_noise_encoder_only: bool = False
     input_noise_gaussian: float = 0.5  # the share of the noisy trajectories that get Gaussian noise (the rest uniform)
     # the network's forward pass in training: float32, or bfloat16 autocast (convolutions and dense
-    # layers in bfloat16, weights, loss, gradients and optimiser state in float32; ~1.4x the steps
-    # per second on an AVX-512 BF16 CPU: benchmarks/train_step_options.py). Validation and
-    # evaluation always run in float32
-    precision: Literal["float32", "bfloat16"] = "float32"
+    # layers in bfloat16; the code heads, the output layer, weights, loss, gradients and optimiser
+    # state at full precision; 1.3-1.5x the steps per second on an AVX-512 BF16 CPU:
+    # benchmarks/train_step_options.py), or auto: bfloat16 where the hardware has it natively, else
+    # float32 (training.resolve_precision). Validation and evaluation always run in float32
+    precision: Literal["float32", "bfloat16", "auto"] = "float32"
     fused_optimizer: bool = False  # AdamW's fused kernel (one pass over the weights; ~5 % per step on CPU)
 
 

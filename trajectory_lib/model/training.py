@@ -115,6 +115,18 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """``loop.precision`` as the loop runs it: ``auto`` is bfloat16 where the hardware computes it
+    natively (a CPU with AVX-512 BF16 or AMX, a CUDA GPU that supports it), else float32 (an
+    emulated bfloat16 would be slower than float32)."""
+    if precision != "auto":
+        return precision
+    if device.type == "cuda":
+        return "bfloat16" if torch.cuda.is_bf16_supported() else "float32"
+    native = torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+    return "bfloat16" if native else "float32"
+
+
 def schedule(cfg: TrainConfig, loss_cfg: LossConfig, step: int, total_steps: int) -> tuple[float, float]:
     """(learning rate, KL scale) of optimiser step ``step`` (0-based) of ``total_steps``."""
     lr = cfg.learning_rate
@@ -194,6 +206,8 @@ def _train(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainConfig,
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(int(os.environ.get(THREADS_ENV) or train_cfg.threads))
     device = resolve_device(train_cfg.device)
+    # the precision this machine runs (recorded as such in the sidecar and the resume fingerprint)
+    train_cfg = replace(train_cfg, precision=resolve_precision(train_cfg.precision, device))
     cb = [getattr(c, "on_epoch_end", c) for c in callbacks]
     train_data, val_data = _open_splits(manifest_path, train_cfg, tasks, stream_copy_dir)
     model_cfg = _checked_model_config(model_cfg, train_data, manifest_path)
