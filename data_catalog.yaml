@@ -191,7 +191,7 @@ train:
       # cm on val for +0.2 cm clean (docs/experiments.md point 17); the encoder and the decoder read
       # the command's noise level (noise_level), so one decoder draws noisy codes blurred and clean
       # ones sharply (point 25); 4,000 steps, the cosine run to its end, with fused AdamW and in
-      # bfloat16 where the CPU has it natively (precision: auto; float32 elsewhere): in the time of
+      # bfloat16 where the hardware has it natively (precision: auto; float32 elsewhere): in the time of
       # 3,000 float32 steps, Table 2 3.86 -> 3.56, Gaussian 10.23 -> 9.98 (point 26)
       model: {normalization: dataset, residual: none, output: linear, prior: learned,
               encoder_noise_level: true, decoder_noise_level: true}

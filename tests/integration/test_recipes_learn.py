@@ -141,6 +141,11 @@ def test_pca_baseline_registers_loads_and_reconstructs_its_training_set(overfit_
     assert _mu_tip_max_cm(model, overfit_set) < 0.05
     small = fit_pca(overfit_set, 4)
     assert 0 < small.meta["explained"] < model.meta["explained"] <= 1.0
+    again = fit_pca(overfit_set, 4)  # this process's fit of the same version, as a copy of its own
+    assert again is not small and all(torch.equal(a, b) for a, b in zip(again.state_dict().values(),
+                                                                           small.state_dict().values()))
+    again.W.data.zero_()
+    assert float(fit_pca(overfit_set, 4).W.abs().sum()) > 0  # a caller's change does not reach the next one
     assert _mu_tip_max_cm(small, overfit_set) > _mu_tip_max_cm(model, overfit_set)
     weights, sidecar = save(small, tmp_path / "pca")
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"

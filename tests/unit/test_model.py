@@ -382,15 +382,30 @@ def test_bfloat16_training_keeps_the_code_and_the_joints_in_float32():
         h.remove()
     model(x, label)
     assert set(seen.values()) == {torch.float32}
+    # the residuals' linear terms (task mean, pca code) are most of x_hat and mu: float32 as well
+    pca = CVAE(replace(cfg, residual="pca"))
+    d = 64 * 7
+    pca.fit_statistics(np.full(7, 0.5), np.full(7, 0.03), np.full((2, 64, 7), 0.5),
+                       linear=(0.01 * torch.randn(d, 16, dtype=torch.float64), 0.01 * torch.randn(d, 16, dtype=torch.float64)))
+    y = pca.one_hot(label)
+    with torch.no_grad():
+        mu32 = pca.encode(x, y)[0]
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            assert pca._task_mean(y).dtype == torch.float32
+            mu16 = pca.encode(x, y)[0]
+            assert pca.decode(mu16, y).dtype == torch.float32
+    assert torch.equal(mu16, mu32)  # the mu head starts at 0 under residual pca: mu is the linear code
     with pytest.raises(ConfigError, match="precision"):
         train_from_dict({"precision": "float16"})
     from trajectory_lib.model.training import resolve_precision
 
-    native = torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+    native = torch.cpu._is_avx512_bf16_supported()
     assert resolve_precision("auto", torch.device("cpu")) == ("bfloat16" if native else "float32")
     assert [resolve_precision(p, torch.device("cpu")) for p in ("float32", "bfloat16")] == ["float32", "bfloat16"]
     with pytest.raises(ConfigError, match="fused_optimizer"):
         train_from_dict({"fused_optimizer": "yes"})
+    with pytest.raises(ConfigError, match="only with optimizer adamw"):
+        train_from_dict({"fused_optimizer": True})  # the loop's default optimiser is the paper's RMSprop
 
 
 def test_the_denoising_encoder_reads_the_noisy_commands_and_only_them():

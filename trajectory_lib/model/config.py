@@ -342,6 +342,8 @@ def train_from_dict(data: dict[str, Any] | None) -> TrainConfig:
     if cfg.ema_decay >= 1:  # the range check admits 1.0: an average that never leaves the initial weights
         raise ConfigError(f"train.loop.ema_decay = {cfg.ema_decay!r}: must be a number in [0, 1) "
                           "(0 turns the moving average off)")
+    if cfg.fused_optimizer is True and cfg.optimizer != "adamw":
+        raise ConfigError(f"train.loop.fused_optimizer = true: only with optimizer adamw, not {cfg.optimizer!r}")
     if cfg.input_noise_min > cfg.input_noise_max:
         raise ConfigError(f"train.loop.input_noise_min = {cfg.input_noise_min!r} exceeds input_noise_max = "
                           f"{cfg.input_noise_max!r}")

@@ -241,7 +241,8 @@ class CVAE(nn.Module):
 
     def _task_mean(self, y: Tensor) -> Tensor:
         """The one-hot's task mean trajectory (B, L, 7), fit space."""
-        return (y @ self.task_mean.to(y.dtype)).view(len(y), self.cfg.n_steps, self.cfg.n_joints)
+        with _full_precision(y):  # a large part of every joint: not rounded under a bfloat16 autocast
+            return (y @ self.task_mean.to(y.dtype)).view(len(y), self.cfg.n_steps, self.cfg.n_joints)
 
     def one_hot(self, label: Tensor) -> Tensor:
         return nn.functional.one_hot(label.long(), self.cfg.n_tasks).to(self.mu.weight.dtype)
@@ -280,7 +281,8 @@ class CVAE(nn.Module):
         else:
             mu, logvar = self._encode_with((self.encoder, self.encoder_dense, self.mu, self.logvar), h)
         if self.cfg.residual == "pca":
-            return u.reshape(len(u), -1) @ self.linear_E + mu, logvar
+            with _full_precision(u):  # the linear code is most of mu
+                return u.reshape(len(u), -1) @ self.linear_E.to(u.dtype) + mu, logvar
         return mu, logvar
 
     @staticmethod
@@ -359,7 +361,8 @@ class CVAE(nn.Module):
         if self.cfg.residual != "none":
             u = u + self._task_mean(y)
         if self.cfg.residual == "pca":
-            u = u + (z @ self.linear_W.t()).view_as(u)
+            with _full_precision(z):  # the linear code's path is most of x_hat
+                u = u + (z @ self.linear_W.t().to(z.dtype)).view_as(u)
         return self.from_fit(u), pen
 
     def forward(self, x: Tensor, label: Tensor, generator: torch.Generator | None = None

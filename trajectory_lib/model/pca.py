@@ -109,10 +109,25 @@ class TaskMeanModel(nn.Module):
         return self.pca.decode(torch.zeros_like(z), y)
 
 
+# fits made in this process, by (shard folder, dataset version, latent, split): a dataset version
+# never changes, and the main job fits the same baseline twice (the pca family, then the
+# generation study's baselines; ~11 s each on 2 cores)
+_FITTED: dict[tuple[str, str, int, str], PCAModel] = {}
+
+
 def fit_pca(manifest_path: str | os.PathLike[str], latent: int, split: str = "train") -> PCAModel:
-    """Fit the baseline on a split of a shard manifest (``fit_pca_on``)."""
-    with ShardBatches(manifest_path, split, 256) as data:
-        return fit_pca_on(data, latent)
+    """Fit the baseline on a split of a shard manifest (``fit_pca_on``); a copy of this process's
+    earlier fit of the same dataset version, latent and split when there is one."""
+    import copy
+    import json
+
+    path = Path(manifest_path).resolve()
+    key = (str(path.parent), json.loads(path.read_text())["dataset_version"], int(latent), split)
+    if key not in _FITTED:
+        with ShardBatches(manifest_path, split, 256) as data:
+            _FITTED.clear()  # one at a time: a 128-component baseline holds ~7 MB
+            _FITTED[key] = fit_pca_on(data, latent)
+    return copy.deepcopy(_FITTED[key])
 
 
 def fit_pca_on(data: ShardBatches, latent: int) -> PCAModel:

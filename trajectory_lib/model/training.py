@@ -117,14 +117,13 @@ def resolve_device(name: str) -> torch.device:
 
 def resolve_precision(precision: str, device: torch.device) -> str:
     """``loop.precision`` as the loop runs it: ``auto`` is bfloat16 where the hardware computes it
-    natively (a CPU with AVX-512 BF16 or AMX, a CUDA GPU that supports it), else float32 (an
-    emulated bfloat16 would be slower than float32)."""
+    natively (a CPU with AVX-512 BF16, a CUDA GPU that supports it), else float32 (an emulated
+    bfloat16 would be slower than float32)."""
     if precision != "auto":
         return precision
     if device.type == "cuda":
         return "bfloat16" if torch.cuda.is_bf16_supported() else "float32"
-    native = torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
-    return "bfloat16" if native else "float32"
+    return "bfloat16" if torch.cpu._is_avx512_bf16_supported() else "float32"  # AMX CPUs have it too
 
 
 def schedule(cfg: TrainConfig, loss_cfg: LossConfig, step: int, total_steps: int) -> tuple[float, float]:
@@ -164,7 +163,10 @@ def _fingerprint(model_cfg: ModelConfig, loss_cfg: LossConfig, train_cfg: TrainC
     definition (threads: float sums may differ in the last bits; resume with the same count for
     bit-equality)."""
     free = ("epochs", "threads", "device", "preload", "stream_copy", "progress")
-    loop = {k: v for k, v in asdict(train_cfg).items() if k not in free}
+    # precision as this machine runs it: an `auto` training gets a folder per resolved precision,
+    # and a checkpoint made in bfloat16 is not resumed in float32
+    resolved = replace(train_cfg, precision=resolve_precision(train_cfg.precision, resolve_device(train_cfg.device)))
+    loop = {k: v for k, v in asdict(resolved).items() if k not in free}
     blob = json.dumps({"model": asdict(model_cfg), "loss": asdict(loss_cfg), "loop": loop, "data": dataset_version,
                        "code": _code_digest()}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
