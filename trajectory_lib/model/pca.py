@@ -27,6 +27,8 @@ eigenvalues kept, s^2, weights sha256).
 
 from __future__ import annotations
 
+import copy
+import json
 import os
 from dataclasses import dataclass
 from collections.abc import Iterable
@@ -118,9 +120,6 @@ _FITTED: dict[tuple[str, str, int, str], PCAModel] = {}
 def fit_pca(manifest_path: str | os.PathLike[str], latent: int, split: str = "train") -> PCAModel:
     """Fit the baseline on a split of a shard manifest (``fit_pca_on``); a copy of this process's
     earlier fit of the same dataset version, latent and split when there is one."""
-    import copy
-    import json
-
     path = Path(manifest_path).resolve()
     key = (str(path.parent), json.loads(path.read_text())["dataset_version"], int(latent), split)
     if key not in _FITTED:

@@ -370,8 +370,8 @@ def _train_epoch(model: CVAE, opt: torch.optim.Optimizer, data: ShardBatches, lo
             else:
                 x_in = corrupt(x, train_cfg, gen) if train_cfg.input_noise > 0 else x
                 x_hat, pen, mu, logvar = model.forward_with_pen(x_in, label, generator=gen)  # the target stays the clean x
-        # the loss in float32 (the pen tip's forward kinematics above all): autocast's outputs cast back
-        x_hat, mu, logvar = x_hat.float(), mu.float(), logvar.float()
+        # the loss in float32 (the pen tip's FK above all): x_hat, mu and logvar leave the model at
+        # its weights' precision (cvae.py _full_precision); the pen head's logits are autocast's
         pen = None if pen is None else pen.float()
         parts = cvae_loss(loss_cfg, x_hat, x, mu, logvar, fk, kl_scale=kl_scale, fit_scale=scale,
                           prior=model.prior(model.one_hot(label)), pen_logit=pen)
