@@ -113,12 +113,6 @@ class ModelConfig:
     # loss.pen_state_weight; generation's repair draws with it instead of reading the pen from
     # the decoded tip's height (a pen bit like sketch-rnn's, Ha & Eck 2017)
     pen_head: bool = False
-    # the encoder corrects its mean once from the decoder's redraw of it: mu = mu0 + f(x, y,
-    # decode(mu0) - x), f a second network of the encoder's shape whose head starts at zero
-    # (iterative amortized inference with the error as input, Marino et al. 2018 Sec. 3.2). Still
-    # one feed-forward q(z | x, y), no per-datum optimisation; the decoder's knowledge of which
-    # code draws what reaches the encoder, the refined codes' gain (issue 33)
-    encoder_feedback: bool = False
 
     @property
     def bottleneck_steps(self) -> int:
@@ -324,7 +318,7 @@ def model_from_dict(data: dict[str, Any] | None) -> ModelConfig:
             and cfg.encoder_subspace >= cfg.n_steps * cfg.n_joints:
         raise ConfigError(f"train.model.encoder_subspace = {cfg.encoder_subspace!r}: must be below the command's "
                           f"{cfg.n_steps * cfg.n_joints} values (n_steps x n_joints)")
-    for name in ("encoder_tip", "pen_head", "encoder_noise_level", "decoder_noise_level", "encoder_feedback"):
+    for name in ("encoder_tip", "pen_head", "encoder_noise_level", "decoder_noise_level"):
         if not isinstance(getattr(cfg, name), bool):
             raise ConfigError(f"train.model.{name} = {getattr(cfg, name)!r}: must be true or false")
     return cfg

@@ -150,22 +150,15 @@ class CVAE(nn.Module):
             enc, dense, mu, logvar = self._encoder_nets()
             self.denoising = nn.ModuleDict({"encoder": enc.to(memory_format=torch.channels_last),
                                             "encoder_dense": dense, "mu": mu, "logvar": logvar})
-        if cfg.encoder_feedback:  # after every other weight, for the same reason; reads the redraw's error too
-            enc, dense, mu, _ = self._encoder_nets(extra_channels=cfg.n_joints)
-            nn.init.zeros_(mu.weight)  # starts as the encoder alone: mu0 + 0
-            nn.init.zeros_(mu.bias)
-            self.feedback = nn.ModuleDict({"encoder": enc.to(memory_format=torch.channels_last),
-                                           "encoder_dense": dense, "mu": mu})
-            self.feedback_jitter = 0.0
 
-    def _encoder_nets(self, extra_channels: int = 0) -> tuple[nn.Sequential, nn.Module, nn.Linear, nn.Linear]:
+    def _encoder_nets(self) -> tuple[nn.Sequential, nn.Module, nn.Linear, nn.Linear]:
         """q(z | x, y)'s networks: the strided convolutions, the dense layer (or the identity) and
-        the mu and log sigma^2 heads; ``extra_channels`` more inputs (encoder_feedback's error)."""
+        the mu and log sigma^2 heads."""
         cfg = self.cfg
         k, s, pad = cfg.kernel, cfg.stride, (cfg.kernel - 1) // 2
         layers: list[nn.Module] = []
         c_in = (cfg.n_joints + cfg.n_tasks + (3 if cfg.encoder_tip else 0)
-                + (cfg.n_joints if cfg.encoder_noise_level else 0) + extra_channels)
+                + (cfg.n_joints if cfg.encoder_noise_level else 0))
         for c in cfg.channels:
             layers += [nn.Conv2d(c_in, c, (1, k), stride=(1, s), padding=(0, pad)), nn.ReLU()]
             if cfg.encoder_dropout:
@@ -289,27 +282,8 @@ class CVAE(nn.Module):
             mu, logvar = self._encode_with((self.encoder, self.encoder_dense, self.mu, self.logvar), h)
         if self.cfg.residual == "pca":
             with _full_precision(u):  # the linear code is most of mu
-                mu = u.reshape(len(u), -1) @ self.linear_E.to(u.dtype) + mu
-        if self.cfg.encoder_feedback:
-            if self.training and self.feedback_jitter:  # EXPERIMENT: train-time perturbation of mu0
-                mu = mu + self.feedback_jitter * torch.randn_like(mu)
-            mu = mu + self._feedback(h, x, y, mu, sigma)
+                return u.reshape(len(u), -1) @ self.linear_E.to(u.dtype) + mu, logvar
         return mu, logvar
-
-    def _feedback(self, h: Tensor, x: Tensor, y: Tensor, mu0: Tensor, sigma: Tensor | None) -> Tensor:
-        """encoder_feedback's correction (B, k) of mu0: the second network reads the encoder's input
-        h (B, L, C) and the fit-space error of the decoder's redraw of mu0, decode(mu0) - x. The
-        redraw is an input feature, computed without a graph: the correction trains, and through the
-        sum mu0, but nothing trains through the redraw."""
-        with torch.no_grad():
-            noise = None if not self.cfg.decoder_noise_level else (
-                sigma if sigma is not None else self.noise_level(x))
-            error = self.to_fit(self.decode(mu0, y, noise)) - self.to_fit(x)
-        nets = self.feedback
-        g = nets["encoder"](torch.cat([h, error.to(h.dtype)], dim=2)[:, None].permute(0, 3, 1, 2))
-        g = nets["encoder_dense"](g.permute(0, 2, 3, 1).reshape(len(g), -1))
-        with _full_precision(g):
-            return nets["mu"](g.to(nets["mu"].weight.dtype))
 
     @staticmethod
     def _encode_with(nets: tuple[nn.Module, ...], h: Tensor) -> tuple[Tensor, Tensor]:
