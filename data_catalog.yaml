@@ -186,9 +186,9 @@ train:
       # a linear head, KL weight 0.1 with warm-up and free bits, a smooth-max pen-tip error term,
       # and a learned per-task prior p(z | y), so that drawings sampled from the prior are feasible
       loss: {kl_weight: 0.1, kl_warmup_steps: 1000, free_bits: 0.05, tip_weight: 5000.0, tip_temperature: 0.005}
-      # and the denoising criterion: half the encoder's inputs noisy (Gaussian or uniform, level
-      # log-uniform in [1e-4, 0.02]), the target clean: under the paper's Gaussian noise 45.9 -> 10.0
-      # cm on val for +0.2 cm clean (docs/experiments.md point 17); the encoder and the decoder read
+      # and the denoising criterion: a quarter of the encoder's inputs noisy (Gaussian or uniform,
+      # level log-uniform in [3e-3, 0.02]), the target clean: under the paper's Gaussian noise 45.9 ->
+      # 10.0 cm on val (docs/experiments.md points 17 and 27); the encoder and the decoder read
       # the command's noise level (noise_level), so one decoder draws noisy codes blurred and clean
       # ones sharply (point 25); 4,000 steps, the cosine run to its end, with fused AdamW and in
       # bfloat16 where the hardware has it natively (precision: auto; float32 elsewhere): in the time of
@@ -197,7 +197,7 @@ train:
               encoder_noise_level: true, decoder_noise_level: true}
       loop: {optimizer: adamw, learning_rate: 0.002, weight_decay: 0.0001, lr_schedule: warmup_cosine,
              warmup_steps: 100, max_steps: 4000, grad_clip: 100.0, monitor: val_tip_max,
-             patience: 1000000, input_noise: 0.5, input_noise_max: 0.02,
+             patience: 1000000, input_noise: 0.25, input_noise_min: 0.003, input_noise_max: 0.02,
              precision: auto, fused_optimizer: true}
       # at 128 the linear code is strong: the CVAE starts as pca-latent128 and learns what it
       # misses (3.09 vs fit's 3.69 and pca's 3.26 cm; at 16-64 it does not help: docs/experiments.md)
@@ -267,9 +267,9 @@ generate:
   # p(z | y): fit's learned diagonal Gaussian, N(0, I) for the paper's) or diffusion
   prior: parzen
   # the parzen prior's bandwidth over each task's code spacing (null: model/latent_prior.py
-  # PARZEN_SCALE, 1.0); 1.1 chosen on val for fit by the margin rule of docs/experiments.md point 26
-  # (1.2 for fit with 6,000 float32 steps: point 25)
-  parzen_scale: 1.1
+  # PARZEN_SCALE, 1.0); 1.0 chosen on val for fit by the margin rule of docs/experiments.md point 26
+  # (point 27; 1.1 for point 26's fit, 1.2 for fit with 6,000 float32 steps: point 25)
+  parzen_scale: 1.0
   feasibility:                      # trajectory_lib/simulation/feasibility.py
     max_joint_step: 0.25            # rad between consecutive steps (the build's bound)
     pen_down_height: 0.002          # m: tip at most this above the surface (over the canvas) = pen down
