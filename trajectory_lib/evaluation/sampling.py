@@ -22,6 +22,11 @@ from trajectory_lib.model.torch_fk import TorchFK
 # trajectories per FK call: 64 x 512 poses keep the ~40 temporaries in cache (measured on 2
 # cores: 2,400 trajectories in 0.10 s at 32-128, 0.15 s at 512)
 FK_BATCH = 64
+# commands per refinement call: its 100 Adam steps are ~1,000 small ops each, so the 2 cores are
+# better used by a few large batches (the evaluation's conditions together: Sampler.refine_ahead)
+# than by 64 + 16 per condition; ~1.3 x faster at 160-280 and bit-equal (each datum's steps do
+# not depend on the others in its batch; benchmarks/RESULTS.md, "Refinement batches")
+REFINE_BATCH = 280
 
 
 @dataclass(frozen=True)
@@ -53,12 +58,30 @@ class Sampler:
         if self.refinement is None:
             with torch.no_grad():
                 return self.model.encode(xt, y)
-        key = hashlib.sha256(np.ascontiguousarray(x, np.float32).tobytes() + np.asarray(label).tobytes()).digest()
+        key = _input_key(x, label)
         if key not in self._refined:
-            out = [refine_posterior(self.model, xt[i:i + self.batch_size], y[i:i + self.batch_size], *self.refinement,
-                                    fk=self.fk) for i in range(0, len(xt), self.batch_size)]
-            self._refined[key] = torch.cat([m for m, _ in out]), torch.cat([v for _, v in out])
+            self.refine_ahead([(x, label)])
         return self._refined[key]
+
+    def refine_ahead(self, inputs: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        """Refine the posteriors of every (commands, labels) in ``inputs`` that :meth:`encode`
+        will be asked for, together in batches of REFINE_BATCH; the same means as one by one."""
+        if self.refinement is None:
+            return
+        todo: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+        for x, label in inputs:
+            todo.setdefault(_input_key(x, label), (np.ascontiguousarray(x, np.float32), np.asarray(label)))
+        todo = {k: v for k, v in todo.items() if k not in self._refined}
+        if not todo:
+            return
+        xt = torch.as_tensor(np.concatenate([x for x, _ in todo.values()]), device=self.device)
+        y = self.model.one_hot(torch.as_tensor(np.concatenate([lab for _, lab in todo.values()]), device=self.device))
+        out = [refine_posterior(self.model, xt[i:i + REFINE_BATCH], y[i:i + REFINE_BATCH], *self.refinement, fk=self.fk)
+               for i in range(0, len(xt), REFINE_BATCH)]
+        mu, logvar = torch.cat([m for m, _ in out]), torch.cat([v for _, v in out])
+        sizes = [len(x) for x, _ in todo.values()]
+        for key, m, v in zip(todo, mu.split(sizes), logvar.split(sizes)):
+            self._refined[key] = m, v
 
     @torch.no_grad()
     def decode(self, z: torch.Tensor, label: np.ndarray, noise: torch.Tensor | None = None) -> np.ndarray:
@@ -108,3 +131,8 @@ class Sampler:
         tip, tilt = (torch.cat(v).numpy().astype(np.float64) for v in (tip_all, tilt_all))
         shape = x.shape[:-1]
         return Poses(q.reshape(*shape, -1), tip.reshape(*shape, 3), tilt.reshape(*shape, 2))
+
+
+def _input_key(x: np.ndarray, label: np.ndarray) -> bytes:
+    """What a refined posterior is cached by: the commands' float32 bytes and their labels."""
+    return hashlib.sha256(np.ascontiguousarray(x, np.float32).tobytes() + np.asarray(label).tobytes()).digest()

@@ -80,6 +80,11 @@ def evaluate_model(model: torch.nn.Module, model_info: dict[str, Any], command_s
     paths: list[dict[str, np.ndarray]] = []
     recon: list[dict[str, np.ndarray]] = []
     out = ModelEvaluation(model_info, {}, {}, {})
+    if refinement is not None:  # every input the loop below refines, together: larger batches, the same codes
+        sampler.refine_ahead([(_perturbed(cs, split, condition, cfg), cs.label)
+                              for split, cs in command_sets.items()
+                              for condition in ((*cfg.conditions, *cfg.sweep_conditions()) if split == main
+                                                else ("clean",))])
     for split, cs in command_sets.items():
         command = sampler.poses(cs.x)
         for condition in (cfg.conditions if split == main else ("clean",)):
@@ -111,10 +116,14 @@ def evaluate_model(model: torch.nn.Module, model_info: dict[str, Any], command_s
 def _draw(sampler: Sampler, cs: CommandSet, split: str, condition: str, cfg: EvalConfig, n: int) -> Poses:
     """n posterior samples per command of the condition's perturbed input, as poses; the noise
     and the samples from generators seeded by (seed, split, condition): every model gets the same."""
-    rng = np.random.default_rng(seed_int(cfg.seed, split, condition, "noise"))
-    x_in = perturb(cs.x, condition, cfg, rng)
+    x_in = _perturbed(cs, split, condition, cfg)
     gen = torch.Generator(sampler.device).manual_seed(seed_int(cfg.seed, split, condition, "samples"))
     return sampler.poses(sampler.posterior(x_in, cs.label, n, gen))
+
+
+def _perturbed(cs: CommandSet, split: str, condition: str, cfg: EvalConfig) -> np.ndarray:
+    """The condition's perturbed commands, from a generator seeded by (seed, split, condition)."""
+    return perturb(cs.x, condition, cfg, np.random.default_rng(seed_int(cfg.seed, split, condition, "noise")))
 
 
 def _first(p: Poses, n: int) -> Poses:
