@@ -3,10 +3,10 @@
     python benchmarks/refinement_batches.py --model-dir DIR [--steps 30] [--rounds 3]
 
 The evaluation refines the posterior mean of every command of every condition it scores (the
-test split's clean, noisy and noise-sweep commands and the train split's: 14 x 80 on the
+test split's clean, noisy and noise-sweep commands and the train split's: 10 x 80 on the
 default settings; model/inference.py). Each refinement step is a decode, the loss and its
 gradient: ~1,000 small ops, so on 2 cores a batch of 64 leaves the second thread idle much of
-the time. This times the same 14 x 80 commands (a saved model's, with noise at the sweep's levels)
+the time. This times 14 x 80 commands (for a saved model, with noise at the sweep's levels)
 refined per condition in batches of 64 + 16 (the evaluation before Sampler.refine_ahead), and all
 together in batches of N, interleaved over rounds (medians), and checks that every batch size
 gives the per-condition codes exactly. Run it alone on the machine.

@@ -647,29 +647,29 @@ def test_refinement_returns_each_datums_best_step_not_its_last():
     assert bool((objective(good) < start).all())
 
 
-def test_refining_the_evaluations_inputs_ahead_together_gives_each_its_own_codes():
+def test_refining_the_evaluations_inputs_ahead_together_gives_each_its_own_codes(monkeypatch):
     """Sampler.refine_ahead refines several inputs in shared batches (the evaluation's conditions
     together); encode then hands back, for each input, the codes it refines alone."""
-    from trajectory_lib.evaluation.sampling import Sampler
-    from trajectory_lib.model.inference import Refinement
+    import trajectory_lib.evaluation.sampling as sampling
+    from trajectory_lib.model.inference import Refinement, refine_posterior
 
+    monkeypatch.setattr(sampling, "REFINE_BATCH", 3)  # batches that cut through the 4-command inputs
     model, x, y = _refinement_case()
     refinement = (LossConfig(kl_weight=0.1, tip_weight=5000.0), Refinement(steps=10, learning_rate=0.05))
     label = y.argmax(1).numpy()
     inputs = [(x.numpy(), label), ((x + 0.01).numpy(), label), (x.numpy(), label)]  # a repeat, refined once
-    ahead = Sampler(model, np.eye(3), batch_size=3, refinement=refinement)
+    ahead = sampling.Sampler(model, np.eye(3), refinement=refinement)
     ahead.refine_ahead(inputs)
     assert len(ahead._refined) == 2
-    one_by_one = Sampler(model, np.eye(3), batch_size=3, refinement=refinement)
     for xi, li in inputs:
         cached = ahead.encode(xi, li)
         assert cached is ahead.encode(xi, li) and len(ahead._refined) == 2  # from the cache, not refined again
-        mu, logvar = one_by_one.encode(xi, li)
+        mu, logvar = refine_posterior(model, torch.as_tensor(xi), model.one_hot(torch.as_tensor(li)), *refinement)
         torch.testing.assert_close(cached[0], mu, rtol=1e-4, atol=1e-5)
         assert torch.equal(cached[1], logvar)
     with torch.no_grad():
         assert not torch.allclose(ahead.encode(*inputs[0])[0], model.encode(x, y)[0])  # refined, not the encoder's
-    plain = Sampler(model, np.eye(3))
+    plain = sampling.Sampler(model, np.eye(3))
     plain.refine_ahead(inputs)  # no refinement: nothing to do
     assert not plain._refined
 

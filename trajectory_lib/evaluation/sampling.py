@@ -24,8 +24,9 @@ from trajectory_lib.model.torch_fk import TorchFK
 FK_BATCH = 64
 # commands per refinement call: its 100 Adam steps are ~1,000 small ops each, so the 2 cores are
 # better used by a few large batches (the evaluation's conditions together: Sampler.refine_ahead)
-# than by 64 + 16 per condition; ~1.3 x faster at 160-280 and bit-equal (each datum's steps do
-# not depend on the others in its batch; benchmarks/RESULTS.md, "Refinement batches")
+# than by 64 + 16 per condition; 1.39-1.48 x faster at 160-280, and on the CPU bit-equal (measured:
+# each datum's steps do not depend on the others in its batch, but a GPU's kernels may change with
+# the batch's shape; benchmarks/RESULTS.md, "Refinement batches")
 REFINE_BATCH = 280
 
 
@@ -53,11 +54,10 @@ class Sampler:
 
     def encode(self, x: np.ndarray, label: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """q(z | x, y) as (mu, logvar), in batches; mu refined when the sampler has a refinement."""
-        xt = torch.as_tensor(x, dtype=torch.float32, device=self.device)
-        y = self.model.one_hot(torch.as_tensor(label, device=self.device))
         if self.refinement is None:
+            xt = torch.as_tensor(x, dtype=torch.float32, device=self.device)
             with torch.no_grad():
-                return self.model.encode(xt, y)
+                return self.model.encode(xt, self.model.one_hot(torch.as_tensor(label, device=self.device)))
         key = _input_key(x, label)
         if key not in self._refined:
             self.refine_ahead([(x, label)])
