@@ -83,11 +83,11 @@ def evaluate_model(model: torch.nn.Module, model_info: dict[str, Any], command_s
     if refinement is not None:  # every input the loop below refines, together: larger batches, the same codes
         sampler.refine_ahead([(_perturbed(cs, split, condition, cfg), cs.label)
                               for split, cs in command_sets.items()
-                              for condition in ((*cfg.conditions, *cfg.sweep_conditions()) if split == main
-                                                else ("clean",))])
+                              for conditions in _conditions(split, cfg) for condition in conditions])
     for split, cs in command_sets.items():
         command = sampler.poses(cs.x)
-        for condition in (cfg.conditions if split == main else ("clean",)):
+        scored, swept = _conditions(split, cfg)
+        for condition in scored:
             # one draw: all of it for the pose characteristics, its first path_samples as the
             # attained paths (independent draws either way; a quarter less decoding and FK)
             drawn = _draw(sampler, cs, split, condition, cfg, max(cfg.pose_samples, cfg.path_samples))
@@ -104,7 +104,7 @@ def evaluate_model(model: torch.nn.Module, model_info: dict[str, Any], command_s
                                           "command_joints": command.joints, "path_joints": path.joints}
             if keep_samples:
                 out.samples[(split, condition)] = SampleSet(command, pose, path, cs.label, cs.key_id, cs.pen)
-        for condition in (cfg.sweep_conditions() if split == main else ()):  # path characteristics only
+        for condition in swept:  # path characteristics only
             path = _draw(sampler, cs, split, condition, cfg, cfg.path_samples)
             paths.append(_path_rows(cs, split, condition, command, path, None))
     out.pose_steps, out.paths, out.reconstruction = _concat(steps), _concat(paths), _concat(recon)
@@ -119,6 +119,14 @@ def _draw(sampler: Sampler, cs: CommandSet, split: str, condition: str, cfg: Eva
     x_in = _perturbed(cs, split, condition, cfg)
     gen = torch.Generator(sampler.device).manual_seed(seed_int(cfg.seed, split, condition, "samples"))
     return sampler.poses(sampler.posterior(x_in, cs.label, n, gen))
+
+
+def _conditions(split: str, cfg: EvalConfig) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """A split's conditions: (scored in full, swept for the path characteristics only); the
+    noise studies run on the main split, the others are scored clean."""
+    if split != cfg.split:
+        return ("clean",), ()
+    return tuple(cfg.conditions), tuple(cfg.sweep_conditions())
 
 
 def _perturbed(cs: CommandSet, split: str, condition: str, cfg: EvalConfig) -> np.ndarray:
