@@ -17,6 +17,7 @@ machine.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import sys
 from dataclasses import replace
@@ -49,6 +50,14 @@ def main() -> int:
     ap.add_argument("--no-kl", action="store_true", help="reconstruction terms only (the codes may sharpen)")
     ap.add_argument("--mean-code", action="store_true",
                     help="decode the posterior mean, not a sample: the refinement's own objective, amortized")
+    ap.add_argument("--sleep", choices=("off", "code", "output"), default="off",
+                    help="add a sleep phase (wake-sleep, Hinton et al. 1995): the encoder also reads the decoder's "
+                         "drawing of a jittered train code and learns to give that code back (code: squared error "
+                         "in code units; output: the recipe's reconstruction terms through the frozen decoder)")
+    ap.add_argument("--sleep-only", action="store_true", help="the sleep phase alone, no wake loss")
+    ap.add_argument("--sleep-weight", type=float, default=1.0)
+    ap.add_argument("--dream-radius", type=float, default=0.5,
+                    help="standard deviation per unit of the jitter added to the encoder's train code (code units)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     torch.set_num_threads(2)
@@ -68,22 +77,47 @@ def main() -> int:
     gen = torch.Generator().manual_seed(args.seed)
     scale = model.loss_fit_scale()
 
-    def loss_of(x: torch.Tensor, label: torch.Tensor) -> dict:
+    def wake(x: torch.Tensor, y: torch.Tensor) -> dict:
         x_in = corrupt(x, train_cfg, gen) if train_cfg.input_noise > 0 else x
-        y = model.one_hot(label)
+        noise = model.input_noise(x_in)  # what a noise-conditional decoder reads, as in training
         mu, logvar = model.encode(x_in, y)
         z = mu if args.mean_code else mu + torch.exp(0.5 * logvar) * torch.randn(mu.shape, generator=gen)
-        x_hat = model.decode(z, y)  # the target stays the clean x
+        x_hat = model.decode(z, y, noise)  # the target stays the clean x
         return cvae_loss(loss_cfg, x_hat, x, mu, logvar, fk, kl_scale=0.0 if args.no_kl else 1.0,
                          fit_scale=scale, prior=model.prior(y))
 
+    source = copy.deepcopy(model).eval()  # dreams start from the encoder as it was: a fixed distribution
+
+    def sleep(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """The encoder on a dreamed drawing: the decoder's drawing of a code near a train code,
+        a new input whose best code is known (the sleep phase of wake-sleep)."""
+        with torch.no_grad():
+            z_dream = source.encode(x, y)[0]
+            z_dream = z_dream + args.dream_radius * torch.randn(z_dream.shape, generator=gen)
+            x_dream = model.decode(z_dream, y)
+        mu, logvar = model.encode(x_dream, y)
+        if args.sleep == "code":
+            return ((mu - z_dream) ** 2).sum(dim=1).mean()
+        return cvae_loss(loss_cfg, model.decode(mu, y), x_dream, mu, logvar, fk, kl_scale=0.0,
+                         fit_scale=scale, prior=model.prior(y))["total"]
+
+    def loss_of(x: torch.Tensor, label: torch.Tensor) -> dict:
+        y = model.one_hot(label)
+        parts = {"total": torch.zeros(())} if args.sleep_only else wake(x, y)
+        if args.sleep != "off":
+            parts = {**parts, "total": parts["total"] + args.sleep_weight * sleep(x, y)}
+        return parts
+
     minutes = finetune(model, params, args.manifest, train_cfg.batch_size, args.steps, args.learning_rate,
                        args.seed + 1000, loss_of)
-    out = args.out / f"encoder_ft{args.steps}{'_mean' if args.mean_code else ''}_lr{args.learning_rate:g}"
+    tag = "" if args.sleep == "off" else f"_sleep-{args.sleep}{'-only' if args.sleep_only else ''}_r{args.dream_radius:g}_w{args.sleep_weight:g}"
+    out = args.out / f"encoder_ft{args.steps}{'_mean' if args.mean_code else ''}_lr{args.learning_rate:g}{tag}"
     side = sidecar(meta)
     side["encoder_finetune"] = {"steps": args.steps, "learning_rate": args.learning_rate,
                                 "input_noise": train_cfg.input_noise, "kl": not args.no_kl,
                                 "mean_code": args.mean_code, "from": str(weights),
+                                "sleep": args.sleep, "sleep_only": args.sleep_only,
+                                "sleep_weight": args.sleep_weight, "dream_radius": args.dream_radius,
                                 "minutes": minutes}
     out.mkdir(parents=True, exist_ok=True)
     save_weights(out, model.state_dict(), side)

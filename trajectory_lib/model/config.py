@@ -48,6 +48,9 @@ SPLIT_NAMES = ("train", "val", "test")
 class ModelConfig:
     latent: int = 64  # k, latent size: one of 16, 32, 64, 128
     channels: tuple[int, ...] = (32, 64, 128, 256)  # encoder Conv1d widths; the decoder mirrors them
+    # the encoder's own widths, one per layer of channels (empty = channels): a wider encoder with
+    # the same decoder, the amortization gap's first candidate (Cremer et al. 2018, sec. 5.2)
+    encoder_channels: tuple[int, ...] = ()
     kernel: int = 4  # conv / transposed-conv kernel size (steps); a multiple of stride (no checkerboard)
     stride: int = 2  # every conv layer halves (encoder) or doubles (decoder) the length
     hidden: int = 0  # width of an extra dense + ReLU layer before the heads / after [z, y]; 0 = none
@@ -304,6 +307,10 @@ def model_from_dict(data: dict[str, Any] | None) -> ModelConfig:
         raise ConfigError(f"train.model.latent = {cfg.latent!r}: must be one of {list(LATENT_SIZES)}")
     if not cfg.channels or not all(_is_int(c) and c >= 1 for c in cfg.channels):
         raise ConfigError(f"train.model.channels = {list(cfg.channels)}: must be a non-empty list of integers >= 1")
+    if cfg.encoder_channels and (len(cfg.encoder_channels) != len(cfg.channels)
+                                 or not all(_is_int(c) and c >= 1 for c in cfg.encoder_channels)):
+        raise ConfigError(f"train.model.encoder_channels = {list(cfg.encoder_channels)}: must be empty or "
+                          f"{len(cfg.channels)} integers >= 1, one per layer of channels")
     if cfg.n_steps % cfg.stride ** len(cfg.channels):
         raise ConfigError(f"train.model.n_steps = {cfg.n_steps}: must be divisible by stride^layers "
                           f"= {cfg.stride}^{len(cfg.channels)}")

@@ -159,13 +159,14 @@ class CVAE(nn.Module):
         layers: list[nn.Module] = []
         c_in = (cfg.n_joints + cfg.n_tasks + (3 if cfg.encoder_tip else 0)
                 + (cfg.n_joints if cfg.encoder_noise_level else 0))
-        for c in cfg.channels:
+        widths = cfg.encoder_channels or cfg.channels
+        for c in widths:
             layers += [nn.Conv2d(c_in, c, (1, k), stride=(1, s), padding=(0, pad)), nn.ReLU()]
             if cfg.encoder_dropout:
                 layers.append(nn.Dropout(cfg.encoder_dropout))
             layers += [ResBlock(c) for _ in range(cfg.blocks)]
             c_in = c
-        flat = cfg.channels[-1] * cfg.bottleneck_steps
+        flat = widths[-1] * cfg.bottleneck_steps
         dense = nn.Sequential(nn.Linear(flat, cfg.hidden), nn.ReLU()) if cfg.hidden else nn.Identity()
         head_in = cfg.hidden or flat
         return nn.Sequential(*layers), dense, nn.Linear(head_in, cfg.latent), nn.Linear(head_in, cfg.latent)
