@@ -39,6 +39,47 @@ from benchmarks.decoder_smoothing import finetune, sidecar  # noqa: E402
 ENCODER = ("encoder", "mu", "logvar")  # CVAE parameter prefixes of q(z | x, y)
 
 
+def distil_refined(model, params: list, args: argparse.Namespace, train_cfg: TrainConfig, loss_cfg, fk: TorchFK,
+                   gen: torch.Generator) -> float:
+    """Refine the codes of the first ``args.distil_rows`` train rows (file order, copies included)
+    with the frozen model, then ``args.steps`` Adam steps (cosine) regressing the encoder's mean of
+    each row, corrupted as in training, onto its refined code. Returns minutes, refinement included."""
+    import time
+
+    from trajectory_lib.model.data import ShardBatches
+    from trajectory_lib.model.inference import Refinement, refine_posterior
+
+    start = time.perf_counter()
+    xs, labels, codes = [], [], []
+    model.eval()
+    with ShardBatches(args.manifest, "train", 256, preload=True) as data:
+        for x, label in data.epoch(args.seed, 0, shuffle=False):
+            if sum(len(b) for b in xs) >= args.distil_rows:
+                break
+            mu, _ = refine_posterior(model, x, model.one_hot(label), loss_cfg, Refinement(), fk=fk)
+            xs.append(x), labels.append(label), codes.append(mu)
+    x_all, label_all, z_all = torch.cat(xs), torch.cat(labels), torch.cat(codes)
+    print(f"refined {len(x_all)} train codes in {time.perf_counter() - start:.0f} s", flush=True)
+    opt = torch.optim.Adam(params, lr=args.learning_rate)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, args.steps)
+    model.train()
+    for step in range(1, args.steps + 1):
+        rows = torch.randint(len(x_all), (train_cfg.batch_size,), generator=gen)
+        x = x_all[rows]
+        x_in = corrupt(x, train_cfg, gen) if train_cfg.input_noise > 0 else x
+        mu, _ = model.encode(x_in, model.one_hot(label_all[rows]))
+        loss = ((mu - z_all[rows]) ** 2).sum(dim=1).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step % 250 == 0:
+            print(f"step {step}/{args.steps}: code error {float(loss.detach()):.2f}, "
+                  f"{time.perf_counter() - start:.0f} s", flush=True)
+    model.eval()
+    return round((time.perf_counter() - start) / 60, 2)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--manifest", type=Path, required=True)
@@ -58,6 +99,13 @@ def main() -> int:
     ap.add_argument("--sleep-weight", type=float, default=1.0)
     ap.add_argument("--dream-radius", type=float, default=0.5,
                     help="standard deviation per unit of the jitter added to the encoder's train code (code units)")
+    ap.add_argument("--target", choices=("loss", "refined"), default="loss",
+                    help="loss: the recipe's loss through the frozen decoder; refined: regress the encoder's mean "
+                         "(on noisy and clean inputs) onto the refined codes of --distil-rows train rows "
+                         "(model/inference.py, the issue's 'toward the refined codes')")
+    ap.add_argument("--distil-rows", type=int, default=4096, help="train rows refined for --target refined")
+    ap.add_argument("--reinit-encoder", action="store_true",
+                    help="start the encoder from fresh weights (seeded by --seed): an ensemble member for the frozen decoder")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     torch.set_num_threads(2)
@@ -71,6 +119,10 @@ def main() -> int:
     from trajectory_lib.evaluation.commands import dataset_scene
 
     fk = TorchFK(PandaModel(tip_offset=dataset_scene(args.manifest)[1]))
+    if args.reinit_encoder:
+        torch.manual_seed(args.seed)
+        model.encoder, _, model.mu, model.logvar = model._encoder_nets()
+        model.encoder.to(memory_format=torch.channels_last)
     for name, p in model.named_parameters():
         p.requires_grad_(name.split(".")[0] in ENCODER)
     params = [p for p in model.parameters() if p.requires_grad]
@@ -108,16 +160,24 @@ def main() -> int:
             parts = {**parts, "total": parts["total"] + args.sleep_weight * sleep(x, y)}
         return parts
 
-    minutes = finetune(model, params, args.manifest, train_cfg.batch_size, args.steps, args.learning_rate,
-                       args.seed + 1000, loss_of)
-    tag = "" if args.sleep == "off" else f"_sleep-{args.sleep}{'-only' if args.sleep_only else ''}_r{args.dream_radius:g}_w{args.sleep_weight:g}"
+    if args.target == "refined":
+        minutes = distil_refined(model, params, args, train_cfg, loss_cfg, fk, gen)
+    else:
+        minutes = finetune(model, params, args.manifest, train_cfg.batch_size, args.steps, args.learning_rate,
+                           args.seed + 1000, loss_of)
+    tag = f"_refined{args.distil_rows}" if args.target == "refined" else ""
+    tag += "" if args.sleep == "off" else f"_sleep-{args.sleep}{'-only' if args.sleep_only else ''}_r{args.dream_radius:g}_w{args.sleep_weight:g}"
     out = args.out / f"encoder_ft{args.steps}{'_mean' if args.mean_code else ''}_lr{args.learning_rate:g}{tag}"
+    if args.reinit_encoder:
+        out = out.with_name(out.name + f"_reinit_seed{args.seed}")
     side = sidecar(meta)
     side["encoder_finetune"] = {"steps": args.steps, "learning_rate": args.learning_rate,
                                 "input_noise": train_cfg.input_noise, "kl": not args.no_kl,
                                 "mean_code": args.mean_code, "from": str(weights),
                                 "sleep": args.sleep, "sleep_only": args.sleep_only,
                                 "sleep_weight": args.sleep_weight, "dream_radius": args.dream_radius,
+                                "reinit_encoder": args.reinit_encoder, "target": args.target,
+                                "distil_rows": args.distil_rows if args.target == "refined" else None, "seed": args.seed,
                                 "minutes": minutes}
     out.mkdir(parents=True, exist_ok=True)
     save_weights(out, model.state_dict(), side)

@@ -275,6 +275,30 @@ def test_encoder_dropout_acts_in_training_only():
         model_from_dict({"encoder_dropout": 1.0})
 
 
+def test_encoder_channels_widen_the_encoder_only(tmp_path):
+    """encoder_channels (config.py): the encoder gets its own widths, the decoder keeps channels';
+    the weights load back into the same shapes; a list of the wrong length is refused in one line."""
+    base = ModelConfig(latent=16, channels=(4, 8), n_steps=32, n_tasks=2)
+    wide = replace(base, encoder_channels=(8, 16))
+    narrow_model, wide_model = CVAE(base), CVAE(wide)
+
+    def count(module: torch.nn.Module) -> int:
+        return sum(p.numel() for p in module.parameters())
+
+    assert count(wide_model.decoder) == count(narrow_model.decoder)
+    assert count(wide_model) > count(narrow_model)
+    x, label = torch.rand(3, 32, 7), torch.tensor([0, 1, 1])
+    x_hat, mu, _ = wide_model(x, label)
+    assert x_hat.shape == (3, 32, 7) and mu.shape == (3, 16)
+    weights, _ = save_weights(tmp_path, wide_model.state_dict(),
+                              {"model_config": json.loads(json.dumps(wide.__dict__))})
+    loaded, _ = load_weights(weights)
+    assert torch.equal(loaded.encode(x, wide_model.one_hot(label))[0], wide_model.eval().encode(x, wide_model.one_hot(label))[0])
+    with pytest.raises(ConfigError, match=r"^train.model.encoder_channels = \[8\]: must be empty or 2 integers") as exc:
+        model_from_dict({"channels": [4, 8], "n_steps": 32, "encoder_channels": [8]})
+    assert "\n" not in str(exc.value)
+
+
 def test_encoder_smoothing_keeps_lines_and_divides_white_noise_by_the_kernels_energy():
     """encoder_smoothing (cvae.py): a normalised symmetric kernel keeps a constant (ends included,
     repeated) and a line (inside), and white noise's variance falls by sum(w^2) = 1 / (2 sqrt(pi)
