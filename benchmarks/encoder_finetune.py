@@ -1,7 +1,8 @@
 """Close the amortization gap in the encoder itself: fine-tune it with the decoder frozen. An experiment.
 
     python benchmarks/encoder_finetune.py --manifest PATH --model-dir DIR --out DIR
-        [--steps 1000] [--learning-rate 5e-4] [--input-noise 0.5] [--no-kl]
+        [--steps 1000] [--learning-rate 5e-4] [--input-noise 0.5] [--no-kl] [--mean-code]
+        [--sleep code|output [--sleep-only]] [--reinit-encoder --seed N] [--target refined]
 
 Refining each drawing's code by gradient descent on the decoder (model/inference.py) gains
 0.5-0.7 cm of Table 2 over the encoder's own code (docs/experiments.md points 16-17): a better
@@ -11,7 +12,10 @@ its mean and variance heads, trains on the recipe's own loss at its final KL sca
 the frozen decoder, on the training split with the recipe's denoising corruption (the
 decoder's target stays the clean path). The result is saved like a training
 (``model.safetensors`` + sidecar) for ``train_experiments.py --rescore``. Run it alone on the
-machine.
+machine. The variants: a sleep phase (the encoder reads the decoder's drawing of a jittered train
+code and gives the code back), a fresh encoder (new weights: an ensemble member), and regression
+onto the refined codes instead of the loss. None moved val by more than 0.03 cm on the main job
+(docs/experiments.md points 20 and 28).
 """
 
 from __future__ import annotations
