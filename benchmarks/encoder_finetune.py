@@ -40,12 +40,12 @@ from trajectory_lib.model.training import corrupt  # noqa: E402
 from trajectory_lib.robot.panda import PandaModel  # noqa: E402
 from benchmarks.decoder_smoothing import finetune, sidecar  # noqa: E402
 
-ENCODER = ("encoder", "mu", "logvar")  # CVAE parameter prefixes of q(z | x, y)
+ENCODER = ("encoder", "encoder_dense", "mu", "logvar")  # CVAE parameter prefixes of q(z | x, y)
 
 
 def distil_refined(model, params: list, args: argparse.Namespace, train_cfg: TrainConfig, loss_cfg, fk: TorchFK,
                    gen: torch.Generator) -> float:
-    """Refine the codes of the first ``args.distil_rows`` train rows (file order, copies included)
+    """Refine the codes of ``args.distil_rows`` train rows (a seeded shuffle, copies included)
     with the frozen model, then ``args.steps`` Adam steps (cosine) regressing the encoder's mean of
     each row, corrupted as in training, onto its refined code. Returns minutes, refinement included."""
     import time
@@ -57,13 +57,15 @@ def distil_refined(model, params: list, args: argparse.Namespace, train_cfg: Tra
     xs, labels, codes = [], [], []
     model.eval()
     with ShardBatches(args.manifest, "train", 256, preload=True) as data:
-        for x, label in data.epoch(args.seed, 0, shuffle=False):
+        # shuffled: the shards hold their rows sorted by task, so file order's first rows are a few tasks
+        for x, label in data.epoch(args.seed, 0, shuffle=True):
             if sum(len(b) for b in xs) >= args.distil_rows:
                 break
             mu, _ = refine_posterior(model, x, model.one_hot(label), loss_cfg, Refinement(), fk=fk)
             xs.append(x), labels.append(label), codes.append(mu)
     x_all, label_all, z_all = torch.cat(xs), torch.cat(labels), torch.cat(codes)
-    print(f"refined {len(x_all)} train codes in {time.perf_counter() - start:.0f} s", flush=True)
+    print(f"refined {len(x_all)} train codes in {time.perf_counter() - start:.0f} s, per task "
+          f"{torch.bincount(label_all).tolist()}", flush=True)
     opt = torch.optim.Adam(params, lr=args.learning_rate)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, args.steps)
     model.train()
@@ -111,7 +113,13 @@ def main() -> int:
     ap.add_argument("--reinit-encoder", action="store_true",
                     help="start the encoder from fresh weights (seeded by --seed): an ensemble member for the frozen decoder")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--moving-dreams", action="store_true",
+                    help="dream from the encoder being trained, not a frozen copy of the one loaded")
     args = ap.parse_args()
+    if args.sleep_only and args.sleep == "off":
+        ap.error("--sleep-only needs --sleep code or output")
+    if args.target == "refined" and (args.sleep != "off" or args.mean_code or args.no_kl):
+        ap.error("--target refined regresses codes: --sleep, --mean-code and --no-kl do not apply")
     torch.set_num_threads(2)
     (weights,) = sorted(args.model_dir.rglob("model.safetensors"))
     model, meta = load_weights(weights)
@@ -123,9 +131,12 @@ def main() -> int:
     from trajectory_lib.evaluation.commands import dataset_scene
 
     fk = TorchFK(PandaModel(tip_offset=dataset_scene(args.manifest)[1]))
+    loaded_copy = copy.deepcopy(model).eval()
     if args.reinit_encoder:
+        if model.cfg.residual == "pca" or model.cfg.denoising_encoder_above:
+            ap.error("--reinit-encoder: a pca residual's zeroed head or a second encoder is not rebuilt here")
         torch.manual_seed(args.seed)
-        model.encoder, _, model.mu, model.logvar = model._encoder_nets()
+        model.encoder, model.encoder_dense, model.mu, model.logvar = model._encoder_nets()
         model.encoder.to(memory_format=torch.channels_last)
     for name, p in model.named_parameters():
         p.requires_grad_(name.split(".")[0] in ENCODER)
@@ -142,7 +153,8 @@ def main() -> int:
         return cvae_loss(loss_cfg, x_hat, x, mu, logvar, fk, kl_scale=0.0 if args.no_kl else 1.0,
                          fit_scale=scale, prior=model.prior(y))
 
-    source = copy.deepcopy(model).eval()  # dreams start from the encoder as it was: a fixed distribution
+    # dreams start from the encoder as loaded (a fixed distribution), or follow the one training
+    source = model if args.moving_dreams else loaded_copy
 
     def sleep(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """The encoder on a dreamed drawing: the decoder's drawing of a code near a train code,
@@ -170,7 +182,8 @@ def main() -> int:
         minutes = finetune(model, params, args.manifest, train_cfg.batch_size, args.steps, args.learning_rate,
                            args.seed + 1000, loss_of)
     tag = f"_refined{args.distil_rows}" if args.target == "refined" else ""
-    tag += "" if args.sleep == "off" else f"_sleep-{args.sleep}{'-only' if args.sleep_only else ''}_r{args.dream_radius:g}_w{args.sleep_weight:g}"
+    tag += "" if args.sleep == "off" else (f"_sleep-{args.sleep}{'-only' if args.sleep_only else ''}"
+                                           f"{'-moving' if args.moving_dreams else ''}_r{args.dream_radius:g}_w{args.sleep_weight:g}")
     out = args.out / f"encoder_ft{args.steps}{'_mean' if args.mean_code else ''}_lr{args.learning_rate:g}{tag}"
     if args.reinit_encoder:
         out = out.with_name(out.name + f"_reinit_seed{args.seed}")
@@ -178,7 +191,7 @@ def main() -> int:
     side["encoder_finetune"] = {"steps": args.steps, "learning_rate": args.learning_rate,
                                 "input_noise": train_cfg.input_noise, "kl": not args.no_kl,
                                 "mean_code": args.mean_code, "from": str(weights),
-                                "sleep": args.sleep, "sleep_only": args.sleep_only,
+                                "sleep": args.sleep, "sleep_only": args.sleep_only, "moving_dreams": args.moving_dreams,
                                 "sleep_weight": args.sleep_weight, "dream_radius": args.dream_radius,
                                 "reinit_encoder": args.reinit_encoder, "target": args.target,
                                 "distil_rows": args.distil_rows if args.target == "refined" else None, "seed": args.seed,

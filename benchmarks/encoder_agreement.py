@@ -1,0 +1,72 @@
+"""Do encoders of one decoder make the same errors? An experiment (docs/experiments.md point 28).
+
+    python benchmarks/encoder_agreement.py --manifest PATH --split val MODEL_DIR [MODEL_DIR ...]
+
+The models share one decoder (the first one's; the others are ``encoder_finetune.py`` outputs of
+it, e.g. ``--reinit-encoder``). For the split's original drawings (no augmented copies) it prints
+the z = mu pen-tip error of each encoder's code decoded by the first model (cm, mean over the
+path, mean over drawings), the same for the mean of the codes (an ensemble of encoders), and the
+codes' spread between encoders (rms distance from their mean, per drawing, code units). Shared
+errors (the mean no better than its members) mean an ensemble would not help: bias, not variance.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from trajectory_lib.dataset.shards import SPLITS  # noqa: E402
+from trajectory_lib.model.checkpoint import load_weights  # noqa: E402
+from trajectory_lib.model.torch_fk import TorchFK  # noqa: E402
+from trajectory_lib.sketches.canvas import is_augmented  # noqa: E402
+
+
+def originals(manifest: Path, split: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """(joints (N, L, 7), labels (N,)) of the split's original drawings, in file order."""
+    xs, labels = [], []
+    for entry in json.loads(manifest.read_text())["shards"]:
+        with h5py.File(manifest.parent / entry["file"], "r") as f:
+            keep = [i for i, (k, s) in enumerate(zip(f["key_id"][:], f["split"][:]))
+                    if s == SPLITS.index(split) and not is_augmented(k.decode())]
+            if keep:
+                xs.append(f["joints"][:][keep])
+                labels.append(f["label"][:][keep].astype(np.int64))
+    return torch.as_tensor(np.concatenate(xs)), torch.as_tensor(np.concatenate(labels))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--manifest", type=Path, required=True)
+    ap.add_argument("--split", default="val", choices=SPLITS)
+    ap.add_argument("model_dirs", type=Path, nargs="+")
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    models = [load_weights(sorted(d.rglob("model.safetensors"))[0])[0] for d in args.model_dirs]
+    x, label = originals(args.manifest, args.split)
+    decoder, fk = models[0], TorchFK()
+    with torch.no_grad():
+        y, noise = decoder.one_hot(label), decoder.input_noise(x)
+        codes = torch.stack([m.encode(x, y)[0] for m in models])
+
+        def tip_cm(mu: torch.Tensor) -> float:
+            return 100 * float(fk.tip_distances(decoder.decode(mu, y, noise), x).mean())
+
+        print(f"{args.split}: {len(x)} original drawings; z = mu tip error, cm (mean over the path)")
+        print("| encoder | tip error cm |\n|---|---|")
+        for d, mu in zip(args.model_dirs, codes):
+            print(f"| {d.name} | {tip_cm(mu):.3f} |")
+        print(f"| the mean of the {len(codes)} codes | {tip_cm(codes.mean(0)):.3f} |")
+        spread = (codes - codes.mean(0)).pow(2).sum(2).mean(0).sqrt().mean()
+        print(f"codes' spread between encoders: {float(spread):.2f} code units rms per drawing")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
