@@ -13,32 +13,17 @@ errors (the mean no better than its members) mean an ensemble would not help: bi
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-import h5py
 import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks.train_experiments import split_originals  # noqa: E402
 from trajectory_lib.dataset.shards import SPLITS  # noqa: E402
 from trajectory_lib.model.checkpoint import load_weights  # noqa: E402
 from trajectory_lib.model.torch_fk import TorchFK  # noqa: E402
-from trajectory_lib.sketches.canvas import is_augmented  # noqa: E402
-
-
-def originals(manifest: Path, split: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """(joints (N, L, 7), labels (N,)) of the split's original drawings, in file order."""
-    xs, labels = [], []
-    for entry in json.loads(manifest.read_text())["shards"]:
-        with h5py.File(manifest.parent / entry["file"], "r") as f:
-            keep = [i for i, (k, s) in enumerate(zip(f["key_id"][:], f["split"][:]))
-                    if s == SPLITS.index(split) and not is_augmented(k.decode())]
-            if keep:
-                xs.append(f["joints"][:][keep])
-                labels.append(f["label"][:][keep].astype(np.int64))
-    return torch.as_tensor(np.concatenate(xs)), torch.as_tensor(np.concatenate(labels))
 
 
 def main() -> int:
@@ -48,8 +33,15 @@ def main() -> int:
     ap.add_argument("model_dirs", type=Path, nargs="+")
     args = ap.parse_args()
     torch.set_num_threads(2)
-    models = [load_weights(sorted(d.rglob("model.safetensors"))[0])[0] for d in args.model_dirs]
-    x, label = originals(args.manifest, args.split)
+    if not args.manifest.is_file():
+        ap.error(f"--manifest {args.manifest}: no such file (a dataset's manifest.json)")
+    weights = [sorted(d.rglob("model.safetensors")) for d in args.model_dirs]
+    for d, found in zip(args.model_dirs, weights):
+        if len(found) != 1:
+            ap.error(f"{d}: holds {len(found)} model.safetensors, not one")
+    models = [load_weights(found[0])[0] for found in weights]
+    xs, labels = zip(*split_originals(args.manifest, args.split))
+    x, label = torch.as_tensor(np.concatenate(xs)), torch.as_tensor(np.concatenate(labels).astype(np.int64))
     decoder, fk = models[0], TorchFK()
     with torch.no_grad():
         y, noise = decoder.one_hot(label), decoder.input_noise(x)

@@ -121,7 +121,12 @@ def main() -> int:
     if args.target == "refined" and (args.sleep != "off" or args.mean_code or args.no_kl):
         ap.error("--target refined regresses codes: --sleep, --mean-code and --no-kl do not apply")
     torch.set_num_threads(2)
-    (weights,) = sorted(args.model_dir.rglob("model.safetensors"))
+    if not args.manifest.is_file():
+        ap.error(f"--manifest {args.manifest}: no such file (a dataset's manifest.json)")
+    found = sorted(args.model_dir.rglob("model.safetensors"))
+    if len(found) != 1:
+        ap.error(f"--model-dir {args.model_dir}: holds {len(found)} model.safetensors, not one")
+    (weights,) = found
     model, meta = load_weights(weights)
     loss_cfg = loss_from_dict(meta["loss_config"])
     known = TrainConfig.__dataclass_fields__

@@ -36,6 +36,7 @@ import json
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -47,6 +48,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from trajectory_lib.core.catalog import Catalog  # noqa: E402
+from trajectory_lib.core.config import ConfigError  # noqa: E402
 from trajectory_lib.evaluation.config import EvalConfig  # noqa: E402
 from trajectory_lib.evaluation.run import command_sets  # noqa: E402
 from trajectory_lib.evaluation.study import evaluate_model  # noqa: E402
@@ -60,10 +62,14 @@ def parse_sets(items: list[str]) -> dict[str, dict[str, dict[str, Any]]]:
     """``RECIPE:section.key=JSON`` -> {recipe: {section: {key: value}}}."""
     out: dict[str, dict[str, dict[str, Any]]] = {}
     for item in items:
-        head, value = item.split("=", 1)
-        recipe, path = head.split(":", 1)
-        section, key = path.split(".", 1)
-        out.setdefault(recipe, {}).setdefault(section, {})[key] = json.loads(value)
+        try:
+            head, value = item.split("=", 1)
+            recipe, path = head.split(":", 1)
+            section, key = path.split(".", 1)
+            parsed = json.loads(value)
+        except ValueError:  # a missing separator, or a value that is not JSON
+            raise SystemExit(f"--set {item!r}: must be RECIPE:section.key=JSON") from None
+        out.setdefault(recipe, {}).setdefault(section, {})[key] = parsed
     return out
 
 
@@ -77,11 +83,30 @@ def recipe_sections(train_section: dict[str, Any], recipe: str, extra: dict[str,
         raise SystemExit(f"recipe {recipe!r}: must be one of {sorted(known)} (or BASE+TAG)")
     size = {int(k): v or {} for k, v in (base.get("by_latent") or {}).items()}.get(latent, {})
     over = {s: {**(base.get(s) or {}), **(size.get(s) or {}), **(extra.get(s) or {})} for s in ("model", "loss", "loop")}
-    return TrainSection.from_dict({**train_section, "recipes": {**(train_section.get("recipes") or {}), recipe: over}},
-                                  recipe=recipe, latent=latent)
+    try:
+        return TrainSection.from_dict({**train_section, "recipes": {**(train_section.get("recipes") or {}), recipe: over}},
+                                      recipe=recipe, latent=latent)
+    except ConfigError as exc:  # a bad --set value: one line, as the catalog's own errors
+        raise SystemExit(f"recipe {recipe!r}: {exc}") from None
 
 
 Refining = tuple[LossConfig, Refinement] | None
+
+
+def split_originals(manifest: Path, split: str) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """(joints (n, L, 7), labels (n,)) of a split's original drawings (no augmented copies), one
+    pair per shard that has any, in file order."""
+    import h5py
+
+    from trajectory_lib.dataset.shards import SPLITS
+    from trajectory_lib.sketches.canvas import is_augmented
+
+    for entry in json.loads(manifest.read_text())["shards"]:
+        with h5py.File(manifest.parent / entry["file"], "r") as f:
+            keep = [i for i, (k, s) in enumerate(zip(f["key_id"][:], f["split"][:]))
+                    if s == SPLITS.index(split) and not is_augmented(k.decode())]
+            if keep:
+                yield f["joints"][:][keep], f["label"][:][keep]
 
 
 @torch.no_grad()
@@ -89,21 +114,10 @@ def mu_tip_errors(model: torch.nn.Module, manifest: Path, split: str, refinement
                   ) -> tuple[float, float]:
     """Mean over the split's original drawings (no augmented copies) of the (max, mean) over the
     path of the z = mu tip error, cm (mu refined per drawing with a ``refinement``)."""
-    import h5py
-
-    from trajectory_lib.dataset.shards import SPLITS
-    from trajectory_lib.sketches.canvas import is_augmented
-
     fk = TorchFK()
     mx, mn = [], []
-    for entry in json.loads(manifest.read_text())["shards"]:
-        with h5py.File(manifest.parent / entry["file"], "r") as f:
-            keep = [i for i, (k, s) in enumerate(zip(f["key_id"][:], f["split"][:]))
-                    if s == SPLITS.index(split) and not is_augmented(k.decode())]
-            if not keep:
-                continue
-            x_all, lab_all = f["joints"][:][keep], f["label"][:][keep]
-        for i in range(0, len(keep), 256):
+    for x_all, lab_all in split_originals(manifest, split):
+        for i in range(0, len(x_all), 256):
             x = torch.as_tensor(x_all[i:i + 256])
             y = model.one_hot(torch.as_tensor(lab_all[i:i + 256].astype(np.int64)))
             mu, _ = refine_posterior(model, x, y, *refinement, fk=fk) if refinement else model.encode(x, y)
