@@ -129,6 +129,7 @@ run:
     augment: 0                    # K similarity-transformed copies per drawing, each planned + validated (--augment K)
     augment_rotation_deg: 10.0    # copy rotation uniform in [-r, r] degrees about the canvas centre
     augment_scale: [0.75, 1.0]    # copy scale uniform in [low, high] (then a shift inside the margin)
+    augment_stretch: 0.0          # > 0: each copy's canvas axes also scaled apart, uniform in [1-a, 1+a]
   split:
     train: 0.8
     val: 0.1

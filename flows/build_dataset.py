@@ -137,7 +137,8 @@ def _trajectories(catalog: Catalog, cfg: RunConfig, cats: list[str], src: str) -
                           f"on {processes} local process(es)" if processes else "in this process")
     ingest = {"per_class": cfg.ingest.per_class, "max_line_bytes": cfg.ingest.max_line_bytes,
               "rdp_epsilon": cfg.ingest.rdp_epsilon, "augment": cfg.ingest.augment,
-              "augment_rotation_deg": cfg.ingest.augment_rotation_deg, "augment_scale": list(cfg.ingest.augment_scale)}
+              "augment_rotation_deg": cfg.ingest.augment_rotation_deg, "augment_scale": list(cfg.ingest.augment_scale),
+              "augment_stretch": cfg.ingest.augment_stretch}
     return make_trajectories(
         execution, source=src, fmt=cfg.ingest.format, categories=cats, ingest=ingest, canvas=cfg.to_dict()["canvas"],
         pen=cfg.to_dict()["pen"], trajectory_config=traj_cfg, batch_size=execution.batch_size, processes=processes,

@@ -92,6 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--augment", type=int, metavar="K",
                    help="K randomly rotated, scaled and shifted copies of every drawing, each planned and validated "
                         "(split by source drawing; default: the catalog's run.ingest.augment, 0)")
+    b.add_argument("--augment-stretch", type=float, metavar="A",
+                   help="also scale each copy's two canvas axes apart, by factors uniform in [1-A, 1+A] "
+                        "(default: the catalog's run.ingest.augment_stretch, 0)")
     add_data_root(b)
     b.add_argument("--report", help="also copy the build report here")
     b.add_argument("--workers", type=int, help="processes for the planning tasks (default 2; 0: in this process)")
@@ -274,7 +277,7 @@ def _check_build_args(args: argparse.Namespace, main_job: bool = False) -> str |
 def _build_overrides(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
     return {"execution": {"workers": args.workers, "batch_size": args.batch_size, "dask_address": args.dask_address},
             "planning": {"force_ompl": args.force_ompl, "vertical_floor": args.vertical_floor},
-            "ingest": {"augment": args.augment}}
+            "ingest": {"augment": args.augment, "augment_stretch": args.augment_stretch}}
 
 
 def _run_build_dataset(args: argparse.Namespace) -> int:

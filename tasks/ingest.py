@@ -87,7 +87,8 @@ def ingest_category(raw_path: str | None, fmt: str, category: str, ingest: dict[
         PenConfig(**pen), ingest.get("per_class"), ingest.get("max_line_bytes", 1_000_000),
         ingest.get("rdp_epsilon", 2.0), progress=lambda n: logger.info("%s: %d lines read", category, n),
         augment=ingest.get("augment", 0), augment_rotation_deg=ingest.get("augment_rotation_deg", 10.0),
-        augment_scale=tuple(ingest.get("augment_scale", (0.75, 1.0))))
+        augment_scale=tuple(ingest.get("augment_scale", (0.75, 1.0))),
+        augment_stretch=ingest.get("augment_stretch", 0.0))
     logger.info("%s: %d lines, %d accepted, %d quarantined, %d duplicates, %d capped; %d waypoints of %d drawings "
                 "(%d augmented copies)", category, stats["lines"], stats["accepted"], stats["quarantined"],
                 stats["duplicates"], stats["capped"], stats["waypoints"], stats["drawings"], stats["augmented"])

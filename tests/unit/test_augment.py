@@ -1,5 +1,6 @@
 """Drawing-level augmentation: similarity copies stay on the canvas, keep their shape, and follow
-their source drawing's split; the evaluation never commands a copy."""
+their source drawing's split; stretched copies change it within their bound; the evaluation never
+commands a copy."""
 
 from __future__ import annotations
 
@@ -38,6 +39,27 @@ def test_copies_are_similarities_inside_the_margin_and_deterministic():
     assert not np.array_equal(other[0][0], copies[0][0])
 
 
+def test_stretched_copies_scale_the_rotated_axes_apart_and_zero_stretch_is_the_similarity():
+    xy = strokes_to_canvas_xy(_drawing().strokes, CANVAS)
+    plain = similarity_copies(xy, "5123", 20, CANVAS, 10.0, (0.75, 1.0))
+    zero = similarity_copies(xy, "5123", 20, CANVAS, 10.0, (0.75, 1.0), stretch=0.0)
+    assert all(np.array_equal(a, b) for ca, cb in zip(plain, zero) for a, b in zip(ca, cb))
+    stretched = similarity_copies(xy, "5123", 20, CANVAS, 10.0, (0.75, 1.0), stretch=0.2)
+    half = CANVAS.size / 2 - CANVAS.margin
+    src = np.concatenate(xy)
+    d_src = np.linalg.norm(src[:, None] - src[None], axis=-1)
+    spreads = []
+    for c in stretched:
+        pts = np.concatenate(c)
+        assert np.abs(pts).max() <= half + 1e-12  # still inside the margin
+        d = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+        ratio = d[d_src > 0] / d_src[d_src > 0]
+        spreads.append(ratio.max() / ratio.min())
+        # the extreme distance ratios of an affine map are its singular values: 1 +- a bounds them
+        assert spreads[-1] <= 1.2 / 0.8 + 1e-9
+    assert min(spreads) > 1.001  # not a similarity: lengths scale by direction
+
+
 def test_waypoint_set_holds_originals_and_copies_with_their_keys():
     ws = build_waypoint_set([_drawing("11"), _drawing("12")], 3, CANVAS, PenConfig(), augment=2)
     assert list(ws.key_id) == ["11", "11~a1", "11~a2", "12", "12~a1", "12~a2"] and len(ws) == 6
@@ -63,3 +85,5 @@ def test_augment_settings_are_checked():
         RunConfig.from_dict({"ingest": {"augment": -1}})
     with pytest.raises(ConfigError, match=r"run.ingest.augment_scale = \[0.9, 0.5\]"):
         RunConfig.from_dict({"ingest": {"augment_scale": [0.9, 0.5]}})
+    with pytest.raises(ConfigError, match=r"run.ingest.augment_stretch = 0.7"):
+        RunConfig.from_dict({"ingest": {"augment_stretch": 0.7}})

@@ -30,6 +30,9 @@ class IngestConfig:
     augment: int = 0
     augment_rotation_deg: float = 10.0  # rotation uniform in [-r, r] about the canvas centre
     augment_scale: tuple[float, float] = (0.75, 1.0)  # uniform scale of the fitted drawing
+    # each canvas axis of a copy also scaled by a factor uniform in [1 - a, 1 + a] (an affine copy,
+    # sketch-rnn's random scale factor); 0 = similarity copies only
+    augment_stretch: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -185,6 +188,7 @@ _RANGES: dict[str, tuple[type, float | None, float | None, bool]] = {
     "ingest.per_class": (int, 1, None, False), "ingest.max_line_bytes": (int, 1, None, False),
     "ingest.rdp_epsilon": (float, 0, None, False), "ingest.augment": (int, 0, 64, False),
     "ingest.augment_rotation_deg": (float, 0, 180, False),
+    "ingest.augment_stretch": (float, 0, 0.5, False),
     "split.train": (float, 0, 1, False), "split.val": (float, 0, 1, False), "split.test": (float, 0, 1, False),
     "canvas.yaw": (float, None, None, False), "canvas.size": (float, 0, None, True),
     "canvas.thickness": (float, 0, None, True), "canvas.margin": (float, 0, None, False),

@@ -11,7 +11,10 @@ Augmentation (``similarity_copies``): a copy of a drawing is that fitted drawing
 similarity transform in the canvas plane, drawn from a generator seeded by (key_id, copy):
 rotation uniform in [-r, r] about the canvas centre, scale uniform in [s_lo, s_hi] (shrunk
 further if the rotated drawing would leave the free square), then a shift uniform over the room
-left inside the margin. Its key is ``<key_id>~a<j>`` (j = 1..K): the split of a copy is its
+left inside the margin. With ``stretch`` a > 0 the rotated drawing's two canvas axes are also
+scaled apart, each by a factor uniform in [1 - a, 1 + a] (drawn after the scale, so a = 0 gives
+the same copies): an affine copy with a shape of its own, like sketch-rnn's random scale factor
+(Ha & Eck 2017, sec. 4). Its key is ``<key_id>~a<j>`` (j = 1..K): the split of a copy is its
 source drawing's (dataset/shards.py split_of) and the evaluation commands originals only.
 
 Waypoint sequence of one drawing, for each stroke k: a *hover* point ``lift_height`` above the
@@ -88,7 +91,7 @@ def is_augmented(key_id: str) -> bool:
 
 
 def similarity_copies(xy_strokes: Sequence[np.ndarray], key_id: str, copies: int, canvas: CanvasConfig,
-                      rotation_deg: float, scale: tuple[float, float]) -> list[list[np.ndarray]]:
+                      rotation_deg: float, scale: tuple[float, float], stretch: float = 0.0) -> list[list[np.ndarray]]:
     """``copies`` transformed versions of a fitted drawing (canvas-frame metres, module docstring)."""
     import hashlib
 
@@ -102,13 +105,15 @@ def similarity_copies(xy_strokes: Sequence[np.ndarray], key_id: str, copies: int
         s = rng.uniform(*scale)
         c, si = np.cos(theta), np.sin(theta)
         canvas_R_copy = np.array([[c, -si], [si, c]])
-        rotated = pts @ canvas_R_copy.T
+        # per canvas axis, after the rotation; ones (no draw) keeps a = 0's copies bit-equal
+        axis_scale = rng.uniform(1 - stretch, 1 + stretch, 2) if stretch else np.ones(2)
+        rotated = pts @ canvas_R_copy.T * axis_scale
         lo, hi = rotated.min(axis=0), rotated.max(axis=0)
         centre = (lo + hi) / 2
         s = min(s, 2 * half / max(float((hi - lo).max()), 1e-12))  # stays inside the margin
         room = half - s * (hi - lo) / 2  # per axis, >= 0
         shift = rng.uniform(-room, room) - s * centre
-        out.append([(st @ canvas_R_copy.T) * s + shift for st in xy_strokes])
+        out.append([(st @ canvas_R_copy.T * axis_scale) * s + shift for st in xy_strokes])
     return out
 
 
@@ -207,14 +212,14 @@ class WaypointSet:
 
 
 def build_waypoint_set(drawings: Iterable[Drawing], label: int, canvas: CanvasConfig, pen: PenConfig,
-                       augment: int = 0, rotation_deg: float = 10.0, scale: tuple[float, float] = (0.75, 1.0)
-                       ) -> WaypointSet:
+                       augment: int = 0, rotation_deg: float = 10.0, scale: tuple[float, float] = (0.75, 1.0),
+                       stretch: float = 0.0) -> WaypointSet:
     """The waypoints of every drawing, each followed by its ``augment`` copies (module docstring)."""
     pts, down, stroke, vert, offsets, keys, words, ccs = [], [], [], [], [0], [], [], []
     for d in drawings:
         xy = strokes_to_canvas_xy(d.strokes, canvas)
         versions = [(d.key_id, xy)] + [(f"{d.key_id}{AUGMENT_SEP}{j}", c) for j, c in enumerate(
-            similarity_copies(xy, d.key_id, augment, canvas, rotation_deg, scale) if augment else [], start=1)]
+            similarity_copies(xy, d.key_id, augment, canvas, rotation_deg, scale, stretch) if augment else [], start=1)]
         for key, strokes_xy in versions:
             w = canvas_waypoints(strokes_xy, canvas, pen)
             pts.append(w.points)

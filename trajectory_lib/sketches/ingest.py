@@ -17,8 +17,8 @@ def ingest_to_waypoints(raw_path: str | Path, fmt: str, category: str, paths: di
                         canvas: CanvasConfig, pen: PenConfig, per_class: int | None = None,
                         max_line_bytes: int = 1_000_000, rdp_epsilon: float = 2.0,
                         progress: Callable[[int], None] | None = None, augment: int = 0,
-                        augment_rotation_deg: float = 10.0, augment_scale: tuple[float, float] = (0.75, 1.0)
-                        ) -> dict[str, Any]:
+                        augment_rotation_deg: float = 10.0, augment_scale: tuple[float, float] = (0.75, 1.0),
+                        augment_stretch: float = 0.0) -> dict[str, Any]:
     """Parse, validate, quarantine, de-duplicate and cap one category file, then scale its
     drawings to canvas waypoints. ``paths``: where the drawings, quarantine, ingest stats and
     waypoints go (the catalog's); ``augment`` copies per drawing (canvas.py). Returns the ingest
@@ -29,6 +29,6 @@ def ingest_to_waypoints(raw_path: str | Path, fmt: str, category: str, paths: di
                         progress=progress)
     write_json_atomic(stats.to_dict(), paths["ingest_stats"])
     ws = build_waypoint_set(read_drawings(paths["drawings"]), label, canvas, pen, augment, augment_rotation_deg,
-                            tuple(augment_scale))
+                            tuple(augment_scale), augment_stretch)
     save_waypoint_set(ws, paths["waypoints"])
     return {**stats.to_dict(), "waypoints": len(ws.points), "drawings": len(ws), "augmented": len(ws) - stats.accepted}
