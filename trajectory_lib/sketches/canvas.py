@@ -107,13 +107,14 @@ def similarity_copies(xy_strokes: Sequence[np.ndarray], key_id: str, copies: int
         canvas_R_copy = np.array([[c, -si], [si, c]])
         # per canvas axis, after the rotation; ones (no draw) keeps a = 0's copies bit-equal
         axis_scale = rng.uniform(1 - stretch, 1 + stretch, 2) if stretch else np.ones(2)
-        rotated = pts @ canvas_R_copy.T * axis_scale
+        rotate_stretch = canvas_R_copy.T * axis_scale  # row vectors: p @ R^T, then each axis scaled
+        rotated = pts @ rotate_stretch
         lo, hi = rotated.min(axis=0), rotated.max(axis=0)
         centre = (lo + hi) / 2
         s = min(s, 2 * half / max(float((hi - lo).max()), 1e-12))  # stays inside the margin
         room = half - s * (hi - lo) / 2  # per axis, >= 0
         shift = rng.uniform(-room, room) - s * centre
-        out.append([(st @ canvas_R_copy.T * axis_scale) * s + shift for st in xy_strokes])
+        out.append([(st @ rotate_stretch) * s + shift for st in xy_strokes])
     return out
 
 
