@@ -15,7 +15,7 @@ from trajectory_lib.model.config import LossConfig, ModelConfig, TrainConfig, Tr
 from trajectory_lib.model.cvae import CVAE
 from trajectory_lib.model.losses import cvae_loss, kl_per_unit
 from trajectory_lib.model.pca import PCAConfig, PCAModel
-from trajectory_lib.model.training import schedule
+from trajectory_lib.model.training import schedule, tip_temperature_at
 
 ROOT = Path(__file__).resolve().parents[2]
 SMALL = ModelConfig(latent=16, channels=(8, 16, 32, 64), n_tasks=3)
@@ -106,6 +106,15 @@ def test_schedule_warms_up_decays_to_zero_and_ramps_the_kl():
     kls = [schedule(cfg, LossConfig(kl_warmup_steps=100), s, 110)[1] for s in (0, 49, 99, 105)]
     assert kls == pytest.approx([0.01, 0.5, 1.0, 1.0])
     assert schedule(TrainConfig(), LossConfig(), 7, 100) == (1e-3, 1.0)  # the paper: constant, KL 1 from step 0
+
+
+def test_tip_temperature_falls_geometrically_from_its_start_to_its_end_and_is_constant_without_a_start():
+    cfg = LossConfig(tip_weight=1.0, tip_temperature=0.00125, tip_temperature_start=0.005)
+    ts = [tip_temperature_at(cfg, s, 101) for s in range(101)]
+    assert ts[0] == pytest.approx(0.005) and ts[-1] == pytest.approx(0.00125)
+    assert ts[50] == pytest.approx((0.005 * 0.00125) ** 0.5)  # half way: the geometric mean
+    assert all(a > b for a, b in zip(ts, ts[1:])) and tip_temperature_at(cfg, 500, 101) == pytest.approx(0.00125)
+    assert {tip_temperature_at(LossConfig(tip_temperature=0.003), s, 101) for s in (0, 50, 100)} == {0.003}
 
 
 def test_free_bits_floor_each_unit_and_the_plain_kl_is_reported():

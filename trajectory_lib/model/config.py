@@ -140,6 +140,9 @@ class LossConfig:
     # Table 2's max-over-path accuracy; 0 = off. Temperature in metres (smaller: closer to the max)
     tip_weight: float = 0.0
     tip_temperature: float = 0.005
+    # > 0: the temperature starts here and falls geometrically to tip_temperature over the step
+    # budget (training.tip_temperature_at): the soft max learns fast, the sharp one aims at the max
+    tip_temperature_start: float = 0.0
     # weight per metre of the mean pen-tip distance over the target's pen-down steps (the strokes
     # a drawing is recognised by; losses.py); 0 = off. A step is pen-down when the target tip lies
     # within stroke_height of the trajectory's lowest tip (a horizontal canvas: the surface)
@@ -370,7 +373,7 @@ _RANGES: dict[str, tuple[type, float | None, float | None, bool]] = {
     "model.n_steps": (int, 1, None, False), "model.n_tasks": (int, 1, None, False),
     "loss.kl_weight": (float, 0, None, False), "loss.task_space_weight": (float, 0, None, False),
     "loss.kl_warmup_steps": (int, 0, None, False), "loss.free_bits": (float, 0, None, False),
-    "loss.tip_weight": (float, 0, None, False), "loss.tip_temperature": (float, 0, None, True),
+    "loss.tip_weight": (float, 0, None, False), "loss.tip_temperature": (float, 0, None, True), "loss.tip_temperature_start": (float, 0, None, False),
     "loss.stroke_weight": (float, 0, None, False), "loss.stroke_height": (float, 0, None, True),
     "loss.pen_weight": (float, 0, None, False), "loss.pen_state_weight": (float, 0, None, False), "loss.pen_down_below": (float, 0, None, False),
     "loss.pen_up_from": (float, 0, None, True), "loss.pen_up_above": (float, 0, None, True),

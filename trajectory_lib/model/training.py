@@ -139,6 +139,16 @@ def schedule(cfg: TrainConfig, loss_cfg: LossConfig, step: int, total_steps: int
     return lr, kl_scale
 
 
+def tip_temperature_at(loss_cfg: LossConfig, step: int, total_steps: int) -> float:
+    """The tip term's temperature (losses.py) at optimiser step ``step`` of ``total_steps``:
+    ``tip_temperature`` throughout, or, with ``tip_temperature_start`` > 0, geometric from it at
+    step 0 to ``tip_temperature`` at the last step (a temperature is a scale: equal ratios per step)."""
+    start, end = loss_cfg.tip_temperature_start, loss_cfg.tip_temperature
+    if start <= 0:
+        return end
+    return start * (end / start) ** min(step / max(total_steps - 1, 1), 1.0)
+
+
 def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
     if cfg.optimizer == "adamw":
         return torch.optim.AdamW(model.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay,
@@ -361,6 +371,8 @@ def _train_epoch(model: CVAE, opt: torch.optim.Optimizer, data: ShardBatches, lo
         if step >= total_steps:
             break
         lr, kl_scale = schedule(train_cfg, loss_cfg, step, total_steps)
+        step_loss = loss_cfg if loss_cfg.tip_temperature_start <= 0 else \
+            replace(loss_cfg, tip_temperature=tip_temperature_at(loss_cfg, step, total_steps))
         for group in opt.param_groups:
             group["lr"] = lr
         x, label = x.to(device, non_blocking=True), label.to(device, non_blocking=True)
@@ -373,7 +385,7 @@ def _train_epoch(model: CVAE, opt: torch.optim.Optimizer, data: ShardBatches, lo
         # the loss in float32 (the pen tip's FK above all): x_hat, mu and logvar leave the model at
         # its weights' precision (cvae.py _full_precision); the pen head's logits are autocast's
         pen = None if pen is None else pen.float()
-        parts = cvae_loss(loss_cfg, x_hat, x, mu, logvar, fk, kl_scale=kl_scale, fit_scale=scale,
+        parts = cvae_loss(step_loss, x_hat, x, mu, logvar, fk, kl_scale=kl_scale, fit_scale=scale,
                           prior=model.prior(model.one_hot(label)), pen_logit=pen)
         opt.zero_grad(set_to_none=True)
         parts["total"].backward()
