@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import platform
 import sys
 import tempfile
 import time
@@ -55,7 +56,7 @@ from trajectory_lib.evaluation.study import evaluate_model  # noqa: E402
 from trajectory_lib.model.config import LossConfig, TrainSection, recipes  # noqa: E402
 from trajectory_lib.model.inference import Refinement, refine_posterior  # noqa: E402
 from trajectory_lib.model.torch_fk import TorchFK  # noqa: E402
-from trajectory_lib.model.training import train  # noqa: E402
+from trajectory_lib.model.training import resolve_device, resolve_precision, train  # noqa: E402
 
 
 def parse_sets(items: list[str]) -> dict[str, dict[str, dict[str, Any]]]:
@@ -176,6 +177,17 @@ def rescore(path: Path, args: argparse.Namespace, eval_section: dict[str, Any]) 
             "manifest": str(args.manifest), "dataset_version": version}
 
 
+def host_cpu() -> str:
+    """The CPU as /proc/cpuinfo names it, with its family and model (AMD names every EPYC alike)."""
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.processor() or platform.machine()
+    field = {k.strip(): v.strip() for k, _, v in (line.partition(":") for line in info.split("\n\n")[0].splitlines())}
+    bf16 = " avx512_bf16" if "avx512_bf16" in field.get("flags", "").split() else ""
+    return f"{field.get('model name', '?')} (family {field.get('cpu family', '?')}, model {field.get('model', '?')}){bf16}"
+
+
 def run_recipe(recipe: str, section: TrainSection, manifest: Path, args: argparse.Namespace, eval_section: dict
                ) -> dict[str, Any]:
     model_cfg = replace(section.model, latent=args.latent)
@@ -195,6 +207,9 @@ def run_recipe(recipe: str, section: TrainSection, manifest: Path, args: argpars
            "val_tip_max_cm": 100 * best.val["tip_max"], **scores(model, section.loss, manifest, eval_section),
            "manifest": str(manifest),
            "dataset_version": res.dataset_version,
+           # the precision the loop ran in (auto: bfloat16 only where the CPU has it natively) and the
+           # host, so rows from different CPU types are not compared as if alike (point 30)
+           "precision": resolve_precision(loop.precision, resolve_device(loop.device)), "host": host_cpu(),
            "config": {"model": model_cfg.__dict__, "loss": section.loss.__dict__, "loop": loop.__dict__}}
     return row
 
