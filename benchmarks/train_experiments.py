@@ -56,7 +56,7 @@ from trajectory_lib.evaluation.study import evaluate_model  # noqa: E402
 from trajectory_lib.model.config import LossConfig, TrainSection, recipes  # noqa: E402
 from trajectory_lib.model.inference import Refinement, refine_posterior  # noqa: E402
 from trajectory_lib.model.torch_fk import TorchFK  # noqa: E402
-from trajectory_lib.model.training import resolve_device, resolve_precision, train  # noqa: E402
+from trajectory_lib.model.training import train  # noqa: E402
 
 
 def parse_sets(items: list[str]) -> dict[str, dict[str, dict[str, Any]]]:
@@ -196,6 +196,9 @@ def run_recipe(recipe: str, section: TrainSection, manifest: Path, args: argpars
     with tempfile.TemporaryDirectory(prefix="exp-") as tmp:
         out = args.save / f"{args.label}_{recipe}_latent{args.latent}" if args.save else tmp
         res = train(model_cfg, section.loss, loop, manifest, out, resume=False, recipe=recipe.split("+", 1)[0])
+        # as the sidecar records it (auto: bfloat16 only where the CPU has it natively); read before
+        # a temporary folder goes
+        precision = json.loads(res.sidecar.read_text())["train_config"]["precision"]
     minutes = (time.perf_counter() - t0) / 60
     best = next(h for h in res.history if h.epoch == res.best_epoch)
     last = res.history[-1]
@@ -207,9 +210,8 @@ def run_recipe(recipe: str, section: TrainSection, manifest: Path, args: argpars
            "val_tip_max_cm": 100 * best.val["tip_max"], **scores(model, section.loss, manifest, eval_section),
            "manifest": str(manifest),
            "dataset_version": res.dataset_version,
-           # the precision the loop ran in (auto: bfloat16 only where the CPU has it natively) and the
-           # host, so rows from different CPU types are not compared as if alike (point 30)
-           "precision": resolve_precision(loop.precision, resolve_device(loop.device)), "host": host_cpu(),
+           # the precision the loop ran in and the host: rows of different CPU types are not alike
+           "precision": precision, "host": host_cpu(),
            "config": {"model": model_cfg.__dict__, "loss": section.loss.__dict__, "loop": loop.__dict__}}
     return row
 
